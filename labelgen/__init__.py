@@ -1,0 +1,3 @@
+"""labelgen: stereo + IMU recordings -> DeepVIO supervision labels."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,41 @@
+"""The package exception hierarchy.
+
+Every message names what was expected, what was found, and the file.
+The CLI turns these into one line and exit code 1.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class LabelgenError(Exception):
+    """Base class of every error a user can cause through bad input."""
+
+    def __init__(self, message: str, path: str | Path | None = None):
+        self.path = Path(path) if path is not None else None
+        super().__init__(f"{path}: {message}" if path is not None else message)
+
+
+class DatasetError(LabelgenError):
+    """A dataset folder or file is missing or does not have the expected layout."""
+
+
+class CalibrationError(DatasetError):
+    """A calibration file is missing, incomplete or physically implausible."""
+
+
+class ImageError(DatasetError):
+    """An image is missing, unreadable, or does not match its stereo partner."""
+
+
+class ImuError(DatasetError):
+    """IMU samples are missing, non-finite, or not ordered in time."""
+
+
+class SequenceSelectionError(LabelgenError):
+    """A sequence selection such as '00-08' is malformed, empty or unknown."""
+
+
+class ConfigError(LabelgenError):
+    """A configuration value is out of range or of the wrong type."""

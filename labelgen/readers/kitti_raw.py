@@ -1,0 +1,380 @@
+"""KITTI raw IMU (100 Hz oxts) and calibration, for the KITTI odometry reader.
+
+An odometry sequence is a frame range of one raw drive (``ODOMETRY_TO_RAW``).
+Two IMU sources share ``frame_times_ns``, ``T_cam_imu``, ``status``, ``interval(i)``:
+:class:`KittiRawImu` reads ``<date>/<drive>_extract/oxts`` (~100 Hz with its own
+stamps, gaps, duplicates, unsorted stamps) and aligns it to the frame times of
+``<date>/<drive>_sync/image_02/timestamps.txt``; :class:`VsvioImu` reads the
+pre-resampled ``<seq>.mat`` of Visual-Selective-VIO.
+Frames: IMU x forward, y left, z up; cameras x right, y down, z forward.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from labelgen.errors import CalibrationError, DatasetError, ImuError
+from labelgen.geometry import is_rigid, make_T
+from labelgen.readers.base import ImuSamples, check_imu_arrays, check_index, interval_samples
+
+log = logging.getLogger(__name__)
+
+# Odometry sequence -> (raw drive, first, last): inclusive frame indices into the _sync folders.
+ODOMETRY_TO_RAW: dict[str, tuple[str, int, int] | None] = {
+    "00": ("2011_10_03_drive_0027", 0, 4540),
+    "01": ("2011_10_03_drive_0042", 0, 1100),
+    "02": ("2011_10_03_drive_0034", 0, 4660),
+    "03": None,
+    "04": ("2011_09_30_drive_0016", 0, 270),
+    "05": ("2011_09_30_drive_0018", 0, 2760),
+    "06": ("2011_09_30_drive_0020", 0, 1100),
+    "07": ("2011_09_30_drive_0027", 0, 1100),
+    "08": ("2011_09_30_drive_0028", 1100, 5170),
+    "09": ("2011_09_30_drive_0033", 0, 1590),
+    "10": ("2011_09_30_drive_0034", 0, 1200),
+}
+NO_RAW_REASON = {
+    "03": "sequence 03 (2011_09_26_drive_0067) is not in the KITTI raw release: no IMU",
+}
+MAPPING_FILE = "odometry_mapping.txt"
+OXTS_FIELDS = 30
+OXTS_ACCEL = slice(11, 14)  # ax, ay, az: m/s^2, gravity included, IMU frame
+OXTS_GYRO = slice(17, 20)  # wx, wy, wz: rad/s, IMU frame
+GAP_FACTOR = 2.5  # a step longer than GAP_FACTOR x the median period is a gap
+ORTHO_WARN, ORTHO_FAIL = 1e-5, 1e-2  # max |R R^T - I|: warn and re-orthonormalise / reject
+
+_DRIVE = re.compile(r"^\d{4}_\d{2}_\d{2}_drive_\d{4}$")
+_STAMP = re.compile(r"^\d{4}-\d{2}-\d{2} \d{2}:\d{2}:\d{2}(\.\d{1,9})?$")
+
+
+def load_mapping(raw_root: Path) -> dict[str, tuple[str, int, int] | None]:
+    """The official table, overridden by ``raw_root/odometry_mapping.txt`` when present.
+
+    File lines: ``SEQ DRIVE FIRST LAST`` (inclusive sync indices); ``#`` starts a comment.
+    """
+    mapping = dict(ODOMETRY_TO_RAW)
+    path = Path(raw_root) / MAPPING_FILE
+    if path.is_file():
+        for n, line in enumerate(path.read_text().splitlines(), start=1):
+            fields = line.split("#", 1)[0].split()
+            if fields:
+                mapping[fields[0]] = _mapping_entry(fields, path, n)
+    return mapping
+
+
+def _mapping_entry(fields: list[str], path: Path, n: int) -> tuple[str, int, int]:
+    ok = len(fields) == 4 and _DRIVE.match(fields[1]) and all(f.isdecimal() for f in fields[2:])
+    if not ok or int(fields[2]) > int(fields[3]):
+        raise DatasetError(
+            f"line {n}: expected 'SEQ YYYY_MM_DD_drive_NNNN FIRST LAST' with FIRST <= LAST, found {' '.join(fields)!r}",
+            path,
+        )
+    return fields[1], int(fields[2]), int(fields[3])
+
+
+def parse_kitti_timestamps(path: Path) -> np.ndarray:
+    """KITTI stamps ('2011-09-26 13:02:25.964389445' per line, UTC) -> (N,) int64 ns.
+
+    Parsed as datetime64[ns], never through float seconds, so nanoseconds stay exact.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError("timestamp file is missing", path)
+    lines = [s.strip() for s in path.read_text().rstrip().splitlines()]
+    for n, line in enumerate(lines, start=1):
+        if not _STAMP.match(line):
+            raise DatasetError(f"line {n}: expected 'YYYY-MM-DD hh:mm:ss.f', found {line!r}", path)
+    iso = [s.replace(" ", "T") for s in lines]
+    try:
+        return np.array(iso, dtype="datetime64[ns]").astype(np.int64)
+    except ValueError:
+        n = next(n for n, s in enumerate(iso, start=1) if not _parses(np.datetime64, s))
+        raise DatasetError(f"line {n}: invalid date or time {lines[n - 1]!r}", path) from None
+
+
+def _parses(convert, text: str) -> bool:
+    """True when convert(text) does not raise ValueError (slow path for error messages)."""
+    try:
+        convert(text)
+    except ValueError:
+        return False
+    return True
+
+
+# --- calibration -------------------------------------------------------------------------
+
+
+def read_calib_file(path: Path) -> dict[str, np.ndarray]:
+    """KITTI raw 'key: numbers' file -> {key: (n,) float64}; non-numeric values are skipped."""
+    path = Path(path)
+    if not path.is_file():
+        raise CalibrationError("calibration file is missing", path)
+    out: dict[str, np.ndarray] = {}
+    for line in path.read_text().splitlines():
+        key, sep, value = line.partition(":")
+        try:
+            if sep:
+                out[key.strip()] = np.array(value.split(), dtype=np.float64)
+        except ValueError:
+            continue  # e.g. calib_time: 09-Jan-2012 13:57:47
+    return out
+
+
+def _value(calib: dict, key: str, size: int, path: Path) -> np.ndarray:
+    if key not in calib:
+        raise CalibrationError(f"key '{key}' is missing", path)
+    if calib[key].size != size:
+        found = calib[key].size
+        raise CalibrationError(f"key '{key}': expected {size} numbers, found {found}", path)
+    return calib[key]
+
+
+def _rotation(calib: dict, key: str, path: Path) -> np.ndarray:
+    """(3, 3) rotation under `key`, projected onto SO(3) by SVD (the files keep 7 digits)."""
+    R = _value(calib, key, 9, path).reshape(3, 3)
+    dev, det = float(np.abs(R @ R.T - np.eye(3)).max()), float(np.linalg.det(R))
+    if dev > ORTHO_FAIL or det <= 0:
+        raise CalibrationError(f"key '{key}' is not a rotation: max |R R^T - I| = {dev:.2e}, det = {det:.4f}", path)
+    if dev > ORTHO_WARN:
+        log.warning("%s: '%s' re-orthonormalised (max |R R^T - I| = %.2e)", path, key, dev)
+    U, _, Vt = np.linalg.svd(R)
+    return U @ Vt
+
+
+def _rigid(path: Path) -> np.ndarray:
+    calib = read_calib_file(path)
+    return make_T(_rotation(calib, "R", path), _value(calib, "T", 3, path))
+
+
+def raw_T_cam_imu(raw_root: Path, date: str, camera: int = 0) -> np.ndarray:
+    """(4, 4) float64 T_cami_imu: maps IMU coordinates to rectified camera `camera`, metres.
+
+    Chain (KITTI raw devkit): imu -> velodyne (calib_imu_to_velo R, T) -> unrectified cam0
+    (calib_velo_to_cam R, T) -> rectified cam0 (R_rect_00) -> rectified cam i ([I | t_i],
+    t_i = inv(K_rect) @ P_rect_0i[:, 3]).
+    """
+    folder = Path(raw_root) / date
+    T_velo_imu = _rigid(folder / "calib_imu_to_velo.txt")
+    T_cam0_velo = _rigid(folder / "calib_velo_to_cam.txt")
+    path = folder / "calib_cam_to_cam.txt"
+    calib = read_calib_file(path)
+    T_rect0_cam0 = make_T(_rotation(calib, "R_rect_00", path), np.zeros(3))
+    P = _value(calib, f"P_rect_0{camera}", 12, path).reshape(3, 4)
+    T_cami_rect0 = make_T(np.eye(3), np.linalg.solve(P[:, :3], P[:, 3]))
+    T = T_cami_rect0 @ T_rect0_cam0 @ T_cam0_velo @ T_velo_imu
+    if not is_rigid(T):
+        raise CalibrationError(f"IMU -> camera {camera} chain is not a rigid transform", folder)
+    return T
+
+
+# --- oxts ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RawImu:
+    """A repaired oxts stream in the IMU frame.
+
+    t_ns: (N,) int64, strictly increasing. gyro: (N, 3) rad/s. accel: (N, 3) m/s^2, gravity
+    included. n_unsorted: backward steps in the file; n_duplicates: repeated stamps dropped
+    (first kept); gaps: (t_start_ns, t_end_ns) of steps longer than 2.5 x the median step.
+    """
+
+    t_ns: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+    n_unsorted: int
+    n_duplicates: int
+    gaps: list[tuple[int, int]]
+
+
+def read_oxts_records(paths: list[str | Path]) -> np.ndarray:
+    """Oxts text files (one 30-field record each) -> (N, 30) float64, in the given order."""
+    tokens: list[bytes] = []
+    for path in paths:  # bytes read + split + one conversion: ~5x faster than np.loadtxt
+        try:
+            with open(path, "rb") as f:
+                fields = f.read().split()
+        except OSError as exc:
+            raise ImuError(f"cannot read oxts record: {exc.strerror}", path) from None
+        if len(fields) != OXTS_FIELDS:
+            raise ImuError(f"expected {OXTS_FIELDS} oxts fields, found {len(fields)}", path)
+        tokens.extend(fields)
+    try:
+        return np.array(tokens, dtype=np.float64).reshape(len(paths), OXTS_FIELDS)
+    except ValueError:
+        k = next(k for k, w in enumerate(tokens) if not _parses(float, w))
+        word = tokens[k].decode(errors="replace")
+        raise ImuError(f"expected numbers, found {word!r}", paths[k // OXTS_FIELDS]) from None
+
+
+def read_oxts(folder: Path) -> RawImu:
+    """Read ``folder/timestamps.txt`` and ``folder/data/*.txt``; sort, de-duplicate, find gaps."""
+    folder = Path(folder)
+    t_ns = parse_kitti_timestamps(folder / "timestamps.txt")
+    files = _data_files(folder / "data")
+    if len(files) != len(t_ns):
+        raise ImuError(
+            f"expected one data/*.txt per line of timestamps.txt ({len(t_ns)}), found {len(files)}",
+            folder,
+        )
+    imu = read_oxts_records(files)[:, np.r_[OXTS_GYRO, OXTS_ACCEL]]  # (N, 6): gyro | accel
+    bad = ~np.isfinite(imu).all(axis=1)
+    if bad.any():
+        first = files[int(np.argmax(bad))]
+        raise ImuError(f"NaN or infinite IMU field ({int(bad.sum())} records in all)", first)
+    order = np.argsort(t_ns, kind="stable")
+    keep = np.concatenate([[True], np.diff(t_ns[order]) > 0])
+    t, imu = t_ns[order][keep], imu[order][keep]
+    check_imu_arrays(t, imu[:, :3], imu[:, 3:], folder)
+    n_unsorted = int((np.diff(t_ns) < 0).sum())
+    return RawImu(t, imu[:, :3], imu[:, 3:], n_unsorted, int((~keep).sum()), find_gaps(t))
+
+
+def _data_files(folder: Path) -> list[str]:
+    """Sorted ``*.txt`` paths of `folder` (os.listdir: Path.glob costs ~7 us a file)."""
+    if not folder.is_dir():
+        raise ImuError("oxts data folder is missing", folder)
+    return [os.path.join(folder, n) for n in sorted(os.listdir(folder)) if n.endswith(".txt")]
+
+
+def find_gaps(t_ns: np.ndarray, factor: float = GAP_FACTOR) -> list[tuple[int, int]]:
+    """(t_start_ns, t_end_ns) of each step of the (N,) stream longer than factor x median."""
+    if len(t_ns) < 2:
+        return []
+    dt = np.diff(t_ns)
+    return [(int(t_ns[i]), int(t_ns[i + 1])) for i in np.flatnonzero(dt > factor * np.median(dt))]
+
+
+class KittiRawImu:
+    """Raw oxts of one odometry sequence, cut into frame intervals.
+
+    frame_times_ns: (N,) int64, image_02 stamps of sync frames first..last.
+    T_cam_imu: (4, 4) float64, maps IMU to rectified cam0. report: the :class:`RawImu`.
+    """
+
+    def __init__(self, raw_root: Path, sequence: str, n_frames: int):
+        raw_root = Path(raw_root)
+        drive, first, last = _resolve_drive(raw_root, sequence)
+        date_dir = raw_root / drive[:10]
+        sync, oxts = date_dir / f"{drive}_sync", date_dir / f"{drive}_extract" / "oxts"
+        for folder in (sync, oxts):
+            if not folder.is_dir():
+                raise DatasetError(f"no IMU for sequence {sequence}: raw folder is missing", folder)
+        stamps = sync / "image_02" / "timestamps.txt"
+        self.frame_times_ns = _frame_times(stamps, first, last, n_frames)
+        self.T_cam_imu = raw_T_cam_imu(raw_root, drive[:10], camera=0)
+        self.report = r = read_oxts(oxts)
+        period = float(np.median(np.diff(r.t_ns)))
+        self.max_gap_ns = int(GAP_FACTOR * period)
+        self.status = (
+            f"{1e9 / period:.0f} Hz raw oxts ({drive}_extract), {len(r.gaps)} gaps, "
+            f"{r.n_duplicates} duplicates and {r.n_unsorted} unsorted stamps repaired"
+        )
+
+    def __len__(self) -> int:
+        return len(self.frame_times_ns)
+
+    def interval(self, i: int) -> ImuSamples | None:
+        """Samples from frame i-1 to i, ends interpolated (valid=False at a gap); None at 0."""
+        i = check_index(i, len(self), "KITTI raw IMU")
+        if i == 0:
+            return None
+        t0, t1 = int(self.frame_times_ns[i - 1]), int(self.frame_times_ns[i])
+        r = self.report
+        return interval_samples(r.t_ns, r.gyro, r.accel, t0, t1, self.max_gap_ns)
+
+
+def _resolve_drive(raw_root: Path, sequence: str) -> tuple[str, int, int]:
+    """(drive, first, last) of `sequence`, or a DatasetError saying why there is no IMU."""
+    mapping = load_mapping(raw_root)
+    if mapping.get(sequence) is not None:
+        return mapping[sequence]
+    if sequence in NO_RAW_REASON:
+        raise DatasetError(NO_RAW_REASON[sequence])
+    known = ", ".join(sorted(k for k, v in mapping.items() if v is not None))
+    raise DatasetError(f"no IMU: no raw drive for '{sequence}' (mapped: {known})", raw_root)
+
+
+def _frame_times(path: Path, first: int, last: int, n_frames: int) -> np.ndarray:
+    """(n_frames,) int64 ns stamps of sync frames first..last, checked against n_frames."""
+    stamps = parse_kitti_timestamps(path)
+    if last - first + 1 != n_frames or last >= len(stamps):
+        raise DatasetError(
+            f"expected sync frames {first}..{last} ({last - first + 1} frames, file has "
+            f"{len(stamps)} stamps) to match the {n_frames} odometry frames",
+            path,
+        )
+    times = stamps[first : last + 1]
+    if np.any(np.diff(times) <= 0):
+        raise DatasetError("frame timestamps must increase strictly", path)
+    return times
+
+
+# --- pre-resampled .mat --------------------------------------------------------------------
+
+
+class VsvioImu:
+    """Visual-Selective-VIO layout: ``<seq>.mat``, key ``imu_data_interp``.
+
+    10*(N-1)+1 rows x 6 (ax, ay, az m/s^2; wx, wy, wz rad/s; IMU frame); row 10*(i-1)+j
+    lies at t_{i-1} + j (t_i - t_{i-1}) / 10, so each frame interval holds 11 rows.
+    frame_times_ns: (N,) int64. T_cam_imu: (4, 4) or None (the .mat does not store it).
+    """
+
+    RATE = 10  # rows per frame interval
+
+    def __init__(self, mat_path: Path, frame_times_ns: np.ndarray, T_cam_imu: np.ndarray | None = None):
+        path = Path(mat_path)
+        data = _load_mat(path).get("imu_data_interp")
+        if data is None:
+            raise ImuError("expected key 'imu_data_interp'", path)
+        self.frame_times_ns = np.asarray(frame_times_ns, dtype=np.int64)
+        rows = self.RATE * (len(self.frame_times_ns) - 1) + 1
+        if data.shape != (rows, 6):
+            raise ImuError(
+                f"expected {rows} rows x 6 for {len(self.frame_times_ns)} frames, "
+                f"found {data.shape[0]} rows x {data.shape[1]}",
+                path,
+            )
+        self.t_ns = self._grid_times()
+        self.accel, self.gyro = data[:, :3].astype(np.float64), data[:, 3:].astype(np.float64)
+        check_imu_arrays(self.t_ns, self.gyro, self.accel, path)
+        self.T_cam_imu = T_cam_imu
+        self.status = f"100 Hz pre-resampled (.mat, {path.name}, 11 samples per frame interval)"
+
+    def _grid_times(self) -> np.ndarray:
+        """(10*(N-1)+1,) int64 ns: each frame interval split into 10 equal steps."""
+        t = self.frame_times_ns
+        j = np.arange(self.RATE)
+        rows = t[:-1, None] + (j[None, :] * np.diff(t)[:, None]) // self.RATE  # (N-1, 10)
+        return np.concatenate([rows.reshape(-1), t[-1:]])
+
+    def __len__(self) -> int:
+        return len(self.frame_times_ns)
+
+    def interval(self, i: int) -> ImuSamples | None:
+        """The 11 rows from frame i-1 to frame i, both ends included; None for frame 0."""
+        i = check_index(i, len(self), "pre-resampled IMU")
+        if i == 0:
+            return None
+        rows = slice(self.RATE * (i - 1), self.RATE * i + 1)
+        return ImuSamples(self.t_ns[rows], self.gyro[rows], self.accel[rows])
+
+
+def _load_mat(path: Path) -> dict:
+    """scipy.io.loadmat with its failures (missing, corrupt, MATLAB v7.3) as ImuError."""
+    from scipy.io import loadmat
+    from scipy.io.matlab import MatReadError
+
+    if not path.is_file():
+        raise ImuError("pre-resampled IMU file is missing", path)
+    try:
+        return loadmat(path)
+    except (MatReadError, ValueError, OSError, NotImplementedError) as exc:
+        raise ImuError(f"cannot read .mat file: {exc}", path) from None

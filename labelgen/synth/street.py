@@ -1,0 +1,132 @@
+"""A street built along the camera path: road with markings, curbs, sidewalks,
+facades with steps and setbacks, poles, parked and moving cars, clutter."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from labelgen.geometry import make_T
+from labelgen.synth.scene import MeshBuilder, MovingObject, Path, Scene, box, car_mesh
+
+ROAD_HALF = 6.0  # m, road from -6 to +6 around the camera path
+CURB = 0.15  # m, sidewalk height
+WALK = 3.0  # m, sidewalk width
+
+
+def _ribbon(path: Path, inner: float, outer: float, z: float) -> tuple[np.ndarray, np.ndarray]:
+    """Strip between lateral offsets inner and outer (m, left positive) at height z above the road."""
+    n = np.column_stack([-path.tangent[:, 1], path.tangent[:, 0], np.zeros(len(path.s))])
+    a = path.ground + inner * n + [0.0, 0.0, z]
+    b = path.ground + outer * n + [0.0, 0.0, z]
+    v = np.concatenate([a, b])
+    P = len(path.s)
+    i = np.arange(P - 1)
+    f = np.concatenate([np.stack([i, i + 1, P + i], 1), np.stack([i + 1, P + i + 1, P + i], 1)])
+    return v, f
+
+
+def _ground(path: Path, b: MeshBuilder) -> None:
+    b.add(*_ribbon(path, -ROAD_HALF, ROAD_HALF, 0.0), "asphalt", 1)
+    for side in (-1, 1):
+        edge, walk = side * ROAD_HALF, side * (ROAD_HALF + WALK)
+        b.add(*_curb(path, edge), "sidewalk", 2)
+        b.add(*_ribbon(path, edge, walk, CURB), "sidewalk", 2)
+        b.add(*_ribbon(path, walk, side * 45.0, CURB), "ground", 3)
+    dash = (path.s % 6.0) < 3.0
+    for lateral in (1.5, -1.5):
+        v, f = _ribbon(path, lateral - 0.08, lateral + 0.08, 0.01)
+        keep = np.concatenate([dash[:-1], dash[:-1]])
+        b.add(v, f[keep], "marking", 4)
+
+
+def _curb(path: Path, lateral: float) -> tuple[np.ndarray, np.ndarray]:
+    """Vertical curb face of height CURB at a lateral offset."""
+    v0, _ = _ribbon(path, lateral, lateral, 0.0)
+    v1, f = _ribbon(path, lateral, lateral, CURB)
+    P = len(path.s)
+    return np.concatenate([v0[:P], v1[:P]]), f
+
+
+def _clear_of_road(tree: cKDTree, corners: np.ndarray, margin: float) -> bool:
+    return bool(np.all(tree.query(corners[:, :2])[0] > margin))
+
+
+def _buildings(path: Path, b: MeshBuilder, rng: np.random.Generator, tree: cKDTree, next_id: int) -> int:
+    """Facades on both sides: varied width, height, setback and a street-side step."""
+    for side in (-1, 1):
+        s = rng.uniform(0.0, 5.0)
+        while s < path.s[-1]:
+            width = rng.uniform(6.0, 16.0)
+            setback = ROAD_HALF + WALK + rng.uniform(0.3, 4.0)
+            depth, height = rng.uniform(8.0, 14.0), rng.uniform(5.0, 20.0)
+            T = path.frame(s + width / 2, side * (setback + depth / 2))
+            v, f = box((width, depth, height), T)
+            if _clear_of_road(tree, v, ROAD_HALF + WALK):
+                b.add(v, f, "facade" if rng.random() < 0.5 else "facade_b", next_id)
+                step = rng.uniform(0.4, 1.5)
+                if rng.random() < 0.6 and setback - step > ROAD_HALF + WALK:
+                    Ts = T @ make_T(np.eye(3), [0.0, -side * (depth / 2), 0.0])
+                    vs, fs = box((width * rng.uniform(0.3, 0.8), 2 * step, rng.uniform(2.5, 4.5)), Ts)
+                    if _clear_of_road(tree, vs, ROAD_HALF + WALK - 0.01):
+                        b.add(vs, fs, "facade_b", next_id)
+                next_id += 1
+            s += width + rng.uniform(0.0, 5.0)
+    return next_id
+
+
+def _street_furniture(path: Path, b: MeshBuilder, rng: np.random.Generator, tree: cKDTree, next_id: int):
+    """Poles, parked cars and clutter; returns (next id, kinds of the ids made)."""
+    kinds = {}
+    for s in np.arange(rng.uniform(0, 10), path.s[-1], 18.0):
+        for side in (-1, 1):
+            if rng.random() < 0.7:
+                T = path.frame(s + rng.uniform(-3, 3), side * (ROAD_HALF + 0.6)) @ make_T(np.eye(3), [0, 0, CURB])
+                b.add(*box((0.18, 0.18, rng.uniform(4.0, 7.0)), T), "pole", next_id)
+                kinds[next_id], next_id = "pole", next_id + 1
+            if rng.random() < 0.45:
+                T = path.frame(s + rng.uniform(-4, 4), side * (ROAD_HALF - 1.1), backwards=rng.random() < 0.5)
+                car_mesh(b, T, "car" if rng.random() < 0.5 else "car_b", next_id)
+                kinds[next_id], next_id = "car_parked", next_id + 1
+            if rng.random() < 0.5:
+                T = path.frame(s + rng.uniform(-8, 8), side * (ROAD_HALF + rng.uniform(1.0, WALK)))
+                T = T @ make_T(np.eye(3), [0, 0, CURB])
+                b.add(*box(tuple(rng.uniform(0.3, 1.1, 3)), T), "clutter", next_id)
+                kinds[next_id], next_id = "clutter", next_id + 1
+    return next_id, kinds
+
+
+def _moving_cars(path: Path, n: int, speed: float, rng: np.random.Generator, next_id: int) -> list[MovingObject]:
+    """n cars driving along the path: with the camera in the right lane ahead, or oncoming."""
+    movers = []
+    for k in range(n):
+        oncoming = k % 2 == 1
+        s0 = rng.uniform(40.0, max(60.0, path.s[-1] * 0.8)) if oncoming else rng.uniform(12.0, 35.0)
+        v = -rng.uniform(0.6, 1.0) * speed if oncoming else rng.uniform(0.8, 1.15) * speed
+        lateral = 3.0 if oncoming else -3.0
+        local = MeshBuilder()
+        car_mesh(local, np.eye(4), "car" if k % 3 else "car_b", next_id + k)
+        vertices, triangles, material, _ = local.arrays()
+
+        def pose(t: float, s0=s0, v=v, lateral=lateral, oncoming=oncoming) -> np.ndarray:
+            return path.frame(s0 + v * t, lateral, backwards=oncoming)
+
+        movers.append(MovingObject(next_id + k, vertices, triangles, material, pose))
+    return movers
+
+
+def build_street(path: Path, n_moving: int, speed: float, seed: int) -> Scene:
+    """The street scene for a camera path (see module docstring)."""
+    rng = np.random.default_rng(seed)
+    b = MeshBuilder()
+    kinds = {1: "road", 2: "sidewalk", 3: "ground", 4: "marking"}
+    _ground(path, b)
+    tree = cKDTree(path.ground[:, :2])
+    first = 10
+    next_id = _buildings(path, b, rng, tree, first)
+    kinds.update({i: "facade" for i in range(first, next_id)})
+    next_id, more = _street_furniture(path, b, rng, tree, next_id)
+    kinds.update(more)
+    movers = _moving_cars(path, n_moving, speed, rng, next_id)
+    kinds.update({m.object_id: "car_moving" for m in movers})
+    return Scene(b.arrays(), tuple(movers), kinds)

@@ -1,0 +1,135 @@
+"""Smooth camera trajectories with exact derivatives for IMU synthesis.
+
+World frame: z up, gravity (0, 0, -9.81) m/s^2. Camera frame: x right,
+y down, z forward. A :class:`Trajectory` is C2 in position (cubic spline)
+and in rotation (scipy ``RotationSpline``), so accelerations and angular
+rates are continuous and the synthesized IMU integrates back to the poses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+from scipy.spatial.transform import Rotation, RotationSpline
+
+from labelgen.geometry import make_T
+
+GRAVITY = np.array([0.0, 0.0, -9.81])
+# Camera axes in a body frame with x forward, y left, z up (columns: cam x, y, z).
+R_BODY_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+_H = 1e-4  # s, step of the central differences for angular rate
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Camera pose T_world_cam(t) for t in [0, duration] seconds."""
+
+    position: CubicSpline  # t -> (3,) camera centre in the world, m
+    rotation: RotationSpline  # t -> R_world_cam
+    duration: float
+
+    def pose(self, t: float | np.ndarray) -> np.ndarray:
+        """T_world_cam at time(s) t: (4, 4) or (M, 4, 4)."""
+        t_arr = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        T = np.tile(np.eye(4), (len(t_arr), 1, 1))
+        T[:, :3, :3] = self.rotation(t_arr).as_matrix()
+        T[:, :3, 3] = self.position(t_arr)
+        return T[0] if np.ndim(t) == 0 else T
+
+    def velocity(self, t: np.ndarray) -> np.ndarray:
+        """(M, 3) camera-centre velocity in the world, m/s."""
+        return self.position(t, 1)
+
+    def acceleration(self, t: np.ndarray) -> np.ndarray:
+        """(M, 3) camera-centre acceleration in the world, m/s^2."""
+        return self.position(t, 2)
+
+    def angular_rate(self, t: np.ndarray) -> np.ndarray:
+        """(M, 3) angular rate of the camera in the camera frame, rad/s."""
+        t = np.asarray(t, dtype=np.float64)
+        a, b = self.rotation(t - _H), self.rotation(t + _H)
+        return (a.inv() * b).as_rotvec() / (2 * _H)
+
+    def angular_acceleration(self, t: np.ndarray) -> np.ndarray:
+        """(M, 3) derivative of angular_rate (camera frame), rad/s^2."""
+        return (self.angular_rate(t + _H) - self.angular_rate(t - _H)) / (2 * _H)
+
+
+def from_keys(times: np.ndarray, positions: np.ndarray, rotations: Rotation) -> Trajectory:
+    """Spline through key poses (times (K,) s, positions (K, 3), R_world_cam (K))."""
+    return Trajectory(
+        position=CubicSpline(times, positions, bc_type="natural"),
+        rotation=RotationSpline(times, rotations),
+        duration=float(times[-1]),
+    )
+
+
+def _smooth_noise(rng: np.random.Generator, n: int, knots: int) -> np.ndarray:
+    """(n,) smooth random signal in about [-1, 1] with `knots` degrees of freedom."""
+    x = np.linspace(0.0, 1.0, knots)
+    return CubicSpline(x, rng.uniform(-1.0, 1.0, knots))(np.linspace(0.0, 1.0, n))
+
+
+def car_like(duration: float, speed: float, seed: int, camera_height: float = 1.65) -> Trajectory:
+    """KITTI-like drive: about `speed` m/s, gentle curves and a few turns, small pitch and roll.
+
+    The camera starts at (0, 0, camera_height) looking along world +x.
+    """
+    rng = np.random.default_rng(seed)
+    dt = 0.05
+    t = np.arange(0.0, duration + 2.0, dt)
+    v = speed * (1.0 + 0.2 * _smooth_noise(rng, len(t), max(4, int(duration / 8))))
+    turn = np.zeros(len(t))
+    for centre in rng.uniform(0.15, 0.85, size=max(1, int(duration / 25))) * duration:
+        turn += (
+            rng.choice([-1, 1]) * np.exp(-0.5 * ((t - centre) / 1.2) ** 2) * (np.pi / 2) / (1.2 * np.sqrt(2 * np.pi))
+        )
+    yaw_rate = 0.03 * _smooth_noise(rng, len(t), max(4, int(duration / 4))) + turn
+    yaw = np.cumsum(yaw_rate) * dt
+    xy = np.cumsum(np.stack([v * np.cos(yaw), v * np.sin(yaw)], axis=1), axis=0) * dt
+    xy -= xy[0]
+    z = camera_height + 0.3 * _smooth_noise(rng, len(t), max(4, int(duration / 10)))
+    pitch = np.radians(0.8) * _smooth_noise(rng, len(t), max(4, int(duration)))
+    roll = np.radians(0.5) * _smooth_noise(rng, len(t), max(4, int(duration)))
+    R_world_body = Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=1))
+    keys = slice(None, None, 2)
+    return from_keys(
+        t[keys],
+        np.column_stack([xy, z])[keys],
+        R_world_body[keys] * Rotation.from_matrix(R_BODY_CAM),
+    )
+
+
+def handheld(duration: float, seed: int, room: tuple[float, float, float]) -> Trajectory:
+    """EuRoC-like MAV / hand-held motion in a room: ~0.6 m/s, fast yaw, pitch and roll up to ~25 deg.
+
+    room: (length x, width y, height z) in metres of the box centred at the origin
+    (floor at z = 0); the camera stays at least 1.5 m from the walls.
+    """
+    rng = np.random.default_rng(seed)
+    n = max(6, int(duration / 1.0) + 4)
+    t = np.linspace(0.0, duration + 2.0, n)
+    half = np.array([room[0] / 2 - 1.5, room[1] / 2 - 1.5])
+    knots = max(4, int(duration / 5))
+    xy = np.stack([_smooth_noise(rng, n, knots) for _ in range(2)], axis=1) * half * 0.8
+    z_mid, z_amp = (0.9 + min(2.2, room[2] - 0.8)) / 2, (min(2.2, room[2] - 0.8) - 0.9) / 2
+    z = z_mid + z_amp * _smooth_noise(rng, n, knots)
+    yaw = np.cumsum(rng.uniform(-1.2, 1.2, size=n))
+    pitch = np.radians(rng.uniform(-25, 25, size=n))
+    roll = np.radians(rng.uniform(-20, 20, size=n))
+    R_world_body = Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=1))
+    return from_keys(t, np.column_stack([xy, z]), R_world_body * Rotation.from_matrix(R_BODY_CAM))
+
+
+def from_kitti_poses(poses: np.ndarray, rate_hz: float, camera_height: float = 1.65) -> Trajectory:
+    """Follow a real trajectory: KITTI poses (N, 4, 4) T_kworld_cam0 at rate_hz.
+
+    The KITTI world is the first camera frame; it is placed in the z-up world
+    with the first camera at (0, 0, camera_height) looking along +x.
+    """
+    T_world_kworld = make_T(R_BODY_CAM, [0.0, 0.0, camera_height])
+    T = T_world_kworld @ poses
+    t = np.arange(len(T)) / rate_hz
+    return from_keys(t, T[:, :3, 3], Rotation.from_matrix(T[:, :3, :3]))
