@@ -81,10 +81,18 @@ def main(verbose: int) -> None:
 )
 @click.option("--image-noise", type=float, default=None, help="Image noise std in grey levels (default 1).")
 @click.option(
+    "-j",
+    "--workers",
+    type=int,
+    default=1,
+    show_default=True,
+    help="Worker processes; the output is identical for any number.",
+)
+@click.option(
     "--colour/--grey", default=False, show_default=True, help="Also write the colour pair (KITTI image_2/image_3)."
 )
 @_friendly
-def synth(out: Path, layout: str, frames: int, **options) -> None:
+def synth(out: Path, layout: str, frames: int, workers: int, **options) -> None:
     """Render a synthetic stereo + IMU sequence with exact ground truth.
 
     Writes the real KITTI (sequences/00, poses/00.txt, raw/ oxts) or EuRoC
@@ -100,7 +108,7 @@ def synth(out: Path, layout: str, frames: int, **options) -> None:
     with click.progressbar(
         length=cfg.frames, label="rendering frames", show_pos=True, show_eta=True, file=sys.stderr
     ) as bar:
-        summary = render_sequence(cfg, out, progress=bar.update)
+        summary = render_sequence(cfg, out, workers=workers, progress=bar.update)
     click.echo(format_synth_summary(summary, out))
 
 

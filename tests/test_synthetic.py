@@ -142,7 +142,7 @@ def _digest(folder: Path) -> str:
 def test_output_is_deterministic_for_a_seed(tmp_path):
     cfg = SynthConfig.preset("kitti", **{**SMALL_KITTI, "frames": 2, "imu_noise": True})
     render_sequence(cfg, tmp_path / "a")
-    render_sequence(cfg, tmp_path / "b")
+    render_sequence(cfg, tmp_path / "b", workers=2)
     render_sequence(SynthConfig.preset("kitti", **{**SMALL_KITTI, "frames": 2, "seed": 8}), tmp_path / "c")
     assert _digest(tmp_path / "a") == _digest(tmp_path / "b")
     assert _digest(tmp_path / "a") != _digest(tmp_path / "c")

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labelgen.errors import CalibrationError, DatasetError
+from labelgen.errors import CalibrationError, DatasetError, ImuError
 from labelgen.geometry import inv_T, make_T
 from labelgen.readers.base import StereoFrame, check_index, load_image, load_stereo_pair
 from labelgen.readers.kitti_raw import KittiRawImu, VsvioImu, load_mapping, raw_T_cam_imu
@@ -183,6 +183,8 @@ class KittiReader:
             return None, "no IMU: no KITTI raw folder given (raw_root / --raw-root)"
         try:
             source = KittiRawImu(Path(raw_root), self.sequence, len(self.times_ns))
+        except (ImuError, CalibrationError):
+            raise  # the raw data is there but broken: an error, not "no IMU"
         except DatasetError as exc:
             log.warning("KITTI %s: %s", self.sequence, exc)
             return None, f"no IMU: {exc}"

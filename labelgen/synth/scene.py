@@ -128,6 +128,12 @@ class Path:
     s: np.ndarray  # (P,) arc length, m
     ground: np.ndarray  # (P, 3) point on the road below the camera
     tangent: np.ndarray  # (P, 2) unit heading in the xy plane
+    camera_t: np.ndarray  # (Q,) s, times at which the camera's arc length is sampled
+    camera_s: np.ndarray  # (Q,) m, the camera's arc length at those times
+
+    def camera_arc(self, t: float) -> float:
+        """Arc length travelled by the camera at time t (s), m."""
+        return float(np.interp(t, self.camera_t, self.camera_s))
 
     def frame(self, s: float, lateral: float, backwards: bool = False) -> np.ndarray:
         """T_world_obj of an object at arc length s, `lateral` m to the left, facing along the path."""
@@ -149,4 +155,4 @@ def camera_path(traj: Trajectory, camera_height: float) -> Path:
     ground = np.stack([np.interp(grid, s, p[:, k]) for k in range(3)], axis=1)
     ground[:, 2] -= camera_height
     d = np.gradient(ground[:, :2], axis=0)
-    return Path(grid, ground, d / np.linalg.norm(d, axis=1, keepdims=True))
+    return Path(grid, ground, d / np.linalg.norm(d, axis=1, keepdims=True), t, s)

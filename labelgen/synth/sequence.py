@@ -24,14 +24,13 @@ from labelgen.geometry import inv_T, make_T
 from labelgen.synth import imu as imu_model
 from labelgen.synth import trajectory as traj_mod
 from labelgen.synth import writers
-from labelgen.synth.render import Renderer, flow_to_next, right_camera
+from labelgen.synth.frame import FrameRenderer, frame_time, render_frames
 from labelgen.synth.room import ROOM, build_room
 from labelgen.synth.scene import Scene, camera_path
 from labelgen.synth.street import build_street
 
 log = logging.getLogger(__name__)
 
-T0_S = 0.5  # s, trajectory time of frame 0 (IMU starts earlier)
 IMU_OFFSET_S = 0.0037  # s, IMU clock phase against the camera (exercises interpolation)
 # IMU (x forward, y left, z up) -> camera, slightly mis-aligned like a real rig.
 _R_CAM_IMU = traj_mod.R_BODY_CAM.T @ Rotation.from_euler("xyz", [0.8, -1.2, 0.5], degrees=True).as_matrix()
@@ -111,7 +110,7 @@ class SynthConfig:
 
 
 def make_trajectory(cfg: SynthConfig) -> traj_mod.Trajectory:
-    duration = T0_S + cfg.frames / cfg.rate_hz + 1.0
+    duration = frame_time(cfg.rate_hz, cfg.frames) + 1.0
     if cfg.trajectory == "car":
         return traj_mod.car_like(duration, cfg.speed, cfg.seed)
     if cfg.trajectory == "handheld":
@@ -134,26 +133,25 @@ def make_scene(cfg: SynthConfig, traj: traj_mod.Trajectory) -> Scene:
     return build_street(camera_path(traj, 1.65), cfg.moving, cfg.speed, cfg.seed)
 
 
-def render_sequence(cfg: SynthConfig, out: Path, progress: Callable[[int], None] | None = None) -> dict:
-    """Render cfg into folder out; returns a summary dict (also written into meta.json)."""
+def render_sequence(
+    cfg: SynthConfig, out: Path, workers: int = 1, progress: Callable[[int], None] | None = None
+) -> dict:
+    """Render cfg into folder out with `workers` processes; returns a summary (also in meta.json)."""
     cfg.validate()
+    if workers < 1:
+        raise ConfigError(f"workers must be >= 1, found {workers}")
     out = Path(out)
     started = time.perf_counter()
-    traj = make_trajectory(cfg)
-    scene = make_scene(cfg, traj)
-    renderer = Renderer(scene, cfg.K, (cfg.width, cfg.height), cfg.seed)
-    frame_t = T0_S + np.arange(cfg.frames) / cfg.rate_hz
+    frames = FrameRenderer.from_config(cfg)
+    traj, scene = frames.traj, frames.renderer.scene
+    frame_t = frame_time(cfg.rate_hz, np.arange(cfg.frames))
     T_world_cam = traj.pose(frame_t)
     T_cam_imu = KITTI_T_CAM_IMU if cfg.layout == "kitti" else inv_T(EUROC_T_BODY_CAM0)
     noise = imu_model.ImuNoise() if cfg.imu_noise else imu_model.ImuNoise.off()
     stream = imu_model.synthesize(
         traj, T_cam_imu, cfg.imu_rate_hz, frame_t[-1] + 0.2, noise, cfg.seed + 1, t_start=IMU_OFFSET_S
     )
-    stats = {"dynamic_pixels": 0, "sky_pixels": 0, "pixels": 0}
-    for k, t in enumerate(frame_t):
-        _render_frame(cfg, out, renderer, traj, k, t, T_world_cam[k], stats)
-        if progress is not None:
-            progress(1)
+    stats = render_frames(cfg, frames, out, workers, progress)
     layout_info = _write_layout(cfg, out, traj, frame_t, T_world_cam, T_cam_imu, stream)
     summary = {
         "code_version": __version__,
@@ -177,55 +175,6 @@ def render_sequence(cfg: SynthConfig, out: Path, progress: Callable[[int], None]
     }
     writers.write_json(out / "meta.json", summary)
     return summary
-
-
-EUROC_BASE_NS = 1_600_000_000_000_000_000  # synthetic EuRoC clock origin
-
-
-def _to_uint8(image: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
-    """Linear RGB in [0, 1] -> uint8 with Gaussian sensor noise of sigma grey levels."""
-    noisy = image * 255.0 + (rng.normal(0.0, sigma, image.shape) if sigma > 0 else 0.0)
-    return np.clip(np.round(noisy), 0, 255).astype(np.uint8)
-
-
-def _moving_ids(poses: dict[int, np.ndarray], poses_next: dict[int, np.ndarray]) -> list[int]:
-    return [oid for oid, T in poses.items() if not np.allclose(T, poses_next[oid], atol=1e-9)]
-
-
-def _render_frame(
-    cfg: SynthConfig, out: Path, renderer: Renderer, traj, k: int, t: float, T_wc: np.ndarray, stats: dict
-) -> None:
-    """Render frame k (left, right, ground truth) and write its images and truth file."""
-    import cv2
-
-    t_next = t + 1.0 / cfg.rate_hz
-    poses, poses_next = renderer.mover_poses(t), renderer.mover_poses(t_next)
-    rs = renderer.raycasting_scene(poses)
-    left = renderer.view(rs, T_wc, poses)
-    right = renderer.view(rs, right_camera(T_wc, cfg.baseline), poses)
-    flow = flow_to_next(left.depth, left.object_id, renderer.dirs, cfg.K, T_wc, traj.pose(t_next), poses, poses_next)
-    dynamic = np.isin(left.object_id, _moving_ids(poses, poses_next))
-    finite = np.isfinite(left.depth)
-    with np.errstate(divide="ignore"):
-        disparity = np.where(finite, cfg.fx * cfg.baseline / left.depth.astype(np.float64), 0.0)
-    rng = np.random.default_rng([cfg.seed, k])
-    rgb = [_to_uint8(v.image, cfg.image_noise, rng) for v in (left, right)]
-    grey = [cv2.cvtColor(c, cv2.COLOR_RGB2GRAY) for c in rgb]
-    if cfg.layout == "kitti":
-        seq = out / "sequences" / "00"
-        for cam, image in zip(("image_0", "image_1"), grey, strict=True):
-            writers.write_png(seq / cam / f"{k:06d}.png", image)
-        if cfg.colour:
-            for cam, image in zip(("image_2", "image_3"), rgb, strict=True):
-                writers.write_png(seq / cam / f"{k:06d}.png", image)
-    else:
-        t_ns = EUROC_BASE_NS + round(t * 1e9)
-        for cam, image in zip(("cam0", "cam1"), grey, strict=True):
-            writers.write_png(out / "mav0" / cam / "data" / f"{t_ns}.png", image)
-    writers.write_truth(out / "truth", k, left.depth, disparity.astype(np.float32), flow, dynamic, left.object_id)
-    stats["pixels"] += left.depth.size
-    stats["dynamic_pixels"] += int(dynamic.sum())
-    stats["sky_pixels"] += int((~finite).sum())
 
 
 def _write_layout(
@@ -262,7 +211,7 @@ def _write_layout(
             T_cam_velo,
         )
     else:
-        clock = EUROC_BASE_NS
+        clock = writers.EUROC_EPOCH_NS
         T_gt_world = np.eye(4)
         mav0 = out / "mav0"
         noise = imu_model.ImuNoise() if cfg.imu_noise else imu_model.ImuNoise.off()

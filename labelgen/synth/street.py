@@ -97,19 +97,29 @@ def _street_furniture(path: Path, b: MeshBuilder, rng: np.random.Generator, tree
 
 
 def _moving_cars(path: Path, n: int, speed: float, rng: np.random.Generator, next_id: int) -> list[MovingObject]:
-    """n cars driving along the path: with the camera in the right lane ahead, or oncoming."""
+    """n cars that keep appearing around the camera: even ones drive ahead in the right lane
+    (8-45 m ahead, their distance oscillating), odd ones come towards it in the left lane and
+    re-enter 100 m ahead once they are 25 m behind (out of view, so no flow spans the jump)."""
     movers = []
     for k in range(n):
         oncoming = k % 2 == 1
-        s0 = rng.uniform(40.0, max(60.0, path.s[-1] * 0.8)) if oncoming else rng.uniform(12.0, 35.0)
-        v = -rng.uniform(0.6, 1.0) * speed if oncoming else rng.uniform(0.8, 1.15) * speed
-        lateral = 3.0 if oncoming else -3.0
         local = MeshBuilder()
         car_mesh(local, np.eye(4), "car" if k % 3 else "car_b", next_id + k)
         vertices, triangles, material, _ = local.arrays()
+        if oncoming:
+            rel, phase = speed * rng.uniform(1.6, 2.0), rng.uniform(0.0, 125.0)
 
-        def pose(t: float, s0=s0, v=v, lateral=lateral, oncoming=oncoming) -> np.ndarray:
-            return path.frame(s0 + v * t, lateral, backwards=oncoming)
+            def offset(t: float, rel=rel, phase=phase) -> float:
+                return 100.0 - (rel * t + phase) % 125.0
+
+        else:
+            base, amp, w = rng.uniform(20.0, 30.0), rng.uniform(8.0, 14.0), rng.uniform(0.1, 0.25)
+
+            def offset(t: float, base=base, amp=amp, w=w) -> float:
+                return base + amp * np.sin(w * t)
+
+        def pose(t: float, offset=offset, oncoming=oncoming) -> np.ndarray:
+            return path.frame(path.camera_arc(t) + offset(t), 3.0 if oncoming else -3.0, backwards=oncoming)
 
         movers.append(MovingObject(next_id + k, vertices, triangles, material, pose))
     return movers

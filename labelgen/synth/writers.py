@@ -16,6 +16,7 @@ SYNTH_DATE = "2000_01_01"
 SYNTH_DRIVE = f"{SYNTH_DATE}_drive_0001"
 _EPOCH = dt.datetime(2000, 1, 1, 12, 0, 0, tzinfo=dt.timezone.utc)
 KITTI_EPOCH_NS = int(_EPOCH.timestamp()) * 1_000_000_000  # raw timestamps count from here
+EUROC_EPOCH_NS = 1_600_000_000_000_000_000  # synthetic EuRoC clock origin
 
 
 def write_png(path: Path, image: np.ndarray) -> None:
