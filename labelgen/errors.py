@@ -29,6 +29,14 @@ class ImageError(DatasetError):
     """An image is missing, unreadable, or does not match its stereo partner."""
 
 
+class NoImuError(DatasetError):
+    """A sequence has no IMU data at all (not recorded, or its raw drive is not there).
+
+    Readers for which IMU is optional catch this one and carry on without IMU;
+    broken IMU data raises :class:`ImuError` instead.
+    """
+
+
 class ImuError(DatasetError):
     """IMU samples are missing, non-finite, or not ordered in time."""
 

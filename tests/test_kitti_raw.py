@@ -12,7 +12,7 @@ import pytest
 from scipy.io import savemat
 from scipy.spatial.transform import Rotation
 
-from labelgen.errors import CalibrationError, DatasetError, ImuError
+from labelgen.errors import CalibrationError, DatasetError, ImuError, NoImuError
 from labelgen.geometry import is_rigid, make_T, rotation_angle_deg
 from labelgen.readers.kitti_raw import (
     ODOMETRY_TO_RAW,
@@ -184,12 +184,12 @@ def test_frame_count_mismatch_names_both(raw_root: Path):
 
 
 def test_sequence_03_has_no_imu(tmp_path: Path):
-    with pytest.raises(DatasetError, match="not in the KITTI raw release: no IMU"):
+    with pytest.raises(NoImuError, match="not in the KITTI raw release: no IMU"):
         KittiRawImu(tmp_path, "03", 801)
 
 
 def test_missing_drive_folder_says_no_imu(tmp_path: Path):
-    with pytest.raises(DatasetError, match="no IMU for sequence 04: raw folder is missing"):
+    with pytest.raises(NoImuError, match="raw drive folder for sequence 04 is missing"):
         KittiRawImu(tmp_path, "04", 271)
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labelgen.errors import CalibrationError, DatasetError, ImuError
+from labelgen.errors import CalibrationError, DatasetError, NoImuError
 from labelgen.geometry import inv_T, make_T
 from labelgen.readers.base import StereoFrame, check_index, load_image, load_stereo_pair
 from labelgen.readers.kitti_raw import KittiRawImu, VsvioImu, load_mapping, raw_T_cam_imu
@@ -58,12 +58,13 @@ def read_times(path: Path) -> np.ndarray:
     """times.txt (seconds, one per frame) -> (N,) int64 nanoseconds."""
     if not path.is_file():
         raise DatasetError("times.txt is missing (expected one time in seconds per frame)", path)
+    lines = path.read_text().split()
+    if not lines:
+        raise DatasetError("times.txt is empty: the sequence has no frames", path)
     try:
-        seconds = np.loadtxt(path, dtype=np.float64, ndmin=1)
+        seconds = np.array(lines, dtype=np.float64)
     except ValueError as exc:
         raise DatasetError(f"expected one number per line: {exc}", path) from None
-    if seconds.size == 0:
-        raise DatasetError("times.txt is empty: the sequence has no frames", path)
     if np.any(np.diff(seconds) <= 0):
         raise DatasetError("frame times must increase strictly", path)
     return np.round(seconds * 1e9).astype(np.int64)
@@ -121,8 +122,8 @@ class KittiReader:
         self.T_cam_imu = (
             None if self._imu is None or self._imu.T_cam_imu is None else (self.T_camL_cam0 @ self._imu.T_cam_imu)
         )
-        if self._imu is not None and getattr(self._imu, "frame_times_ns", None) is not None:
-            self.times_ns = self._imu.frame_times_ns
+        if self._imu is not None:
+            self.times_ns = self._imu.frame_times_ns  # raw sync stamps (or times.txt for .mat)
 
     @classmethod
     def sequences(cls, root: Path) -> list[str]:
@@ -183,9 +184,7 @@ class KittiReader:
             return None, "no IMU: no KITTI raw folder given (raw_root / --raw-root)"
         try:
             source = KittiRawImu(Path(raw_root), self.sequence, len(self.times_ns))
-        except (ImuError, CalibrationError):
-            raise  # the raw data is there but broken: an error, not "no IMU"
-        except DatasetError as exc:
+        except NoImuError as exc:  # broken raw data raises; only absent data means "no IMU"
             log.warning("KITTI %s: %s", self.sequence, exc)
             return None, f"no IMU: {exc}"
         return source, source.status

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labelgen.errors import CalibrationError, DatasetError, ImuError
+from labelgen.errors import CalibrationError, DatasetError, ImuError, NoImuError
 from labelgen.geometry import is_rigid, make_T
 from labelgen.readers.base import ImuSamples, check_imu_arrays, check_index, interval_samples
 
@@ -265,7 +265,7 @@ class KittiRawImu:
         sync, oxts = date_dir / f"{drive}_sync", date_dir / f"{drive}_extract" / "oxts"
         for folder in (sync, oxts):
             if not folder.is_dir():
-                raise DatasetError(f"no IMU for sequence {sequence}: raw folder is missing", folder)
+                raise NoImuError(f"raw drive folder for sequence {sequence} is missing", folder)
         stamps = sync / "image_02" / "timestamps.txt"
         self.frame_times_ns = _frame_times(stamps, first, last, n_frames)
         self.T_cam_imu = raw_T_cam_imu(raw_root, drive[:10], camera=0)
@@ -296,9 +296,9 @@ def _resolve_drive(raw_root: Path, sequence: str) -> tuple[str, int, int]:
     if mapping.get(sequence) is not None:
         return mapping[sequence]
     if sequence in NO_RAW_REASON:
-        raise DatasetError(NO_RAW_REASON[sequence])
+        raise NoImuError(NO_RAW_REASON[sequence])
     known = ", ".join(sorted(k for k, v in mapping.items() if v is not None))
-    raise DatasetError(f"no IMU: no raw drive for '{sequence}' (mapped: {known})", raw_root)
+    raise NoImuError(f"no raw drive is mapped to sequence '{sequence}' (mapped: {known})", raw_root)
 
 
 def _frame_times(path: Path, first: int, last: int, n_frames: int) -> np.ndarray:

@@ -179,7 +179,7 @@ def flow_to_next(
     """
     T_next_cur = inv_T(T_world_cam_next) @ T_world_cam
     finite = np.isfinite(depth)
-    X = np.where(finite[..., None], depth[..., None].astype(np.float64) * dirs, dirs)
+    X = np.where(finite, depth, 1.0)[..., None].astype(np.float64) * dirs  # sky: the direction itself
     moved = np.where(finite[..., None], X @ T_next_cur[:3, :3].T + T_next_cur[:3, 3], X @ T_next_cur[:3, :3].T)
     for oid, T0 in poses.items():
         sel = (object_id == oid) & finite
