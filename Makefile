@@ -37,7 +37,7 @@ lint: setup
 
 # The main job on the embedded synthetic default: a short KITTI-like sequence.
 demo: setup
-	$(VENV)/bin/labelgen synth --out $(DATA)/demo_kitti --frames 20 --seed 0
+	$(VENV)/bin/labelgen synth --out $(DATA)/demo_kitti --frames 20 --seed 0 -j 2
 	$(VENV)/bin/labelgen info synthetic --root $(DATA) --seq demo_kitti
 
 bench: setup

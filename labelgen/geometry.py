@@ -37,9 +37,18 @@ def relative_pose(T_world_a: np.ndarray, T_world_b: np.ndarray) -> np.ndarray:
     return inv_T(T_world_a) @ T_world_b
 
 
+def linear(M: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """M @ x for every (..., 3) vector x, i.e. ``x @ M.T`` (M: (3, 3)).
+
+    Written with einsum: numpy's matmul with a 3-wide inner dimension is
+    several times slower on large point arrays.
+    """
+    return np.einsum("ij,...j->...i", M, x)
+
+
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply (4, 4) T to points (..., 3)."""
-    return points @ T[:3, :3].T + T[:3, 3]
+    return linear(T[:3, :3], points) + T[:3, 3]
 
 
 def is_rigid(T: np.ndarray, tol: float = 1e-6) -> bool:

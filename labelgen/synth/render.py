@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from labelgen.geometry import inv_T, make_T
+from labelgen.geometry import inv_T, linear, make_T, transform_points
 from labelgen.synth.scene import MATERIALS, Scene
 
 TEXTURE_SIZE = 512
@@ -65,7 +65,7 @@ class Renderer:
         w, h = size
         u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
         pix = np.stack([u, v, np.ones_like(u)], axis=-1)  # (H, W, 3)
-        self.dirs = pix @ np.linalg.inv(self.K).T  # (H, W, 3), z = 1
+        self.dirs = linear(np.linalg.inv(self.K), pix)  # (H, W, 3), z = 1
         vs, fs, mat, obj = scene.static
         self._static = (o3d.core.Tensor(vs), o3d.core.Tensor(fs))
         self._tri_material = [mat] + [m.material for m in scene.movers]
@@ -82,14 +82,14 @@ class Renderer:
         rs.add_triangles(*self._static)
         for m in self.scene.movers:
             T = poses[m.object_id]
-            v = (m.vertices.astype(np.float64) @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+            v = transform_points(T, m.vertices.astype(np.float64)).astype(np.float32)
             rs.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(m.triangles))
         return rs
 
     def view(self, rs, T_world_cam: np.ndarray, poses: dict[int, np.ndarray]) -> CameraView:
         """Cast the rays of a camera at T_world_cam into a prepared raycasting scene."""
         h, w = self.size[1], self.size[0]
-        d_world = (self.dirs @ T_world_cam[:3, :3].T).astype(np.float32)  # (H, W, 3)
+        d_world = linear(T_world_cam[:3, :3], self.dirs).astype(np.float32)  # (H, W, 3)
         origin = np.broadcast_to(T_world_cam[:3, 3].astype(np.float32), d_world.shape)
         hit = rs.cast_rays(o3d.core.Tensor(np.concatenate([origin, d_world], axis=-1)))
         depth = hit["t_hit"].numpy()
@@ -122,8 +122,8 @@ class Renderer:
                 if local_p is points:
                     local_p, local_n = points.copy(), n.copy()
                 Ti = inv_T(T)
-                local_p[sel] = points[sel] @ Ti[:3, :3].T + Ti[:3, 3]
-                local_n[sel] = n[sel] @ Ti[:3, :3].T
+                local_p[sel] = transform_points(Ti, points[sel])
+                local_n[sel] = linear(Ti[:3, :3], n[sel])
         props = _MAT[material]  # (N, 7)
         tex = self._texture(local_p, local_n, z, props)
         albedo = props[:, :3] * np.clip(1.0 + props[:, 5:6] * (tex[:, None] - 0.5) * 1.6, 0.05, 2.0)
@@ -180,15 +180,16 @@ def flow_to_next(
     T_next_cur = inv_T(T_world_cam_next) @ T_world_cam
     finite = np.isfinite(depth)
     X = np.where(finite, depth, 1.0)[..., None].astype(np.float64) * dirs  # sky: the direction itself
-    moved = np.where(finite[..., None], X @ T_next_cur[:3, :3].T + T_next_cur[:3, 3], X @ T_next_cur[:3, :3].T)
+    rotated = linear(T_next_cur[:3, :3], X)
+    moved = np.where(finite[..., None], rotated + T_next_cur[:3, 3], rotated)
     for oid, T0 in poses.items():
         sel = (object_id == oid) & finite
         if sel.any():
             T = inv_T(T_world_cam_next) @ poses_next[oid] @ inv_T(T0) @ T_world_cam
-            moved[sel] = X[sel] @ T[:3, :3].T + T[:3, 3]
+            moved[sel] = transform_points(T, X[sel])
     z = moved[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        uv = (moved @ K.T)[..., :2] / z[..., None]
+        uv = linear(K, moved)[..., :2] / z[..., None]
     h, w = depth.shape
     grid = np.stack(np.meshgrid(np.arange(w), np.arange(h)), axis=-1)
     flow = (uv - grid).astype(np.float32)

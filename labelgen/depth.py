@@ -1,0 +1,68 @@
+"""Depth band and back-projection (paper Sec. III-A, eqs. 1-2).
+
+d = f b / q (eq. 1); only d1 < d < d2 is kept; c = d K^-1 [x, y, 1]^T (eq. 2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from labelgen.geometry import linear
+
+# Per-dataset depth bands in metres (d1, d2), chosen by bench/label_accuracy.py.
+DEPTH_BANDS: dict[str, tuple[float, float]] = {
+    "kitti": (2.0, 30.0),
+    "euroc": (0.3, 8.0),
+}
+
+
+@dataclass(frozen=True)
+class DepthBand:
+    """Keep d1 < d < d2 (m)."""
+
+    d_min: float
+    d_max: float
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.d_min < self.d_max:
+            raise ValueError(f"depth band needs 0 <= d_min < d_max, found {self.d_min}, {self.d_max}")
+
+
+def disparity_to_depth(disparity: np.ndarray, f: float, baseline: float) -> np.ndarray:
+    """Eq. 1: (H, W) disparity (px, <= 0 or non-finite = invalid) -> (H, W) float32 depth (m), inf where invalid."""
+    disparity = np.asarray(disparity, dtype=np.float32)
+    valid = np.isfinite(disparity) & (disparity > 0)
+    depth = np.full(disparity.shape, np.inf, np.float32)
+    depth[valid] = np.float32(f * baseline) / disparity[valid]
+    return depth
+
+
+def band_mask(depth: np.ndarray, band: DepthBand) -> np.ndarray:
+    """(H, W) bool: finite depth strictly inside (d_min, d_max)."""
+    return np.isfinite(depth) & (depth > band.d_min) & (depth < band.d_max)
+
+
+def pixel_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(H, W, 3) float64 rays K^-1 [u, v, 1] with pixel centres at integer coordinates (z = 1)."""
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    return linear(np.linalg.inv(K), np.stack([u, v, np.ones_like(u)], axis=-1))
+
+
+def back_project(depth: np.ndarray, K: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 2: points (N, 3) float64 in the camera frame (m) of the masked pixels, and their (N,) flat indices."""
+    index = np.flatnonzero(mask)
+    h, w = depth.shape
+    v, u = np.divmod(index, w)
+    z = depth.reshape(-1)[index].astype(np.float64)
+    Kinv = np.linalg.inv(K)
+    rays = linear(Kinv, np.stack([u, v, np.ones_like(u)], axis=1).astype(np.float64))
+    return rays * z[:, None], index
+
+
+def project(points: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, 3) in a camera frame -> pixels (N, 2) float64 and depths (N,)."""
+    z = points[:, 2]
+    uv = linear(K, points)[:, :2] / z[:, None]
+    return uv, z

@@ -1,0 +1,146 @@
+"""Label stages: se3 convention, depth round trips, 2D flow against exact synthetic flow, dynamic mask."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import RigidTransform, Rotation
+
+from labelgen import se3
+from labelgen.depth import DepthBand, back_project, band_mask, disparity_to_depth, project
+from labelgen.disparity import DisparityConfig, compute_disparity
+from labelgen.errors import ConfigError
+from labelgen.flow import (
+    FlowConfig,
+    camera_points,
+    dynamic_mask,
+    project_flow,
+    resize_labels,
+    rigid_flow_3d,
+    rigid_residual,
+)
+from labelgen.geometry import inv_T, make_T
+from labelgen.readers import open_sequence
+from labelgen.synth.sequence import SynthConfig, render_sequence
+
+K = np.array([[300.0, 0.0, 160.0], [0.0, 300.0, 48.0], [0.0, 0.0, 1.0]])
+
+
+@pytest.fixture(scope="module")
+def street(tmp_path_factory):
+    root = tmp_path_factory.mktemp("stages")
+    cfg = SynthConfig.preset(
+        "kitti", frames=3, width=414, height=126, fx=239.6, fy=239.6, cx=202.4, cy=61.7, moving=3, seed=11
+    )
+    render_sequence(cfg, root / "s")
+    return open_sequence("synthetic", root, "s")
+
+
+def test_se3_order_is_scipy_exp_coords_and_round_trips():
+    rng = np.random.default_rng(0)
+    xi = rng.normal(size=(500, 6)) * [0.7, 0.7, 0.7, 2.0, 2.0, 2.0]
+    xi[:3, :3] = [[0, 0, 0], [1e-9, 0, 0], [0, np.pi - 1e-6, 0]]
+    T = se3.exp(xi)
+    assert np.allclose(T, RigidTransform.from_exp_coords(xi).as_matrix(), atol=1e-12)
+    assert np.allclose(se3.exp(se3.log(T)), T, atol=1e-10)
+    # rho is not the translation: t = V(omega) rho
+    one = se3.exp([0.0, 0.0, 1.0, 1.0, 0.0, 0.0])
+    assert not np.allclose(one[:3, 3], [1.0, 0.0, 0.0])
+
+
+def test_disparity_depth_points_projection_round_trip():
+    rng = np.random.default_rng(1)
+    disparity = rng.uniform(1.0, 60.0, size=(96, 320)).astype(np.float32)
+    disparity[:5, :5] = np.nan
+    depth = disparity_to_depth(disparity, K[0, 0], 0.54)
+    assert np.all(np.isinf(depth[:5, :5]))
+    mask = band_mask(depth, DepthBand(0.5, 100.0))
+    points, index = back_project(depth, K, mask)
+    uv, z = project(points, K)
+    v, u = np.divmod(index, 320)
+    assert np.allclose(uv, np.stack([u, v], axis=1), atol=1e-9)
+    assert np.allclose(z * disparity.reshape(-1)[index], K[0, 0] * 0.54, rtol=1e-6)
+
+
+def test_2d_flow_from_gt_depth_and_pose_reproduces_synthetic_flow(street):
+    for k in range(len(street) - 1):
+        truth = street.truth(k)
+        T_prev_cur = inv_T(street[k].T_world_cam) @ street[k + 1].T_world_cam
+        points = camera_points(truth.depth, street.K)
+        flow, front = project_flow(points, rigid_flow_3d(points, T_prev_cur), street.K)
+        static = np.isfinite(truth.depth) & ~truth.dynamic & front
+        assert static.mean() > 0.5
+        assert np.abs(flow[static] - truth.flow[static]).max() < 0.01
+
+
+def test_resize_scales_vectors_and_keeps_masks():
+    flow = np.zeros((376, 1240, 2), np.float32)
+    flow[..., 0], flow[..., 1] = 10.0, -4.0
+    valid = np.ones((376, 1240), bool)
+    valid[:, :620] = False
+    dynamic = np.zeros_like(valid)
+    dynamic[100:200, 700:900] = True
+    small, v, d = resize_labels(flow, valid, dynamic, 620, 188)
+    assert small.shape == (188, 620, 2) and small.dtype == np.float32
+    assert np.allclose(small[v], [5.0, -2.0])
+    assert not v[:, :309].any() and v[:, 311:].all()
+    assert d[60:90, 360:440].all() and not d[:40].any()
+
+
+def test_dynamic_mask_finds_an_injected_mover_and_leaves_the_static_scene(street):
+    truth = street.truth(0)
+    T_prev_cur = inv_T(street[0].T_world_cam) @ street[1].T_world_cam
+    depth_prev = np.where(truth.dynamic, np.inf, truth.depth)  # a static world
+    points_prev = camera_points(depth_prev, street.K)
+    moved = points_prev + rigid_flow_3d(points_prev, T_prev_cur)
+    # the current frame as the camera sees the static world, rendered by forward splatting
+    h, w = depth_prev.shape
+    uv = (moved @ street.K.T)[..., :2] / moved[..., 2:3]
+    cur = np.full((h, w, 3), np.nan)
+    ok = np.isfinite(uv).all(-1)
+    u, v = np.round(uv[ok]).astype(int).T
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    cur[v[inside], u[inside]] = moved[ok][inside]
+    # inject a box of points that moved 0.8 m sideways at 8-12 m depth
+    box = np.zeros((h, w), bool)
+    box[40:80, 150:230] = True
+    box &= np.isfinite(depth_prev) & (depth_prev > 3.0) & (depth_prev < 25.0)
+    assert box.sum() > 500
+    cur_box = np.round(uv[box]).astype(int)
+    cur[cur_box[:, 1].clip(0, h - 1), cur_box[:, 0].clip(0, w - 1)] = moved[box] + [0.8, 0.0, 0.0]
+    cfg = FlowConfig()
+    residual = rigid_residual(points_prev, T_prev_cur, cur, street.K, street.baseline, cfg)
+    mask = dynamic_mask(residual, cfg)
+    interior = np.zeros_like(box)
+    interior[43:77, 153:227] = True  # the opening may eat the outermost pixels
+    interior &= box
+    recall = (mask & interior).sum() / interior.sum()
+    false_alarm = (mask & ~box & np.isfinite(depth_prev)).sum() / (~box & np.isfinite(depth_prev)).sum()
+    assert recall > 0.9 and false_alarm < 0.01
+
+
+def test_sgbm_on_synthetic_stereo_is_subpixel(street):
+    frame, truth = street[1], street.truth(1)
+    for scale, limit in ((1.0, 0.5), (0.5, 0.8)):
+        d = compute_disparity(frame.left, frame.right, DisparityConfig(scale=scale, num_disparities=64))
+        m = np.isfinite(d) & (truth.disparity > 0)
+        assert m.mean() > 0.4
+        assert np.median(np.abs(d[m] - truth.disparity[m])) < limit
+
+
+def test_unknown_disparity_backend_lists_the_valid_ones():
+    img = np.zeros((32, 64), np.uint8)
+    with pytest.raises(ConfigError, match="psmnet, sgbm|sgbm, psmnet"):
+        compute_disparity(img, img, DisparityConfig(backend="nope"))
+
+
+def test_rigid_flow_of_pure_rotation_matches_homography():
+    R = Rotation.from_euler("y", 3.0, degrees=True).as_matrix()
+    T_prev_cur = make_T(R, [0.0, 0.0, 0.0])
+    depth = np.full((96, 320), 7.0, np.float32)
+    points = camera_points(depth, K)
+    flow, _ = project_flow(points, rigid_flow_3d(points, T_prev_cur), K)
+    H = K @ R.T @ np.linalg.inv(K)
+    x = np.array([100.0, 30.0, 1.0])
+    y = H @ x
+    assert np.allclose(flow[30, 100], y[:2] / y[2] - x[:2], atol=1e-9)
