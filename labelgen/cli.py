@@ -163,3 +163,219 @@ def info(dataset: str, root: Path, selection: str | None, raw_root: Path | None,
             f"baseline = {reader.baseline:.4f} m, ground truth: {gt}"
         )
         click.echo(f"  IMU: {reader.imu_status}")
+
+
+# --- labelling ---------------------------------------------------------------------------------------
+
+
+def _label_options(fn):
+    """Options shared by the labelling commands (kitti, euroc, synthetic)."""
+    options = [
+        click.option("--out", type=click.Path(path_type=Path), required=True, help="Output folder of the shards."),
+        click.option("--seq", "selection", default=None, help="Sequences, e.g. '00-08' or '00,02,05-07'; default all."),
+        click.option("-j", "--workers", type=int, default=1, show_default=True, help="Worker processes."),
+        click.option(
+            "--config",
+            "config_file",
+            type=click.Path(path_type=Path),
+            default=None,
+            help="YAML or TOML config file; the options below override it.",
+        ),
+        click.option("--format", "fmt", type=click.Choice(["mcap", "npz"]), default=None, help="Shard format [mcap]."),
+        click.option("--shard-size", type=int, default=None, help="Pairs per shard [100]."),
+        click.option("--width", type=int, default=None, help="Training resolution width [640]."),
+        click.option("--height", type=int, default=None, help="Training resolution height [192]."),
+        click.option("--colour/--grey", default=None, help="Colour or grey images [grey]."),
+        click.option("--disparity", default=None, help="Disparity backend: sgbm or psmnet [sgbm]."),
+        click.option("--disparity-scale", type=float, default=None, help="SGBM scale: 1.0 full, 0.5 half."),
+        click.option("--psmnet-checkpoint", default=None, help="PSMNet weights file (official format)."),
+        click.option("--device", default=None, help="Torch device for PSMNet: cpu or cuda [cpu]."),
+        click.option("--registration", default=None, help="ICP backend: o3d-point-to-plane, o3d-gicp or kiss-icp."),
+        click.option("--guess", default=None, help="Initial guess: identity, constant-velocity, gyro or pnp."),
+    ]
+    for option in reversed(options):
+        fn = option(fn)
+    return fn
+
+
+def _overrides(o: dict) -> dict:
+    return {
+        "format": o["fmt"],
+        "shard_size": o["shard_size"],
+        "colour": o["colour"],
+        "labels.flow.width": o["width"],
+        "labels.flow.height": o["height"],
+        "labels.disparity.backend": o["disparity"],
+        "labels.disparity.scale": o["disparity_scale"],
+        "labels.disparity.checkpoint": o["psmnet_checkpoint"],
+        "labels.disparity.device": o["device"],
+        "labels.registration.backend": o["registration"],
+        "labels.registration.guess": o["guess"],
+    }
+
+
+def _label(dataset: str, root: Path, reader_options: dict, o: dict) -> None:
+    from labelgen.config import load_config
+    from labelgen.readers import open_sequence, parse_selection, reader_class
+    from labelgen.report import format_table, sequence_summary
+    from labelgen.run import OutputFolder, RunProgress, plan_shards, run_jobs
+
+    cfg = load_config(o["config_file"], _overrides(o))
+    if o["workers"] < 1:
+        raise click.BadParameter("must be at least 1", param_hint="--workers")
+    names = parse_selection(o["selection"]) if o["selection"] else reader_class(dataset).sequences(root)
+    readers = {name: open_sequence(dataset, root, name, **reader_options, colour=cfg.colour) for name in names}
+    out = o["out"]
+    jobs = {name: plan_shards(dataset, root, name, reader_options, len(r), out, cfg) for name, r in readers.items()}
+    total = sum(job.last - job.first + 1 for js in jobs.values() for job in js)
+    with OutputFolder(out) as folder:
+        folder.save_config(
+            cfg,
+            {
+                "dataset": dataset,
+                "root": str(root),
+                "sequences": names,
+                "reader_options": {k: str(v) for k, v in reader_options.items()},
+            },
+        )
+        with click.progressbar(
+            length=total, label="labelling pairs", show_eta=True, show_pos=True, item_show_func=None, file=sys.stderr
+        ) as bar:
+            progress = RunProgress(on_pairs=bar.update)
+            stats = run_jobs([j for js in jobs.values() for j in js], cfg, folder, o["workers"], progress)
+    if progress.skipped:
+        click.echo(f"skipped {len(progress.skipped)} finished shard(s) with the same config")
+    rows = [sequence_summary(name, [stats[j.name] for j in jobs[name]]) for name in names]
+    click.echo(format_table(rows))
+    for name, reader in readers.items():
+        click.echo(f"{name} IMU: {reader.imu_status}")
+    click.echo(f"shards and manifest in {out}")
+
+
+@main.command()
+@click.option("--root", type=click.Path(path_type=Path), required=True, help="KITTI odometry folder (sequences/).")
+@click.option("--raw-root", type=click.Path(path_type=Path), default=None, help="KITTI raw folder for the IMU.")
+@click.option("--imu-mat-dir", type=click.Path(path_type=Path), default=None, help="Folder of pre-resampled XX.mat.")
+@_label_options
+@_friendly
+def kitti(root: Path, raw_root: Path | None, imu_mat_dir: Path | None, **o) -> None:
+    """Label KITTI odometry sequences (IMU from KITTI raw when --raw-root is given)."""
+    _label("kitti", root, {"raw_root": raw_root, "imu_mat_dir": imu_mat_dir}, o)
+
+
+@main.command()
+@click.option("--root", type=click.Path(path_type=Path), required=True, help="Folder of EuRoC sequences (mav0/).")
+@_label_options
+@_friendly
+def euroc(root: Path, **o) -> None:
+    """Label EuRoC MAV sequences (ASL layout)."""
+    _label("euroc", root, {}, o)
+
+
+@main.command("synthetic")
+@click.option("--root", type=click.Path(path_type=Path), required=True, help="Folder of `labelgen synth` outputs.")
+@_label_options
+@_friendly
+def synthetic_cmd(root: Path, **o) -> None:
+    """Label synthetic sequences; the summary adds flow EPE against the exact ground truth."""
+    _label("synthetic", root, {}, o)
+
+
+# --- looking at labels -------------------------------------------------------------------------------
+
+
+@main.command()
+@click.argument("path", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@click.option("--png", "png_dir", type=click.Path(path_type=Path), default=None, help="Write pair pictures here.")
+@click.option("--pairs", default="0", show_default=True, help="Record numbers for --png, e.g. '0,10,100'.")
+@click.option(
+    "--plot",
+    "plot_path",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Draw the chained label trajectory against ground truth into this PNG.",
+)
+@click.option("--seq", "sequence", default=None, help="Sequence for --plot/--png when the folder has several.")
+@_friendly
+def inspect(
+    path: Path, as_json: bool, png_dir: Path | None, pairs: str, plot_path: Path | None, sequence: str | None
+) -> None:
+    """Summarise a shard or an output folder; optionally write pictures and a trajectory plot."""
+    import json
+
+    from labelgen import inspect as look
+
+    summary = look.summarise(path)
+    click.echo(json.dumps(summary, indent=2) if as_json else look.format_summary(summary))
+    if png_dir is not None:
+        records = look.sequence_records(path, sequence)
+        folder = path if path.is_dir() else path.parent
+        png_dir.mkdir(parents=True, exist_ok=True)
+        for number in _numbers(pairs):
+            if not 0 <= number < len(records):
+                raise click.BadParameter(
+                    f"record {number} does not exist (0..{len(records) - 1})", param_hint="--pairs"
+                )
+            record = records[number]
+            picture = look.pair_picture(record, look.recompute_depth(folder, record))
+            target = png_dir / f"{record.sequence}_{record.index_prev:06d}-{record.index_cur:06d}.png"
+            _write_rgb(target, picture)
+            click.echo(f"wrote {target}")
+    if plot_path is not None:
+        look.plot_trajectory(path, sequence, plot_path)
+        click.echo(f"wrote {plot_path}")
+
+
+def _numbers(text: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise click.BadParameter(f"expected numbers such as '0,10,100', found '{text}'", param_hint="--pairs") from None
+
+
+def _write_rgb(path: Path, rgb) -> None:
+    import cv2
+
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+        raise LabelgenError("cannot write the picture", path)
+
+
+@main.command()
+@click.argument("path", type=click.Path(path_type=Path))
+@_friendly
+def verify(path: Path) -> None:
+    """Check every shard (CRCs, schema, record counts against the manifest); exit 1 naming the bad ones."""
+    from labelgen import inspect as look
+
+    if not path.exists():
+        raise LabelgenError("no such shard or output folder", path)
+    problems = look.verify(path)
+    bad = {name: p for name, p in problems.items() if p}
+    for name, p in sorted(bad.items()):
+        for problem in p:
+            click.echo(f"BAD {name}: {problem}")
+    click.echo(
+        f"{len(problems) - len(bad)} of {len(problems)} shard(s) are good"
+        + ("; the next labelling run remakes the bad ones" if bad else "")
+    )
+    if bad:
+        sys.exit(1)
+
+
+@main.command("export-poses")
+@click.argument("path", type=click.Path(path_type=Path))
+@click.option("--seq", "sequence", default=None, help="Sequence (needed when the folder has several).")
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="Output pose file.")
+@click.option("--tum", is_flag=True, help="TUM format (timestamp tx ty tz qx qy qz qw) instead of KITTI.")
+@_friendly
+def export_poses(path: Path, sequence: str | None, out: Path, tum: bool) -> None:
+    """Write the chained label trajectory (KITTI or TUM format) for evo or the KITTI devkit."""
+    from labelgen import inspect as look
+
+    n = look.export_poses(path, sequence, out, tum)
+    click.echo(f"wrote {n} poses to {out} ({'TUM' if tum else 'KITTI'} format)")
+
+
+if __name__ == "__main__":
+    main()

@@ -47,3 +47,7 @@ class SequenceSelectionError(LabelgenError):
 
 class ConfigError(LabelgenError):
     """A configuration value is out of range or of the wrong type."""
+
+
+class ShardFormatError(LabelgenError):
+    """A label shard is missing, truncated, corrupt, of another schema version, or lacks a field."""

@@ -35,7 +35,8 @@ class FlowConfig:
     disparity_sigma_px: float = 0.5
     pixel_sigma_px: float = 1.0
     sigma_floor_m: float = 0.03
-    window: int = 1  # half size of the search window around the projection, px
+    window: int = 1  # half size of the search window around the projection, grid px
+    stride: int = 2  # the flow stage works on every stride-th pixel (labels are at ~half resolution)
     open_px: int = 2  # morphological opening radius that removes thin occlusion strips, px
 
 
@@ -133,17 +134,24 @@ def dynamic_mask(residual: np.ndarray, cfg: FlowConfig) -> np.ndarray:
 
 
 def resize_labels(
-    flow: np.ndarray, valid: np.ndarray, dynamic: np.ndarray, width: int, height: int
+    flow: np.ndarray,
+    valid: np.ndarray,
+    dynamic: np.ndarray,
+    width: int,
+    height: int,
+    scale: tuple[float, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Resize full-resolution labels to (height, width).
 
     Flow vectors are averaged over the valid pixels under each target pixel
-    (area resampling) and scaled by the size ratio; a target pixel is valid
-    when at least half of its area is valid, dynamic when at least a quarter
-    is dynamic. Returns flow (height, width, 2) float32, valid and dynamic bool.
+    (area resampling) and multiplied by scale (default: the size ratio; pass
+    target size / input image size when flow is in input pixels on a
+    sub-sampled grid); a target pixel is valid
+    when at least half of its area is valid and it is not dynamic, dynamic when
+    at least a quarter of its area is dynamic. Returns flow (height, width, 2) float32, valid and dynamic bool.
     """
     h, w = valid.shape
-    sx, sy = width / w, height / h
+    sx, sy = (width / w, height / h) if scale is None else scale
     weight = valid.astype(np.float32)
     safe = np.where(valid[..., None], flow, 0.0).astype(np.float32)
     area = cv2.INTER_AREA
@@ -154,5 +162,6 @@ def resize_labels(
     small *= np.array([sx, sy], np.float32)
     valid_small = den >= 0.5
     dynamic_small = cv2.resize(dynamic.astype(np.float32), (width, height), interpolation=area) >= 0.25
+    valid_small &= ~dynamic_small  # a label pixel touching a mover carries no flow
     small[~valid_small] = 0.0
     return small.astype(np.float32), valid_small, dynamic_small

@@ -83,7 +83,7 @@ def test_resize_scales_vectors_and_keeps_masks():
     small, v, d = resize_labels(flow, valid, dynamic, 620, 188)
     assert small.shape == (188, 620, 2) and small.dtype == np.float32
     assert np.allclose(small[v], [5.0, -2.0])
-    assert not v[:, :309].any() and v[:, 311:].all()
+    assert not v[:, :309].any() and (v | d)[:, 311:].all() and not (v & d).any()
     assert d[60:90, 360:440].all() and not d[:40].any()
 
 

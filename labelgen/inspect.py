@@ -1,0 +1,218 @@
+"""Look at labels: summaries of shards or output folders, pictures, trajectories, pose export.
+
+Everything here reads shards through :func:`labelgen.shards.iter_records`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from labelgen.errors import LabelgenError, ShardFormatError
+from labelgen.metrics import chain
+from labelgen.shards import flow_to_rgb, iter_records, read_info, verify_shard
+
+SUFFIXES = (".mcap", ".npz")
+
+
+def shard_paths(path: Path) -> list[Path]:
+    """The shard itself, or every shard of an output folder, in (sequence, first pair) order."""
+    path = Path(path)
+    if path.is_file():
+        return [path]
+    if not path.is_dir():
+        raise LabelgenError("no such shard or output folder", path)
+    shards = [p for p in path.iterdir() if p.suffix in SUFFIXES]
+    if not shards:
+        raise LabelgenError("no shards (.mcap or .npz) in this folder", path)
+    infos = {p: read_info(p) for p in shards}
+    return sorted(shards, key=lambda p: (infos[p].sequence, infos[p].first))
+
+
+def summarise(path: Path) -> dict:
+    """Per-sequence figures of a shard or folder: pairs, rejections, fitness, coverage, IMU, ground truth."""
+    out: dict[str, dict] = {}
+    for shard in shard_paths(path):
+        info = read_info(shard)
+        s = out.setdefault(
+            info.sequence,
+            {
+                "dataset": info.dataset,
+                "shards": 0,
+                "pairs": 0,
+                "rejected": {},
+                "fitness": 0.0,
+                "coverage": 0.0,
+                "with_imu": 0,
+                "with_gt": 0,
+                "format": info.format,
+                "training_size": info.calibration["training_size"],
+            },
+        )
+        s["shards"] += 1
+        for r in iter_records(shard):
+            s["pairs"] += 1
+            if not r.valid_pair:
+                s["rejected"][r.reject_reason] = s["rejected"].get(r.reject_reason, 0) + 1
+            s["fitness"] += r.fitness
+            s["coverage"] += float(r.valid.mean())
+            s["with_imu"] += r.imu_t_ns is not None
+            s["with_gt"] += r.gt_T_prev_cur is not None
+    for s in out.values():
+        s["fitness"] /= max(s["pairs"], 1)
+        s["coverage"] /= max(s["pairs"], 1)
+    return out
+
+
+def format_summary(summary: dict) -> str:
+    lines = []
+    for seq, s in summary.items():
+        rejected = sum(s["rejected"].values())
+        lines.append(
+            f"{s['dataset']} {seq}: {s['pairs']} pairs in {s['shards']} {s['format']} shard(s) at "
+            f"{s['training_size'][0]}x{s['training_size'][1]}; {rejected} rejected; mean fitness {s['fitness']:.3f}; "
+            f"flow coverage {100 * s['coverage']:.1f} %; IMU in {s['with_imu']}, ground truth in {s['with_gt']}"
+        )
+        for reason, n in sorted(s["rejected"].items()):
+            lines.append(f"  rejected x{n}: {reason}")
+    return "\n".join(lines)
+
+
+def verify(path: Path) -> dict[str, list[str]]:
+    """Problems of every shard (empty lists for good ones), with record counts checked against the manifest."""
+    path = Path(path)
+    manifest = {}
+    if path.is_dir() and (path / "manifest.json").is_file():
+        manifest = json.loads((path / "manifest.json").read_text()).get("shards", {})
+    shards = [path] if path.is_file() else sorted(p for p in path.iterdir() if p.suffix in SUFFIXES)
+    problems = {}
+    for shard in shards:
+        expected = manifest.get(shard.name, {}).get("records")
+        problems[shard.name] = verify_shard(shard, expected_records=expected)
+    for name in sorted(set(manifest) - {p.name for p in shards}):
+        problems[name] = ["listed in manifest.json but missing"]
+    return problems
+
+
+def sequence_records(path: Path, sequence: str | None):
+    """All records of one sequence, in order (the only sequence when None)."""
+    shards = shard_paths(path)
+    sequences = sorted({read_info(p).sequence for p in shards})
+    if sequence is None:
+        if len(sequences) != 1:
+            raise LabelgenError(f"several sequences ({', '.join(sequences)}): choose one with --seq", path)
+        sequence = sequences[0]
+    if sequence not in sequences:
+        raise LabelgenError(f"no sequence '{sequence}' here; found: {', '.join(sequences)}", path)
+    return [r for p in shards if read_info(p).sequence == sequence for r in iter_records(p)]
+
+
+def label_trajectory(records) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Frame times (N+1,) ns, chained label poses (N+1, 4, 4) from the first frame, ground truth or None."""
+    for a, b in zip(records[:-1], records[1:], strict=False):
+        if b.index_prev != a.index_cur:
+            raise ShardFormatError(f"pairs are not contiguous: {a.index_cur} is followed by {b.index_prev}")
+    times = np.array([records[0].t_prev_ns] + [r.t_cur_ns for r in records], dtype=np.int64)
+    est = chain(np.array([r.T_prev_cur for r in records]))
+    gt = None
+    if all(r.gt_T_prev_cur is not None for r in records):
+        gt = chain(np.array([r.gt_T_prev_cur for r in records]))
+    return times, est, gt
+
+
+def export_poses(path: Path, sequence: str | None, out: Path, tum: bool) -> int:
+    """Write the chained label trajectory as KITTI (12 numbers per line) or TUM; returns the pose count."""
+    records = sequence_records(path, sequence)
+    times, poses, _ = label_trajectory(records)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if tum:
+        from scipy.spatial.transform import Rotation
+
+        q = Rotation.from_matrix(poses[:, :3, :3]).as_quat()  # x y z w
+        rows = np.column_stack([times / 1e9, poses[:, :3, 3], q])
+        np.savetxt(out, rows, fmt=["%.9f"] + ["%.9f"] * 7, header="timestamp tx ty tz qx qy qz qw")
+    else:
+        np.savetxt(out, poses[:, :3, :].reshape(len(poses), 12), fmt="%.9e")
+    return len(poses)
+
+
+def _overlay(image: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int]) -> np.ndarray:
+    rgb = cv2.cvtColor(image, cv2.COLOR_GRAY2RGB) if image.ndim == 2 else image.copy()
+    rgb[mask] = (0.5 * rgb[mask] + 0.5 * np.array(colour)).astype(np.uint8)
+    return rgb
+
+
+def pair_picture(record, depth: np.ndarray | None) -> np.ndarray:
+    """One RGB picture of a pair: image | depth (or a note) / flow | valid (green) and dynamic (red) masks."""
+    h, w = record.valid.shape
+    image = record.image_prev if record.image_prev.ndim == 3 else cv2.cvtColor(record.image_prev, cv2.COLOR_GRAY2RGB)
+    if depth is None:
+        depth_rgb = np.zeros((h, w, 3), np.uint8)
+        cv2.putText(
+            depth_rgb, "depth: dataset not available", (10, h // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1
+        )
+    else:
+        d = cv2.resize(np.where(np.isfinite(depth), depth, 0).astype(np.float32), (w, h), cv2.INTER_NEAREST)
+        scaled = np.clip(255 * (1 - d / max(float(np.percentile(d[d > 0], 95)) if (d > 0).any() else 1, 1e-3)), 0, 255)
+        depth_rgb = cv2.applyColorMap(scaled.astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1]
+        depth_rgb[d <= 0] = 0
+    flow_rgb = flow_to_rgb(record.flow.astype(np.float32), record.valid)
+    masks = _overlay(_overlay(record.image_prev, record.valid, (0, 200, 0)), record.dynamic, (230, 0, 0))
+    top, bottom = np.hstack([image, depth_rgb]), np.hstack([flow_rgb, masks])
+    picture = np.vstack([top, bottom])
+    title = f"{record.sequence} {record.index_prev}->{record.index_cur} " + (
+        "valid" if record.valid_pair else f"REJECTED: {record.reject_reason}"
+    )
+    cv2.putText(picture, title, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 0), 1)
+    return picture
+
+
+def plot_trajectory(path: Path, sequence: str | None, out: Path) -> None:
+    """Top view (x-z of the first camera) of the chained labels against ground truth."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = sequence_records(path, sequence)
+    _, est, gt = label_trajectory(records)
+    fig, ax = plt.subplots(figsize=(7, 6))
+    if gt is not None:
+        ax.plot(gt[:, 0, 3], gt[:, 2, 3], "k-", label="ground truth")
+    ax.plot(est[:, 0, 3], est[:, 2, 3], "r-", label="chained Stereo-se3 labels")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("z (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title(f"{records[0].dataset} {records[0].sequence}: {len(records)} pairs")
+    ax.legend()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
+def recompute_depth(folder: Path, record) -> np.ndarray | None:
+    """Depth of the pair's previous frame, recomputed from the dataset named in the folder's config.json.
+
+    Shards do not store depth; None (with the reason logged) when the dataset cannot be opened.
+    """
+    import logging
+
+    config = Path(folder) / "config.json"
+    if not config.is_file():
+        return None
+    saved = json.loads(config.read_text())
+    from labelgen.config import RunConfig, build
+    from labelgen.pipeline import frame_geometry
+    from labelgen.readers import open_sequence
+
+    options = {k: (None if v == "None" else Path(v)) for k, v in saved.get("reader_options", {}).items()}
+    try:
+        cfg = build(RunConfig, saved["config"])
+        reader = open_sequence(saved["dataset"], saved["root"], record.sequence, **options, colour=cfg.colour)
+        return frame_geometry(reader[record.index_prev], cfg.labels).depth
+    except LabelgenError as exc:
+        logging.getLogger(__name__).warning("depth panel left empty: %s", exc)
+        return None

@@ -1,0 +1,167 @@
+"""Turn pipeline results into shard records, and label one shard's range of pairs.
+
+A record (labelgen.shards.PairLabel) carries the pair's labels at the
+training resolution, the two left images resized to it, the interval's IMU
+resampled to a fixed count (both ends included) and the ground-truth
+relative pose when the dataset has one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import cv2
+import numpy as np
+
+from labelgen import __version__
+from labelgen.config import RunConfig, to_dict
+from labelgen.geometry import inv_T
+from labelgen.pipeline import PairResult, label_sequence
+from labelgen.readers import open_sequence
+from labelgen.readers.base import ImuSamples, StereoFrame
+from labelgen.shards import PairLabel, ShardInfo, write_shard
+
+
+def training_K(K: np.ndarray, size: tuple[int, int], train: tuple[int, int]) -> np.ndarray:
+    """Intrinsics after resizing (w, h) -> (w', h') with pixel centres at integer coordinates."""
+    sx, sy = train[0] / size[0], train[1] / size[1]
+    out = K.astype(np.float64).copy()
+    out[0, 0], out[1, 1] = K[0, 0] * sx, K[1, 1] * sy
+    out[0, 2], out[1, 2] = (K[0, 2] + 0.5) * sx - 0.5, (K[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+def resample_imu(imu: ImuSamples, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """count samples on a uniform grid from the first to the last timestamp, linearly interpolated.
+
+    An invalid interval (a gap) gets NaN readings: nothing is invented across a gap.
+    """
+    t = np.linspace(imu.t_ns[0], imu.t_ns[-1], count).round().astype(np.int64)
+    if not imu.valid or len(imu) < 2:
+        return t, np.full((count, 3), np.nan), np.full((count, 3), np.nan)
+    rel, src = (t - imu.t_ns[0]).astype(np.float64), (imu.t_ns - imu.t_ns[0]).astype(np.float64)
+    gyro = np.stack([np.interp(rel, src, imu.gyro[:, k]) for k in range(3)], axis=1)
+    accel = np.stack([np.interp(rel, src, imu.accel[:, k]) for k in range(3)], axis=1)
+    return t, gyro, accel
+
+
+def to_record(prev: StereoFrame, cur: StereoFrame, res: PairResult, cfg: RunConfig) -> PairLabel:
+    size = (cfg.labels.flow.width, cfg.labels.flow.height)
+    imu = (None, None, None) if cur.imu is None else resample_imu(cur.imu, cfg.imu_samples)
+    gt = None
+    if prev.T_world_cam is not None and cur.T_world_cam is not None:
+        gt = inv_T(prev.T_world_cam) @ cur.T_world_cam
+    return PairLabel(
+        dataset=cur.dataset,
+        sequence=cur.sequence,
+        index_prev=prev.index,
+        index_cur=cur.index,
+        t_prev_ns=prev.t_ns,
+        t_cur_ns=cur.t_ns,
+        T_prev_cur=res.T_prev_cur,
+        se3=res.se3,
+        valid_pair=res.valid_pair,
+        reject_reason=res.reject_reason,
+        fitness=res.fitness,
+        inlier_rmse=res.inlier_rmse,
+        inliers=res.inliers,
+        flow=res.flow.astype(np.float16),
+        valid=res.valid,
+        dynamic=res.dynamic,
+        image_prev=cv2.resize(prev.left, size, interpolation=cv2.INTER_AREA),
+        image_cur=cv2.resize(cur.left, size, interpolation=cv2.INTER_AREA),
+        imu_t_ns=imu[0],
+        imu_gyro=imu[1],
+        imu_accel=imu[2],
+        imu_valid=None if cur.imu is None else cur.imu.valid,
+        T_cam_imu=cur.T_cam_imu,
+        gt_T_prev_cur=gt,
+    )
+
+
+@dataclass
+class ShardStats:
+    """Per-shard figures kept in the manifest so summaries need not reread shards."""
+
+    pairs: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+    fitness_sum: float = 0.0
+    coverage_sum: float = 0.0
+    se3: list[list[float]] = field(default_factory=list)  # per pair, label
+    gt_se3: list[list[float] | None] = field(default_factory=list)  # per pair, ground truth
+    epe_sum: float = 0.0
+    epe_pairs: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> ShardStats:
+        return cls(**data)
+
+    def add(self, record: PairLabel, epe: float | None) -> None:
+        from labelgen import se3
+
+        self.pairs += 1
+        if not record.valid_pair:
+            key = (record.reject_reason or "rejected").split(" ")[0:2]
+            name = " ".join(key)
+            self.rejected[name] = self.rejected.get(name, 0) + 1
+        self.fitness_sum += record.fitness
+        self.coverage_sum += float(record.valid.mean())
+        self.se3.append([float(x) for x in record.se3])
+        gt = record.gt_T_prev_cur
+        self.gt_se3.append(None if gt is None else [float(x) for x in se3.log(gt)])
+        if epe is not None and np.isfinite(epe):
+            self.epe_sum += epe
+            self.epe_pairs += 1
+
+
+def _flow_epe(reader, prev: StereoFrame, res: PairResult, cfg: RunConfig) -> float | None:
+    """Static-pixel EPE against exact synthetic flow at the training resolution (None without truth)."""
+    truth = getattr(reader, "truth", None)
+    if truth is None:
+        return None
+    from labelgen.flow import resize_labels
+
+    gt = truth(prev.index)
+    static = np.isfinite(gt.depth) & ~gt.dynamic & np.isfinite(gt.flow).all(-1)
+    g_flow, g_valid, _ = resize_labels(np.nan_to_num(gt.flow), static, gt.dynamic, res.flow.shape[1], res.flow.shape[0])
+    both = g_valid & res.valid
+    return float(np.linalg.norm(res.flow - g_flow, axis=-1)[both].mean()) if both.any() else None
+
+
+def label_range(job, cfg: RunConfig, tick=None) -> ShardStats:
+    """Label pairs job.first..job.last of one sequence and write them as one shard."""
+    options = dict(job.reader_options)
+    if job.dataset in ("kitti", "euroc", "synthetic"):
+        options["colour"] = cfg.colour
+    reader = open_sequence(job.dataset, job.root, job.sequence, **options)
+    records, stats = [], ShardStats()
+    for prev, cur, res in label_sequence(reader, cfg.labels, start=job.first - 1, stop=job.last + 1):
+        record = to_record(prev, cur, res, cfg)
+        records.append(record)
+        stats.add(record, _flow_epe(reader, prev, res, cfg))
+        if tick is not None:
+            tick()
+    size = reader.image_size
+    train = (cfg.labels.flow.width, cfg.labels.flow.height)
+    info = ShardInfo(
+        schema_version=1,
+        code_version=__version__,
+        config=to_dict(cfg),
+        calibration={
+            "K": training_K(reader.K, size, train).tolist(),
+            "baseline": reader.baseline,
+            "source_size": list(size),
+            "training_size": list(train),
+        },
+        dataset=reader.dataset,
+        sequence=reader.sequence,
+        first=job.first,
+        last=job.last,
+        records=len(records),
+        format=cfg.format,
+    )
+    write_shard(job.path, records, info, fmt=cfg.format, image_codec=cfg.image_codec)
+    return stats

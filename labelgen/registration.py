@@ -1,0 +1,430 @@
+"""Stereo-se3 by ICP between consecutive stereo point clouds (paper Sec. III-A, eqs. 3-5).
+
+Convention: ``prev`` (N, 3) are the points of frame t-1 in its left camera
+frame, ``cur`` (M, 3) those of frame t in its own; every transform here is
+``T_prev_cur`` (4, 4) float64, the pose of the current camera in the previous
+one (``x_prev = T_prev_cur @ x_cur``), so ICP aligns ``cur`` (source) onto
+``prev`` (target). Stereo-se3 is ``labelgen.se3.log(T_prev_cur)``.
+
+A pair is registered in three steps: an initial guess (:data:`GUESSES`), ICP
+with a robust kernel, in one or more stages from coarse to fine, behind one
+interface (:data:`REGISTRATION`), and a quality gate (:func:`quality_gate`)
+that flags a doubtful pair; flagged pairs are kept, never dropped.
+
+Stereo depth noise grows with z^2 and a street canyon barely constrains
+forward motion, so ICP cannot find a motion far from its guess, and a wide
+kernel or voxel averaging lets the noise pull the estimate away from the
+truth. The defaults therefore start from a tracked-feature PnP guess and let
+ICP move it only a little: one stage, a tight Tukey kernel, a pixel-strided
+(not voxel-averaged) cloud.
+
+Threads: open3d runs on as many threads as ``o3d.utility.set_max_threads``
+allows (it ignores OMP_NUM_THREADS), OpenCV (the PnP guess) on
+``cv2.setNumThreads`` and kiss-icp on ``cfg.kiss_threads``. This module never
+changes the global settings, so a caller that runs one worker per core sets
+the first two to 1 once, and kiss_threads to 1.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from labelgen.errors import ConfigError
+from labelgen.geometry import inv_T, is_rigid, rotation_angle_deg
+from labelgen.imu import integrate
+from labelgen.readers.base import ImuSamples
+
+_reg = o3d.pipelines.registration
+MIN_POINTS = 10  # fewer points after down-sampling: ICP is skipped and the pair fails the gate
+KERNELS = ("tukey", "huber", "none")
+SAMPLINGS = ("stride", "voxel")
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    """How a pair of stereo clouds is registered and when the result is trusted.
+
+    backend: a REGISTRATION key. guess: a GUESSES key.
+    sampling: 'stride' keeps every k-th point so that at most max_points
+    remain (on a cloud from back_project that is a regular pixel grid, which
+    keeps the image-space density: most points where stereo depth is
+    precise); 'voxel' averages the points of each voxel_size (m) voxel, which
+    biases ICP on noisy stereo clouds. voxel_size is also kiss-icp's map
+    resolution. normal_radius: m, neighbourhood of normals and covariances (at
+    most 30 points).
+    max_correspondence_distance and kernel_scale: m, one ICP stage of up to
+    max_iterations iterations per entry, coarse to fine, with the robust
+    kernel ('tukey', 'huber' or 'none') at that stage's scale; fitness and
+    inlier_rmse are measured at the last distance. The scale is in m for
+    point-to-plane; open3d's GICP applies it to each covariance-whitened
+    residual component (unitless), and kiss-icp always uses its own
+    Geman-McClure kernel with it. kiss_threads: 0 = all cores.
+    Gate: min_fitness (inlier fraction of the current cloud), max_inlier_rmse
+    (m), min_inliers, max_translation_jump (m, translation against the
+    previous pair's T_prev_cur), max_rotation_vs_gyro (deg, rotation against
+    the integrated gyro).
+    """
+
+    backend: str = "o3d-gicp"
+    guess: str = "pnp"
+    sampling: str = "stride"
+    max_points: int = 10000
+    voxel_size: float = 0.2
+    normal_radius: float = 0.5
+    max_correspondence_distance: tuple[float, ...] = (0.2,)
+    kernel: str = "tukey"
+    kernel_scale: tuple[float, ...] = (0.02,)
+    max_iterations: int = 10
+    kiss_threads: int = 0
+    min_fitness: float = 0.3
+    max_inlier_rmse: float = 0.08
+    min_inliers: int = 1000
+    max_translation_jump: float = 0.3
+    max_rotation_vs_gyro: float = 0.5
+
+    def __post_init__(self) -> None:
+        _lookup(REGISTRATION, self.backend, "registration backend")
+        _lookup(GUESSES, self.guess, "initial-guess strategy")
+        for name, value, allowed in (("kernel", self.kernel, KERNELS), ("sampling", self.sampling, SAMPLINGS)):
+            if value not in allowed:
+                raise ConfigError(f"unknown registration.{name} '{value}'; expected one of: {', '.join(allowed)}")
+        stages, scales = self.max_correspondence_distance, self.kernel_scale
+        if not stages or len(scales) != len(stages) or min(*stages, *scales) <= 0:
+            raise ConfigError(
+                "max_correspondence_distance and kernel_scale need the same number of positive values (m), "
+                f"found {stages} and {scales}"
+            )
+        positive = ("max_points", "voxel_size", "normal_radius", "max_iterations", "max_inlier_rmse")
+        for name in (*positive, "max_translation_jump", "max_rotation_vs_gyro"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"registration.{name} must be positive, found {getattr(self, name)}")
+        if not 0 <= self.min_fitness <= 1 or self.min_inliers < 0 or self.kiss_threads < 0:
+            raise ConfigError(
+                "registration needs 0 <= min_fitness <= 1, min_inliers >= 0 and kiss_threads >= 0, found "
+                f"{self.min_fitness}, {self.min_inliers}, {self.kiss_threads}"
+            )
+
+
+@dataclass(frozen=True)
+class RegistrationResult:
+    """T_prev_cur: (4, 4) float64. fitness: inlier fraction of the down-sampled current
+    cloud within the last correspondence distance; inlier_rmse: m, point-to-plane RMS
+    over those inliers; inliers: their number. iterations: None where the backend does
+    not report it (none of the current ones does). seconds: down-sampling, normals, ICP
+    and scoring. backend: the REGISTRATION key used."""
+
+    T_prev_cur: np.ndarray
+    fitness: float
+    inlier_rmse: float
+    inliers: int
+    iterations: int | None
+    seconds: float
+    backend: str
+
+
+def _lookup(table: dict, name: str, what: str):
+    try:
+        return table[name]
+    except KeyError:
+        raise ConfigError(f"unknown {what} '{name}'; expected one of: {', '.join(table)}") from None
+
+
+# --- backends: (source, target, init, cfg) -> T_prev_cur, on down-sampled clouds ------------------
+
+
+def _robust_kernel(name: str, scale: float) -> _reg.RobustKernel:
+    if name == "tukey":
+        return _reg.TukeyLoss(k=scale)
+    if name == "huber":
+        return _reg.HuberLoss(k=scale)
+    return _reg.L2Loss()
+
+
+def _stages(cfg: RegistrationConfig):
+    return zip(cfg.max_correspondence_distance, cfg.kernel_scale, strict=True)
+
+
+def _criteria(cfg: RegistrationConfig) -> _reg.ICPConvergenceCriteria:
+    return _reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=cfg.max_iterations)
+
+
+def o3d_point_to_plane(source, target, init: np.ndarray, cfg: RegistrationConfig) -> np.ndarray:
+    """open3d point-to-plane ICP against the target's normals."""
+    T = init
+    for distance, scale in _stages(cfg):
+        method = _reg.TransformationEstimationPointToPlane(_robust_kernel(cfg.kernel, scale))
+        T = _reg.registration_icp(source, target, distance, T, method, _criteria(cfg)).transformation
+    return T
+
+
+def o3d_gicp(source, target, init: np.ndarray, cfg: RegistrationConfig) -> np.ndarray:
+    """open3d generalized ICP (plane-to-plane), covariances from both clouds' normals."""
+    source.estimate_normals(_normal_search(cfg))
+    T = init
+    for distance, scale in _stages(cfg):
+        method = _reg.TransformationEstimationForGeneralizedICP(epsilon=1e-3, kernel=_robust_kernel(cfg.kernel, scale))
+        T = _reg.registration_generalized_icp(source, target, distance, T, method, _criteria(cfg)).transformation
+    return T
+
+
+def kiss_icp(source, target, init: np.ndarray, cfg: RegistrationConfig) -> np.ndarray:
+    """kiss-icp 1.3.0 point-to-point ICP of the current points against a voxel map of the previous ones.
+
+    Built from its Registration and VoxelHashMap classes (register_frame is
+    frame-to-local-map with its own guess); no KISSConfig, whose
+    mapping.voxel_size defaults to None, and no deskewing.
+    """
+    from kiss_icp.mapping import VoxelHashMap
+    from kiss_icp.registration import Registration
+
+    icp = Registration(
+        max_num_iterations=cfg.max_iterations, convergence_criterion=1e-4, max_num_threads=cfg.kiss_threads
+    )
+    voxel_map = VoxelHashMap(voxel_size=cfg.voxel_size, max_distance=1e6, max_points_per_voxel=20)
+    voxel_map.add_points(np.asarray(target.points))
+    points = np.asarray(source.points)
+    T = init
+    for distance, scale in _stages(cfg):
+        scale = scale if cfg.kernel != "none" else 1e6
+        T = icp.align_points_to_map(points, voxel_map, T, max_correspondance_distance=distance, kernel=scale)
+    return np.asarray(T, dtype=np.float64)
+
+
+REGISTRATION: dict[str, Callable[..., np.ndarray]] = {
+    "o3d-point-to-plane": o3d_point_to_plane,
+    "o3d-gicp": o3d_gicp,
+    "kiss-icp": kiss_icp,
+}
+
+
+def _normal_search(cfg: RegistrationConfig) -> o3d.geometry.KDTreeSearchParamHybrid:
+    return o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.normal_radius, max_nn=30)
+
+
+def _cloud(points: np.ndarray, cfg: RegistrationConfig, name: str):
+    """(N, 3) points -> down-sampled open3d cloud, non-finite points dropped."""
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{name} must be an (N, 3) point array, found shape {points.shape}")
+    points = points[np.isfinite(points).all(axis=1)]
+    if cfg.sampling == "stride":
+        points = points[:: max(1, math.ceil(len(points) / cfg.max_points))]
+        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(cfg.voxel_size)
+
+
+def register(
+    prev: np.ndarray, cur: np.ndarray, init_T_prev_cur: np.ndarray, cfg: RegistrationConfig
+) -> RegistrationResult:
+    """Eq. 3: ICP of cur (M, 3) onto prev (N, 3), both m in their own camera frames, from init (4, 4).
+
+    Both clouds are down-sampled (cfg.sampling) and the target gets normals;
+    non-finite points are ignored. With fewer than MIN_POINTS points left,
+    ICP is skipped: the result is the guess with no inliers, which the gate
+    flags.
+    """
+    backend = _lookup(REGISTRATION, cfg.backend, "registration backend")
+    init = np.asarray(init_T_prev_cur, dtype=np.float64)
+    if not is_rigid(init):
+        raise ValueError(f"init_T_prev_cur must be a (4, 4) rigid transform, found {init}")
+    start = time.perf_counter()
+    target, source = _cloud(prev, cfg, "prev"), _cloud(cur, cfg, "cur")
+    if min(len(target.points), len(source.points)) < MIN_POINTS:
+        return RegistrationResult(init, 0.0, 0.0, 0, None, time.perf_counter() - start, cfg.backend)
+    target.estimate_normals(_normal_search(cfg))
+    T = backend(source, target, init, cfg)
+    fitness, rmse, inliers = _score(source, target, T, cfg.max_correspondence_distance[-1])
+    return RegistrationResult(T, fitness, rmse, inliers, None, time.perf_counter() - start, cfg.backend)
+
+
+def _score(source, target, T: np.ndarray, distance: float) -> tuple[float, float, int]:
+    """Fitness (inlier fraction of source), point-to-plane RMS (m) and count of the pairs closer than distance.
+
+    Point-to-plane rather than point-to-point: on sub-sampled clouds the
+    nearest neighbour lies a sampling step away even when aligned.
+    """
+    pairs = np.asarray(_reg.evaluate_registration(source, target, distance, T).correspondence_set)  # (n, 2)
+    if len(pairs) == 0:
+        return 0.0, 0.0, 0
+    moved = np.asarray(source.points)[pairs[:, 0]] @ T[:3, :3].T + T[:3, 3]
+    offset = moved - np.asarray(target.points)[pairs[:, 1]]
+    residual = np.einsum("ij,ij->i", offset, np.asarray(target.normals)[pairs[:, 1]])
+    return len(pairs) / len(source.points), float(np.sqrt(np.mean(residual**2))), len(pairs)
+
+
+# --- initial guesses ---------------------------------------------------------------------------------
+
+
+class PnpInputs(NamedTuple):
+    """What the 'pnp' guess needs: left_prev, left_cur (H, W) or (H, W, 3) uint8 images,
+    depth_prev (H, W) float z-depth of the previous left image (m, non-finite = none), K (3, 3)."""
+
+    left_prev: np.ndarray
+    left_cur: np.ndarray
+    depth_prev: np.ndarray
+    K: np.ndarray
+
+
+def gyro_rotation(imu: ImuSamples | None, T_cam_imu: np.ndarray | None) -> np.ndarray | None:
+    """R_prev_cur (3, 3) of the left camera from the gyro of one frame interval: R_ci R_imu R_ci^T.
+
+    None when there is no IMU, no calibration, fewer than two samples, or the
+    interval has a gap (imu.valid False).
+    """
+    if imu is None or T_cam_imu is None or not imu.valid or len(imu) < 2:
+        return None
+    t_s = (imu.t_ns - imu.t_ns[0]) * 1e-9
+    zeros = np.zeros(3)
+    R_imu, _, _ = integrate(t_s, imu.gyro, imu.accel, np.eye(3), zeros, zeros)  # R_imu(t-1)_imu(t)
+    R_ci = T_cam_imu[:3, :3]
+    return R_ci @ R_imu @ R_ci.T
+
+
+def track_features(
+    grey_prev: np.ndarray, grey_cur: np.ndarray, max_features: int = 3000
+) -> tuple[np.ndarray, np.ndarray]:
+    """Shi-Tomasi corners of the previous image tracked into the current one by pyramidal Lucas-Kanade.
+
+    grey_*: (H, W) uint8. Returns matched (n, 2) float64 pixel positions in
+    the previous and current image; a track is kept when the backward track
+    returns within 0.5 px and it stays inside the image.
+    """
+    corners = cv2.goodFeaturesToTrack(grey_prev, maxCorners=max_features, qualityLevel=0.01, minDistance=7, blockSize=7)
+    if corners is None:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    lk = {"winSize": (21, 21), "maxLevel": 4}
+    forward, ok_f, _ = cv2.calcOpticalFlowPyrLK(grey_prev, grey_cur, corners, None, **lk)
+    backward, ok_b, _ = cv2.calcOpticalFlowPyrLK(grey_cur, grey_prev, forward, None, **lk)
+    uv_prev, uv_cur = corners[:, 0].astype(np.float64), forward[:, 0].astype(np.float64)  # (n, 1, 2) -> (n, 2)
+    h, w = grey_prev.shape
+    inside = (uv_cur >= 0).all(axis=1) & (uv_cur[:, 0] <= w - 1) & (uv_cur[:, 1] <= h - 1)
+    keep = (ok_f[:, 0] == 1) & (ok_b[:, 0] == 1) & (np.linalg.norm(backward[:, 0] - corners[:, 0], axis=1) < 0.5)
+    return uv_prev[keep & inside], uv_cur[keep & inside]
+
+
+def pnp_guess(
+    left_prev: np.ndarray, left_cur: np.ndarray, depth_prev: np.ndarray, K: np.ndarray, min_inliers: int = 30
+) -> np.ndarray | None:
+    """T_prev_cur (4, 4) from tracked features: 3D points from depth_prev, PnP-RANSAC in the current image.
+
+    left_*: (H, W) or (H, W, 3) uint8 rectified left images; depth_prev:
+    (H, W) z-depth in m (non-finite = no depth; pass it banded); K: (3, 3).
+    RANSAC at 2 px, then Levenberg-Marquardt on the inliers. Returns None
+    with fewer than min_inliers inliers.
+    """
+    uv_prev, uv_cur = track_features(_grey(left_prev), _grey(left_cur))
+    cols, rows = np.round(uv_prev).astype(int).T
+    z = depth_prev[rows, cols].astype(np.float64)
+    keep = np.isfinite(z) & (z > 0)
+    if keep.sum() < max(min_inliers, 6):
+        return None
+    rays = np.column_stack([uv_prev[keep], np.ones(keep.sum())]) @ np.linalg.inv(K).T
+    points_prev, uv_cur = rays * z[keep, None], uv_cur[keep]  # (n, 3) in the previous camera frame, (n, 2)
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+        points_prev, uv_cur, K, None, iterationsCount=300, reprojectionError=2.0, confidence=0.999
+    )
+    if not ok or inliers is None or len(inliers) < min_inliers:
+        return None
+    idx = inliers[:, 0]
+    rvec, tvec = cv2.solvePnPRefineLM(points_prev[idx], uv_cur[idx], K, None, rvec, tvec)
+    T_cur_prev = np.eye(4)
+    T_cur_prev[:3, :3] = cv2.Rodrigues(rvec)[0]
+    T_cur_prev[:3, 3] = tvec.ravel()
+    return inv_T(T_cur_prev)
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+
+
+def _identity(previous_T, imu, T_cam_imu, pnp) -> np.ndarray:
+    return np.eye(4)
+
+
+def _constant_velocity(previous_T, imu, T_cam_imu, pnp) -> np.ndarray:
+    return np.eye(4) if previous_T is None else np.array(previous_T, dtype=np.float64)
+
+
+def _gyro(previous_T, imu, T_cam_imu, pnp) -> np.ndarray:
+    T = _constant_velocity(previous_T, imu, T_cam_imu, pnp)
+    R = gyro_rotation(imu, T_cam_imu)
+    if R is not None:
+        T[:3, :3] = R
+    return T
+
+
+def _pnp(previous_T, imu, T_cam_imu, pnp) -> np.ndarray:
+    T = pnp_guess(*pnp) if pnp is not None else None
+    return T if T is not None else _gyro(previous_T, imu, T_cam_imu, pnp)
+
+
+# Each strategy falls back to the next simpler one when its inputs are missing or fail:
+# pnp -> gyro -> constant-velocity (identity for the first pair).
+GUESSES: dict[str, Callable[..., np.ndarray]] = {
+    "identity": _identity,
+    "constant-velocity": _constant_velocity,
+    "gyro": _gyro,
+    "pnp": _pnp,
+}
+
+
+def initial_guess(
+    strategy: str,
+    previous_T: np.ndarray | None = None,
+    imu: ImuSamples | None = None,
+    T_cam_imu: np.ndarray | None = None,
+    pnp: PnpInputs | None = None,
+) -> np.ndarray:
+    """Initial T_prev_cur (4, 4) float64 for ICP.
+
+    strategy: a GUESSES key. previous_T: the previous pair's T_prev_cur (None
+    for the first pair). imu: samples of this interval in the IMU frame;
+    T_cam_imu (4, 4) maps IMU to camera. pnp: images and depth for pnp_guess.
+    'gyro' takes the rotation from the gyro and the translation from constant
+    velocity; 'pnp' falls back to 'gyro' when PnP finds too few inliers.
+    """
+    return _lookup(GUESSES, strategy, "initial-guess strategy")(previous_T, imu, T_cam_imu, pnp)
+
+
+# --- quality gate ------------------------------------------------------------------------------------
+
+
+def quality_gate(
+    result: RegistrationResult,
+    cfg: RegistrationConfig,
+    previous_T: np.ndarray | None = None,
+    gyro_T: np.ndarray | None = None,
+) -> tuple[bool, str | None]:
+    """(valid, reason): whether a registered pair can be trusted, and if not, why ('; '-joined).
+
+    previous_T: the previous pair's T_prev_cur (4, 4), None to skip the jump
+    check; gyro_T: the gyro's R_prev_cur, (3, 3) from gyro_rotation or the
+    rotation block of a (4, 4) transform, None to skip the gyro check.
+    """
+    T = result.T_prev_cur
+    if not is_rigid(T, tol=1e-5):
+        return False, "not a rigid transform"
+    reasons = []
+    if result.inliers < cfg.min_inliers:
+        reasons.append(f"too few inliers {result.inliers} < {cfg.min_inliers}")
+    if result.fitness < cfg.min_fitness:
+        reasons.append(f"low fitness {result.fitness:.2f} < {cfg.min_fitness:.2f}")
+    if result.inliers and result.inlier_rmse > cfg.max_inlier_rmse:
+        reasons.append(f"rmse {result.inlier_rmse:.3f} m > {cfg.max_inlier_rmse:.3f} m")
+    if previous_T is not None:
+        jump = float(np.linalg.norm(T[:3, 3] - previous_T[:3, 3]))
+        if jump > cfg.max_translation_jump:
+            reasons.append(f"jump vs previous motion {jump:.2f} m")
+    if gyro_T is not None:
+        angle = rotation_angle_deg(np.asarray(gyro_T)[:3, :3].T @ T[:3, :3])
+        if angle > cfg.max_rotation_vs_gyro:
+            reasons.append(f"rotation disagrees with gyro by {angle:.1f} deg")
+    return not reasons, "; ".join(reasons) or None

@@ -1,0 +1,220 @@
+"""Label whole sequences into shards: plan, skip what is finished, work in parallel, never lose work.
+
+Each shard holds a contiguous range of frame pairs and is labelled from
+scratch by one worker (the first pair of a shard has no previous motion), so
+its content does not depend on the number of workers or on interruptions.
+Shards are written atomically; ``manifest.json`` lists the finished ones
+with the config hash and code version, so a rerun skips them and a changed
+config recomputes them. A lock file keeps a second run out of the folder.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import logging
+import multiprocessing as mp
+import os
+import queue
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from labelgen import __version__
+from labelgen.config import RunConfig, config_hash, to_dict
+from labelgen.errors import LabelgenError
+from labelgen.records import ShardStats, label_range
+
+log = logging.getLogger(__name__)
+
+MANIFEST = "manifest.json"
+LOCK = ".labelgen.lock"
+
+
+@dataclass(frozen=True)
+class ShardJob:
+    """One shard to make: pairs (k-1, k) for first <= k <= last of one sequence."""
+
+    dataset: str
+    root: str
+    sequence: str
+    reader_options: dict
+    first: int
+    last: int
+    path: Path
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+
+def plan_shards(
+    dataset: str, root: Path, sequence: str, reader_options: dict, n_frames: int, out: Path, cfg: RunConfig
+) -> list[ShardJob]:
+    """Cut pairs 1..n_frames-1 into shards of cfg.shard_size pairs."""
+    jobs = []
+    for first in range(1, n_frames, cfg.shard_size):
+        last = min(first + cfg.shard_size - 1, n_frames - 1)
+        name = f"{sequence}_{first:06d}-{last:06d}.{cfg.format}"
+        jobs.append(ShardJob(dataset, str(root), sequence, reader_options, first, last, out / name))
+    return jobs
+
+
+class OutputFolder:
+    """The output folder under an exclusive lock, with its manifest."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self._lock = None
+
+    def __enter__(self) -> OutputFolder:
+        self.path.mkdir(parents=True, exist_ok=True)
+        self._lock = open(self.path / LOCK, "w")  # noqa: SIM115 - held for the whole run
+        try:
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._lock.close()
+            raise LabelgenError(
+                "another labelgen run is using this output folder (its lock is held)", self.path
+            ) from None
+        self._lock.write(f"{os.getpid()}\n")
+        self._lock.flush()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        fcntl.flock(self._lock, fcntl.LOCK_UN)
+        self._lock.close()
+
+    def manifest(self) -> dict:
+        path = self.path / MANIFEST
+        if not path.is_file():
+            return {"shards": {}}
+        try:
+            return json.loads(path.read_text())
+        except json.JSONDecodeError:
+            log.warning("%s is not valid JSON: every shard will be remade", path)
+            return {"shards": {}}
+
+    def save_manifest(self, manifest: dict) -> None:
+        _atomic_text(self.path / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+
+    def save_config(self, cfg: RunConfig, extra: dict) -> None:
+        _atomic_text(
+            self.path / "config.json", json.dumps({"config": to_dict(cfg), **extra}, indent=2, sort_keys=True) + "\n"
+        )
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def is_finished(entry: dict | None, job: ShardJob, digest: str) -> bool:
+    """A shard counts as done when the manifest lists it with this config and code, and it exists."""
+    return (
+        entry is not None
+        and entry.get("config_hash") == digest
+        and entry.get("code_version") == __version__
+        and job.path.is_file()
+        and job.path.stat().st_size == entry.get("bytes")
+    )
+
+
+# --- workers ---------------------------------------------------------------------------------------
+
+_TICKS: mp.Queue | None = None
+
+
+def _init_worker(ticks, threads: int) -> None:
+    global _TICKS
+    _TICKS = ticks
+    import cv2
+    import open3d as o3d
+
+    o3d.utility.set_max_threads(threads)
+    cv2.setNumThreads(threads)
+
+
+def _run_job(args: tuple[ShardJob, RunConfig]) -> tuple[str, ShardStats]:
+    job, cfg = args
+    stats = label_range(job, cfg, tick=(lambda: _TICKS.put(1)) if _TICKS is not None else None)
+    return job.name, stats
+
+
+@dataclass
+class RunProgress:
+    """What a run reports while it goes: pairs done, and shards skipped because they are finished."""
+
+    on_pairs: Callable[[int], None] = lambda n: None
+    skipped: list[str] = field(default_factory=list)
+
+
+def run_jobs(
+    jobs: list[ShardJob], cfg: RunConfig, folder: OutputFolder, workers: int, progress: RunProgress
+) -> dict[str, ShardStats]:
+    """Make every unfinished shard; returns the stats of every shard (finished ones from the manifest)."""
+    digest = config_hash(cfg)
+    manifest = folder.manifest()
+    shards = manifest.setdefault("shards", {})
+    results: dict[str, ShardStats] = {}
+    todo = []
+    for job in jobs:
+        if is_finished(shards.get(job.name), job, digest):
+            results[job.name] = ShardStats.from_dict(shards[job.name]["stats"])
+            progress.skipped.append(job.name)
+            progress.on_pairs(job.last - job.first + 1)
+        else:
+            shards.pop(job.name, None)
+            todo.append(job)
+    folder.save_manifest(manifest)
+
+    def finished(name: str, stats: ShardStats) -> None:
+        job = next(j for j in todo if j.name == name)
+        shards[name] = {
+            "config_hash": digest,
+            "code_version": __version__,
+            "records": stats.pairs,
+            "bytes": job.path.stat().st_size,
+            "sequence": job.sequence,
+            "first": job.first,
+            "last": job.last,
+            "stats": stats.to_dict(),
+        }
+        folder.save_manifest(manifest)
+        results[name] = stats
+
+    if workers <= 1 or len(todo) <= 1:
+        _init_worker(None, 1)  # one thread per labelling process keeps the results bit-reproducible
+        for job in todo:
+            finished(job.name, label_range(job, cfg, tick=lambda: progress.on_pairs(1)))
+        return results
+    ctx = mp.get_context("spawn")
+    ticks = ctx.Queue()
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(ticks, 1)) as pool:
+        pending = pool.imap_unordered(_run_job, [(job, cfg) for job in todo])
+        done = 0
+        while done < len(todo):
+            _drain(ticks, progress)
+            try:
+                name, stats = pending.next(timeout=0.2)
+            except mp.TimeoutError:
+                continue
+            finished(name, stats)
+            done += 1
+        _drain(ticks, progress)
+    return results
+
+
+def _drain(ticks, progress: RunProgress) -> None:
+    n = 0
+    while True:
+        try:
+            n += ticks.get_nowait()
+        except queue.Empty:
+            break
+    if n:
+        progress.on_pairs(n)

@@ -1,0 +1,27 @@
+"""Label shards: the contract between labelgen and the trainer.
+
+A shard holds the :class:`PairLabel` records of one contiguous range of
+frame pairs of one sequence, plus a :class:`ShardInfo` (schema version, code
+version, full config, calibration, ids, range). Two formats with the same
+content, chosen by suffix: ``.mcap`` (default; chunked zstd with CRCs,
+opens in Foxglove with image, flow-preview and pose topics, see
+:mod:`labelgen.shards.mcap_format`) and ``.npz`` (stacked numpy arrays, see
+:mod:`labelgen.shards.npz_format`).
+
+This package is imported by the trainer: it must never import torch or open3d.
+"""
+
+from labelgen.shards.api import iter_records, read_info, verify_shard, write_shard
+from labelgen.shards.preview import flow_to_rgb
+from labelgen.shards.record import SCHEMA_VERSION, PairLabel, ShardInfo
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "PairLabel",
+    "ShardInfo",
+    "flow_to_rgb",
+    "iter_records",
+    "read_info",
+    "verify_shard",
+    "write_shard",
+]

@@ -1,0 +1,131 @@
+"""Write, read and verify shards of either format; the format follows from the file suffix."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from types import ModuleType
+
+from labelgen.errors import ShardFormatError
+from labelgen.shards import mcap_format, npz_format
+from labelgen.shards.record import IMAGE_CODECS, PairLabel, ShardInfo, record_problems, shard_problems
+
+FORMATS: dict[str, ModuleType] = {"mcap": mcap_format, "npz": npz_format}
+
+
+def write_shard(
+    path: Path, records: Sequence[PairLabel], info: ShardInfo, fmt: str = "mcap", image_codec: str = "png"
+) -> None:
+    """Write one shard atomically: checked records -> ``<path>.tmp`` -> fsync -> rename onto path.
+
+    path must end in ``.<fmt>``. info must describe the records (count, first
+    and last index_cur, dataset, sequence, format). Invalid input raises
+    ValueError before any file is touched; a failure while writing removes the
+    temporary file and leaves an existing shard at path as it was.
+    """
+    path = Path(path)
+    module = _module(fmt, path.suffix)
+    if image_codec not in IMAGE_CODECS:
+        raise ValueError(f"image_codec must be one of {', '.join(IMAGE_CODECS)}, found {image_codec!r}")
+    problems = shard_problems(records, info, fmt)
+    if problems:
+        more = f"; and {len(problems) - 5} more" if len(problems) > 5 else ""
+        raise ValueError(f"cannot write shard {path}: {'; '.join(problems[:5])}{more}")
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "wb") as f:
+            module.write(f, records, info, image_codec)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_folder(path.parent)
+
+
+def read_info(path: Path) -> ShardInfo:
+    """The shard's metadata; ShardFormatError when missing, corrupt or of another schema version."""
+    path = Path(path)
+    info = _module_of(path).read_info(path)
+    if info.format != _format_of(path):
+        raise ShardFormatError(f"file suffix says {_format_of(path)}, metadata says {info.format}", path)
+    return info
+
+
+def iter_records(path: Path) -> Iterator[PairLabel]:
+    """The shard's records in order. MCAP streams chunk by chunk; npz loads the file at once.
+
+    Raises ShardFormatError (naming the file) for a missing, truncated or
+    corrupt file, another schema version, a missing field or a malformed record.
+    """
+    path = Path(path)
+    info = read_info(path)  # fail now, not at the first next(), on a missing or foreign file
+    return _checked(path, info, _module_of(path).iter_records(path))
+
+
+def _checked(path: Path, info: ShardInfo, records: Iterator[PairLabel]) -> Iterator[PairLabel]:
+    for i, r in enumerate(records):
+        problems = record_problems(r)
+        if (r.dataset, r.sequence) != (info.dataset, info.sequence):
+            problems.append(f"is from {r.dataset}/{r.sequence}, the shard is {info.dataset}/{info.sequence}")
+        if problems:
+            raise ShardFormatError(f"record {i}: {'; '.join(problems)}", path)
+        yield r
+
+
+def verify_shard(path: Path, expected_records: int | None = None) -> list[str]:
+    """Problems found reading the whole shard (empty list: fine).
+
+    Checks every CRC (MCAP data section, chunks and summary; npz zip
+    entries), the schema version, that every record decodes and is well
+    formed, and the record count against the metadata and expected_records.
+    """
+    path = Path(path)
+    if not path.is_file():
+        return [f"{path}: shard file is missing"]
+    try:
+        module = _module_of(path)
+    except ShardFormatError as exc:
+        return [str(exc)]
+    problems = module.integrity_problems(path)
+    try:
+        info = read_info(path)
+        for _ in iter_records(path):
+            pass
+    except ShardFormatError as exc:
+        return problems + [str(exc)]
+    if expected_records is not None and info.records != expected_records:
+        problems.append(f"{path}: expected {expected_records} records, the shard has {info.records}")
+    return problems
+
+
+def _format_of(path: Path) -> str:
+    fmt = path.suffix.lstrip(".")
+    if fmt not in FORMATS:
+        raise ShardFormatError(f"unknown shard suffix {path.suffix!r}; expected one of .{', .'.join(FORMATS)}", path)
+    return fmt
+
+
+def _module_of(path: Path) -> ModuleType:
+    return FORMATS[_format_of(path)]
+
+
+def _module(fmt: str, suffix: str) -> ModuleType:
+    if fmt not in FORMATS:
+        raise ValueError(f"shard format must be one of {', '.join(FORMATS)}, found {fmt!r}")
+    if suffix != f".{fmt}":
+        raise ValueError(f"a {fmt} shard must be named *.{fmt}, found suffix {suffix!r}")
+    return FORMATS[fmt]
+
+
+def _fsync_folder(folder: Path) -> None:
+    """Make the rename itself durable (POSIX; folders cannot be opened on Windows)."""
+    if os.name != "posix":
+        return
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

@@ -1,0 +1,66 @@
+"""Byte encodings shared by both shard formats: images, flow and masks.
+
+Decoders raise ValueError with what was expected and found; the format
+modules add the file and record and raise ShardFormatError.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+JPEG_QUALITY = 95
+PNG_COMPRESSION = 3  # OpenCV's default; fixed here so the bytes do not depend on it
+FLOW_DTYPE = np.dtype("<f2")  # float16, little-endian
+
+
+def encode_image(image: np.ndarray, codec: str) -> bytes:
+    """(h, w) grey or (h, w, 3) RGB uint8 -> PNG (lossless) or JPEG (quality 95) bytes."""
+    bgr = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+    if codec == "png":
+        ok, data = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
+    elif codec == "jpeg":
+        ok, data = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    else:
+        raise ValueError(f"image codec must be 'png' or 'jpeg', found {codec!r}")
+    if not ok:
+        raise ValueError(f"OpenCV could not encode a {image.shape} image as {codec}")
+    return data.tobytes()
+
+
+def decode_image(data: bytes, shape: tuple[int, ...]) -> np.ndarray:
+    """Encoded bytes -> uint8 image of the expected shape ((h, w) grey or (h, w, 3) RGB)."""
+    flags = cv2.IMREAD_GRAYSCALE if len(shape) == 2 else cv2.IMREAD_COLOR
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
+    if image is None:
+        raise ValueError(f"cannot decode the {len(data)}-byte image (corrupt or empty)")
+    if image.shape != tuple(shape) or image.dtype != np.uint8:
+        raise ValueError(f"expected a {tuple(shape)} uint8 image, decoded {image.shape} {image.dtype}")
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def flow_to_bytes(flow: np.ndarray) -> bytes:
+    """(h, w, 2) float16 -> little-endian float16 bytes, row-major, (u, v) interleaved."""
+    return np.ascontiguousarray(flow, dtype=FLOW_DTYPE).tobytes()
+
+
+def flow_from_bytes(data: bytes, height: int, width: int) -> np.ndarray:
+    """Inverse of :func:`flow_to_bytes`: (h, w, 2) float16, bit-exact."""
+    expected = height * width * 2 * FLOW_DTYPE.itemsize
+    if len(data) != expected:
+        raise ValueError(f"flow of {width}x{height} needs {expected} bytes, found {len(data)}")
+    return np.frombuffer(data, FLOW_DTYPE).reshape(height, width, 2).astype(np.float16)
+
+
+def mask_to_bytes(mask: np.ndarray) -> bytes:
+    """(h, w) bool -> np.packbits bytes (row-major, most significant bit first)."""
+    return np.packbits(mask.ravel()).tobytes()
+
+
+def mask_from_bytes(data: bytes, height: int, width: int) -> np.ndarray:
+    """Inverse of :func:`mask_to_bytes`: (h, w) bool."""
+    expected = (height * width + 7) // 8
+    if len(data) != expected:
+        raise ValueError(f"a {width}x{height} mask needs {expected} packed bytes, found {len(data)}")
+    bits = np.unpackbits(np.frombuffer(data, np.uint8), count=height * width)
+    return bits.astype(bool).reshape(height, width)

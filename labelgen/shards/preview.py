@@ -1,0 +1,75 @@
+"""Human-viewable renderings of labels: the Middlebury flow colour wheel and the chained label pose."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+# Middlebury colour wheel (Baker et al., "A Database and Evaluation Methodology
+# for Optical Flow", IJCV 2011): segment length, channel held at 255, channel
+# ramped, ramp rising; red -> yellow -> green -> cyan -> blue -> magenta -> red.
+_SEGMENTS = ((15, 0, 1, True), (6, 1, 0, False), (4, 1, 2, True), (11, 2, 1, False), (13, 2, 0, True), (6, 0, 2, False))
+
+
+def colour_wheel() -> np.ndarray:
+    """(55, 3) float64 RGB in [0, 255], hue by hue around the wheel."""
+    rows = []
+    for n, full, ramp_channel, rising in _SEGMENTS:
+        seg = np.zeros((n, 3))
+        ramp = np.floor(255 * np.arange(n) / n)
+        seg[:, full] = 255
+        seg[:, ramp_channel] = ramp if rising else 255 - ramp
+        rows.append(seg)
+    return np.concatenate(rows)
+
+
+_WHEEL = colour_wheel()
+
+
+def flow_to_rgb(flow: np.ndarray, valid: np.ndarray | None = None, max_flow: float | None = None) -> np.ndarray:
+    """Colour-code optical flow the Middlebury way: hue is direction, saturation is magnitude.
+
+    flow: (h, w, 2) px (u right, v down), any float dtype; valid: (h, w) bool
+    or None (all finite pixels). max_flow: the magnitude drawn fully
+    saturated (px); None takes the largest valid magnitude. Zero flow is
+    white, +u red, +v yellow-orange, -u cyan-blue, -v violet; magnitudes above
+    max_flow are darkened; invalid or non-finite pixels are black.
+    Returns (h, w, 3) uint8 RGB.
+    """
+    if flow.ndim != 3 or flow.shape[2] != 2:
+        raise ValueError(f"flow must be (h, w, 2), found {flow.shape}")
+    if max_flow is not None and not max_flow > 0:
+        raise ValueError(f"max_flow must be positive, found {max_flow}")
+    u, v = flow[..., 0].astype(np.float64), flow[..., 1].astype(np.float64)
+    ok = np.isfinite(u) & np.isfinite(v)
+    if valid is not None:
+        ok &= valid
+    u, v = np.where(ok, u, 0.0), np.where(ok, v, 0.0)
+    rad = np.hypot(u, v)
+    scale = float(max_flow) if max_flow is not None else max(float(rad.max(initial=0.0)), 1e-9)
+    rad = rad / scale
+    n = len(_WHEEL)
+    fk = (np.arctan2(-v, -u) / np.pi + 1) / 2 * (n - 1)  # in [0, n - 1]
+    k0 = np.clip(np.floor(fk).astype(int), 0, n - 1)
+    k1 = (k0 + 1) % n
+    f = (fk - k0)[..., None]
+    col = ((1 - f) * _WHEEL[k0] + f * _WHEEL[k1]) / 255  # (h, w, 3) in [0, 1]
+    r = rad[..., None]
+    col = np.where(r <= 1, 1 - r * (1 - col), col * 0.75)
+    out = np.floor(255 * col).astype(np.uint8)
+    out[~ok] = 0
+    return out
+
+
+def chain_poses(steps: Sequence[np.ndarray | None]) -> list[np.ndarray | None]:
+    """Relative poses T_{k-1,k} (4, 4) -> T_{0,k} = T_{0,1} @ ... @ T_{k-1,k}, frame 0 the origin.
+
+    A None step (e.g. no ground truth) ends the chain: it and everything after are None.
+    """
+    out: list[np.ndarray | None] = []
+    T: np.ndarray | None = np.eye(4)
+    for step in steps:
+        T = None if T is None or step is None else T @ step
+        out.append(T)
+    return out

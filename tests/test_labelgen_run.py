@@ -1,0 +1,142 @@
+"""labelgen end to end: CLI runs in both formats, resume after SIGKILL, config changes, verify, lock, inspect."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from labelgen.cli import main
+from labelgen.run import OutputFolder
+from labelgen.shards import iter_records
+from labelgen.synth.sequence import SynthConfig, render_sequence
+
+ARGS = ["--shard-size", "2", "--width", "320", "--height", "96"]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("lg")
+    cfg = SynthConfig.preset(
+        "kitti", frames=6, width=496, height=150, fx=287.5, fy=287.5, cx=242.9, cy=74.1, moving=2, seed=9
+    )
+    render_sequence(cfg, root / "data" / "s")
+    return root
+
+
+def label(data: Path, out: Path, *extra: str):
+    return CliRunner().invoke(main, ["synthetic", "--root", str(data / "data"), "--out", str(out), *ARGS, *extra])
+
+
+def shard_bytes(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.suffix in (".mcap", ".npz")}
+
+
+@pytest.fixture(scope="module")
+def reference(data) -> Path:
+    out = data / "reference"
+    result = label(data, out)
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def test_run_writes_shards_manifest_config_and_summary(reference):
+    assert sorted(shard_bytes(reference)) == ["s_000001-000002.mcap", "s_000003-000004.mcap", "s_000005-000005.mcap"]
+    manifest = json.loads((reference / "manifest.json").read_text())
+    assert sum(e["records"] for e in manifest["shards"].values()) == 5
+    assert json.loads((reference / "config.json").read_text())["config"]["labels"]["flow"]["width"] == 320
+    records = [r for name in sorted(shard_bytes(reference)) for r in iter_records(reference / name)]
+    assert [r.index_cur for r in records] == [1, 2, 3, 4, 5]
+    assert records[0].flow.shape == (96, 320, 2) and records[0].imu_t_ns is not None
+
+
+def test_npz_format_has_the_same_labels(data, reference):
+    out = data / "npz"
+    assert label(data, out, "--format", "npz").exit_code == 0
+    a = [r for n in sorted(shard_bytes(reference)) for r in iter_records(reference / n)]
+    b = [r for n in sorted(shard_bytes(out)) for r in iter_records(out / n)]
+    assert len(a) == len(b) == 5
+    for x, y in zip(a, b, strict=True):
+        assert (x.T_prev_cur == y.T_prev_cur).all() and (x.flow == y.flow).all() and (x.valid == y.valid).all()
+
+
+def test_rerun_skips_and_changed_config_recomputes(data, reference):
+    again = label(data, reference)
+    assert again.exit_code == 0 and "skipped 3 finished shard(s)" in again.output
+    out = data / "changed"
+    assert label(data, out).exit_code == 0
+    before = shard_bytes(out)
+    changed = label(data, out, "--guess", "constant-velocity")
+    assert changed.exit_code == 0 and "skipped" not in changed.output
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert len(manifest["shards"]) == 3 and shard_bytes(out).keys() == before.keys()
+
+
+def test_resume_after_sigkill_gives_identical_shards(data, reference):
+    out = data / "killed"
+    cmd = [sys.executable, "-m", "labelgen.cli", "synthetic", "--root", str(data / "data"), "--out", str(out), *ARGS]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not any(p.suffix == ".mcap" for p in out.glob("*")):
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert len(shard_bytes(out)) < 3, "the run finished before it could be killed"
+    resumed = label(data, out)
+    assert resumed.exit_code == 0, resumed.output
+    assert shard_bytes(out) == shard_bytes(reference)
+    assert not list(out.glob("*.tmp"))
+
+
+def test_verify_names_a_truncated_shard_and_the_next_run_remakes_it(data, reference):
+    out = data / "truncated"
+    assert label(data, out).exit_code == 0
+    bad = out / "s_000003-000004.mcap"
+    bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])
+    result = CliRunner().invoke(main, ["verify", str(out)])
+    assert result.exit_code == 1 and "BAD s_000003-000004.mcap" in result.output
+    assert "BAD s_000001-000002.mcap" not in result.output
+    assert label(data, out).exit_code == 0
+    assert shard_bytes(out) == shard_bytes(reference)
+    assert CliRunner().invoke(main, ["verify", str(out)]).exit_code == 0
+
+
+def test_lock_refuses_a_second_run(data):
+    out = data / "locked"
+    with OutputFolder(out):
+        result = label(data, out)
+    assert result.exit_code == 1
+    assert "another labelgen run is using this output folder" in result.output
+
+
+def test_inspect_summary_pngs_plot_and_export(data, reference, tmp_path):
+    runner = CliRunner()
+    summary = runner.invoke(main, ["inspect", str(reference), "--json"])
+    assert summary.exit_code == 0 and json.loads(summary.output)["s"]["pairs"] == 5
+    pngs = runner.invoke(
+        main,
+        ["inspect", str(reference), "--png", str(tmp_path), "--pairs", "0,4", "--plot", str(tmp_path / "traj.png")],
+    )
+    assert pngs.exit_code == 0, pngs.output
+    assert sorted(p.name for p in tmp_path.glob("s_*.png")) == ["s_000000-000001.png", "s_000004-000005.png"]
+    assert (tmp_path / "traj.png").stat().st_size > 1000
+    export = runner.invoke(main, ["export-poses", str(reference), "--out", str(tmp_path / "s.txt")])
+    assert export.exit_code == 0
+    assert len((tmp_path / "s.txt").read_text().splitlines()) == 6
+
+
+def test_user_errors_are_one_line(data, tmp_path):
+    runner = CliRunner()
+    missing = runner.invoke(main, ["kitti", "--root", str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
+    assert missing.exit_code == 1 and missing.output.startswith("error:") and "Traceback" not in missing.output
+    unknown = label(data, tmp_path / "o", "--seq", "zz")
+    assert unknown.exit_code == 1 and "no sequence 'zz'" in unknown.output
+    bad = label(data, tmp_path / "o", "--registration", "nope")
+    assert bad.exit_code == 1 and "o3d-gicp" in bad.output

@@ -1,0 +1,66 @@
+"""label_pair end to end on a small synthetic street, and the quality gate on broken pairs."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from labelgen import se3
+from labelgen.geometry import inv_T, rotation_angle_deg
+from labelgen.pipeline import LabelConfig, frame_geometry, label_pair, label_sequence
+from labelgen.readers import open_sequence
+from labelgen.synth.sequence import SynthConfig, render_sequence
+
+
+@pytest.fixture(scope="module")
+def street(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipeline")
+    cfg = SynthConfig.preset(
+        "kitti", frames=5, width=620, height=188, fx=359.4, fy=359.4, cx=303.6, cy=92.6, moving=3, seed=4
+    )
+    render_sequence(cfg, root / "s")
+    return open_sequence("synthetic", root, "s")
+
+
+@pytest.fixture(scope="module")
+def labels(street):
+    return list(label_sequence(street, LabelConfig()))
+
+
+def test_pairs_are_labelled_close_to_ground_truth(labels):
+    assert len(labels) == 4
+    for prev, cur, res in labels:
+        T_gt = inv_T(prev.T_world_cam) @ cur.T_world_cam
+        E = inv_T(T_gt) @ res.T_prev_cur
+        assert res.valid_pair, res.reject_reason
+        assert np.linalg.norm(E[:3, 3]) < 0.05 and rotation_angle_deg(E[:3, :3]) < 0.2
+        assert np.allclose(se3.exp(res.se3), res.T_prev_cur, atol=1e-9)
+
+
+def test_flow_labels_have_the_training_resolution(labels):
+    res = labels[0][2]
+    assert res.flow.shape == (192, 640, 2) and res.flow.dtype == np.float32
+    assert res.valid.shape == res.dynamic.shape == (192, 640)
+    assert 0.5 < res.valid.mean() < 1.0
+    assert not (res.valid & res.dynamic).any()
+    assert np.all(res.flow[~res.valid] == 0)
+
+
+def test_gate_rejects_a_blank_right_image(street):
+    cfg = LabelConfig()
+    prev, cur = street[1], street[2]
+    blank = replace(cur, right=np.zeros_like(cur.right))
+    res = label_pair(prev, blank, frame_geometry(prev, cfg), frame_geometry(blank, cfg), None, cfg)
+    assert not res.valid_pair
+    assert "inliers" in res.reject_reason or "fitness" in res.reject_reason
+
+
+def test_gate_rejects_swapped_frames(street, labels):
+    cfg = LabelConfig()
+    previous_T = labels[1][2].T_prev_cur  # the motion of pair (1, 2)
+    a, b = street[3], street[2]  # frames in the wrong order
+    res = label_pair(a, b, frame_geometry(a, cfg), frame_geometry(b, cfg), previous_T, cfg)
+    assert not res.valid_pair
+    assert "jump" in res.reject_reason or "gyro" in res.reject_reason

@@ -1,0 +1,206 @@
+"""Registration stage: backends recover a known motion, guesses, PnP, the quality gate, config errors."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from labelgen.errors import ConfigError
+from labelgen.geometry import inv_T, make_T, rotation_angle_deg, transform_points
+from labelgen.readers.base import ImuSamples
+from labelgen.registration import (
+    GUESSES,
+    REGISTRATION,
+    PnpInputs,
+    RegistrationConfig,
+    gyro_rotation,
+    initial_guess,
+    pnp_guess,
+    quality_gate,
+    register,
+)
+
+# 1 m forward and 2 deg yaw (about the camera's y axis, which points down).
+T_TRUE = make_T(Rotation.from_euler("y", 2.0, degrees=True).as_matrix(), [0.05, 0.0, 1.0])
+# A guess off by 10 cm and 0.5 deg, about what constant velocity gives.
+T_GUESS = T_TRUE @ make_T(Rotation.from_rotvec(np.radians([0.2, 0.4, 0.2])).as_matrix(), [0.06, -0.04, 0.07])
+# Coarse to fine: these clean clouds allow wide stages that noisy stereo clouds would not.
+COARSE = RegistrationConfig(
+    max_correspondence_distance=(0.5, 0.2, 0.1), kernel_scale=(0.2, 0.05, 0.02), max_iterations=40, max_points=20000
+)
+
+
+def _box(rng: np.random.Generator, lo, hi, n: int) -> np.ndarray:
+    """n points on the surface of the axis-aligned box [lo, hi] (camera frame: x right, y down, z forward)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    p = rng.uniform(lo, hi, (n, 3))
+    axis = rng.integers(0, 3, n)
+    side = rng.integers(0, 2, n)
+    p[np.arange(n), axis] = np.where(side == 1, hi[axis], lo[axis])
+    return p
+
+
+def street_canyon(rng: np.random.Generator, n: int = 30000) -> np.ndarray:
+    """(n, 3) points of a street in the first camera's frame: road, facades with setbacks, cars, poles."""
+    road = np.column_stack([rng.uniform(-6, 6, n // 4), np.full(n // 4, 1.65), rng.uniform(2, 30, n // 4)])
+    boxes = [
+        ((-9, -6, 2), (-8, 1.65, 12)),  # left facade, then a setback
+        ((-11, -6, 12), (-10, 1.65, 30)),
+        ((8, -8, 2), (9, 1.65, 18)),  # right facade with a step
+        ((7, -8, 18), (8, 1.65, 30)),
+        ((-5, 0.2, 8), (-3.2, 1.65, 12.5)),  # parked cars
+        ((3.5, 0.2, 14), (5.3, 1.65, 18.5)),
+        ((2, -3, 6), (2.2, 1.65, 6.2)),  # poles
+        ((-2.5, -3, 20), (-2.3, 1.65, 20.2)),
+    ]
+    parts = [road] + [_box(rng, lo, hi, (3 * n // 4) // len(boxes)) for lo, hi in boxes]
+    return np.concatenate(parts)
+
+
+def cloud_pair(seed: int = 0, noise: float = 0.005) -> tuple[np.ndarray, np.ndarray]:
+    """Two independent samplings of the street: prev in camera t-1, cur in camera t = T_TRUE, with noise (m)."""
+    rng = np.random.default_rng(seed)
+    prev, cur_world = street_canyon(rng), street_canyon(rng)
+    prev, cur_world = prev + rng.normal(0, noise, prev.shape), cur_world + rng.normal(0, noise, cur_world.shape)
+    return prev, transform_points(inv_T(T_TRUE), cur_world)
+
+
+def pose_error(T: np.ndarray, T_ref: np.ndarray) -> tuple[float, float]:
+    """(translation m, rotation deg) of inv(T_ref) @ T."""
+    E = inv_T(T_ref) @ T
+    return float(np.linalg.norm(E[:3, 3])), rotation_angle_deg(E[:3, :3])
+
+
+@pytest.mark.parametrize("backend", sorted(REGISTRATION))
+def test_backend_recovers_known_motion(backend):
+    prev, cur = cloud_pair()
+    result = register(prev, cur, T_GUESS, replace(COARSE, backend=backend))
+    dt, dr = pose_error(result.T_prev_cur, T_TRUE)
+    assert dt < 0.02 and dr < 0.1, f"{backend}: {dt * 100:.2f} cm, {dr:.3f} deg"
+    assert result.backend == backend and result.seconds > 0
+    assert result.fitness > 0.4 and result.inliers > 1000 and result.inlier_rmse < 0.02
+    assert quality_gate(result, COARSE, previous_T=T_TRUE, gyro_T=T_TRUE[:3, :3]) == (True, None)
+
+
+def test_default_config_does_not_drift_from_the_truth_on_noisy_clouds():
+    # With 3 cm noise an unweighted ICP walks off by ~4 mm / 0.03 deg; the tight Tukey kernel stays.
+    prev, cur = cloud_pair(seed=1, noise=0.03)
+    dt, dr = pose_error(register(prev, cur, T_TRUE, RegistrationConfig()).T_prev_cur, T_TRUE)
+    assert dt < 0.002 and dr < 0.02, f"{dt * 100:.2f} cm, {dr:.3f} deg"
+
+
+def test_gate_flags_random_clouds():
+    rng = np.random.default_rng(2)
+    prev, cur = rng.uniform(-10, 10, (20000, 3)), rng.uniform(-10, 10, (20000, 3))
+    cfg = RegistrationConfig()
+    valid, reason = quality_gate(register(prev, cur, np.eye(4), cfg), cfg)
+    assert not valid and "low fitness" in reason
+
+
+def test_gate_flags_jump_and_gyro_disagreement():
+    prev, cur = cloud_pair()
+    result = register(prev, cur, T_GUESS, COARSE)
+    previous = make_T(np.eye(3), [0.0, 0.0, 2.8])  # the previous pair moved 2.8 m
+    valid, reason = quality_gate(result, COARSE, previous_T=previous)
+    assert not valid and reason.startswith("jump vs previous motion 1.8")
+    gyro = Rotation.from_euler("y", 6.0, degrees=True).as_matrix()
+    valid, reason = quality_gate(result, COARSE, previous_T=T_TRUE, gyro_T=gyro)
+    assert not valid and reason == "rotation disagrees with gyro by 4.0 deg"
+
+
+def test_too_few_points_skip_icp_and_fail_the_gate():
+    cfg = RegistrationConfig()
+    result = register(np.zeros((3, 3)), np.ones((3, 3)), T_GUESS, cfg)
+    assert np.array_equal(result.T_prev_cur, T_GUESS) and result.inliers == 0
+    valid, reason = quality_gate(result, cfg)
+    assert not valid and "too few inliers" in reason
+
+
+def constant_rate_imu(omega_imu: np.ndarray, seconds: float = 0.1, rate_hz: int = 100) -> ImuSamples:
+    n = int(round(seconds * rate_hz)) + 1
+    t_ns = np.round(np.linspace(0, seconds, n) * 1e9).astype(np.int64)
+    return ImuSamples(t_ns, np.tile(omega_imu, (n, 1)), np.tile([0.0, 0.0, 9.81], (n, 1)))
+
+
+# A KITTI-like mounting: camera z = IMU x, camera x = -IMU y, camera y = -IMU z.
+T_CAM_IMU = make_T(np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]), [0.3, 0.7, -1.1])
+
+
+def test_gyro_guess_from_constant_rate():
+    omega = np.radians([3.0, -5.0, 20.0])  # rad/s in the IMU frame
+    previous = make_T(np.eye(3), [0.1, 0.0, 0.9])
+    T = initial_guess("gyro", previous, constant_rate_imu(omega), T_CAM_IMU)
+    expected = Rotation.from_rotvec(T_CAM_IMU[:3, :3] @ omega * 0.1).as_matrix()
+    assert rotation_angle_deg(expected.T @ T[:3, :3]) < 1e-6
+    assert np.allclose(T[:3, 3], previous[:3, 3])  # translation from constant velocity
+    # Yaw left about IMU z is a turn about the camera's -y axis.
+    assert np.allclose(Rotation.from_matrix(T[:3, :3]).as_rotvec(), np.radians([0.5, -2.0, 0.3]), atol=1e-9)
+
+
+def test_gyro_guess_falls_back_to_constant_velocity():
+    previous = make_T(Rotation.from_euler("y", 1.0, degrees=True).as_matrix(), [0.0, 0.0, 1.0])
+    gap = replace(constant_rate_imu(np.ones(3)), valid=False, reason="IMU gap of 50.0 ms")
+    assert gyro_rotation(gap, T_CAM_IMU) is None and gyro_rotation(None, T_CAM_IMU) is None
+    assert np.array_equal(initial_guess("gyro", previous, gap, T_CAM_IMU), previous)
+    assert np.array_equal(initial_guess("constant-velocity", None), np.eye(4))
+    assert np.array_equal(initial_guess("identity", previous), np.eye(4))
+
+
+K_PLANE = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+T_PLANE = make_T(Rotation.from_euler("xyz", [0.3, 1.5, -0.2], degrees=True).as_matrix(), [0.15, -0.05, 0.4])
+
+
+def textured_plane_pair(depth: float = 5.0) -> tuple[np.ndarray, np.ndarray]:
+    """Images of a fronto-parallel textured plane at depth (m) from the first camera and from T_PLANE."""
+    rng = np.random.default_rng(3)
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (480, 640)).astype(np.float32), (0, 0), 2.0)
+    prev = cv2.normalize(texture, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    T_cur_prev = inv_T(T_PLANE)
+    n = np.array([[0.0, 0.0, 1.0]])  # plane n^T x = depth in the first camera
+    H = K_PLANE @ (T_cur_prev[:3, :3] + T_cur_prev[:3, 3:] @ n / depth) @ np.linalg.inv(K_PLANE)
+    cur = cv2.warpPerspective(prev, H, (640, 480), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    return prev, cur
+
+
+def test_pnp_guess_recovers_motion_from_a_textured_plane():
+    prev, cur = textured_plane_pair()
+    T = pnp_guess(prev, cur, np.full(prev.shape, 5.0), K_PLANE)
+    assert T is not None
+    dt, dr = pose_error(T, T_PLANE)
+    assert dt < 0.01 and dr < 0.1, f"{dt * 100:.2f} cm, {dr:.3f} deg"
+
+
+def test_pnp_guess_without_texture_or_depth_falls_back():
+    prev, cur = textured_plane_pair()
+    blank = np.full(prev.shape, 128, np.uint8)
+    assert pnp_guess(blank, blank, np.full(prev.shape, 5.0), K_PLANE) is None
+    assert pnp_guess(prev, cur, np.full(prev.shape, np.inf), K_PLANE) is None
+    previous = make_T(np.eye(3), [0.0, 0.0, 0.8])
+    imu = constant_rate_imu(np.radians([0.0, 0.0, 10.0]))
+    T = initial_guess("pnp", previous, imu, T_CAM_IMU, PnpInputs(blank, blank, np.full(prev.shape, 5.0), K_PLANE))
+    assert np.array_equal(T, initial_guess("gyro", previous, imu, T_CAM_IMU))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"backend": "icp"}, "o3d-point-to-plane, o3d-gicp, kiss-icp"),
+        ({"guess": "oracle"}, ", ".join(GUESSES)),
+        ({"kernel": "cauchy"}, "tukey, huber, none"),
+        ({"max_correspondence_distance": (1.0, 0.2), "kernel_scale": (0.1,)}, "same number"),
+        ({"max_points": 0}, "max_points"),
+        ({"min_fitness": 1.5}, "min_fitness"),
+    ],
+)
+def test_bad_config_raises(kwargs, message):
+    with pytest.raises(ConfigError, match=message):
+        RegistrationConfig(**kwargs)
+
+
+def test_unknown_strategy_raises():
+    with pytest.raises(ConfigError, match="identity, constant-velocity, gyro, pnp"):
+        initial_guess("magic")

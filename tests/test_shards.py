@@ -1,0 +1,368 @@
+"""Shards: round trips through both formats, determinism, corruption, atomic writes, previews."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from labelgen import se3
+from labelgen.errors import ShardFormatError
+from labelgen.shards import (
+    SCHEMA_VERSION,
+    PairLabel,
+    ShardInfo,
+    codec,
+    flow_to_rgb,
+    iter_records,
+    proto,
+    read_info,
+    record,
+    verify_shard,
+    write_shard,
+)
+
+H, W = 24, 40
+FORMATS = ("mcap", "npz")
+
+
+def make_label(rng, k: int, colour: bool = True, imu: bool = True, gt: bool = True, reason: str | None = None):
+    """Pair (k-1, k) with random contents; invalid flow pixels are NaN to check bit-exact float16."""
+    T = se3.exp(rng.normal(size=6) * 0.1)
+    valid = rng.random((H, W)) > 0.3
+    flow = (rng.normal(size=(H, W, 2)) * 5).astype(np.float16)
+    flow[~valid] = np.nan
+    shape = (H, W, 3) if colour else (H, W)
+    n = 11
+    return PairLabel(
+        dataset="kitti",
+        sequence="05",
+        index_prev=k - 1,
+        index_cur=k,
+        t_prev_ns=(k - 1) * 100_000_000,
+        t_cur_ns=k * 100_000_000,
+        T_prev_cur=T,
+        se3=se3.log(T),
+        valid_pair=reason is None,
+        reject_reason=reason,
+        fitness=float(rng.random()),
+        inlier_rmse=float(rng.random()) * 0.1,
+        inliers=int(rng.integers(0, 10_000)),
+        flow=flow,
+        valid=valid,
+        dynamic=rng.random((H, W)) > 0.9,
+        image_prev=rng.integers(0, 256, shape, dtype=np.uint8),
+        image_cur=rng.integers(0, 256, shape, dtype=np.uint8),
+        imu_t_ns=np.linspace((k - 1) * 1e8, k * 1e8, n).astype(np.int64) if imu else None,
+        imu_gyro=rng.normal(size=(n, 3)).astype(np.float32) if imu else None,  # float32 in, float64 out
+        imu_accel=rng.normal(size=(n, 3)) if imu else None,
+        imu_valid=(k % 2 == 1) if imu else None,
+        T_cam_imu=se3.exp(rng.normal(size=6)) if imu else None,
+        gt_T_prev_cur=se3.exp(rng.normal(size=6) * 0.1) if gt else None,
+    )
+
+
+def make_records(colour: bool = True, seed: int = 0) -> list[PairLabel]:
+    rng = np.random.default_rng(seed)
+    return [
+        make_label(rng, 11, colour),
+        make_label(rng, 12, colour, imu=False, gt=False),
+        make_label(rng, 13, colour, reason="too few inliers 12 < 500"),
+    ]
+
+
+def make_info(records: list[PairLabel], fmt: str) -> ShardInfo:
+    return ShardInfo(
+        schema_version=SCHEMA_VERSION,
+        code_version="0.1.0",
+        config={"labels": {"band": [1.0, 30.0], "backend": "gicp"}, "shard_size": 3},
+        calibration={
+            "K": [[360.0, 0, 320], [0, 360, 96], [0, 0, 1]],
+            "baseline": 0.54,
+            "source_size": [1241, 376],
+            "training_size": [W, H],
+        },  # fmt: skip
+        dataset="kitti",
+        sequence="05",
+        first=records[0].index_cur,
+        last=records[-1].index_cur,
+        records=len(records),
+        format=fmt,
+    )
+
+
+def write(tmp_path: Path, fmt: str, records=None, name: str = "shard", **kwargs) -> Path:
+    records = make_records() if records is None else records
+    path = tmp_path / f"{name}.{fmt}"
+    write_shard(path, records, make_info(records, fmt), fmt=fmt, **kwargs)
+    return path
+
+
+def assert_same_label(a: PairLabel, b: PairLabel, exact_images: bool = True) -> None:
+    for field in dataclasses.fields(PairLabel):
+        x, y = getattr(a, field.name), getattr(b, field.name)
+        if isinstance(x, np.ndarray):
+            assert isinstance(y, np.ndarray) and x.shape == y.shape, field.name
+            if x.dtype == np.float16:
+                assert y.dtype == np.float16 and np.array_equal(x.view(np.uint16), y.view(np.uint16)), field.name
+            elif field.name.startswith("image") and not exact_images:
+                assert y.dtype == np.uint8 and np.abs(x.astype(int) - y).mean() < 2, field.name
+            else:
+                assert np.array_equal(x, y), field.name
+        else:
+            assert x == y and type(x) is type(y), field.name
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+@pytest.mark.parametrize("colour", [True, False])
+def test_round_trip_gives_equal_fields(tmp_path, fmt, colour):
+    records = make_records(colour)
+    path = write(tmp_path, fmt, records)
+    back = list(iter_records(path))
+    assert len(back) == len(records)
+    for a, b in zip(records, back, strict=True):
+        assert_same_label(a, b)
+    assert back[1].imu_t_ns is None and back[1].gt_T_prev_cur is None and back[1].T_cam_imu is None
+    assert back[2].valid_pair is False and back[2].reject_reason == "too few inliers 12 < 500"
+    assert back[0].imu_gyro.dtype == np.float64 and back[0].T_prev_cur.dtype == np.float64
+    assert read_info(path) == make_info(records, fmt)
+    assert verify_shard(path, expected_records=3) == []
+
+
+def smooth_image(k: int) -> np.ndarray:
+    """(H, W, 3) uint8 with a different ramp per channel, so a swapped channel order shows."""
+    y, x = np.mgrid[0:H, 0:W]
+    return np.stack([x * 255 // W, y * 255 // H, np.full_like(x, 40 + k)], axis=-1).astype(np.uint8)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_jpeg_images_are_close_and_everything_else_exact(tmp_path, fmt):
+    records = [dataclasses.replace(r, image_prev=smooth_image(k), image_cur=smooth_image(k + 1))
+               for k, r in enumerate(make_records())]  # fmt: skip
+    path = write(tmp_path, fmt, records, image_codec="jpeg")
+    for a, b in zip(records, iter_records(path), strict=True):
+        assert_same_label(a, b, exact_images=False)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_equal_input_gives_identical_bytes(tmp_path, fmt):
+    a = write(tmp_path, fmt, name="a").read_bytes()
+    b = write(tmp_path, fmt, make_records(), name="b").read_bytes()
+    assert a == b
+    assert a != write(tmp_path, fmt, make_records(seed=1), name="c").read_bytes()
+
+
+@pytest.mark.parametrize("keep", [0.999, 0.5, 0.02])
+def test_truncated_mcap_raises_and_is_reported(tmp_path, keep):
+    data = write(tmp_path, "mcap").read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * keep)])
+    with pytest.raises(ShardFormatError, match="cut.mcap"):
+        list(iter_records(cut))
+    problems = verify_shard(cut)
+    assert problems and all("cut.mcap" in p for p in problems)
+
+
+def test_flipped_byte_inside_a_chunk_is_a_crc_problem(tmp_path):
+    path = write(tmp_path, "mcap")
+    with open(path, "rb") as f:
+        chunk = make_reader(f).get_summary().chunk_indexes[0]
+    data = bytearray(path.read_bytes())
+    data[chunk.chunk_start_offset + chunk.chunk_length // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+    problems = verify_shard(path)
+    assert any("CRC mismatch" in p for p in problems), problems
+    with pytest.raises(ShardFormatError, match="shard.mcap: truncated or corrupt MCAP"):
+        list(iter_records(path))
+
+
+def test_corrupt_npz_raises_and_is_reported(tmp_path):
+    path = write(tmp_path, "npz")
+    data = path.read_bytes()
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ShardFormatError, match="cut.npz"):
+        list(iter_records(cut))
+    flipped = bytearray(data)
+    flipped[len(data) // 3] ^= 0x01
+    path.write_bytes(bytes(flipped))
+    assert any("CRC" in p for p in verify_shard(path))
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_other_schema_version_is_refused(tmp_path, fmt, monkeypatch):
+    records = make_records()
+    monkeypatch.setattr(record, "SCHEMA_VERSION", 2)
+    path = tmp_path / f"future.{fmt}"
+    write_shard(path, records, dataclasses.replace(make_info(records, fmt), schema_version=2), fmt=fmt)
+    monkeypatch.undo()
+    for read in (read_info, lambda p: list(iter_records(p))):
+        with pytest.raises(ShardFormatError, match="expected shard schema version 1, found 2"):
+            read(path)
+    assert any("schema version" in p for p in verify_shard(path))
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_missing_file_raises_naming_it(tmp_path, fmt):
+    path = tmp_path / f"nowhere.{fmt}"
+    for read in (read_info, iter_records):
+        with pytest.raises(ShardFormatError, match=f"nowhere.{fmt}: shard file is missing"):
+            read(path)
+    assert verify_shard(path) == [f"{path}: shard file is missing"]
+
+
+def test_mcap_record_without_a_field_raises(tmp_path, monkeypatch):
+    encode = proto.encode
+
+    def without_flow(r, image_codec):
+        m = proto.PairLabelMessage.FromString(encode(r, image_codec))
+        m.ClearField("flow")
+        return m.SerializeToString()
+
+    monkeypatch.setattr(proto, "encode", without_flow)
+    path = write(tmp_path, "mcap")
+    monkeypatch.undo()
+    with pytest.raises(ShardFormatError, match="record 0: deepvio.PairLabel lacks flow"):
+        list(iter_records(path))
+
+
+def test_npz_without_an_array_raises(tmp_path):
+    path = write(tmp_path, "npz")
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files if k != "dynamic"}
+    stripped = tmp_path / "stripped.npz"
+    np.savez(stripped, **arrays)
+    with pytest.raises(ShardFormatError, match="lacks the array 'dynamic'"):
+        list(iter_records(stripped))
+
+
+def test_importing_and_reading_pulls_in_neither_open3d_nor_torch(tmp_path):
+    path = write(tmp_path, "mcap")
+    code = (
+        "import sys; from pathlib import Path; import labelgen.shards as s\n"
+        f"assert len(list(s.iter_records(Path({str(path)!r})))) == 3\n"
+        "heavy = [m for m in ('open3d', 'torch') if m in sys.modules]\n"
+        "assert not heavy, heavy\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_bad_record_raises_before_touching_an_existing_shard(tmp_path, fmt):
+    path = write(tmp_path, fmt)
+    good = path.read_bytes()
+    records = make_records(seed=3)
+    records[2] = dataclasses.replace(records[2], flow=records[2].flow[..., :1])
+    with pytest.raises(ValueError, match=r"record 2: flow must be a \(NxNx2\) float16 array"):
+        write_shard(path, records, make_info(records, fmt), fmt=fmt)
+    assert path.read_bytes() == good
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_failure_midway_removes_the_temporary_file(tmp_path, fmt, monkeypatch):
+    path = write(tmp_path, fmt)
+    good = path.read_bytes()
+    calls, encode_image = [], codec.encode_image
+
+    def failing_encode(image, image_codec):
+        calls.append(1)
+        if len(calls) == 3:
+            raise RuntimeError("disk on fire")
+        return encode_image(image, image_codec)
+
+    monkeypatch.setattr(codec, "encode_image", failing_encode)
+    with pytest.raises(RuntimeError, match="disk on fire"):
+        write_shard(path, make_records(seed=4), make_info(make_records(seed=4), fmt), fmt=fmt)
+    assert path.read_bytes() == good
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda rs, i: (rs, dataclasses.replace(i, records=2)), "info.records is 2"),
+        (lambda rs, i: (rs, dataclasses.replace(i, format="npz")), "info.format is 'npz'"),
+        (lambda rs, i: ([rs[0], rs[2]], dataclasses.replace(i, records=2)), "one contiguous range"),
+        (lambda rs, i: ([dataclasses.replace(rs[0], flow=rs[0].flow.astype(np.float32))], i), "float16"),
+        (lambda rs, i: ([dataclasses.replace(rs[0], valid_pair=False)], i), "needs reject_reason a string"),
+        (lambda rs, i: ([dataclasses.replace(rs[1], imu_valid=True)], i), "must all be None or all be given"),
+        (lambda rs, i: (rs, dataclasses.replace(i, calibration={"K": []})), "calibration must be a dict"),
+        (lambda rs, i: (rs, dataclasses.replace(i, config={"x": object()})), "not JSON-serialisable"),
+    ],
+)
+def test_inconsistent_input_is_refused(tmp_path, change, message):
+    records, info = change(make_records(), make_info(make_records(), "mcap"))
+    with pytest.raises(ValueError, match=message):
+        write_shard(tmp_path / "x.mcap", records, info)
+    assert not list(tmp_path.iterdir())
+
+
+def test_suffix_must_match_format(tmp_path):
+    records = make_records()
+    with pytest.raises(ValueError, match=r"must be named \*.npz"):
+        write_shard(tmp_path / "x.mcap", records, make_info(records, "npz"), fmt="npz")
+
+
+def test_verify_reports_a_count_other_than_expected(tmp_path):
+    path = write(tmp_path, "mcap")
+    assert verify_shard(path, expected_records=3) == []
+    assert verify_shard(path, expected_records=4) == [f"{path}: expected 4 records, the shard has 3"]
+
+
+def test_mcap_topics_open_with_the_schemas_in_the_file(tmp_path):
+    """What Foxglove sees: every topic decodes from its own schema; poses chain from the identity."""
+    records = make_records()
+    path = write(tmp_path, "mcap", records)
+    topics: dict[str, list] = {}
+    with open(path, "rb") as f:
+        for _, channel, message, decoded in make_reader(
+            f, decoder_factories=[DecoderFactory()]
+        ).iter_decoded_messages():
+            topics.setdefault(channel.topic, []).append((message, decoded))
+    assert sorted(topics) == ["/camera/flow_preview", "/camera/image", "/labels", "/tf"]
+    for topic, messages in topics.items():
+        assert [m.log_time for m, _ in messages] == [r.t_cur_ns for r in records], topic
+    labels = topics["/labels"][0][1]
+    assert [d.index_cur for _, d in topics["/labels"]] == [11, 12, 13]
+    png_bgr = cv2.imdecode(np.frombuffer(labels.image_cur, np.uint8), cv2.IMREAD_COLOR)
+    assert np.array_equal(png_bgr[..., ::-1], records[0].image_cur)  # a standard RGB PNG
+    image = topics["/camera/image"][0][1]
+    assert (image.encoding, image.width, image.height, image.step) == ("rgb8", W, H, 3 * W)
+    assert np.frombuffer(image.data, np.uint8).reshape(H, W, 3).tolist() == records[0].image_cur.tolist()
+    preview = topics["/camera/flow_preview"][2][1]
+    expected = flow_to_rgb(records[2].flow, records[2].valid)
+    assert np.array_equal(np.frombuffer(preview.data, np.uint8).reshape(H, W, 3), expected)
+    T = records[0].T_prev_cur @ records[1].T_prev_cur @ records[2].T_prev_cur
+    last = topics["/tf"][2][1].transforms
+    assert [t.child_frame_id for t in last] == ["camera"]  # the ground-truth chain ended at record 1
+    assert np.allclose([last[0].translation.x, last[0].translation.y, last[0].translation.z], T[:3, 3])
+    assert [t.child_frame_id for t in topics["/tf"][0][1].transforms] == ["camera", "camera_gt"]
+
+
+def test_flow_to_rgb_follows_the_middlebury_wheel():
+    directions = np.array([[0, 0], [1, 0], [0, 1], [-1, 0], [0, -1], [0.5, 0], [2, 0]], np.float32)
+    rgb = flow_to_rgb(directions.reshape(1, -1, 2), max_flow=1.0)[0].astype(int)
+    white, right, down, left, up, half_right, beyond = rgb
+    assert white.tolist() == [255, 255, 255]
+    assert right[0] == 255 and right[1] < 30 and right[2] < 50  # +x red
+    assert down[0] == 255 and down[1] > 200 and down[2] < 30  # +y (down) yellow
+    assert left[2] == 255 and left[0] < 30 and left[1] > 150  # -x cyan-blue
+    assert up[2] == 255 and up[1] < 30 and 50 < up[0] < 130  # -y blue-violet
+    assert half_right[0] == 255 and 100 < half_right[1] < 160  # half the magnitude: paler red
+    assert beyond.tolist() == [191, 0, 0]  # past max_flow: darkened
+
+
+def test_flow_to_rgb_blacks_out_invalid_pixels_and_normalises_by_the_largest_flow():
+    flow = np.array([[[4, 0], [2, 0], [np.nan, 0], [100, 0]]], np.float32)
+    rgb = flow_to_rgb(flow, valid=np.array([[True, True, True, False]]))
+    assert rgb[0, 0].tolist() == [255, 0, 0]  # the largest valid flow is fully saturated
+    assert rgb[0, 2].tolist() == [0, 0, 0] and rgb[0, 3].tolist() == [0, 0, 0]
+    assert flow_to_rgb(np.zeros((2, 3, 2), np.float16)).tolist() == np.full((2, 3, 3), 255).tolist()
