@@ -35,13 +35,22 @@ lint: setup
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
-# The main job on the embedded synthetic default: a short KITTI-like sequence.
+# The main job on the embedded synthetic default: render a KITTI-like street
+# (exact ground truth), label it, and look at the labels.
+DEMO_LABELS ?= labels/demo
+DEMO_RUNS ?= runs/demo
 demo: setup
-	$(VENV)/bin/labelgen synth --out $(DATA)/demo_kitti --frames 20 --seed 0 -j 2
-	$(VENV)/bin/labelgen info synthetic --root $(DATA) --seq demo_kitti
+	$(VENV)/bin/labelgen synth --out $(DATA)/demo_kitti --frames 130 --seed 0 -j 2
+	$(VENV)/bin/labelgen synthetic --root $(DATA) --seq demo_kitti --out $(DEMO_LABELS) -j 2
+	$(VENV)/bin/labelgen inspect $(DEMO_LABELS) --png $(DEMO_RUNS)/pairs --pairs 0,40,80,120 \
+		--plot $(DEMO_RUNS)/trajectory.png
+	$(VENV)/bin/labelgen export-poses $(DEMO_LABELS) --out $(DEMO_RUNS)/demo_kitti_labels.txt
+	@echo "synthetic data: $(DATA)/demo_kitti   labels: $(DEMO_LABELS)   pictures and plot: $(DEMO_RUNS)"
 
 bench: setup
 	$(PY) bench/render.py
+	$(PY) bench/throughput.py
+	DEEPVIO_REALDATA="$${DEEPVIO_REALDATA:-$(abspath $(REALDATA))}" $(PY) bench/label_accuracy.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

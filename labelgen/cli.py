@@ -88,11 +88,12 @@ def main(verbose: int) -> None:
     show_default=True,
     help="Worker processes; the output is identical for any number.",
 )
+@click.option("--force", is_flag=True, help="Render even when OUT already holds a sequence with this config.")
 @click.option(
     "--colour/--grey", default=False, show_default=True, help="Also write the colour pair (KITTI image_2/image_3)."
 )
 @_friendly
-def synth(out: Path, layout: str, frames: int, workers: int, **options) -> None:
+def synth(out: Path, layout: str, frames: int, workers: int, force: bool, **options) -> None:
     """Render a synthetic stereo + IMU sequence with exact ground truth.
 
     Writes the real KITTI (sequences/00, poses/00.txt, raw/ oxts) or EuRoC
@@ -105,11 +106,25 @@ def synth(out: Path, layout: str, frames: int, workers: int, **options) -> None:
 
     cfg = SynthConfig.preset(layout, frames=frames, **options)
     cfg.validate()
+    if not force and _already_rendered(out, cfg):
+        click.echo(f"{out} already holds this sequence (same config); nothing to do (--force renders it again)")
+        return
     with click.progressbar(
         length=cfg.frames, label="rendering frames", show_pos=True, show_eta=True, file=sys.stderr
     ) as bar:
         summary = render_sequence(cfg, out, workers=workers, progress=bar.update)
     click.echo(format_synth_summary(summary, out))
+
+
+def _already_rendered(out: Path, cfg) -> bool:
+    import json
+    from dataclasses import asdict
+
+    meta = out / "meta.json"
+    try:
+        return meta.is_file() and json.loads(meta.read_text()).get("config") == json.loads(json.dumps(asdict(cfg)))
+    except json.JSONDecodeError:
+        return False
 
 
 def format_synth_summary(s: dict, out: Path) -> str:
@@ -233,9 +248,11 @@ def _label(dataset: str, root: Path, reader_options: dict, o: dict) -> None:
             cfg,
             {
                 "dataset": dataset,
-                "root": str(root),
+                "root": str(Path(root).resolve()),
                 "sequences": names,
-                "reader_options": {k: str(v) for k, v in reader_options.items()},
+                "reader_options": {
+                    k: str(Path(v).resolve()) if v is not None else "None" for k, v in reader_options.items()
+                },
             },
         )
         with click.progressbar(

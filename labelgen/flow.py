@@ -20,22 +20,23 @@ from labelgen.geometry import inv_T, linear, transform_points
 class FlowConfig:
     """Training resolution, the depth range that yields flow labels, and the dynamic-mask rule.
 
-    A pixel is dynamic when its point, moved by the rigid motion, is further
-    than ``dynamic_sigmas`` standard deviations from every measured point of
-    frame t near its projection. The stereo uncertainty is anisotropic: along
-    the viewing ray sigma = z^2 sigma_d / (f b) (disparity error
+    A pixel is dynamic when its point, moved by the rigid motion, lies more
+    than ``dynamic_sigmas`` standard deviations from frame t's surface at its
+    projection (and is not merely occluded by a static point, see
+    :func:`dynamic_mask`). The stereo uncertainty is anisotropic: along the
+    viewing ray sigma = z^2 sigma_d / (f b) (disparity error
     ``disparity_sigma_px``), across it sigma = z sigma_px / f
-    (``pixel_sigma_px``), each with a floor of ``sigma_floor_m``.
+    (``pixel_sigma_px``), each plus ``sigma_floor_m``. Defaults chosen by
+    bench/label_accuracy.py.
     """
 
     width: int = 640
     height: int = 192
     max_depth: float = 80.0  # m, pixels further away give no flow label
-    dynamic_sigmas: float = 4.0
-    disparity_sigma_px: float = 0.5
-    pixel_sigma_px: float = 1.0
-    sigma_floor_m: float = 0.03
-    window: int = 1  # half size of the search window around the projection, grid px
+    dynamic_sigmas: float = 3.0
+    disparity_sigma_px: float = 0.3
+    pixel_sigma_px: float = 0.3
+    sigma_floor_m: float = 0.01
     stride: int = 2  # the flow stage works on every stride-th pixel (labels are at ~half resolution)
     open_px: int = 2  # morphological opening radius that removes thin occlusion strips, px
 
@@ -69,64 +70,87 @@ def project_flow(points_prev: np.ndarray, flow_3d: np.ndarray, K: np.ndarray) ->
     return np.where(front[..., None], uv - grid, np.nan), front
 
 
-def rigid_residual(
-    points_prev: np.ndarray,
-    T_prev_cur: np.ndarray,
-    points_cur: np.ndarray,
-    K: np.ndarray,
-    baseline: float,
-    cfg: FlowConfig,
-) -> np.ndarray:
-    """(H, W) normalised distance from each previous point, rigidly moved into frame t, to the
-    nearest measured point of frame t within +-cfg.window px of its projection.
+@dataclass(frozen=True)
+class Consistency:
+    """How well each point of frame a, rigidly moved into frame b, meets frame b's measurement.
 
-    The distance is split along and across the viewing ray and divided by the
-    stereo standard deviations there (see FlowConfig). Only a measured point
-    *behind* the prediction counts along the ray: one in front of it occludes
-    the point, which says nothing about its motion. inf where nothing is
-    measured near the projection or the point leaves the image.
+    score: (h, w) float32 normalised distance (see FlowConfig), inf where a has no point or
+    b measures nothing at the projection; nearer: (h, w) bool, b measures a point clearly in
+    front of the prediction (an occluder, or something that came closer); target: (h, w)
+    int64 flat index of the b pixel nearest the projection (-1 where none).
     """
-    h, w = points_prev.shape[:2]
+
+    score: np.ndarray
+    nearer: np.ndarray
+    target: np.ndarray
+
+
+def rigid_consistency(
+    points_a: np.ndarray, T_b_a: np.ndarray, points_b: np.ndarray, K: np.ndarray, baseline: float, cfg: FlowConfig
+) -> Consistency:
+    """Compare frame a's points (h, w, 3), moved by T_b_a (4, 4) into frame b, with b's points.
+
+    b's surface is sampled bilinearly at the sub-pixel projection (nearest pixel where the
+    four neighbours are not all measured). The 3D difference is split along and across the
+    viewing ray and divided by the stereo standard deviations there. K: (3, 3) of the grid.
+    """
+    h, w = points_a.shape[:2]
     f = float(K[0, 0])
-    best = np.full(h * w, np.inf, np.float32)
-    flat_prev = points_prev.reshape(-1, 3)
-    index = np.flatnonzero(np.isfinite(flat_prev[:, 2]))  # (N,) pixels with a point
-    T = inv_T(T_prev_cur)
-    moved = transform_points(T, flat_prev[index]).astype(np.float32)  # (N, 3) in camera t
+    score = np.full(h * w, np.inf, np.float32)
+    nearer = np.zeros(h * w, bool)
+    target = np.full(h * w, -1, np.int64)
+    flat_a = points_a.reshape(-1, 3)
+    index = np.flatnonzero(np.isfinite(flat_a[:, 2]))
+    moved = transform_points(T_b_a, flat_a[index]).astype(np.float32)  # (N, 3) in camera b
     z = moved[:, 2]
-    front = z > 1e-3
-    index, moved, z = index[front], moved[front], z[front]
+    index, moved, z = index[z > 1e-3], moved[z > 1e-3], z[z > 1e-3]
     uv = linear(K.astype(np.float32), moved)[:, :2] / z[:, None]
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
+    index, moved, z, uv = index[inside], moved[inside], z[inside], uv[inside]
+    sample, nearest = _sample_points(points_b.astype(np.float32), uv)
     ray = moved / np.linalg.norm(moved, axis=1, keepdims=True)
+    diff = sample - moved
+    along = np.einsum("nk,nk->n", diff, ray)
+    across = np.sqrt(np.maximum(np.einsum("nk,nk->n", diff, diff) - along**2, 0.0))
     sigma_par = cfg.sigma_floor_m + z**2 * np.float32(cfg.disparity_sigma_px / (f * baseline))
     sigma_perp = cfg.sigma_floor_m + z * np.float32(cfg.pixel_sigma_px / f)
-    u, v = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
-    # frame t's points with a NaN row appended: out-of-image lookups read that row
-    flat_cur = np.vstack([points_cur.reshape(-1, 3).astype(np.float32), np.full((1, 3), np.nan, np.float32)])
-    inv_par2, inv_perp2 = 1.0 / sigma_par**2, 1.0 / sigma_perp**2
-    best_sq = np.full(len(index), np.inf, np.float32)
-    for du in range(-cfg.window, cfg.window + 1):
-        for dv in range(-cfg.window, cfg.window + 1):
-            uu, vv = u + du, v + dv
-            lookup = np.where((uu >= 0) & (uu < w) & (vv >= 0) & (vv < h), vv * w + uu, h * w)
-            diff = flat_cur[lookup] - moved  # (N, 3), NaN where nothing is measured
-            along = np.einsum("nk,nk->n", diff, ray)
-            across_sq = np.maximum(np.einsum("nk,nk->n", diff, diff) - along**2, 0.0)
-            # a nearer measured point along the same ray is an occluder, not evidence of motion
-            score_sq = np.maximum(along, 0.0) ** 2 * inv_par2 + across_sq * inv_perp2
-            best_sq = np.fmin(best_sq, score_sq)  # fmin ignores the NaN of a missing point
-    out = np.sqrt(best_sq)
-    best[index] = out
-    return best.reshape(h, w)
+    s = np.hypot(along / sigma_par, across / sigma_perp)
+    measured = np.isfinite(s)
+    score[index[measured]] = s[measured]
+    nearer[index[measured]] = along[measured] < -cfg.dynamic_sigmas * sigma_par[measured]
+    target[index] = nearest
+    return Consistency(score.reshape(h, w), nearer.reshape(h, w), target.reshape(h, w))
 
 
-def dynamic_mask(residual: np.ndarray, cfg: FlowConfig) -> np.ndarray:
-    """(H, W) bool: normalised residual above cfg.dynamic_sigmas, thin strips removed by opening.
+def _sample_points(points: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear samples (N, 3) of a (h, w, 3) point grid at (N, 2) positions inside it, and the
+    flat index (N,) of the nearest pixel; where a neighbour is unmeasured the nearest pixel's point is used."""
+    h, w = points.shape[:2]
+    flat = points.reshape(-1, 3)
+    u0 = np.minimum(np.floor(uv[:, 0]).astype(np.int64), w - 2)
+    v0 = np.minimum(np.floor(uv[:, 1]).astype(np.int64), h - 2)
+    fu, fv = (uv[:, 0] - u0)[:, None], (uv[:, 1] - v0)[:, None]
+    i00 = v0 * w + u0
+    p00, p01, p10, p11 = flat[i00], flat[i00 + 1], flat[i00 + w], flat[i00 + w + 1]
+    bilinear = (p00 * (1 - fu) + p01 * fu) * (1 - fv) + (p10 * (1 - fu) + p11 * fu) * fv
+    nearest = np.round(uv[:, 1]).astype(np.int64) * w + np.round(uv[:, 0]).astype(np.int64)
+    ok = np.isfinite(bilinear).all(axis=1)
+    bilinear[~ok] = flat[nearest[~ok]]
+    return bilinear, nearest
 
-    Pixels whose projection leaves frame t or lands where nothing is measured
-    (residual inf) are not called dynamic.
+
+def dynamic_mask(forward: Consistency, backward: Consistency, cfg: FlowConfig) -> np.ndarray:
+    """(h, w) bool over frame t-1: points that do not move rigidly, thin strips removed by opening.
+
+    forward compares t-1 with t, backward t with t-1. A point of t-1 is dynamic when its
+    score exceeds cfg.dynamic_sigmas, except when frame t measures something nearer there
+    that is itself static (its own backward score is low): then the point is merely occluded.
     """
-    mask = (np.isfinite(residual) & (residual > cfg.dynamic_sigmas)).astype(np.uint8)
+    static_b = (backward.score <= cfg.dynamic_sigmas).reshape(-1)
+    target = forward.target.reshape(-1)
+    occluded = forward.nearer.reshape(-1) & (target >= 0) & static_b[np.maximum(target, 0)]
+    mask = (np.isfinite(forward.score) & (forward.score > cfg.dynamic_sigmas)).reshape(-1) & ~occluded
+    mask = mask.reshape(forward.score.shape).astype(np.uint8)
     if cfg.open_px > 0:
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.open_px + 1, 2 * cfg.open_px + 1))
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel)

@@ -23,9 +23,10 @@ from labelgen.flow import (
     dynamic_mask,
     project_flow,
     resize_labels,
+    rigid_consistency,
     rigid_flow_3d,
-    rigid_residual,
 )
+from labelgen.geometry import inv_T
 from labelgen.readers.base import SequenceReader, StereoFrame
 from labelgen.registration import PnpInputs, RegistrationConfig, gyro_rotation, initial_guess, quality_gate, register
 
@@ -137,8 +138,10 @@ def label_pair(
     stride = cfg.flow.stride
     K = grid_K(cur.K, stride)
     flow_3d = rigid_flow_3d(geo_prev.points, reg.T_prev_cur)  # eq. 6 for the static scene
-    residual = rigid_residual(geo_prev.points, reg.T_prev_cur, geo_cur.points, K, cur.baseline, cfg.flow)
-    dynamic = dynamic_mask(residual, cfg.flow)
+    T_cur_prev = inv_T(reg.T_prev_cur)
+    forward = rigid_consistency(geo_prev.points, T_cur_prev, geo_cur.points, K, cur.baseline, cfg.flow)
+    backward = rigid_consistency(geo_cur.points, reg.T_prev_cur, geo_prev.points, K, cur.baseline, cfg.flow)
+    dynamic = dynamic_mask(forward, backward, cfg.flow)
     flow, in_front = project_flow(geo_prev.points, flow_3d, K)  # eq. 7, in grid pixels
     flow *= stride  # in input pixels
     valid = in_front & (geo_prev.grid_depth < cfg.flow.max_depth) & ~dynamic

@@ -19,6 +19,7 @@ from labelgen.geometry import inv_T
 from labelgen.pipeline import PairResult, label_sequence
 from labelgen.readers import open_sequence
 from labelgen.readers.base import ImuSamples, StereoFrame
+from labelgen.readers.synthetic import SyntheticReader
 from labelgen.shards import PairLabel, ShardInfo, write_shard
 
 
@@ -119,12 +120,11 @@ class ShardStats:
 
 def _flow_epe(reader, prev: StereoFrame, res: PairResult, cfg: RunConfig) -> float | None:
     """Static-pixel EPE against exact synthetic flow at the training resolution (None without truth)."""
-    truth = getattr(reader, "truth", None)
-    if truth is None:
+    if not isinstance(reader, SyntheticReader):
         return None
     from labelgen.flow import resize_labels
 
-    gt = truth(prev.index)
+    gt = reader.truth(prev.index)
     static = np.isfinite(gt.depth) & ~gt.dynamic & np.isfinite(gt.flow).all(-1)
     g_flow, g_valid, _ = resize_labels(np.nan_to_num(gt.flow), static, gt.dynamic, res.flow.shape[1], res.flow.shape[0])
     both = g_valid & res.valid

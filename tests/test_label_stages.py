@@ -16,8 +16,8 @@ from labelgen.flow import (
     dynamic_mask,
     project_flow,
     resize_labels,
+    rigid_consistency,
     rigid_flow_3d,
-    rigid_residual,
 )
 from labelgen.geometry import inv_T, make_T
 from labelgen.readers import open_sequence
@@ -109,8 +109,9 @@ def test_dynamic_mask_finds_an_injected_mover_and_leaves_the_static_scene(street
     cur_box = np.round(uv[box]).astype(int)
     cur[cur_box[:, 1].clip(0, h - 1), cur_box[:, 0].clip(0, w - 1)] = moved[box] + [0.8, 0.0, 0.0]
     cfg = FlowConfig()
-    residual = rigid_residual(points_prev, T_prev_cur, cur, street.K, street.baseline, cfg)
-    mask = dynamic_mask(residual, cfg)
+    forward = rigid_consistency(points_prev, inv_T(T_prev_cur), cur, street.K, street.baseline, cfg)
+    backward = rigid_consistency(cur, T_prev_cur, points_prev, street.K, street.baseline, cfg)
+    mask = dynamic_mask(forward, backward, cfg)
     interior = np.zeros_like(box)
     interior[43:77, 153:227] = True  # the opening may eat the outermost pixels
     interior &= box

@@ -1,0 +1,81 @@
+"""Benchmark: labelling throughput at KITTI resolution (-j 1 vs -j 2) and shard streaming speed.
+
+Targets (2-core machine, default settings): >= 6 pairs/s with -j 2, parallel
+efficiency (pairs/s at -j 2 / -j 1) >= 0.8 x 2; >= 300 pairs/s decoded on
+one core for both shard formats. Prints MB per pair on disk for both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from labelgen.config import load_config
+from labelgen.run import OutputFolder, RunProgress, plan_shards, run_jobs
+from labelgen.shards import iter_records
+from labelgen.synth.sequence import SynthConfig, render_sequence
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def label_rate(data: Path, out: Path, workers: int, fmt: str, shard_size: int) -> tuple[float, dict]:
+    """(pairs/s, median per-stage ms) of labelling the sequence 's' under data."""
+    from labelgen.readers import open_sequence
+
+    cfg = load_config(None, {"format": fmt, "shard_size": shard_size})
+    reader = open_sequence("synthetic", data, "s")
+    jobs = plan_shards("synthetic", data, "s", {}, len(reader), out, cfg)
+    start = time.perf_counter()
+    with OutputFolder(out) as folder:
+        run_jobs(jobs, cfg, folder, workers, RunProgress())
+    seconds = time.perf_counter() - start
+    return (len(reader) - 1) / seconds, {}
+
+
+def stream_rate(folder: Path) -> tuple[float, float]:
+    """(records/s decoded on one core, MB per pair on disk) of the shards in folder."""
+    shards = sorted(p for p in folder.iterdir() if p.suffix in (".mcap", ".npz"))
+    size = sum(p.stat().st_size for p in shards)
+    rates = []
+    for _ in range(3):
+        start, n = time.perf_counter(), 0
+        for shard in shards:
+            for _record in iter_records(shard):
+                n += 1
+        rates.append(n / (time.perf_counter() - start))
+    return statistics.median(rates), size / n / 1e6
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--frames", type=int, default=61, help="frames of the KITTI-like sequence (pairs + 1)")
+    args = parser.parse_args()
+    data = ROOT / "datasets" / "synthetic" / "bench_throughput"
+    cfg = SynthConfig.preset("kitti", frames=args.frames, seed=3)
+    if not (data / "s" / "meta.json").is_file():
+        render_sequence(cfg, data / "s", workers=2)
+    pairs = args.frames - 1
+    print(f"labelling {pairs} pairs at {cfg.width}x{cfg.height} (default settings, one thread per worker)")
+    with tempfile.TemporaryDirectory() as tmp:
+        rates = {}
+        for workers in (1, 2):
+            out = Path(tmp) / f"j{workers}"
+            rates[workers], _ = label_rate(data, out, workers, "mcap", shard_size=max(1, pairs // 4))
+            print(f"  -j {workers}: {rates[workers]:.2f} pairs/s")
+        efficiency = rates[2] / rates[1] / 2
+        print(
+            f"  parallel efficiency (j2 / j1 / 2): {efficiency:.2f}   target >= 0.8; -j 2 target >= 6 pairs/s: "
+            f"{'met' if rates[2] >= 6 else 'MISSED'}"
+        )
+        npz = Path(tmp) / "npz"
+        label_rate(data, npz, 2, "npz", shard_size=max(1, pairs // 4))
+        for fmt, folder in (("mcap", Path(tmp) / "j2"), ("npz", npz)):
+            rate, mb = stream_rate(folder)
+            print(f"  streaming {fmt}: {rate:.0f} pairs/s decoded on one core (target >= 300), {mb:.2f} MB per pair")
+
+
+if __name__ == "__main__":
+    main()

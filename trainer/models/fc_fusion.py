@@ -1,0 +1,42 @@
+"""FC-Fusion (paper Sec. III-D): [IMU-se3, flattened OFF] -> VIO-se3.
+
+Paper layout: d0.5, f(6 + OFF)-4096-R, d0.5, 4096-1024-R, 1024-128-R, 128-32-R, 32-6.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class FCFusion(nn.Module):
+    """Dropout on the input, fully connected ReLU layers (dropout after the first), a linear 6-vector out.
+
+    VO-F (no IMU) uses its own layout: ``imu_features=0`` drops the 6 IMU
+    inputs from the first layer rather than feeding zeros to dead weights.
+    """
+
+    def __init__(self, off_features: int, widths: tuple[int, ...], imu_features: int = 6, dropout: float = 0.5) -> None:
+        super().__init__()
+        self.imu_features = imu_features
+        layers: list[nn.Module] = [nn.Dropout(dropout)]
+        c = off_features + imu_features
+        for i, width in enumerate(widths):
+            layers += [nn.Linear(c, width), nn.ReLU(inplace=True)]
+            if i == 0:
+                layers.append(nn.Dropout(dropout))
+            c = width
+        layers.append(nn.Linear(c, 6))
+        self.layers = nn.Sequential(*layers)
+
+    @property
+    def first(self) -> nn.Linear:
+        """The (6 + C*h*w) -> widths[0] layer, 126 M parameters in the paper configuration at 640x192."""
+        return self.layers[1]
+
+    def forward(self, imu_se3: torch.Tensor | None, off: torch.Tensor) -> torch.Tensor:
+        """imu_se3: [B x 6] (None when imu_features == 0), off: [B x C x h x w] -> vio_se3: [B x 6] [omega, rho]."""
+        x = off.flatten(1)  # [B x C*h*w]
+        if self.imu_features:
+            x = torch.cat([imu_se3, x], 1)  # [B x 6 + C*h*w]
+        return self.layers(x)
