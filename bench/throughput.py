@@ -21,18 +21,20 @@ from labelgen.synth.sequence import SynthConfig, render_sequence
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def label_rate(data: Path, out: Path, workers: int, fmt: str, shard_size: int) -> tuple[float, dict]:
-    """(pairs/s, median per-stage ms) of labelling the sequence 's' under data."""
+def label_rate(data: Path, out: Path, workers: int, fmt: str, shard_size: int) -> float:
+    """pairs/s of labelling the rendered sequence through the KITTI reader (as real KITTI would be:
+    odometry layout plus raw oxts IMU, no synthetic ground truth to score)."""
     from labelgen.readers import open_sequence
 
     cfg = load_config(None, {"format": fmt, "shard_size": shard_size})
-    reader = open_sequence("synthetic", data, "s")
-    jobs = plan_shards("synthetic", data, "s", {}, len(reader), out, cfg)
+    options = {"raw_root": data / "s" / "raw"}
+    reader = open_sequence("kitti", data / "s", "00", **options)
+    jobs = plan_shards("kitti", data / "s", "00", options, len(reader), out, cfg)
     start = time.perf_counter()
     with OutputFolder(out) as folder:
         run_jobs(jobs, cfg, folder, workers, RunProgress())
     seconds = time.perf_counter() - start
-    return (len(reader) - 1) / seconds, {}
+    return (len(reader) - 1) / seconds
 
 
 def stream_rate(folder: Path) -> tuple[float, float]:
@@ -63,7 +65,7 @@ def main() -> None:
         rates = {}
         for workers in (1, 2):
             out = Path(tmp) / f"j{workers}"
-            rates[workers], _ = label_rate(data, out, workers, "mcap", shard_size=max(1, pairs // 4))
+            rates[workers] = label_rate(data, out, workers, "mcap", shard_size=max(1, pairs // 4))
             print(f"  -j {workers}: {rates[workers]:.2f} pairs/s")
         efficiency = rates[2] / rates[1] / 2
         print(

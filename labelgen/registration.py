@@ -288,8 +288,13 @@ def gyro_rotation(imu: ImuSamples | None, T_cam_imu: np.ndarray | None) -> np.nd
     return R_ci @ R_imu @ R_ci.T
 
 
+# Tracking settings measured with bench/label_accuracy.py on the KITTI-like sequence (30 pairs, one core):
+# 3000 corners, 21 px window, 4 levels: 0.55 cm / 0.0142 deg, 272 ms; 1500 / 15 px / 3: 0.50 cm / 0.0138 deg, 198 ms.
+TRACK_CORNERS, TRACK_WINDOW, TRACK_LEVELS = 1500, 15, 3
+
+
 def track_features(
-    grey_prev: np.ndarray, grey_cur: np.ndarray, max_features: int = 3000
+    grey_prev: np.ndarray, grey_cur: np.ndarray, max_features: int = TRACK_CORNERS
 ) -> tuple[np.ndarray, np.ndarray]:
     """Shi-Tomasi corners of the previous image tracked into the current one by pyramidal Lucas-Kanade.
 
@@ -300,7 +305,7 @@ def track_features(
     corners = cv2.goodFeaturesToTrack(grey_prev, maxCorners=max_features, qualityLevel=0.01, minDistance=7, blockSize=7)
     if corners is None:
         return np.zeros((0, 2)), np.zeros((0, 2))
-    lk = {"winSize": (21, 21), "maxLevel": 4}
+    lk = {"winSize": (TRACK_WINDOW, TRACK_WINDOW), "maxLevel": TRACK_LEVELS}
     forward, ok_f, _ = cv2.calcOpticalFlowPyrLK(grey_prev, grey_cur, corners, None, **lk)
     backward, ok_b, _ = cv2.calcOpticalFlowPyrLK(grey_cur, grey_prev, forward, None, **lk)
     uv_prev, uv_cur = corners[:, 0].astype(np.float64), forward[:, 0].astype(np.float64)  # (n, 1, 2) -> (n, 2)
