@@ -241,7 +241,10 @@ def _label(dataset: str, root: Path, reader_options: dict, o: dict) -> None:
     names = parse_selection(o["selection"]) if o["selection"] else reader_class(dataset).sequences(root)
     readers = {name: open_sequence(dataset, root, name, **reader_options, colour=cfg.colour) for name in names}
     out = o["out"]
-    jobs = {name: plan_shards(dataset, root, name, reader_options, len(r), out, cfg) for name, r in readers.items()}
+    jobs = {
+        name: plan_shards(dataset, root, name, reader_options, len(r), out, cfg, name=r.sequence)
+        for name, r in readers.items()
+    }
     total = sum(job.last - job.first + 1 for js in jobs.values() for job in js)
     with OutputFolder(out) as folder:
         folder.save_config(
@@ -250,6 +253,7 @@ def _label(dataset: str, root: Path, reader_options: dict, o: dict) -> None:
                 "dataset": dataset,
                 "root": str(Path(root).resolve()),
                 "sequences": names,
+                "sequence_keys": {r.sequence: name for name, r in readers.items()},
                 "reader_options": {
                     k: str(Path(v).resolve()) if v is not None else "None" for k, v in reader_options.items()
                 },
@@ -262,10 +266,10 @@ def _label(dataset: str, root: Path, reader_options: dict, o: dict) -> None:
             stats = run_jobs([j for js in jobs.values() for j in js], cfg, folder, o["workers"], progress)
     if progress.skipped:
         click.echo(f"skipped {len(progress.skipped)} finished shard(s) with the same config")
-    rows = [sequence_summary(name, [stats[j.name] for j in jobs[name]]) for name in names]
+    rows = [sequence_summary(readers[name].sequence, [stats[j.name] for j in jobs[name]]) for name in names]
     click.echo(format_table(rows))
-    for name, reader in readers.items():
-        click.echo(f"{name} IMU: {reader.imu_status}")
+    for reader in readers.values():
+        click.echo(f"{reader.sequence} IMU: {reader.imu_status}")
     click.echo(f"shards and manifest in {out}")
 
 

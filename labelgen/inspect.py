@@ -132,8 +132,11 @@ def export_poses(path: Path, sequence: str | None, out: Path, tum: bool) -> int:
         from scipy.spatial.transform import Rotation
 
         q = Rotation.from_matrix(poses[:, :3, :3]).as_quat()  # x y z w
-        rows = np.column_stack([times / 1e9, poses[:, :3, 3], q])
-        np.savetxt(out, rows, fmt=["%.9f"] + ["%.9f"] * 7, header="timestamp tx ty tz qx qy qz qw")
+        lines = ["# timestamp tx ty tz qx qy qz qw"]
+        for t, T, qi in zip(times, poses, q, strict=True):
+            stamp = f"{t // 1_000_000_000}.{t % 1_000_000_000:09d}"  # exact ns, no float rounding
+            lines.append(stamp + " " + " ".join(f"{x:.9f}" for x in (*T[:3, 3], *qi)))
+        out.write_text("\n".join(lines) + "\n")
     else:
         np.savetxt(out, poses[:, :3, :].reshape(len(poses), 12), fmt="%.9e")
     return len(poses)
@@ -211,7 +214,8 @@ def recompute_depth(folder: Path, record) -> np.ndarray | None:
     options = {k: (None if v == "None" else Path(v)) for k, v in saved.get("reader_options", {}).items()}
     try:
         cfg = build(RunConfig, saved["config"])
-        reader = open_sequence(saved["dataset"], saved["root"], record.sequence, **options, colour=cfg.colour)
+        key = saved.get("sequence_keys", {}).get(record.sequence, record.sequence)
+        reader = open_sequence(saved["dataset"], saved["root"], key, **options, colour=cfg.colour)
         return frame_geometry(reader[record.index_prev], cfg.labels).depth
     except LabelgenError as exc:
         logging.getLogger(__name__).warning("depth panel left empty: %s", exc)

@@ -49,14 +49,26 @@ class ShardJob:
 
 
 def plan_shards(
-    dataset: str, root: Path, sequence: str, reader_options: dict, n_frames: int, out: Path, cfg: RunConfig
+    dataset: str,
+    root: Path,
+    sequence: str,
+    reader_options: dict,
+    n_frames: int,
+    out: Path,
+    cfg: RunConfig,
+    name: str | None = None,
 ) -> list[ShardJob]:
-    """Cut pairs 1..n_frames-1 into shards of cfg.shard_size pairs."""
+    """Cut pairs 1..n_frames-1 into shards of cfg.shard_size pairs.
+
+    sequence is the key the reader opens ('.' for a folder that is itself the
+    sequence); files are named after `name`, the reader's sequence name.
+    """
+    stem = name or sequence
     jobs = []
     for first in range(1, n_frames, cfg.shard_size):
         last = min(first + cfg.shard_size - 1, n_frames - 1)
-        name = f"{sequence}_{first:06d}-{last:06d}.{cfg.format}"
-        jobs.append(ShardJob(dataset, str(root), sequence, reader_options, first, last, out / name))
+        path = out / f"{stem}_{first:06d}-{last:06d}.{cfg.format}"
+        jobs.append(ShardJob(dataset, str(root), sequence, reader_options, first, last, path))
     return jobs
 
 
