@@ -86,13 +86,20 @@ class Consistency:
 
 
 def rigid_consistency(
-    points_a: np.ndarray, T_b_a: np.ndarray, points_b: np.ndarray, K: np.ndarray, baseline: float, cfg: FlowConfig
+    points_a: np.ndarray,
+    T_b_a: np.ndarray,
+    points_b: np.ndarray,
+    K: np.ndarray,
+    baseline: float,
+    cfg: FlowConfig,
+    only: np.ndarray | None = None,
 ) -> Consistency:
     """Compare frame a's points (h, w, 3), moved by T_b_a (4, 4) into frame b, with b's points.
 
     b's surface is sampled bilinearly at the sub-pixel projection (nearest pixel where the
     four neighbours are not all measured). The 3D difference is split along and across the
     viewing ray and divided by the stereo standard deviations there. K: (3, 3) of the grid.
+    only: flat indices of the a pixels to evaluate (the others get score inf), default all.
     """
     h, w = points_a.shape[:2]
     f = float(K[0, 0])
@@ -101,6 +108,8 @@ def rigid_consistency(
     target = np.full(h * w, -1, np.int64)
     flat_a = points_a.reshape(-1, 3)
     index = np.flatnonzero(np.isfinite(flat_a[:, 2]))
+    if only is not None:
+        index = np.intersect1d(index, only)
     moved = transform_points(T_b_a, flat_a[index]).astype(np.float32)  # (N, 3) in camera b
     z = moved[:, 2]
     index, moved, z = index[z > 1e-3], moved[z > 1e-3], z[z > 1e-3]
@@ -137,6 +146,12 @@ def _sample_points(points: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.n
     ok = np.isfinite(bilinear).all(axis=1)
     bilinear[~ok] = flat[nearest[~ok]]
     return bilinear, nearest
+
+
+def occluder_pixels(forward: Consistency) -> np.ndarray:
+    """Flat indices of the frame-t pixels that measure something nearer than a moved t-1 point:
+    the only ones whose own consistency dynamic_mask needs (pass them as ``only``)."""
+    return np.unique(forward.target[forward.nearer & (forward.target >= 0)])
 
 
 def dynamic_mask(forward: Consistency, backward: Consistency, cfg: FlowConfig) -> np.ndarray:

@@ -12,6 +12,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
+import open3d as o3d
 
 from labelgen import se3
 from labelgen.depth import DEPTH_BANDS, DepthBand, back_project, band_mask, disparity_to_depth
@@ -21,6 +22,7 @@ from labelgen.flow import (
     FlowConfig,
     camera_points,
     dynamic_mask,
+    occluder_pixels,
     project_flow,
     resize_labels,
     rigid_consistency,
@@ -28,7 +30,15 @@ from labelgen.flow import (
 )
 from labelgen.geometry import inv_T
 from labelgen.readers.base import SequenceReader, StereoFrame
-from labelgen.registration import PnpInputs, RegistrationConfig, gyro_rotation, initial_guess, quality_gate, register
+from labelgen.registration import (
+    PnpInputs,
+    RegistrationConfig,
+    gyro_rotation,
+    initial_guess,
+    prepare_cloud,
+    quality_gate,
+    register,
+)
 
 
 @dataclass(frozen=True)
@@ -56,7 +66,7 @@ class FrameGeometry:
     depth: np.ndarray
     grid_depth: np.ndarray
     points: np.ndarray
-    cloud: np.ndarray
+    cloud: o3d.geometry.PointCloud  # prepared for registration (down-sampled, normals)
     seconds: dict[str, float]
 
 
@@ -104,7 +114,8 @@ def frame_geometry(frame: StereoFrame, cfg: LabelConfig) -> FrameGeometry:
     disparity = compute_disparity(frame.left, frame.right, cfg.disparity)
     t1 = time.perf_counter()
     depth = disparity_to_depth(disparity, float(frame.K[0, 0]), frame.baseline)
-    cloud, _ = back_project(depth, frame.K, band_mask(depth, cfg.depth_band(frame.dataset)))
+    points_in_band, _ = back_project(depth, frame.K, band_mask(depth, cfg.depth_band(frame.dataset)))
+    cloud = prepare_cloud(points_in_band, cfg.registration)
     s = cfg.flow.stride
     grid_depth = depth[::s, ::s]
     points = camera_points(grid_depth, grid_K(frame.K, s))
@@ -140,7 +151,9 @@ def label_pair(
     flow_3d = rigid_flow_3d(geo_prev.points, reg.T_prev_cur)  # eq. 6 for the static scene
     T_cur_prev = inv_T(reg.T_prev_cur)
     forward = rigid_consistency(geo_prev.points, T_cur_prev, geo_cur.points, K, cur.baseline, cfg.flow)
-    backward = rigid_consistency(geo_cur.points, reg.T_prev_cur, geo_prev.points, K, cur.baseline, cfg.flow)
+    backward = rigid_consistency(
+        geo_cur.points, reg.T_prev_cur, geo_prev.points, K, cur.baseline, cfg.flow, only=occluder_pixels(forward)
+    )
     dynamic = dynamic_mask(forward, backward, cfg.flow)
     flow, in_front = project_flow(geo_prev.points, flow_3d, K)  # eq. 7, in grid pixels
     flow *= stride  # in input pixels

@@ -167,7 +167,6 @@ def o3d_point_to_plane(source, target, init: np.ndarray, cfg: RegistrationConfig
 
 def o3d_gicp(source, target, init: np.ndarray, cfg: RegistrationConfig) -> np.ndarray:
     """open3d generalized ICP (plane-to-plane), covariances from both clouds' normals."""
-    source.estimate_normals(_normal_search(cfg))
     T = init
     for distance, scale in _stages(cfg):
         method = _reg.TransformationEstimationForGeneralizedICP(epsilon=1e-3, kernel=_robust_kernel(cfg.kernel, scale))
@@ -221,25 +220,40 @@ def _cloud(points: np.ndarray, cfg: RegistrationConfig, name: str):
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(cfg.voxel_size)
 
 
+def prepare_cloud(points: np.ndarray, cfg: RegistrationConfig, name: str = "cloud") -> o3d.geometry.PointCloud:
+    """(N, 3) points -> the down-sampled open3d cloud with normals that register() works on.
+
+    A frame's cloud is the current cloud of one pair and the previous cloud of
+    the next: preparing it once saves the down-sampling and the normals.
+    """
+    cloud = _cloud(points, cfg, name)
+    if len(cloud.points) >= MIN_POINTS:
+        cloud.estimate_normals(_normal_search(cfg))
+    return cloud
+
+
 def register(
-    prev: np.ndarray, cur: np.ndarray, init_T_prev_cur: np.ndarray, cfg: RegistrationConfig
+    prev: np.ndarray | o3d.geometry.PointCloud,
+    cur: np.ndarray | o3d.geometry.PointCloud,
+    init_T_prev_cur: np.ndarray,
+    cfg: RegistrationConfig,
 ) -> RegistrationResult:
     """Eq. 3: ICP of cur (M, 3) onto prev (N, 3), both m in their own camera frames, from init (4, 4).
 
-    Both clouds are down-sampled (cfg.sampling) and the target gets normals;
-    non-finite points are ignored. With fewer than MIN_POINTS points left,
-    ICP is skipped: the result is the guess with no inliers, which the gate
-    flags.
+    Arrays are prepared with prepare_cloud (down-sampled per cfg.sampling,
+    non-finite points dropped, normals); prepared clouds are used as they
+    are. With fewer than MIN_POINTS points, ICP is skipped: the result is the
+    guess with no inliers, which the gate flags.
     """
     backend = _lookup(REGISTRATION, cfg.backend, "registration backend")
     init = np.asarray(init_T_prev_cur, dtype=np.float64)
     if not is_rigid(init):
         raise ValueError(f"init_T_prev_cur must be a (4, 4) rigid transform, found {init}")
     start = time.perf_counter()
-    target, source = _cloud(prev, cfg, "prev"), _cloud(cur, cfg, "cur")
+    target = prev if isinstance(prev, o3d.geometry.PointCloud) else prepare_cloud(prev, cfg, "prev")
+    source = cur if isinstance(cur, o3d.geometry.PointCloud) else prepare_cloud(cur, cfg, "cur")
     if min(len(target.points), len(source.points)) < MIN_POINTS:
         return RegistrationResult(init, 0.0, 0.0, 0, None, time.perf_counter() - start, cfg.backend)
-    target.estimate_normals(_normal_search(cfg))
     T = backend(source, target, init, cfg)
     fitness, rmse, inliers = _score(source, target, T, cfg.max_correspondence_distance[-1])
     return RegistrationResult(T, fitness, rmse, inliers, None, time.perf_counter() - start, cfg.backend)
