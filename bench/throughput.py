@@ -21,12 +21,12 @@ from labelgen.synth.sequence import SynthConfig, render_sequence
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def label_rate(data: Path, out: Path, workers: int, fmt: str, shard_size: int) -> float:
+def label_rate(data: Path, out: Path, workers: int, fmt: str, shard_size: int, image_codec: str = "png") -> float:
     """pairs/s of labelling the rendered sequence through the KITTI reader (as real KITTI would be:
     odometry layout plus raw oxts IMU, no synthetic ground truth to score)."""
     from labelgen.readers import open_sequence
 
-    cfg = load_config(None, {"format": fmt, "shard_size": shard_size})
+    cfg = load_config(None, {"format": fmt, "shard_size": shard_size, "image_codec": image_codec})
     options = {"raw_root": data / "s" / "raw"}
     reader = open_sequence("kitti", data / "s", "00", **options)
     jobs = plan_shards("kitti", data / "s", "00", options, len(reader), out, cfg)
@@ -72,11 +72,16 @@ def main() -> None:
             f"  parallel efficiency (j2 / j1 / 2): {efficiency:.2f}   target >= 0.8; -j 2 target >= 6 pairs/s: "
             f"{'met' if rates[2] >= 6 else 'MISSED'}"
         )
-        npz = Path(tmp) / "npz"
-        label_rate(data, npz, 2, "npz", shard_size=max(1, pairs // 4))
-        for fmt, folder in (("mcap", Path(tmp) / "j2"), ("npz", npz)):
+        folders = {("mcap", "png"): Path(tmp) / "j2"}
+        for fmt, codec in (("npz", "png"), ("mcap", "raw"), ("npz", "raw")):
+            folders[fmt, codec] = Path(tmp) / f"{fmt}-{codec}"
+            label_rate(data, folders[fmt, codec], 2, fmt, max(1, pairs // 4), image_codec=codec)
+        for (fmt, codec), folder in folders.items():
             rate, mb = stream_rate(folder)
-            print(f"  streaming {fmt}: {rate:.0f} pairs/s decoded on one core (target >= 300), {mb:.2f} MB per pair")
+            print(
+                f"  streaming {fmt} with {codec} images: {rate:.0f} pairs/s decoded on one core (target >= 300), "
+                f"{mb:.2f} MB per pair"
+            )
 
 
 if __name__ == "__main__":

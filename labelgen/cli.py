@@ -198,6 +198,12 @@ def _label_options(fn):
         ),
         click.option("--format", "fmt", type=click.Choice(["mcap", "npz"]), default=None, help="Shard format [mcap]."),
         click.option("--shard-size", type=int, default=None, help="Pairs per shard [100]."),
+        click.option(
+            "--image-codec",
+            type=click.Choice(["raw", "png", "jpeg"]),
+            default=None,
+            help="How images are stored in shards [raw].",
+        ),
         click.option("--width", type=int, default=None, help="Training resolution width [640]."),
         click.option("--height", type=int, default=None, help="Training resolution height [192]."),
         click.option("--colour/--grey", default=None, help="Colour or grey images [grey]."),
@@ -216,6 +222,7 @@ def _label_options(fn):
 def _overrides(o: dict) -> dict:
     return {
         "format": o["fmt"],
+        "image_codec": o["image_codec"],
         "shard_size": o["shard_size"],
         "colour": o["colour"],
         "labels.flow.width": o["width"],

@@ -23,7 +23,7 @@ from labelgen.errors import ConfigError
 from labelgen.pipeline import LabelConfig
 
 FORMATS = ("mcap", "npz")
-IMAGE_CODECS = ("png", "jpeg")
+IMAGE_CODECS = ("raw", "png", "jpeg")
 
 
 @dataclass(frozen=True)
@@ -32,12 +32,14 @@ class RunConfig:
 
     imu_samples: IMU samples per pair after resampling each interval onto a
     uniform grid with both ends (11 = KITTI 10 Hz frames with 100 Hz IMU).
+    image_codec: 'raw' (default: inside zstd MCAP chunks it is both smaller
+    and 2.5x faster to read than PNG, bench/throughput.py), 'png' or 'jpeg'.
     """
 
     labels: LabelConfig = field(default_factory=LabelConfig)
     format: str = "mcap"
     shard_size: int = 100
-    image_codec: str = "png"
+    image_codec: str = "raw"
     colour: bool = False
     imu_samples: int = 11
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import cv2
@@ -122,9 +123,10 @@ def assert_same_label(a: PairLabel, b: PairLabel, exact_images: bool = True) -> 
 
 @pytest.mark.parametrize("fmt", FORMATS)
 @pytest.mark.parametrize("colour", [True, False])
-def test_round_trip_gives_equal_fields(tmp_path, fmt, colour):
+@pytest.mark.parametrize("image_codec", ["png", "raw"])
+def test_round_trip_gives_equal_fields(tmp_path, fmt, colour, image_codec):
     records = make_records(colour)
-    path = write(tmp_path, fmt, records)
+    path = write(tmp_path, fmt, records, image_codec=image_codec)
     back = list(iter_records(path))
     assert len(back) == len(records)
     for a, b in zip(records, back, strict=True):
@@ -190,8 +192,11 @@ def test_corrupt_npz_raises_and_is_reported(tmp_path):
     cut.write_bytes(data[: len(data) // 2])
     with pytest.raises(ShardFormatError, match="cut.npz"):
         list(iter_records(cut))
+    with zipfile.ZipFile(path) as z:  # flip a byte inside the compressed flow, not in a header field
+        entry = z.getinfo("flow.npy")
+        inside = entry.header_offset + 30 + len(entry.filename) + len(entry.extra) + entry.compress_size // 2
     flipped = bytearray(data)
-    flipped[len(data) // 3] ^= 0x01
+    flipped[inside] ^= 0x01
     path.write_bytes(bytes(flipped))
     assert any("CRC" in p for p in verify_shard(path))
 
@@ -320,7 +325,7 @@ def test_verify_reports_a_count_other_than_expected(tmp_path):
 def test_mcap_topics_open_with_the_schemas_in_the_file(tmp_path):
     """What Foxglove sees: every topic decodes from its own schema; poses chain from the identity."""
     records = make_records()
-    path = write(tmp_path, "mcap", records)
+    path = write(tmp_path, "mcap", records, image_codec="png")
     topics: dict[str, list] = {}
     with open(path, "rb") as f:
         for _, channel, message, decoded in make_reader(

@@ -15,7 +15,7 @@ FORMATS: dict[str, ModuleType] = {"mcap": mcap_format, "npz": npz_format}
 
 
 def write_shard(
-    path: Path, records: Sequence[PairLabel], info: ShardInfo, fmt: str = "mcap", image_codec: str = "png"
+    path: Path, records: Sequence[PairLabel], info: ShardInfo, fmt: str = "mcap", image_codec: str = "raw"
 ) -> None:
     """Write one shard atomically: checked records -> ``<path>.tmp`` -> fsync -> rename onto path.
 

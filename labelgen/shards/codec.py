@@ -15,21 +15,28 @@ FLOW_DTYPE = np.dtype("<f2")  # float16, little-endian
 
 
 def encode_image(image: np.ndarray, codec: str) -> bytes:
-    """(h, w) grey or (h, w, 3) RGB uint8 -> PNG (lossless) or JPEG (quality 95) bytes."""
+    """(h, w) grey or (h, w, 3) RGB uint8 -> raw row-major bytes (lossless, fastest to read; the
+    MCAP chunk / npz compression then applies), PNG (lossless) or JPEG (quality 95) bytes."""
+    if codec == "raw":
+        return np.ascontiguousarray(image, dtype=np.uint8).tobytes()
     bgr = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
     if codec == "png":
         ok, data = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
     elif codec == "jpeg":
         ok, data = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
     else:
-        raise ValueError(f"image codec must be 'png' or 'jpeg', found {codec!r}")
+        raise ValueError(f"image codec must be 'raw', 'png' or 'jpeg', found {codec!r}")
     if not ok:
         raise ValueError(f"OpenCV could not encode a {image.shape} image as {codec}")
     return data.tobytes()
 
 
-def decode_image(data: bytes, shape: tuple[int, ...]) -> np.ndarray:
+def decode_image(data: bytes, shape: tuple[int, ...], codec: str = "png") -> np.ndarray:
     """Encoded bytes -> uint8 image of the expected shape ((h, w) grey or (h, w, 3) RGB)."""
+    if codec == "raw":
+        if len(data) != int(np.prod(shape)):
+            raise ValueError(f"expected {int(np.prod(shape))} bytes of a raw {tuple(shape)} image, found {len(data)}")
+        return np.frombuffer(data, np.uint8).reshape(shape).copy()
     flags = cv2.IMREAD_GRAYSCALE if len(shape) == 2 else cv2.IMREAD_COLOR
     image = cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
     if image is None:

@@ -139,7 +139,7 @@ def _record(a: dict[str, np.ndarray], i: int, info: ShardInfo) -> PairLabel:
 
 def _image(a: dict[str, np.ndarray], k: int, shape: tuple[int, ...]) -> np.ndarray:
     lo, hi = a["image_offsets"][k : k + 2]
-    return codec.decode_image(a["image_bytes"][lo:hi].tobytes(), shape)
+    return codec.decode_image(a["image_bytes"][lo:hi].tobytes(), shape, str(a["image_codec"]))
 
 
 def _load(path: Path):

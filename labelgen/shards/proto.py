@@ -4,7 +4,7 @@ proto2 syntax, so every scalar has explicit presence (``HasField``); an
 absent ``reject_reason`` is None, an absent ``imu`` message means no IMU,
 and an empty ``T_cam_imu`` / ``gt_T_prev_cur`` means None. Matrices are
 row-major repeated doubles; flow is little-endian float16 bytes (h, w, 2);
-masks are np.packbits bytes; images are PNG or JPEG bytes (``image_codec``),
+masks are np.packbits bytes; images are raw, PNG or JPEG bytes (``image_codec``),
 ``image_channels`` 1 (grey) or 3 (RGB). Field numbers follow the order of
 _PAIR_FIELDS and _IMU_FIELDS (1, 2, ...): append new fields, never reorder.
 """
@@ -43,7 +43,7 @@ _PAIR_FIELDS = (
     ("flow", _F.TYPE_BYTES, False),  # float16 LE, (h, w, 2)
     ("valid", _F.TYPE_BYTES, False),  # packbits, (h, w)
     ("dynamic", _F.TYPE_BYTES, False),  # packbits, (h, w)
-    ("image_codec", _F.TYPE_STRING, False),  # "png" | "jpeg"
+    ("image_codec", _F.TYPE_STRING, False),  # "raw" | "png" | "jpeg"
     ("image_channels", _F.TYPE_UINT32, False),  # 1 grey, 3 RGB
     ("image_prev", _F.TYPE_BYTES, False),
     ("image_cur", _F.TYPE_BYTES, False),
@@ -153,8 +153,8 @@ def decode(data: bytes) -> PairLabel:
         flow=codec.flow_from_bytes(m.flow, h, w),
         valid=codec.mask_from_bytes(m.valid, h, w),
         dynamic=codec.mask_from_bytes(m.dynamic, h, w),
-        image_prev=codec.decode_image(m.image_prev, shape),
-        image_cur=codec.decode_image(m.image_cur, shape),
+        image_prev=codec.decode_image(m.image_prev, shape, m.image_codec),
+        image_cur=codec.decode_image(m.image_cur, shape, m.image_codec),
         imu_t_ns=imu[0],
         imu_gyro=imu[1],
         imu_accel=imu[2],

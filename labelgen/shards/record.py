@@ -19,7 +19,7 @@ from labelgen.errors import ShardFormatError
 
 SCHEMA_VERSION = 1
 FORMATS = ("mcap", "npz")
-IMAGE_CODECS = ("png", "jpeg")
+IMAGE_CODECS = ("raw", "png", "jpeg")
 CALIBRATION_KEYS = ("K", "baseline", "source_size", "training_size")
 IMU_FIELDS = ("imu_t_ns", "imu_gyro", "imu_accel", "imu_valid")
 
