@@ -10,7 +10,7 @@ Synthetic (exact ground truth, rendered once into datasets/synthetic/):
 Real (DEEPVIO_REALDATA): EuRoC V1_01 micro pairs against ground truth,
   Middlebury cones disparity, KITTI 00 frame 0 depth.
 
-    .venv/bin/python bench/label_accuracy.py            # full run (~15 min on 2 cores)
+    .venv/bin/python bench/label_accuracy.py            # full run (~7 min on 2 cores once rendered)
     .venv/bin/python bench/label_accuracy.py --quick    # smaller sequences, for a smoke run
 """
 

@@ -21,7 +21,7 @@ from labelgen.synth.sequence import SynthConfig, render_sequence
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def label_rate(data: Path, out: Path, workers: int, fmt: str, shard_size: int, image_codec: str = "png") -> float:
+def label_rate(data: Path, out: Path, workers: int, fmt: str, shard_size: int, image_codec: str | None = None) -> float:
     """pairs/s of labelling the rendered sequence through the KITTI reader (as real KITTI would be:
     odometry layout plus raw oxts IMU, no synthetic ground truth to score)."""
     from labelgen.readers import open_sequence
@@ -72,8 +72,8 @@ def main() -> None:
             f"  parallel efficiency (j2 / j1 / 2): {efficiency:.2f}   target >= 0.8; -j 2 target >= 6 pairs/s: "
             f"{'met' if rates[2] >= 6 else 'MISSED'}"
         )
-        folders = {("mcap", "png"): Path(tmp) / "j2"}
-        for fmt, codec in (("npz", "png"), ("mcap", "raw"), ("npz", "raw")):
+        folders = {("mcap", "raw"): Path(tmp) / "j2"}  # the defaults
+        for fmt, codec in (("mcap", "png"), ("npz", "raw"), ("npz", "png")):
             folders[fmt, codec] = Path(tmp) / f"{fmt}-{codec}"
             label_rate(data, folders[fmt, codec], 2, fmt, max(1, pairs // 4), image_codec=codec)
         for (fmt, codec), folder in folders.items():
