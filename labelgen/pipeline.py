@@ -29,16 +29,9 @@ from labelgen.flow import (
     rigid_flow_3d,
 )
 from labelgen.geometry import inv_T
+from labelgen.guess import PnpInputs, gyro_rotation, initial_guess
 from labelgen.readers.base import SequenceReader, StereoFrame
-from labelgen.registration import (
-    PnpInputs,
-    RegistrationConfig,
-    gyro_rotation,
-    initial_guess,
-    prepare_cloud,
-    quality_gate,
-    register,
-)
+from labelgen.registration import RegistrationConfig, prepare_cloud, quality_gate, register
 
 
 @dataclass(frozen=True)
