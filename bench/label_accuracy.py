@@ -31,7 +31,7 @@ import open3d as o3d
 from labelgen.depth import DEPTH_BANDS, DepthBand, band_mask, disparity_to_depth
 from labelgen.disparity import DISPARITY, DisparityConfig, compute_disparity
 from labelgen.flow import camera_points, project_flow, resize_labels, rigid_flow_3d
-from labelgen.geometry import inv_T, rotation_angle_deg
+from labelgen.geometry import inv_T, relative_pose, rotation_angle_deg
 from labelgen.guess import GUESSES
 from labelgen.metrics import chain, kitti_segment_errors
 from labelgen.pipeline import LabelConfig, label_sequence
@@ -71,7 +71,7 @@ def evaluate(reader, cfg: LabelConfig, stop: int | None = None, truth: bool = Tr
     rows = {k: [] for k in ("t_err", "r_err", "valid", "epe", "coverage", "image_cov", "tp", "fp", "fn", "fn_all")}
     gt_rel, est_rel, seconds, reasons = [], [], [], {}
     for prev, cur, res in label_sequence(reader, cfg, stop=stop):
-        T_gt = inv_T(prev.T_world_cam) @ cur.T_world_cam
+        T_gt = relative_pose(prev.T_world_cam, cur.T_world_cam)
         t, r = pose_error(res.T_prev_cur, T_gt)
         rows["t_err"].append(t), rows["r_err"].append(r), rows["valid"].append(res.valid_pair)
         if not res.valid_pair:
@@ -213,7 +213,9 @@ def real_euroc(realdata: Path, base: LabelConfig) -> dict:
     reader = EurocReader(realdata / "euroc-V1_01-micro", ".")
     ev = evaluate(reader, base, truth=False)
     t, r = ev["t_err"] * 100, ev["r_err"]
-    gt_motion = [np.linalg.norm((inv_T(a) @ b)[:3, 3]) * 100 for a, b in zip(ev["gt"][:-1], ev["gt"][1:], strict=True)]
+    gt_motion = [
+        np.linalg.norm(relative_pose(a, b)[:3, 3]) * 100 for a, b in zip(ev["gt"][:-1], ev["gt"][1:], strict=True)
+    ]
     out = dict(
         pairs=len(t),
         t_med_cm=float(np.median(t)),

@@ -13,9 +13,10 @@ from dataclasses import asdict, dataclass, field
 import cv2
 import numpy as np
 
-from labelgen import __version__
+from labelgen import __version__, se3
 from labelgen.config import RunConfig, to_dict
-from labelgen.geometry import inv_T
+from labelgen.flow import resize_labels
+from labelgen.geometry import relative_pose
 from labelgen.pipeline import PairResult, label_sequence
 from labelgen.readers import open_sequence
 from labelgen.readers.base import ImuSamples, StereoFrame
@@ -51,7 +52,7 @@ def to_record(prev: StereoFrame, cur: StereoFrame, res: PairResult, cfg: RunConf
     imu = (None, None, None) if cur.imu is None else resample_imu(cur.imu, cfg.imu_samples)
     gt = None
     if prev.T_world_cam is not None and cur.T_world_cam is not None:
-        gt = inv_T(prev.T_world_cam) @ cur.T_world_cam
+        gt = relative_pose(prev.T_world_cam, cur.T_world_cam)
     return PairLabel(
         dataset=cur.dataset,
         sequence=cur.sequence,
@@ -101,8 +102,6 @@ class ShardStats:
         return cls(**data)
 
     def add(self, record: PairLabel, epe: float | None) -> None:
-        from labelgen import se3
-
         self.pairs += 1
         if not record.valid_pair:
             key = (record.reject_reason or "rejected").split(" ")[0:2]
@@ -118,12 +117,10 @@ class ShardStats:
             self.epe_pairs += 1
 
 
-def _flow_epe(reader, prev: StereoFrame, res: PairResult, cfg: RunConfig) -> float | None:
+def _flow_epe(reader, prev: StereoFrame, res: PairResult) -> float | None:
     """Static-pixel EPE against exact synthetic flow at the training resolution (None without truth)."""
     if not isinstance(reader, SyntheticReader):
         return None
-    from labelgen.flow import resize_labels
-
     gt = reader.truth(prev.index)
     static = np.isfinite(gt.depth) & ~gt.dynamic & np.isfinite(gt.flow).all(-1)
     g_flow, g_valid, _ = resize_labels(np.nan_to_num(gt.flow), static, gt.dynamic, res.flow.shape[1], res.flow.shape[0])
@@ -133,15 +130,12 @@ def _flow_epe(reader, prev: StereoFrame, res: PairResult, cfg: RunConfig) -> flo
 
 def label_range(job, cfg: RunConfig, tick=None) -> ShardStats:
     """Label pairs job.first..job.last of one sequence and write them as one shard."""
-    options = dict(job.reader_options)
-    if job.dataset in ("kitti", "euroc", "synthetic"):
-        options["colour"] = cfg.colour
-    reader = open_sequence(job.dataset, job.root, job.sequence, **options)
+    reader = open_sequence(job.dataset, job.root, job.sequence, **job.reader_options, colour=cfg.colour)
     records, stats = [], ShardStats()
     for prev, cur, res in label_sequence(reader, cfg.labels, start=job.first - 1, stop=job.last + 1):
         record = to_record(prev, cur, res, cfg)
         records.append(record)
-        stats.add(record, _flow_epe(reader, prev, res, cfg))
+        stats.add(record, _flow_epe(reader, prev, res))
         if tick is not None:
             tick()
     size = reader.image_size
