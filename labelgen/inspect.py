@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from labelgen.errors import LabelgenError, ShardFormatError
-from labelgen.metrics import chain
+from labelgen.metrics import chain, write_kitti, write_tum
 from labelgen.shards import flow_to_rgb, iter_records, read_info, verify_shard
 
 SUFFIXES = (".mcap", ".npz")
@@ -129,16 +129,9 @@ def export_poses(path: Path, sequence: str | None, out: Path, tum: bool) -> int:
     times, poses, _ = label_trajectory(records)
     out.parent.mkdir(parents=True, exist_ok=True)
     if tum:
-        from scipy.spatial.transform import Rotation
-
-        q = Rotation.from_matrix(poses[:, :3, :3]).as_quat()  # x y z w
-        lines = ["# timestamp tx ty tz qx qy qz qw"]
-        for t, T, qi in zip(times, poses, q, strict=True):
-            stamp = f"{t // 1_000_000_000}.{t % 1_000_000_000:09d}"  # exact ns, no float rounding
-            lines.append(stamp + " " + " ".join(f"{x:.9f}" for x in (*T[:3, 3], *qi)))
-        out.write_text("\n".join(lines) + "\n")
+        write_tum(out, times, poses)
     else:
-        np.savetxt(out, poses[:, :3, :].reshape(len(poses), 12), fmt="%.9e")
+        write_kitti(out, poses)
     return len(poses)
 
 
