@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import json
+import os
+from pathlib import Path
+
 import click
 
 from trainer import __version__
@@ -11,3 +15,111 @@ from trainer import __version__
 @click.version_option(__version__, prog_name="trainer")
 def main() -> None:
     """DeepVIO training and evaluation (CNN-Flow, LSTM-IMU, FC-Fusion) from label shards."""
+
+
+@main.command("metrics")
+@click.option("--gt", type=click.Path(path_type=Path), required=True, help="Ground-truth pose file.")
+@click.option("--est", type=click.Path(path_type=Path), required=True, help="Estimated pose file.")
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(["kitti", "tum"]),
+    default="kitti",
+    show_default=True,
+    help="Both files: KITTI (12 numbers per line, one pose per frame) or TUM (t x y z qx qy qz qw).",
+)
+@click.option(
+    "--align",
+    type=click.Choice(["se3", "sim3", "none"]),
+    default="se3",
+    show_default=True,
+    help="Umeyama alignment of est onto gt before APE and RPE (sim3 also corrects the scale).",
+)
+@click.option("--rpe-delta", type=float, default=None, help="RPE over this delta only [default: 1 frame and 10 m].")
+@click.option("--rpe-unit", type=click.Choice(["frames", "m"]), default="frames", show_default=True)
+@click.option("--max-diff", type=float, default=0.01, show_default=True, help="TUM: largest time difference (s).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def metrics(
+    gt: Path, est: Path, fmt: str, align: str, rpe_delta: float | None, rpe_unit: str, max_diff: float, as_json: bool
+) -> None:
+    """KITTI devkit t_rel / r_rel (with the per-length table), APE and RPE of EST against GT, as evo computes them.
+
+    The devkit starts segments every 10 poses and takes speeds at 10 Hz: for TUM files at
+    other rates its t_rel / r_rel still hold but its speeds do not. RPE pairs in metres
+    follow evo (path of the aligned estimate, consecutive pairs).
+    """
+    from labelgen import metrics as m
+    from labelgen.errors import LabelgenError
+
+    deltas = m.DEFAULT_RPE if rpe_delta is None else ((rpe_delta, rpe_unit),)
+    try:
+        gt_traj, est_traj = m.read_trajectory(gt, fmt), m.read_trajectory(est, fmt)
+        result = m.evaluate(gt_traj, est_traj, align=align, rpe_deltas=deltas, max_diff_s=max_diff)
+    except LabelgenError as exc:
+        raise click.ClickException(str(exc)) from None
+    click.echo(json.dumps(result, indent=2) if as_json else m.format_evaluation(result))
+
+
+def _setting(text: str) -> tuple[str, object]:
+    """'model.use_imu=false' -> ('model.use_imu', False): the value is read as YAML."""
+    import yaml
+
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise click.BadParameter(f"expected KEY=VALUE (e.g. model.use_imu=false), found {text!r}", param_hint="--set")
+    return key.strip(), yaml.safe_load(value)
+
+
+@main.command("train")
+@click.option("--config", "config_file", type=click.Path(path_type=Path), help="YAML or TOML training config.")
+@click.option("--labels", multiple=True, help="Label folder or shard (repeatable) [labels/kitti].")
+@click.option("--seq", help="Sequence selection, e.g. 00-02,04-08 ('' for all).")
+@click.option("--out", help="Output folder for checkpoints and logs [runs/train].")
+@click.option("--epochs", type=int, help="Passes over the training windows [200].")
+@click.option("--steps", type=int, help="Optimiser steps instead of epochs.")
+@click.option("--batch-size", type=int, help="Windows per step and process [32].")
+@click.option("--device", help="cpu, cuda, cuda:N or auto [auto].")
+@click.option("--precision", type=click.Choice(["fp32", "bf16", "fp16"]), help="Autocast precision [fp32].")
+@click.option("--workers", type=int, help="Loader worker processes per process [2].")
+@click.option("--set", "settings", multiple=True, help="Any setting as KEY=VALUE, e.g. model.use_imu=false.")
+@click.option("--resume", type=click.Path(path_type=Path), help="Continue the run of this checkpoint exactly.")
+@click.option("--until", type=int, help="Stop (with a checkpoint) at this step; resume later.")
+@click.option("-v", "--verbose", count=True, help="More log output (-v: debug).")
+def train_command(config_file, labels, seq, out, epochs, steps, batch_size, device, precision, workers, settings,
+                  resume, until, verbose) -> None:  # fmt: skip
+    """Train DeepVIO on label shards (defaults: the paper's KITTI set-up: Adam, batch 32, 640x192, 200 epochs).
+
+    With --resume and no --config the run's own config (from the checkpoint) is used. Under
+    torchrun each process trains on its share of the shards (DistributedDataParallel).
+    Example: trainer train --config configs/demo.yaml --set data.flip=0.5
+    """
+    import logging
+
+    from labelgen.errors import LabelgenError
+    from trainer.errors import TrainerError
+
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(message)s")
+    overrides = dict(_setting(s) for s in settings)
+    named = {"sequences": seq, "out": out, "epochs": epochs, "steps": steps, "batch_size": batch_size,
+             "device": device, "precision": precision, "data.workers": workers}  # fmt: skip
+    overrides.update({k: v for k, v in named.items() if v is not None})
+    if labels:
+        overrides["labels"] = list(labels)
+    try:
+        from trainer.config import load_train_config, overridden
+        from trainer.train import config_of_checkpoint, train
+
+        if resume is not None and config_file is None:
+            cfg = overridden(config_of_checkpoint(resume), overrides)
+        else:
+            cfg = load_train_config(config_file, overrides)
+        result = train(cfg, resume=resume, until=until)
+    except (TrainerError, LabelgenError) as exc:
+        raise click.ClickException(str(exc)) from None
+    best = f", best validation loss {result.best_val:.4g} in {result.best}" if result.best else ""
+    if os.environ.get("RANK", "0") == "0":  # under torchrun, say it once
+        click.echo(f"trained {result.steps} steps: last checkpoint {result.last}{best}")
+
+
+if __name__ == "__main__":
+    main()

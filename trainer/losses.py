@@ -96,12 +96,14 @@ def deepvio_loss(
     se3: torch.Tensor,
     valid_pair: torch.Tensor,
     config: LossConfig | None = None,
+    imu_valid: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """L = L_flow + L_IMU + L_VIO (eq. 13) for one DeepVIO output dict.
 
     out: DeepVIO.forward's dict (flows, imu_se3 (None for VO-F), vio_se3); flow: [B x T x 2 x H x W]
     label px (PairLabel.flow is (H, W, 2): permute); flow_valid: [B x T x H x W] bool (PairLabel.valid,
     which already excludes dynamic pixels); se3: [B x T x 6] Stereo-se3; valid_pair: [B x T] bool.
+    imu_valid: [B x T] bool, pairs whose IMU interval is usable (None: all); L_IMU skips the others.
     -> {"total", "flow", "flow_{h}x{w}"..., "imu", "vio"}; "imu" is 0 for VO-F.
     """
     config = config or LossConfig()
@@ -111,6 +113,7 @@ def deepvio_loss(
     vio = out["vio_se3"]
     terms["vio"] = pose_loss(vio, se3, valid_pair, config.beta_vio)
     imu = out["imu_se3"]
-    terms["imu"] = vio.new_zeros(()) if imu is None else pose_loss(imu, se3, valid_pair, config.beta_imu)
+    imu_pairs = valid_pair if imu_valid is None else valid_pair & imu_valid.bool()
+    terms["imu"] = vio.new_zeros(()) if imu is None else pose_loss(imu, se3, imu_pairs, config.beta_imu)
     terms["total"] = terms["flow"] + terms["imu"] + terms["vio"]
     return terms

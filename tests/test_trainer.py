@@ -1,0 +1,253 @@
+"""The trainer's acceptance tests: overfitting, exact resume, data division, flips, errors, partial loading."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from labelgen import se3 as np_se3
+from labelgen.shards import iter_records, write_shard
+from trainer import checkpoint
+from trainer.config import from_dict
+from trainer.data import DataConfig, ShardWindows, check_shards, find_shards, flip_imu, pair_arrays
+from trainer.errors import CheckpointError, DataError
+from trainer.losses import deepvio_loss
+from trainer.models import DeepVIO
+from trainer.train import train
+
+
+def small_config(labels, out, **top) -> dict:
+    """A small CPU run on the fixture labels (grey pairs, 320x128)."""
+    base = dict(
+        labels=[str(labels)],
+        sequences="",
+        out=str(out),
+        preset="small",
+        model={"in_channels": 2},
+        batch_size=2,
+        steps=4,
+        lr=1e-3,
+        schedule="cosine",
+        log_every=1,
+        data={"window": 2, "workers": 0, "val_fraction": 0.0},
+    )
+    return {**base, **top}
+
+
+def eval_terms(model: DeepVIO, batch: dict) -> dict[str, float]:
+    model.eval()
+    with torch.no_grad():
+        out = model(batch["frames"], batch["imu"])
+        terms = deepvio_loss(out, batch["flow"], batch["flow_valid"], batch["se3"], batch["valid_pair"])
+    return {k: float(v) for k, v in terms.items()}
+
+
+def test_overfitting_eight_pairs_cuts_pose_loss_by_90_and_epe_by_half(trainer_labels, tmp_path):
+    cfg = from_dict(
+        small_config(
+            trainer_labels,
+            tmp_path,
+            batch_size=8,
+            steps=150,
+            lr=2e-3,
+            schedule="constant",
+            log_every=50,
+            data={"window": 1},
+        )
+    )
+    shards = find_shards(cfg.labels)
+    windows = ShardWindows(shards, cfg.data, (cfg.model.width, cfg.model.height), split="all", shuffle=False)
+    batch = next(iter(DataLoader(windows, batch_size=8)))
+    assert batch["frames"].shape[:2] == (8, 1)
+    torch.manual_seed(cfg.seed)  # train() builds its model from the same seed
+    before = eval_terms(DeepVIO(cfg.model), batch)
+    result = train(cfg)
+    after = eval_terms(checkpoint.load_model(result.last)[0], batch)
+    finest = f"flow_{cfg.model.height // 4}x{cfg.model.width // 4}"
+    pose = lambda t: t["imu"] + t["vio"]  # noqa: E731
+    assert pose(after) < 0.1 * pose(before), (before, after)
+    assert after[finest] < 0.5 * before[finest], (before, after)
+
+
+def params(model) -> torch.Tensor:
+    return torch.cat([p.detach().flatten() for p in model.state_dict().values() if p.is_floating_point()])
+
+
+def test_resume_continues_exactly(trainer_labels, tmp_path):
+    # dropout, flips, jitter and two loader workers: every random source has to be restored
+    common = dict(steps=7, checkpoint_every=100, data={"window": 2, "workers": 2, "flip": 0.5, "jitter": 0.2})
+    whole = train(from_dict(small_config(trainer_labels, tmp_path / "whole", **common)))
+    cut = from_dict(small_config(trainer_labels, tmp_path / "cut", **common))
+    first = train(cut, until=3)
+    assert first.steps == 3
+    rest = train(cut, resume=first.last)
+    assert rest.steps == 7
+    a, b = checkpoint.load_model(whole.last)[0], checkpoint.load_model(rest.last)[0]
+    assert torch.allclose(params(a), params(b), rtol=0, atol=1e-6)
+    ck = checkpoint.load(rest.last)
+    assert ck["step"] == 7 and ck["train_config"]["steps"] == 7 and "optimizer" in ck and "scheduler" in ck
+
+
+def test_training_writes_logs_checkpoints_and_keeps_the_best(trainer_labels, tmp_path):
+    cfg = from_dict(small_config(trainer_labels, tmp_path, val_every=2, data={"val_fraction": 0.5, "val_block": 1}))
+    result = train(cfg)
+    assert result.best is not None and np.isfinite(result.best_val)
+    for name in ("config.json", "metrics.csv", "last.pt", "best.pt"):
+        assert (tmp_path / name).is_file(), name
+    assert any((tmp_path / "tb").iterdir())
+    rows = (tmp_path / "metrics.csv").read_text().splitlines()
+    splits = {row.split(",")[1] for row in rows[1:]}
+    names = {row.split(",")[2] for row in rows[1:]}
+    assert splits == {"train", "val"} and {"flow", "imu", "vio", "total", "lr", "grad_norm"} <= names
+
+
+def test_bf16_autocast_step_on_cpu(trainer_labels, tmp_path):
+    result = train(from_dict(small_config(trainer_labels, tmp_path, steps=2, precision="bf16")))
+    assert all(np.isfinite(v) for v in result.train.values())
+
+
+def windows_seen(shards, rank: int, world: int, workers: int) -> list[tuple]:
+    data = DataConfig(window=2, val_fraction=0.0, workers=workers)
+    ds = ShardWindows(shards, data, (320, 128), split="all", shuffle=False, rank=rank, world=world)
+    loader = DataLoader(ds, batch_size=1, num_workers=workers)
+    return [tuple(batch["index_cur"][0].tolist()) for batch in loader]
+
+
+@pytest.mark.parametrize("world, workers", [(2, 1), (2, 2)])
+def test_windows_are_divided_among_ranks_and_workers(trainer_labels, world, workers):
+    shards = find_shards([trainer_labels])
+    alone = windows_seen(shards, 0, 1, 0)
+    parts = [windows_seen(shards, r, world, workers) for r in range(world)]
+    seen = [w for part in parts for w in part]
+    assert len(alone) == 4 and sorted(seen) == sorted(alone)  # each window exactly once
+    assert all(parts)
+
+
+def test_windows_hold_consecutive_pairs_and_normalised_frames(trainer_labels):
+    shards = find_shards([trainer_labels])
+    ds = ShardWindows(shards, DataConfig(window=4, val_fraction=0.0), (320, 128), split="all", shuffle=False)
+    item = next(iter(ds))
+    assert item["index_cur"].tolist() == [1, 2, 3, 4]
+    assert item["frames"].shape == (4, 2, 128, 320) and item["imu"].shape == (4, 11, 6)
+    assert item["flow"].shape == (4, 2, 128, 320) and item["flow_valid"].dtype == torch.bool
+    assert abs(float(item["frames"].mean())) < 2.0 and item["imu_valid"].all()
+
+
+def test_flip_changes_signs_consistently(trainer_labels):
+    record = next(iter_records(find_shards([trainer_labels])[0]))
+    plain, flipped = pair_arrays(record, (320, 128), False), pair_arrays(record, (320, 128), True)
+    np.testing.assert_array_equal(flipped["frames"], plain["frames"][..., ::-1])
+    np.testing.assert_array_equal(flipped["flow"][0], -plain["flow"][0, :, ::-1])
+    M = np.diag([-1.0, 1.0, 1.0, 1.0])
+    mirrored = np_se3.log(M @ np_se3.exp(record.se3) @ M)
+    np.testing.assert_allclose(flipped["se3"], mirrored, atol=1e-6)
+    # the IMU mirror agrees with the camera mirror: a rotation rate seen in the camera frame mirrors as M
+    R = record.T_cam_imu[:3, :3]
+    gyro_cam = np.array([0.1, -0.2, 0.3])
+    imu = np.concatenate([np.zeros(3), R.T @ gyro_cam])[None]
+    flipped_cam = R @ flip_imu(imu, record.T_cam_imu)[0, 3:]
+    np.testing.assert_allclose(flipped_cam, np_se3.log(M @ np_se3.exp(np.r_[gyro_cam, 0, 0, 0]) @ M)[:3], atol=1e-9)
+
+
+def test_vio_on_shards_without_imu_is_a_clear_error_and_vo_f_trains(trainer_labels, tmp_path):
+    folder = tmp_path / "noimu"
+    folder.mkdir()
+    src = find_shards([trainer_labels])[0]
+    from labelgen.shards import read_info
+
+    info = read_info(src)
+    none = dict(imu_t_ns=None, imu_gyro=None, imu_accel=None, imu_valid=None, T_cam_imu=None)
+    records = [dataclasses.replace(r, **none) for r in iter_records(src)]
+    write_shard(folder / src.name, records, info)
+    with pytest.raises(DataError, match="has no IMU; VIO needs it"):
+        check_shards(find_shards([folder]), use_imu=True, in_channels=2)
+    vo_f = small_config(folder, tmp_path / "run", steps=1)
+    vo_f["model"] = {"in_channels": 2, "use_imu": False, "status_update": False}
+    assert train(from_dict(vo_f)).steps == 1
+
+
+def test_channel_mismatch_and_missing_sequence_name_the_shards(trainer_labels):
+    shards = find_shards([trainer_labels])
+    with pytest.raises(DataError, match="grey images .* set model.in_channels=2"):
+        check_shards(shards, use_imu=True, in_channels=6)
+    with pytest.raises(DataError, match="no shards for sequence"):
+        find_shards([trainer_labels], ["07"])
+
+
+def test_flownets_encoder_weights_load_partially(tmp_path):
+    cfg = from_dict({"preset": "small"})
+    model = DeepVIO(cfg.model)
+    conv1 = model.cnn_flow.encoder.blocks[0][0].weight
+    source = {
+        "module.conv1.0.weight": torch.randn_like(conv1),  # FlowNetS name, same shape: loads
+        "conv2.0.weight": torch.randn(7, 7, 3, 3),  # wrong shape: skipped with the reason
+        "deconv5.0.weight": torch.randn(2, 2),  # no such parameter: skipped
+    }
+    torch.save({"state_dict": source}, tmp_path / "flownets.pth")
+    report = checkpoint.load_encoder_weights(model, tmp_path / "flownets.pth")
+    assert report.loaded == ["encoder.blocks.0.0.weight"]
+    assert set(report.skipped) == {"conv2.0.weight", "deconv5.0.weight"} and "shape" in report.skipped["conv2.0.weight"]
+    assert torch.equal(model.cnn_flow.encoder.blocks[0][0].weight, source["module.conv1.0.weight"])
+    with pytest.raises(CheckpointError, match="missing"):
+        checkpoint.load_encoder_weights(model, tmp_path / "none.pth")
+
+
+def test_a_corrupt_checkpoint_is_named(tmp_path):
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="bad.pt"):
+        checkpoint.load(tmp_path / "bad.pt")
+
+
+SCRIPTS = Path(__file__).parent / "scripts"
+
+
+def torchrun(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """Two CPU processes (gloo), one thread each, through torch's own launcher (the torchrun console script)."""
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", *args]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(command, capture_output=True, text=True, timeout=timeout, env=env)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result
+
+
+def test_torchrun_averaged_gradients_equal_one_process_on_the_combined_batch(tmp_path):
+    torchrun(str(SCRIPTS / "ddp_gradients.py"), str(tmp_path / "grads.json"))
+    result = json.loads((tmp_path / "grads.json").read_text())
+    assert result["world"] == 2
+    diff64, _ = result["torch.float64"]
+    diff32, largest = result["torch.float32"]
+    assert diff64 < 1e-5  # in float64 the two agree to ~1e-14
+    assert diff32 < 1e-5 * largest  # float32: summation order alone moves the last digits
+
+
+def test_torchrun_trains_two_processes_on_their_shares(trainer_labels, tmp_path):
+    config = tmp_path / "ddp.yaml"
+    config.write_text(json.dumps(small_config(trainer_labels, tmp_path / "run", steps=2, batch_size=1)))
+    torchrun("-m", "trainer.cli", "train", "--config", str(config))
+    ckpt = checkpoint.load(tmp_path / "run" / "last.pt")
+    assert ckpt["world"] == 2 and ckpt["step"] == 2 and len(ckpt["rng"]) == 2
+
+
+def test_cli_trains_and_resumes(trainer_labels, tmp_path):
+    from click.testing import CliRunner
+
+    from trainer.cli import main
+
+    config = tmp_path / "run.yaml"
+    config.write_text(json.dumps(small_config(trainer_labels, tmp_path / "run", steps=3)))
+    runner = CliRunner()
+    first = runner.invoke(main, ["train", "--config", str(config), "--until", "2", "--workers", "0"])
+    assert first.exit_code == 0, first.output
+    rest = runner.invoke(main, ["train", "--resume", str(tmp_path / "run" / "last.pt")])
+    assert rest.exit_code == 0 and "trained 3 steps" in rest.output, rest.output
+    bad = runner.invoke(main, ["train", "--config", str(config), "--set", "model.in_channels=6"])
+    assert bad.exit_code == 1 and "grey images" in bad.output

@@ -1,0 +1,133 @@
+"""The training configuration tree: dataclasses with defaults in code (the paper's KITTI set-up), files on top.
+
+``load_train_config(path, overrides)`` reads YAML or TOML, applies dotted
+overrides (``{"model.use_imu": False}``) and validates once; unknown keys and
+badly typed values raise ConfigError naming the key (labelgen's config
+machinery). ``preset: small`` starts the model from ``ModelConfig.small()``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from labelgen.config import _set_dotted, build, read_config_file, to_dict
+from labelgen.errors import ConfigError
+from trainer.data import DataConfig
+from trainer.losses import LossConfig
+from trainer.models import ModelConfig
+
+PRESETS = ("paper", "small")
+PRECISIONS = ("fp32", "bf16", "fp16")
+SCHEDULES = ("constant", "cosine")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run. The paper (Sec. IV-A): Adam, batch 32, 640x192, 200 epochs, KITTI 00-08 without 03.
+
+    labels: label folders or shard files; sequences: a selection such as '00-02,04-08' (empty: all);
+    steps: stop after this many optimiser steps (0: ``epochs`` passes over the training windows);
+    lr_min: the cosine schedule's floor; grad_clip: max global gradient norm (0: off);
+    precision: fp32, bf16 (CPU or CUDA autocast) or fp16 (CUDA, with a gradient scaler);
+    device: cpu, cuda or auto; init_encoder: FlowNetS-style weights for the CNN-Flow encoder (partial,
+    by names and shapes); val_every / checkpoint_every / log_every: in steps (0: at the end of each epoch).
+    """
+
+    labels: tuple[str, ...] = ("labels/kitti",)
+    sequences: str = "00-02,04-08"
+    out: str = "runs/train"
+    preset: str = "paper"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    batch_size: int = 32
+    epochs: int = 200
+    steps: int = 0
+    lr: float = 1e-4
+    lr_min: float = 1e-6
+    schedule: str = "cosine"
+    weight_decay: float = 0.0
+    grad_clip: float = 10.0
+    precision: str = "fp32"
+    device: str = "auto"
+    seed: int = 0
+    threads: int = 0
+    init_encoder: str = ""
+    log_every: int = 10
+    val_every: int = 0
+    checkpoint_every: int = 0
+
+    def validate(self) -> None:
+        problems = self.model.problems() + self.data.problems()
+        if self.preset not in PRESETS:
+            problems.append(f"preset: expected one of {', '.join(PRESETS)}, found '{self.preset}'")
+        if self.precision not in PRECISIONS:
+            problems.append(f"precision: expected one of {', '.join(PRECISIONS)}, found '{self.precision}'")
+        if self.schedule not in SCHEDULES:
+            problems.append(f"schedule: expected one of {', '.join(SCHEDULES)}, found '{self.schedule}'")
+        if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
+            problems.append(f"device: expected auto, cpu, cuda or cuda:N, found '{self.device}'")
+        if self.batch_size < 1 or self.epochs < 1 or self.steps < 0:
+            problems.append(
+                f"batch_size, epochs >= 1 and steps >= 0; found {self.batch_size}, {self.epochs}, {self.steps}"
+            )
+        if not self.lr > 0 or self.lr_min < 0 or self.grad_clip < 0:
+            problems.append(f"lr > 0, lr_min >= 0, grad_clip >= 0; found {self.lr}, {self.lr_min}, {self.grad_clip}")
+        if not self.labels:
+            problems.append("labels: give at least one label folder or shard")
+        if problems:
+            raise ConfigError("; ".join(problems))
+
+    def to_dict(self) -> dict:
+        return to_dict(self)
+
+
+def load_train_config(path: Path | None = None, overrides: dict | None = None) -> TrainConfig:
+    """Defaults (or the file's preset), then the file, then dotted overrides; validated once."""
+    data = read_config_file(path) if path is not None else {}
+    for dotted, value in (overrides or {}).items():
+        if value is not None:
+            _set_dotted(data, dotted, value)
+    try:
+        cfg = from_dict(data)
+    except ConfigError as exc:
+        if path is None:
+            raise
+        raise ConfigError(str(exc), path) from None
+    return cfg
+
+
+def overridden(cfg: TrainConfig, overrides: dict) -> TrainConfig:
+    """cfg with dotted overrides applied, validated."""
+    data = cfg.to_dict()
+    for dotted, value in overrides.items():
+        _set_dotted(data, dotted, value)
+    return from_dict(data)
+
+
+def from_dict(data: dict) -> TrainConfig:
+    """A nested dict (a file's contents, or a checkpoint's ``train_config``) -> validated TrainConfig."""
+    data = dict(data)
+    preset = data.get("preset", "paper")
+    if preset == "small":
+        base = to_dict(ModelConfig.small())
+        data["model"] = _merge(base, data.get("model", {}))
+    cfg = build(TrainConfig, data)
+    cfg.validate()
+    return cfg
+
+
+def _merge(base: dict, top: dict) -> dict:
+    out = dict(base)
+    for key, value in top.items():
+        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+def replace(cfg: TrainConfig, **changes) -> TrainConfig:
+    """dataclasses.replace, validated."""
+    out = dataclasses.replace(cfg, **changes)
+    out.validate()
+    return out

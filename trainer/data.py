@@ -1,0 +1,334 @@
+"""Stream label shards into training windows (DESIGN: the trainer reads shards, it never computes labels).
+
+A *window* is T consecutive pairs of one sequence (the LSTM state and the
+bias state S are carried along it). :class:`ShardWindows` is an
+IterableDataset over a list of shards: shards are divided among distributed
+ranks and DataLoader workers, windows pass through a seeded shuffle buffer,
+and each window becomes a dict of tensors (:func:`window_tensors`):
+
+  frames:     [T x 2C x H x W] float32, the pair (previous, current) stacked on channels, normalised
+  imu:        [T x N x 6] float32, [accel m/s^2, gyro rad/s] in the IMU frame (zeros where absent)
+  imu_valid:  [T] bool, the interval has IMU readings without a gap
+  flow:       [T x 2 x h x w] float32, label px at the label resolution (h, w)
+  flow_valid: [T x h x w] bool (labelgen's valid mask already excludes dynamic pixels)
+  se3:        [T x 6] float32 Stereo-se3 [omega, rho]; valid_pair: [T] bool
+  gt:         [T x 4 x 4] float64 ground-truth relative pose (NaN where the dataset has none)
+  index_cur:  [T] int64; sequence: str
+
+Images are resized to the model's input size when the labels were made at
+another resolution; flows stay at the label resolution (the loss pools them
+onto each prediction grid).
+"""
+
+from __future__ import annotations
+
+import random
+import zlib
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import IterableDataset, get_worker_info
+
+from labelgen.shards import PairLabel, iter_records, read_info
+from trainer.errors import DataError
+
+SUFFIXES = (".mcap", ".npz")
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """How windows are cut, split, shuffled and augmented.
+
+    window: pairs per window (T); val_fraction: share of windows held out for validation, chosen by
+    blocks of ``val_block`` consecutive windows so that validation windows do not overlap training ones;
+    shuffle_buffer: windows held for shuffling; flip: probability of a horizontal flip (with the matching
+    sign changes of flow, pose and IMU); jitter: brightness/contrast jitter amplitude (0: off);
+    mean, std: image normalisation of [0, 1] intensities.
+    """
+
+    window: int = 4
+    val_fraction: float = 0.05
+    val_block: int = 10
+    shuffle_buffer: int = 64
+    flip: float = 0.0
+    jitter: float = 0.0
+    mean: float = 0.45
+    std: float = 0.25
+    workers: int = 2
+
+    def problems(self) -> list[str]:
+        out = []
+        if self.window < 1:
+            out.append(f"data.window must be >= 1 pairs, found {self.window}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            out.append(f"data.val_fraction must be in [0, 1), found {self.val_fraction}")
+        if not 0.0 <= self.flip <= 1.0 or self.jitter < 0 or self.std <= 0:
+            out.append(f"data.flip in [0, 1], jitter >= 0, std > 0; found {self.flip}, {self.jitter}, {self.std}")
+        if self.shuffle_buffer < 1 or self.val_block < 1 or self.workers < 0:
+            out.append("data.shuffle_buffer and val_block must be >= 1 and workers >= 0")
+        return out
+
+
+def find_shards(paths: Sequence[str | Path], sequences: Sequence[str] | None = None) -> list[Path]:
+    """Shard files from files and label folders, in (dataset, sequence, first pair) order.
+
+    sequences: keep only these sequence names (None: all). Raises DataError naming the path when a
+    folder has no shards or a requested sequence has none.
+    """
+    found: list[Path] = []
+    for path in map(Path, paths):
+        if path.is_file():
+            found.append(path)
+        elif path.is_dir():
+            shards = [p for p in path.iterdir() if p.suffix in SUFFIXES]
+            if not shards:
+                raise DataError(f"{path}: no label shards (.mcap or .npz) in this folder; run labelgen first")
+            found += shards
+        else:
+            raise DataError(f"{path}: no such label folder or shard")
+    infos = {p: read_info(p) for p in found}
+    if sequences is not None:
+        missing = sorted(set(sequences) - {i.sequence for i in infos.values()})
+        if missing:
+            have = sorted({i.sequence for i in infos.values()})
+            raise DataError(
+                f"no shards for sequence(s) {', '.join(missing)} in {', '.join(map(str, paths))}; have {have}"
+            )
+        found = [p for p in found if infos[p].sequence in sequences]
+    return sorted(found, key=lambda p: (infos[p].dataset, infos[p].sequence, infos[p].first))
+
+
+def check_shards(shards: Sequence[Path], use_imu: bool, in_channels: int) -> None:
+    """Fail early, naming the shard, when the model cannot train on it: VIO without IMU, or
+    images with other channels than the model's input (2: grey pair, 6: RGB pair)."""
+    if not shards:
+        raise DataError("no label shards selected")
+    for path in shards:
+        info = read_info(path)
+        first = next(iter_records(path), None)
+        if first is None:
+            continue
+        if use_imu and not first.has_imu:
+            raise DataError(
+                f"{path}: sequence {info.dataset}/{info.sequence} has no IMU; VIO needs it. "
+                "Train vision only (model.use_imu=false, the paper's VO-F) or label a sequence with IMU"
+            )
+        channels = 2 * (1 if first.image_prev.ndim == 2 else 3)
+        if channels != in_channels:
+            kind, option = ("grey", "--colour") if channels == 2 else ("RGB", "--grey")
+            raise DataError(
+                f"{path}: the shards hold {kind} images ({channels} channels per pair), the model takes "
+                f"{in_channels}; set model.in_channels={channels} or label with {option}"
+            )
+
+
+def windows_of(records: Iterator[PairLabel], size: int) -> Iterator[list[PairLabel]]:
+    """Non-overlapping windows of `size` consecutive pairs; a break in index_cur starts a new window."""
+    window: list[PairLabel] = []
+    for r in records:
+        if window and r.index_prev != window[-1].index_cur:
+            window = []
+        window.append(r)
+        if len(window) == size:
+            yield window
+            window = []
+
+
+def is_validation(sequence: str, first_index: int, config: DataConfig) -> bool:
+    """Deterministic split by blocks of windows (hash of sequence and block number)."""
+    if config.val_fraction == 0:
+        return False
+    block = first_index // (config.window * config.val_block)
+    return zlib.crc32(f"{sequence}:{block}".encode()) % 10_000 < config.val_fraction * 10_000
+
+
+class ShardWindows(IterableDataset):
+    """Windows of consecutive pairs streamed from shards.
+
+    split: 'train', 'val' or 'all'; shuffle: shard order, a shuffle buffer and augmentation, seeded per
+    (seed, epoch, slot); repeat: cycle epochs forever (training is counted in steps, so every distributed
+    rank draws the same number of batches). Shards are divided among rank x worker slots; with fewer
+    shards than slots every slot reads all shards and keeps every slots-th window instead.
+    """
+
+    def __init__(
+        self,
+        shards: Sequence[Path],
+        config: DataConfig,
+        size: tuple[int, int],
+        split: str = "train",
+        shuffle: bool = True,
+        repeat: bool = False,
+        seed: int = 0,
+        rank: int = 0,
+        world: int = 1,
+        skip_batches: int = 0,
+        batch_size: int = 1,
+    ) -> None:
+        """skip_batches, batch_size: resume a repeating stream after this many batches of this rank's
+        DataLoader (which takes batches from its workers in turn), reproducing it exactly."""
+        if split not in ("train", "val", "all"):
+            raise ValueError(f"split must be train, val or all, found {split!r}")
+        if skip_batches and not repeat:
+            raise ValueError("skip_batches needs a repeating stream")
+        self.shards, self.config, self.size = list(shards), config, size
+        self.split, self.shuffle, self.repeat, self.seed = split, shuffle, repeat, seed
+        self.rank, self.world = rank, world
+        self.skip_batches, self.batch_size = skip_batches, batch_size
+
+    def __iter__(self) -> Iterator[dict]:
+        info = get_worker_info()
+        workers, worker = (1, 0) if info is None else (info.num_workers, info.id)
+        # A new DataLoader asks worker 0 first; after `skip_batches` the next batch belongs to worker
+        # skip_batches % workers of the original order, so the workers take over each other's streams.
+        worker = (worker + self.skip_batches) % workers
+        slots, slot = self.world * workers, self.rank * workers + worker
+        mine = -(-(self.skip_batches - worker) // workers) if self.skip_batches > worker else 0
+        skip, epoch = mine * self.batch_size, 0
+        while True:
+            rng = random.Random(f"{self.seed}:{epoch}:{slot}")
+            for window in self._epoch(slots, slot, rng, epoch):
+                augment = draw_augmentation(self.config, rng) if self.shuffle else Augmentation()
+                if skip:  # skipped windows still draw their augmentation: the stream stays the same
+                    skip -= 1
+                    continue
+                yield window_tensors(window, self.config, self.size, augment)
+            if not self.repeat:
+                return
+            epoch += 1
+
+    def _epoch(self, slots: int, slot: int, rng: random.Random, epoch: int) -> Iterator[list[PairLabel]]:
+        shards = list(self.shards)
+        if self.shuffle:
+            random.Random(f"{self.seed}:{epoch}").shuffle(shards)  # the same order in every slot
+        by_shard = len(shards) >= slots
+        mine = shards[slot::slots] if by_shard else shards
+        windows = (w for path in mine for w in self._windows(path))
+        if not by_shard:
+            windows = (w for k, w in enumerate(windows) if k % slots == slot)
+        return shuffled(windows, self.config.shuffle_buffer, rng) if self.shuffle else windows
+
+    def _windows(self, path: Path) -> Iterator[list[PairLabel]]:
+        for w in windows_of(iter_records(path), self.config.window):
+            if self.split == "all" or is_validation(w[0].sequence, w[0].index_cur, self.config) == (
+                self.split == "val"
+            ):
+                yield w
+
+    def count(self) -> int:
+        """Windows one pass yields over all slots (reads every shard once)."""
+        return sum(1 for path in self.shards for _ in self._windows(path))
+
+
+def shuffled(items: Iterator, buffer: int, rng: random.Random) -> Iterator:
+    """A shuffle buffer: hold `buffer` items, yield a random one as each new item arrives."""
+    held = []
+    for item in items:
+        if len(held) < buffer:
+            held.append(item)
+            continue
+        k = rng.randrange(buffer)
+        yield held[k]
+        held[k] = item
+    rng.shuffle(held)
+    yield from held
+
+
+@dataclass(frozen=True)
+class Augmentation:
+    """One window's augmentation: a horizontal flip, and intensity gain and offset (on [0, 1] images)."""
+
+    flip: bool = False
+    gain: float = 1.0
+    offset: float = 0.0
+
+
+def draw_augmentation(config: DataConfig, rng: random.Random) -> Augmentation:
+    """Always two draws, so that the stream of draws does not depend on the settings' values."""
+    flip, jitter = rng.random() < config.flip, rng.uniform(-1.0, 1.0)
+    return Augmentation(flip, 1.0 + config.jitter * jitter, config.jitter * jitter / 2)
+
+
+def window_tensors(
+    window: Sequence[PairLabel], config: DataConfig, size: tuple[int, int], augment: Augmentation = Augmentation()
+) -> dict:
+    """One window -> the dict of tensors described in the module docstring; size: (width, height) of the
+    model input."""
+    pairs = [pair_arrays(r, size, augment.flip) for r in window]
+    out = {k: torch.from_numpy(np.stack([p[k] for p in pairs])) for k in pairs[0]}
+    frames = out["frames"]
+    if augment.gain != 1.0 or augment.offset != 0.0:
+        frames = (frames * augment.gain + augment.offset).clamp(0, 1)
+    out["frames"] = (frames - config.mean) / config.std
+    out["sequence"] = window[0].sequence
+    return out
+
+
+def pair_arrays(r: PairLabel, size: tuple[int, int], flip: bool) -> dict[str, np.ndarray]:
+    """Arrays of one pair (see the module docstring), flipped left-right when asked."""
+    frames = np.concatenate([_channels(r.image_prev, size), _channels(r.image_cur, size)])  # [2C x H x W]
+    flow = r.flow.astype(np.float32).transpose(2, 0, 1)  # [2 x h x w]
+    imu, imu_valid = imu_array(r)
+    se3 = r.se3.astype(np.float32)
+    valid = r.valid.copy()
+    if flip:
+        frames, flow, valid = (
+            frames[..., ::-1],
+            flow[..., ::-1] * np.array([-1, 1], np.float32)[:, None, None],
+            valid[:, ::-1],
+        )
+        se3 = se3 * FLIP_SE3
+        imu = flip_imu(imu, r.T_cam_imu)
+    gt = np.full((4, 4), np.nan) if r.gt_T_prev_cur is None else r.gt_T_prev_cur.astype(np.float64)
+    if flip and r.gt_T_prev_cur is not None:
+        gt = MIRROR @ gt @ MIRROR
+    return dict(
+        frames=np.ascontiguousarray(frames, dtype=np.float32),
+        imu=np.ascontiguousarray(imu, dtype=np.float32),
+        imu_valid=np.array(imu_valid),
+        flow=np.ascontiguousarray(flow),
+        flow_valid=np.ascontiguousarray(valid),
+        se3=se3,
+        valid_pair=np.array(bool(r.valid_pair)),
+        gt=gt,
+        index_cur=np.array(r.index_cur, dtype=np.int64),
+    )
+
+
+# A horizontal flip mirrors the camera frame with M = diag(-1, 1, 1): T -> M T M. For se3 = [omega, rho]
+# the rotation vector is a pseudo-vector (omega -> det(M) M omega) and rho a vector (rho -> M rho).
+MIRROR = np.diag([-1.0, 1.0, 1.0, 1.0])
+FLIP_SE3 = np.array([1, -1, -1, -1, 1, 1], dtype=np.float32)
+
+
+def flip_imu(imu: np.ndarray, T_cam_imu: np.ndarray | None) -> np.ndarray:
+    """[N x 6] [accel, gyro] in the IMU frame under the camera mirror M: the mirror in IMU coordinates is
+    M_i = R^T M R (R = rotation of T_cam_imu); accel -> M_i accel, gyro (pseudo-vector) -> -M_i gyro.
+    The lever arm between camera and IMU is ignored (exact for accelerations of a rigid body only
+    without rotation)."""
+    if T_cam_imu is None:
+        return imu
+    R = T_cam_imu[:3, :3]
+    M_i = R.T @ MIRROR[:3, :3] @ R
+    return np.concatenate([imu[:, :3] @ M_i.T, -(imu[:, 3:] @ M_i.T)], axis=1)
+
+
+def imu_array(r: PairLabel) -> tuple[np.ndarray, bool]:
+    """[N x 6] [accel, gyro] and whether it is usable; zeros (and False) without IMU or across a gap."""
+    if not r.has_imu:
+        return np.zeros((1, 6)), False
+    imu = np.concatenate([r.imu_accel, r.imu_gyro], axis=1)
+    ok = bool(r.imu_valid) and bool(np.isfinite(imu).all())
+    return (imu if ok else np.zeros_like(imu)), ok
+
+
+def _channels(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """uint8 (h, w) or (h, w, 3) -> float32 [C x H x W] in [0, 1] at size (W, H)."""
+    if (image.shape[1], image.shape[0]) != size:
+        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    image = image.astype(np.float32) / 255.0
+    return image[None] if image.ndim == 2 else image.transpose(2, 0, 1)

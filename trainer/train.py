@@ -1,0 +1,313 @@
+"""Training: ``train(config)`` streams shard windows into DeepVIO and optimises L = L_flow + L_IMU + L_VIO.
+
+Counted in optimiser steps (``config.steps``, or ``epochs`` passes over the
+training windows), so that every distributed rank takes the same number of
+steps. One process on CPU or one GPU; several through ``torchrun``
+(DistributedDataParallel; gloo on CPU, nccl on CUDA), shards divided among
+ranks and loader workers. Checkpoints (trainer.checkpoint) carry everything
+needed to continue a run exactly: ``train(config, resume=path)``.
+Outputs in ``config.out``: config.json, metrics.csv, tb/ (TensorBoard),
+last.pt and best.pt (lowest validation loss).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader
+
+from labelgen.readers import parse_selection
+from labelgen.shards import read_info
+from trainer import checkpoint
+from trainer.config import TrainConfig, from_dict
+from trainer.data import ShardWindows, check_shards, find_shards
+from trainer.errors import CheckpointError
+from trainer.losses import deepvio_loss
+from trainer.models import DeepVIO, ModelConfig
+from trainer.train_log import RunLog
+
+log = logging.getLogger(__name__)
+BATCH_KEYS = ("frames", "imu", "imu_valid", "flow", "flow_valid", "se3", "valid_pair")
+
+
+@dataclass(frozen=True)
+class Result:
+    """What a run ended with: steps taken, last training terms, best validation loss, checkpoint paths."""
+
+    steps: int
+    train: dict[str, float]
+    best_val: float
+    last: Path
+    best: Path | None
+
+
+@dataclass(frozen=True)
+class Context:
+    """Where this process runs: distributed rank and world size, and the torch device."""
+
+    rank: int
+    world: int
+    device: torch.device
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def setup(config: TrainConfig) -> Context:
+    """Join the process group when started by torchrun; pick the device."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    device = resolve_device(config.device, local)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    return Context(dist.get_rank() if world > 1 else 0, world, device)
+
+
+def resolve_device(name: str, local_rank: int = 0) -> torch.device:
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise RuntimeError(f"device {name} asked for, but this torch build sees no CUDA device")
+        return torch.device(name if ":" in name else f"cuda:{local_rank}")
+    return torch.device("cpu")
+
+
+def autocast(config: TrainConfig, device: torch.device):
+    """The forward's autocast context for config.precision (bf16 on CPU or CUDA, fp16 on CUDA)."""
+    if config.precision == "fp32":
+        return contextlib.nullcontext()
+    if config.precision == "fp16" and device.type != "cuda":
+        raise RuntimeError("precision fp16 needs CUDA; use bf16 on CPU")
+    dtype = torch.bfloat16 if config.precision == "bf16" else torch.float16
+    return torch.autocast(device.type, dtype=dtype)
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    return {k: batch[k].to(device, non_blocking=True) for k in BATCH_KEYS}
+
+
+def losses(model, batch: dict, config: TrainConfig, device: torch.device) -> dict[str, torch.Tensor]:
+    """Forward one batch of windows (on device) and return the loss terms (float32)."""
+    with autocast(config, device):
+        out = model(batch["frames"], batch["imu"] if config.model.use_imu else None)
+    out = {k: _float(v) for k, v in out.items()}
+    return deepvio_loss(
+        out, batch["flow"], batch["flow_valid"], batch["se3"], batch["valid_pair"], config.loss, batch["imu_valid"]
+    )
+
+
+def _float(value):
+    if isinstance(value, torch.Tensor) and value.is_floating_point():
+        return value.float()
+    if isinstance(value, list):
+        return [_float(v) for v in value]
+    return value
+
+
+def lr_factor(config: TrainConfig, total: int):
+    """Step -> learning-rate multiplier: constant, or cosine from lr to lr_min over the run."""
+    if config.schedule == "constant":
+        return lambda step: 1.0
+    floor = config.lr_min / config.lr
+    return lambda step: floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(step, total) / max(total, 1)))
+
+
+def train_windows(shards, config: TrainConfig) -> int:
+    """Training windows estimated from the shards' record counts (no shard is read in full)."""
+    records = sum(read_info(p).records for p in shards)
+    return max(1, int(records // config.data.window * (1 - config.data.val_fraction)))
+
+
+def total_steps(shards, config: TrainConfig, world: int) -> int:
+    if config.steps:
+        return config.steps
+    return config.epochs * max(1, math.ceil(train_windows(shards, config) / (config.batch_size * world)))
+
+
+def build(config: TrainConfig, ctx: Context, total: int):
+    """Model (wrapped in DDP when distributed), optimizer, LR scheduler and gradient scaler."""
+    torch.manual_seed(config.seed)  # the same initial weights in every rank
+    model = DeepVIO(config.model).to(ctx.device)
+    if config.init_encoder:
+        report = checkpoint.load_encoder_weights(model, Path(config.init_encoder))
+        if ctx.main:
+            log.info("%s", report.summary())
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_factor(config, total))
+    scaler = torch.amp.GradScaler(ctx.device.type, enabled=config.precision == "fp16")
+    if ctx.world > 1:
+        ids = [ctx.device.index] if ctx.device.type == "cuda" else None
+        model = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
+    return model, optimizer, scheduler, scaler
+
+
+def loaders(config: TrainConfig, ctx: Context, shards, start: int):
+    """The repeating training loader (resumed after `start` steps) and the validation dataset."""
+    size = (config.model.width, config.model.height)
+    common = dict(shards=shards, config=config.data, size=size, seed=config.seed, rank=ctx.rank, world=ctx.world)
+    train_set = ShardWindows(
+        **common, split="train", shuffle=True, repeat=True, skip_batches=start, batch_size=config.batch_size
+    )
+    val_set = ShardWindows(**common, split="val", shuffle=False)
+    generator = torch.Generator().manual_seed(config.seed)  # keeps the loader off the global RNG
+    loader = DataLoader(
+        train_set,
+        batch_size=config.batch_size,
+        num_workers=config.data.workers,
+        generator=generator,
+        pin_memory=ctx.device.type == "cuda",
+        persistent_workers=False,
+    )
+    return loader, val_set
+
+
+def validate(model, val_set: ShardWindows, config: TrainConfig, ctx: Context) -> dict[str, float]:
+    """Mean loss terms over the validation windows (all ranks' shares pooled); {} without windows."""
+    was = model.training
+    model.eval()
+    sums: dict[str, float] = {}
+    count = 0
+    with torch.no_grad():
+        for batch in DataLoader(val_set, batch_size=config.batch_size, num_workers=0):
+            terms = losses(model, to_device(batch, ctx.device), config, ctx.device)
+            n = len(batch["frames"])
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + float(v) * n
+            count += n
+    model.train(was)
+    if ctx.world > 1:
+        gathered = [None] * ctx.world
+        dist.all_gather_object(gathered, (sums, count))
+        sums = {k: sum(s.get(k, 0.0) for s, _ in gathered) for k in gathered[0][0]}
+        count = sum(c for _, c in gathered)
+    return {k: v / count for k, v in sums.items()} if count else {}
+
+
+def train(config: TrainConfig, resume: Path | None = None, until: int | None = None) -> Result:
+    """Train as configured (or continue the run in checkpoint `resume`); returns the Result on every rank.
+
+    until: stop (with a checkpoint) once this step is reached, e.g. to split a run over time-limited jobs;
+    the learning-rate schedule still follows the configured length.
+    """
+    ctx = setup(config)
+    out = Path(config.out)
+    shards = find_shards(config.labels, parse_selection(config.sequences) if config.sequences else None)
+    check_shards(shards, config.model.use_imu, config.model.in_channels)
+    total = total_steps(shards, config, ctx.world)
+    model, optimizer, scheduler, scaler = build(config, ctx, total)
+    core = model.module if ctx.world > 1 else model
+    step, best = 0, math.inf
+    if resume is not None:
+        step, best = restore(Path(resume), config, ctx, core, optimizer, scheduler, scaler)
+    else:
+        torch.manual_seed(config.seed + 1000 * (ctx.rank + 1))  # dropout differs between ranks
+    loader, val_set = loaders(config, ctx, shards, step)
+    steps_per_epoch = max(1, total // config.epochs) if not config.steps else max(1, total)
+    val_every = config.val_every or steps_per_epoch
+    ckpt_every = config.checkpoint_every or steps_per_epoch
+    run_log = RunLog(out, config.to_dict(), enabled=ctx.main)
+    last_terms: dict[str, float] = {}
+    model.train()
+    started, batches = time.perf_counter(), iter(loader)
+    stop = total if until is None else min(until, total)
+    while step < stop:
+        batch = to_device(next(batches), ctx.device)
+        terms = optimise(model, batch, config, ctx, optimizer, scaler)
+        scheduler.step()
+        step += 1
+        last_terms = {k: float(v) for k, v in terms.items()}
+        if step % config.log_every == 0 or step == total:
+            rate = step_rate(started, step, resume is not None)
+            run_log.write(step, "train", {**last_terms, "lr": scheduler.get_last_lr()[0], "steps_per_s": rate})
+        if step % val_every == 0 or step == total:
+            val = validate(model, val_set, config, ctx)
+            if val:
+                run_log.write(step, "val", val)
+            if val and val["total"] < best:  # the same on every rank: validation is pooled
+                best = val["total"]
+                save(out / "best.pt", config, core, optimizer, scheduler, scaler, step, best, ctx)
+        if step % ckpt_every == 0 or step in (total, stop):
+            save(out / "last.pt", config, core, optimizer, scheduler, scaler, step, best, ctx)
+    run_log.close()
+    best_path = out / "best.pt" if (out / "best.pt").is_file() else None
+    return Result(step, last_terms, best, out / "last.pt", best_path)
+
+
+def optimise(model, batch, config: TrainConfig, ctx: Context, optimizer, scaler) -> dict[str, torch.Tensor]:
+    """One optimiser step on a batch; returns the loss terms (detached) plus the gradient norm."""
+    terms = losses(model, batch, config, ctx.device)
+    optimizer.zero_grad(set_to_none=True)
+    scaler.scale(terms["total"]).backward()
+    scaler.unscale_(optimizer)
+    params = [p for p in model.parameters() if p.grad is not None]
+    clip = config.grad_clip if config.grad_clip > 0 else math.inf
+    norm = torch.nn.utils.clip_grad_norm_(params, clip)
+    scaler.step(optimizer)
+    scaler.update()
+    return {**{k: v.detach() for k, v in terms.items()}, "grad_norm": norm.detach()}
+
+
+def step_rate(started: float, step: int, resumed: bool) -> float:
+    elapsed = time.perf_counter() - started
+    return float("nan") if resumed or elapsed <= 0 else step / elapsed
+
+
+def gather_rng(ctx: Context) -> list[dict] | None:
+    """Every rank's RNG states on rank 0 (None elsewhere); a collective: all ranks must call it."""
+    if ctx.world == 1:
+        return [checkpoint.rng_states()]
+    gathered = [None] * ctx.world if ctx.main else None
+    dist.gather_object(checkpoint.rng_states(), gathered, dst=0)
+    return gathered
+
+
+def save(path: Path, config, model, optimizer, scheduler, scaler, step: int, best: float, ctx: Context) -> None:
+    """Write a checkpoint from rank 0 (every rank takes part in gathering the RNG states)."""
+    rng = gather_rng(ctx)
+    if not ctx.main:
+        return
+    checkpoint.save(
+        path,
+        model_config=config.model.to_dict(),
+        train_config=config.to_dict(),
+        model=model.state_dict(),
+        optimizer=optimizer.state_dict(),
+        scheduler=scheduler.state_dict(),
+        scaler=scaler.state_dict(),
+        step=step,
+        best_val=best,
+        rng=rng,
+        world=ctx.world,
+    )
+
+
+def restore(path: Path, config: TrainConfig, ctx: Context, model, optimizer, scheduler, scaler) -> tuple[int, float]:
+    """Load a checkpoint into the run's objects; returns (step, best validation loss)."""
+    ckpt = checkpoint.load(path, map_location=ctx.device)
+    if ModelConfig.from_dict(ckpt["model_config"]) != config.model:
+        raise CheckpointError(f"{path}: the checkpoint's model config differs from this run's")
+    if ckpt["world"] != ctx.world:
+        raise CheckpointError(f"{path}: written by {ckpt['world']} processes, resuming with {ctx.world}")
+    model.load_state_dict(ckpt["model"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    scheduler.load_state_dict(ckpt["scheduler"])
+    scaler.load_state_dict(ckpt["scaler"])
+    checkpoint.set_rng_states(ckpt["rng"][ctx.rank])
+    return int(ckpt["step"]), float(ckpt["best_val"])
+
+
+def config_of_checkpoint(path: Path) -> TrainConfig:
+    """The training config a checkpoint was written with (for ``--resume`` without ``--config``)."""
+    return from_dict(checkpoint.load(path)["train_config"])
