@@ -8,7 +8,7 @@ TORCH_SPEC ?= torch==2.13.0
 DATA ?= datasets/synthetic
 REALDATA ?= $(wildcard ../shared/realdata)
 
-.PHONY: all setup test demo lint bench clean
+.PHONY: all setup test demo train lint bench clean
 
 all: test
 
@@ -35,22 +35,40 @@ lint: setup
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
-# The main job on the embedded synthetic default: render a KITTI-like street
-# (exact ground truth), label it, and look at the labels.
+# The main job on the embedded synthetic default: render KITTI-like training and held-out
+# streets (exact ground truth), label them, train the small network, evaluate it on the
+# held-out street against IMU-only, the Stereo-se3 teacher and constant velocity, and check
+# that it beats IMU-only and constant velocity in t_rel.
 DEMO_LABELS ?= labels/demo
 DEMO_RUNS ?= runs/demo
+DEMO_CAMERA := --width 640 --height 192 --fx 370 --fy 370 --cx 320 --cy 95
 demo: setup
-	$(VENV)/bin/labelgen synth --out $(DATA)/demo_kitti --frames 130 --seed 0 -j 2
-	$(VENV)/bin/labelgen synthetic --root $(DATA) --seq demo_kitti --out $(DEMO_LABELS) -j 2
-	$(VENV)/bin/labelgen inspect $(DEMO_LABELS) --png $(DEMO_RUNS)/pairs --pairs 0,40,80,120 \
-		--plot $(DEMO_RUNS)/trajectory.png
-	$(VENV)/bin/labelgen export-poses $(DEMO_LABELS) --out $(DEMO_RUNS)/demo_kitti_labels.txt
-	@echo "synthetic data: $(DATA)/demo_kitti   labels: $(DEMO_LABELS)   pictures and plot: $(DEMO_RUNS)"
+	$(VENV)/bin/labelgen synth --out $(DATA)/train $(DEMO_CAMERA) --frames 600 --seed 1 -j 2
+	$(VENV)/bin/labelgen synth --out $(DATA)/heldout $(DEMO_CAMERA) --frames 300 --seed 2 -j 2
+	$(VENV)/bin/labelgen synthetic --root $(DATA) --seq train,heldout --out $(DEMO_LABELS) \
+		--width 320 --height 128 -j 2
+	$(VENV)/bin/labelgen inspect $(DEMO_LABELS) --png $(DEMO_RUNS)/pairs --pairs 0,100,200 \
+		--plot $(DEMO_RUNS)/label_trajectory.png
+	$(VENV)/bin/trainer train --config configs/demo.yaml --labels $(DEMO_LABELS) --out $(DEMO_RUNS)/train
+	$(VENV)/bin/trainer eval --ckpt VIO-U=$(DEMO_RUNS)/train/best.pt --labels $(DEMO_LABELS) --seq heldout \
+		--out $(DEMO_RUNS)/eval --expect-better imu-only,constant-velocity
+
+# The paper's KITTI training (Adam, batch 32, 640x192, 200 epochs, 00-08 without 03).
+LABELS ?= labels/kitti
+SEQ ?= 00-02,04-08
+EPOCHS ?= 200
+DEVICE ?= auto
+TRAIN_OUT ?= runs/train
+TRAIN_ARGS ?=
+train: setup
+	$(VENV)/bin/trainer train --labels $(LABELS) --seq "$(SEQ)" --epochs $(EPOCHS) --device $(DEVICE) \
+		--out $(TRAIN_OUT) $(TRAIN_ARGS)
 
 bench: setup
 	$(PY) bench/render.py
 	$(PY) bench/throughput.py
 	DEEPVIO_REALDATA="$${DEEPVIO_REALDATA:-$(abspath $(REALDATA))}" $(PY) bench/label_accuracy.py
+	$(PY) bench/train.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

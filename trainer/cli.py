@@ -121,5 +121,65 @@ def train_command(config_file, labels, seq, out, epochs, steps, batch_size, devi
         click.echo(f"trained {result.steps} steps: last checkpoint {result.last}{best}")
 
 
+def _checkpoint(text: str) -> tuple[str, Path]:
+    """'VIO-U=runs/u/best.pt' -> ('VIO-U', path); a bare path is named after its run folder."""
+    name, sep, path = text.rpartition("=")
+    path = Path(path if sep else text)
+    return (name if sep else path.parent.name or "model"), path
+
+
+@main.command("eval")
+@click.option("--ckpt", "ckpts", multiple=True, required=True, help="[NAME=]checkpoint (repeatable, e.g. VO-F=...).")
+@click.option("--labels", multiple=True, required=True, help="Label folder or shard (repeatable).")
+@click.option("--seq", required=True, help="Sequences to evaluate, e.g. 09,10.")
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="Output folder.")
+@click.option(
+    "--perturb", default="", help="Perturb the data, e.g. imu-drop=0.9,miscalib=10 (also imu-offset, cam-drop)."
+)
+@click.option("--robustness", is_flag=True, help="Also run the paper's Table IV tests and print their table.")
+@click.option("--device", default="cpu", show_default=True, help="cpu or cuda[:N].")
+@click.option(
+    "--reset-every", type=int, default=0, show_default=True, help="Restart LSTM and bias state every N pairs."
+)
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the perturbations.")
+@click.option("--expect-better", default="", help="Fail unless the model's t_rel beats these, e.g. imu-only.")
+def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_every, seed, expect_better) -> None:
+    """Run trained models over whole sequences; write poses (KITTI, TUM), the Table-I metrics table with
+    the IMU-only, Stereo-se3 and constant-velocity baselines, trajectory and error plots.
+
+    Example: trainer eval --ckpt runs/train/best.pt --labels labels/kitti --seq 09,10 --out runs/eval
+    """
+    import logging
+
+    from labelgen.errors import LabelgenError
+    from labelgen.readers import parse_selection
+    from trainer.errors import TrainerError
+    from trainer.report import comparisons, run_evaluation
+
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    checkpoints = dict(_checkpoint(c) for c in ckpts)
+    try:
+        summary = run_evaluation(
+            checkpoints, labels, parse_selection(seq), out, perturb=perturb, robustness=robustness,
+            device=device, reset_every=reset_every, seed=seed,
+        )  # fmt: skip
+    except (TrainerError, LabelgenError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from None
+    click.echo(summary["table_md"])
+    for name, lat in summary["latency"].items():
+        click.echo(f"{name}: {lat['median_ms']:.2f} ms per frame (median of {lat['calls']} calls, batch 1, {device})")
+    click.echo(f"metrics, poses and plots in {out} (table.md, metrics.json, */*_trajectory.png, */*_errors.png)")
+    if expect_better:
+        try:
+            rows = comparisons(summary["tables"], [b.strip() for b in expect_better.split(",") if b.strip()])
+        except ValueError as exc:
+            raise click.ClickException(str(exc)) from None
+        for model, baseline, ours, theirs, better in rows:
+            verdict = "passed" if better else "FAILED"
+            click.echo(f"check {model} t_rel {ours:.2f} % < {baseline} {theirs:.2f} %: {verdict}")
+        if not all(row[-1] for row in rows):
+            raise click.ClickException("the model does not beat every expected baseline")
+
+
 if __name__ == "__main__":
     main()

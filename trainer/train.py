@@ -30,6 +30,7 @@ from trainer import checkpoint
 from trainer.config import TrainConfig, from_dict
 from trainer.data import ShardWindows, check_shards, find_shards
 from trainer.errors import CheckpointError
+from trainer.evaluate import mean_label_motion
 from trainer.losses import deepvio_loss
 from trainer.models import DeepVIO, ModelConfig
 from trainer.train_log import RunLog
@@ -206,6 +207,7 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
     shards = find_shards(config.labels, parse_selection(config.sequences) if config.sequences else None)
     check_shards(shards, config.model.use_imu, config.model.in_channels)
     total = total_steps(shards, config, ctx.world)
+    extra = {"mean_motion": mean_label_motion(shards).tolist()}  # the constant-velocity baseline of evaluation
     model, optimizer, scheduler, scaler = build(config, ctx, total)
     core = model.module if ctx.world > 1 else model
     step, best = 0, math.inf
@@ -237,9 +239,9 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
                 run_log.write(step, "val", val)
             if val and val["total"] < best:  # the same on every rank: validation is pooled
                 best = val["total"]
-                save(out / "best.pt", config, core, optimizer, scheduler, scaler, step, best, ctx)
+                save(out / "best.pt", config, core, optimizer, scheduler, scaler, step, best, ctx, **extra)
         if step % ckpt_every == 0 or step in (total, stop):
-            save(out / "last.pt", config, core, optimizer, scheduler, scaler, step, best, ctx)
+            save(out / "last.pt", config, core, optimizer, scheduler, scaler, step, best, ctx, **extra)
     run_log.close()
     best_path = out / "best.pt" if (out / "best.pt").is_file() else None
     return Result(step, last_terms, best, out / "last.pt", best_path)
@@ -273,7 +275,9 @@ def gather_rng(ctx: Context) -> list[dict] | None:
     return gathered
 
 
-def save(path: Path, config, model, optimizer, scheduler, scaler, step: int, best: float, ctx: Context) -> None:
+def save(
+    path: Path, config, model, optimizer, scheduler, scaler, step: int, best: float, ctx: Context, **extra
+) -> None:
     """Write a checkpoint from rank 0 (every rank takes part in gathering the RNG states)."""
     rng = gather_rng(ctx)
     if not ctx.main:
@@ -290,6 +294,7 @@ def save(path: Path, config, model, optimizer, scheduler, scaler, step: int, bes
         best_val=best,
         rng=rng,
         world=ctx.world,
+        **extra,
     )
 
 

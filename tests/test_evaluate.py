@@ -1,0 +1,72 @@
+"""trainer eval: whole-sequence runs with the state carried, baselines, every artifact, perturbations."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from labelgen.metrics import read_kitti_trajectory, read_tum_trajectory
+from trainer.cli import main
+from trainer.config import from_dict
+from trainer.evaluate import sequence_records
+from trainer.train import train
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(trainer_labels, tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny_run")
+    cfg = dict(labels=[str(trainer_labels)], sequences="", out=str(out), preset="small", model={"in_channels": 2})
+    cfg |= dict(batch_size=2, steps=2, log_every=1, data={"window": 2, "workers": 0, "val_fraction": 0.0})
+    return train(from_dict(cfg)).last
+
+
+def test_eval_writes_poses_table_plots_and_latency(trainer_labels, tiny_checkpoint, tmp_path):
+    args = ["eval", "--ckpt", f"VIO-U={tiny_checkpoint}", "--labels", str(trainer_labels), "--seq", "s"]
+    result = CliRunner().invoke(main, [*args, "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    assert "| VIO-U | deepvio |" in result.output and "ms per frame" in result.output
+    folder = tmp_path / "VIO-U" / "s"
+    for method in ("gt", "deepvio", "imu-only", "stereo-se3", "constant-velocity"):
+        kitti = read_kitti_trajectory(folder / f"{method}.txt")
+        tum = read_tum_trajectory(folder / f"{method}.tum")
+        assert len(kitti.poses) == len(tum.poses) == 9  # 8 pairs -> 9 poses
+        np.testing.assert_allclose(kitti.poses[:, :3, 3], tum.poses[:, :3, 3], atol=1e-6)
+    for name in ("s_trajectory.png", "s_errors.png"):
+        assert (tmp_path / "VIO-U" / name).stat().st_size > 1000
+    summary = json.loads((tmp_path / "metrics.json").read_text())
+    assert set(summary["tables"]["VIO-U"]) == {"deepvio", "imu-only", "stereo-se3", "constant-velocity"}
+    assert summary["latency"]["VIO-U"]["median_ms"] > 0
+    assert (tmp_path / "table.md").read_text().startswith("| model | method |")
+
+
+def test_ground_truth_and_teacher_trajectories_chain_the_shard_poses(trainer_labels, tiny_checkpoint, tmp_path):
+    CliRunner().invoke(main, ["eval", "--ckpt", str(tiny_checkpoint), "--labels", str(trainer_labels), "--seq", "s",
+                              "--out", str(tmp_path)])  # fmt: skip
+    records = sequence_records([trainer_labels], "s")
+    folder = next(tmp_path.glob("*/s"))
+    gt, teacher = read_kitti_trajectory(folder / "gt.txt").poses, read_kitti_trajectory(folder / "stereo-se3.txt").poses
+    end_gt, end_teacher = np.eye(4), np.eye(4)
+    for r in records:
+        end_gt, end_teacher = end_gt @ r.gt_T_prev_cur, end_teacher @ r.T_prev_cur
+    np.testing.assert_allclose(gt[-1], end_gt, atol=1e-6)
+    np.testing.assert_allclose(teacher[-1], end_teacher, atol=1e-6)
+
+
+def test_perturbed_eval_drops_camera_frames(trainer_labels, tiny_checkpoint, tmp_path):
+    args = ["eval", "--ckpt", f"m={tiny_checkpoint}", "--labels", str(trainer_labels), "--seq", "s", "--out"]
+    result = CliRunner().invoke(main, [*args, str(tmp_path), "--perturb", "cam-drop=0.5,imu-drop=0.9"])
+    assert result.exit_code == 0, result.output
+    poses = read_kitti_trajectory(tmp_path / "m" / "s" / "deepvio.txt").poses
+    assert len(poses) == 9 - round(0.5 * 7)  # 7 inner frames, half of them dropped
+    assert json.loads((tmp_path / "metrics.json").read_text())["perturbation"] == "cam-drop=0.5,imu-drop=0.9"
+    bad = CliRunner().invoke(main, [*args, str(tmp_path), "--perturb", "imu-drop=2"])
+    assert bad.exit_code == 1 and "imu-drop" in bad.output
+
+
+def test_eval_names_a_missing_sequence(trainer_labels, tiny_checkpoint, tmp_path):
+    args = ["eval", "--ckpt", str(tiny_checkpoint), "--labels", str(trainer_labels), "--seq", "09", "--out"]
+    result = CliRunner().invoke(main, [*args, str(tmp_path)])
+    assert result.exit_code == 1 and "no shards for sequence(s) 09" in result.output

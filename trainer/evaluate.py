@@ -1,0 +1,154 @@
+"""Evaluation: run a trained DeepVIO over whole sequences and compare trajectories with the devkit metric.
+
+Per sequence the model sees the pairs in order, one pair per call at batch 1
+(as a running VIO would), with the LSTM state and the bias state S carried
+from pair to pair (``reset_every`` restarts them, 0: never). VIO-se3 is
+integrated into a trajectory; so are the baselines on the same pairs:
+
+  imu-only           the LSTM-IMU branch's IMU-se3 (VIO models only)
+  stereo-se3         the chained Stereo-se3 labels (the teacher)
+  constant-velocity  every pair moves by the mean training-label motion (stored in the checkpoint)
+
+and the ground truth from the shards' ``gt_T_prev_cur``. Poses are T_world_cam
+with the first camera at the origin.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from labelgen import se3 as np_se3
+from labelgen.metrics import chain, combine_sequences, kitti_segment_errors
+from labelgen.shards import PairLabel, iter_records
+from trainer.data import DataConfig, find_shards, pair_arrays
+from trainer.errors import DataError
+from trainer.models import DeepVIO
+from trainer.perturb import Perturbation, apply_perturbations
+
+log = logging.getLogger(__name__)
+BASELINES = ("imu-only", "stereo-se3", "constant-velocity")
+
+
+@dataclass
+class SequenceResult:
+    """One sequence: timestamps (M + 1,) ns, trajectories (M + 1, 4, 4) by method ('gt' included),
+    per-call model latency in ms, and what the perturbations did."""
+
+    sequence: str
+    t_ns: np.ndarray
+    poses: dict[str, np.ndarray]
+    latency_ms: list[float] = field(default_factory=list)
+    perturbation: str = ""
+
+
+def sequence_records(labels: Sequence[str | Path], sequence: str) -> list[PairLabel]:
+    """All pairs of one sequence in order, from the label folders; DataError when there are none or gaps."""
+    records = [r for path in find_shards(labels, [sequence]) for r in iter_records(path)]
+    records.sort(key=lambda r: r.index_cur)
+    for a, b in zip(records, records[1:], strict=False):
+        if b.index_prev != a.index_cur:
+            raise DataError(f"sequence {sequence}: pairs {a.index_cur} and {b.index_prev} do not join (missing shard?)")
+    if any(r.gt_T_prev_cur is None for r in records):
+        raise DataError(f"sequence {sequence} has no ground truth in its shards; evaluation needs it")
+    return records
+
+
+def mean_label_motion(shards: Sequence[Path]) -> np.ndarray:
+    """(6,) mean Stereo-se3 of the training shards, from their folders' manifests (labelgen's per-pair
+    stats) where present, else read from the shards."""
+    motions = []
+    for path in shards:
+        manifest = Path(path).parent / "manifest.json"
+        entry = json.loads(manifest.read_text()).get("shards", {}).get(Path(path).name) if manifest.is_file() else None
+        if entry is not None and entry.get("stats", {}).get("se3"):
+            motions += entry["stats"]["se3"]
+        else:
+            motions += [r.se3.tolist() for r in iter_records(path) if r.valid_pair]
+    if not motions:
+        raise DataError("no training labels to take the constant-velocity motion from")
+    return np.asarray(motions, dtype=np.float64).mean(axis=0)
+
+
+@torch.no_grad()
+def run_model(
+    model: DeepVIO, records: Sequence[PairLabel], data: DataConfig, device: torch.device, reset_every: int = 0
+) -> tuple[np.ndarray, np.ndarray | None, list[float]]:
+    """VIO-se3 and IMU-se3 per pair ((M, 6) float64; IMU None for VO-F) and the per-call latency (ms)."""
+    model.eval().to(device)
+    cfg, size = model.config, (model.config.width, model.config.height)
+    hidden, bias, vio, imu, latency = None, None, [], [], []
+    for k, r in enumerate(records):
+        if reset_every and k % reset_every == 0:
+            hidden, bias = None, None
+        arrays = pair_arrays(r, size, flip=False)
+        frames = (torch.from_numpy(arrays["frames"]) - data.mean) / data.std
+        readings = torch.from_numpy(arrays["imu"]).to(device)[None, None] if cfg.use_imu else None
+        start = time.perf_counter()
+        out = model(frames.to(device)[None, None], readings, bias, hidden)
+        vio.append(out["vio_se3"][0, 0].double().cpu().numpy())
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        latency.append(1000 * (time.perf_counter() - start))
+        if cfg.use_imu:
+            imu.append(out["imu_se3"][0, 0].double().cpu().numpy())
+            hidden, bias = out["hidden"], out["next_bias"]
+    return np.array(vio), (np.array(imu) if cfg.use_imu else None), latency
+
+
+def trajectories(records: Sequence[PairLabel], vio: np.ndarray, imu: np.ndarray | None, mean_motion) -> dict:
+    """Chained poses of the model, the baselines and the ground truth: method -> (M + 1, 4, 4)."""
+    relative = {
+        "gt": np.stack([r.gt_T_prev_cur for r in records]),
+        "deepvio": np_se3.exp(vio),
+        "stereo-se3": np.stack([r.T_prev_cur for r in records]),
+        "constant-velocity": np.repeat(np_se3.exp(mean_motion)[None], len(records), axis=0),
+    }
+    if imu is not None:
+        relative["imu-only"] = np_se3.exp(imu)
+    return {name: chain(T) for name, T in relative.items()}
+
+
+def evaluate_sequence(
+    model: DeepVIO,
+    records: list[PairLabel],
+    data: DataConfig,
+    mean_motion: np.ndarray,
+    device: torch.device,
+    perturbations: Sequence[Perturbation] = (),
+    seed: int = 0,
+    reset_every: int = 0,
+) -> SequenceResult:
+    """Perturb (optionally), run the model and integrate every method over one sequence."""
+    summary = ""
+    if perturbations:
+        records, report = apply_perturbations(records, perturbations, seed)
+        summary = report.summary()
+        log.info("%s", summary)
+    vio, imu, latency = run_model(model, records, data, device, reset_every)
+    t_ns = np.array([records[0].t_prev_ns] + [r.t_cur_ns for r in records], dtype=np.int64)
+    poses = trajectories(records, vio, imu, mean_motion)
+    return SequenceResult(records[0].sequence, t_ns, poses, latency, summary)
+
+
+def metrics_table(results: Sequence[SequenceResult]) -> dict:
+    """Devkit figures per method: per sequence {t_rel, r_rel, segments} and the averages (mean over
+    sequences, as the paper's Table I, and pooled over all segments)."""
+    methods = [m for m in results[0].poses if m != "gt"]
+    table = {}
+    for method in methods:
+        errors = {r.sequence: kitti_segment_errors(r.poses["gt"], r.poses[method]) for r in results}
+        combined = combine_sequences(list(errors.values()))
+        table[method] = {
+            "sequences": {s: {"t_rel": e.t_rel, "r_rel": e.r_rel, "segments": len(e)} for s, e in errors.items()},
+            "mean": {"t_rel": combined.sequence_mean_t_rel, "r_rel": combined.sequence_mean_r_rel},
+            "pooled": {"t_rel": combined.pooled_t_rel, "r_rel": combined.pooled_r_rel},
+        }
+    return table

@@ -1,0 +1,213 @@
+"""Evaluation artifacts: pose files (KITTI and TUM), the metrics table in the layout of the paper's
+Table I, top-view trajectory plots and error-versus-length plots.
+
+Layout under the output folder:
+  <model>/<sequence>/<method>.txt and <method>.tum   poses per method (gt included)
+  <model>/<sequence>_trajectory.png, _errors.png      plots
+  table.md, metrics.json                              every model, method and sequence
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from labelgen.metrics import errors_by_length, kitti_segment_errors, write_kitti, write_tum
+from trainer.evaluate import SequenceResult
+
+STYLE = {"gt": ("k", "-"), "deepvio": ("tab:red", "-"), "imu-only": ("tab:blue", "--")}
+STYLE |= {"stereo-se3": ("tab:green", ":"), "constant-velocity": ("tab:grey", "-.")}
+
+
+def write_poses(folder: Path, result: SequenceResult) -> list[Path]:
+    """One KITTI and one TUM file per method of a sequence."""
+    out = folder / result.sequence
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for method, poses in result.poses.items():
+        write_kitti(out / f"{method}.txt", poses)
+        write_tum(out / f"{method}.tum", result.t_ns, poses)
+        written += [out / f"{method}.txt", out / f"{method}.tum"]
+    return written
+
+
+def plot_sequence(folder: Path, result: SequenceResult, title: str) -> tuple[Path, Path]:
+    """Top view (x right, z forward of the first camera) and t_rel / r_rel against segment length."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 6))
+    for method, poses in result.poses.items():
+        colour, line = STYLE.get(method, (None, "-"))
+        ax.plot(poses[:, 0, 3], poses[:, 2, 3], line, color=colour, label=method, lw=1.5 if method == "gt" else 1.2)
+    ax.set(xlabel="x (m)", ylabel="z (m)", title=f"{title}: {result.sequence}", aspect="equal")
+    ax.legend(fontsize=8)
+    top = folder / f"{result.sequence}_trajectory.png"
+    fig.savefig(top, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for method, poses in result.poses.items():
+        if method == "gt":
+            continue
+        binned = errors_by_length(kitti_segment_errors(result.poses["gt"], poses))
+        colour, line = STYLE.get(method, (None, "-"))
+        axes[0].plot(binned.centre, binned.t_rel, line, marker="o", color=colour, label=method)
+        axes[1].plot(binned.centre, binned.r_rel, line, marker="o", color=colour, label=method)
+    axes[0].set(xlabel="segment length (m)", ylabel="t_rel (%)")
+    axes[1].set(xlabel="segment length (m)", ylabel="r_rel (deg/100 m)")
+    axes[0].legend(fontsize=8)
+    errors = folder / f"{result.sequence}_errors.png"
+    fig.savefig(errors, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return top, errors
+
+
+def _cell(x: float | None) -> str:
+    return "-" if x is None or not math.isfinite(x) else f"{x:.2f}"
+
+
+def format_table(tables: Mapping[str, dict]) -> str:
+    """Markdown in the layout of the paper's Table I: one row per model and method, t_rel (%) and
+    r_rel (deg/100 m) per sequence, then the mean over sequences."""
+    first = next(iter(tables.values()))
+    sequences = list(next(iter(first.values()))["sequences"])
+    head = ["model", "method"] + [f"{s} t_rel" for s in sequences] + [f"{s} r_rel" for s in sequences]
+    head += ["avg t_rel", "avg r_rel"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for model, table in tables.items():
+        for method, row in table.items():
+            per = row["sequences"]
+            cells = [model, method] + [_cell(per[s]["t_rel"]) for s in sequences]
+            cells += [_cell(per[s]["r_rel"]) for s in sequences] + [_cell(row["mean"]["t_rel"])]
+            cells += [_cell(row["mean"]["r_rel"])]
+            lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append(
+        "t_rel: % of distance, r_rel: deg/100 m, KITTI devkit segments of 100..800 m; avg: mean over sequences."
+    )
+    return "\n".join(lines)
+
+
+def latency_summary(latencies: Sequence[float]) -> dict:
+    """Median and 90th percentile of per-call model time (ms), the first 5 calls (warm-up) left out."""
+    steady = np.asarray(latencies[5:] if len(latencies) > 10 else latencies)
+    return {"median_ms": float(np.median(steady)), "p90_ms": float(np.percentile(steady, 90)), "calls": len(steady)}
+
+
+def write_json(path: Path, data) -> None:
+    """JSON with nan written as null."""
+    path.write_text(json.dumps(_clean(data), indent=2, sort_keys=True) + "\n")
+
+
+def _clean(x):
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_clean(v) for v in x]
+    if isinstance(x, float | np.floating):
+        return float(x) if math.isfinite(x) else None
+    return x
+
+
+# The paper's Table IV tests (EuRoC MH05 there): 10 deg mis-calibration, 20 ms offset, 90 % IMU and 50 %
+# camera frames dropped.
+ROBUSTNESS = ("miscalib=10", "imu-offset=20", "imu-drop=0.9", "cam-drop=0.5")
+
+
+def run_evaluation(
+    checkpoints: Mapping[str, Path],
+    labels: Sequence[str],
+    sequences: Sequence[str],
+    out: Path,
+    perturb: str = "",
+    robustness: bool = False,
+    device: str = "cpu",
+    reset_every: int = 0,
+    seed: int = 0,
+) -> dict:
+    """Evaluate each named checkpoint on the sequences and write every artifact; returns the summary
+    {tables, latency, plots, robustness, table_md} (also in out/metrics.json, out/table.md)."""
+    import torch
+
+    from trainer.checkpoint import load_model
+    from trainer.config import from_dict
+    from trainer.evaluate import evaluate_sequence, metrics_table, sequence_records
+    from trainer.perturb import parse_perturbations
+
+    out.mkdir(parents=True, exist_ok=True)
+    records = {s: sequence_records(labels, s) for s in sequences}
+    torch_device = torch.device(device)
+    summary: dict = {"tables": {}, "latency": {}, "plots": [], "robustness": {}, "perturbation": perturb}
+    for name, path in checkpoints.items():
+        model, ckpt = load_model(path)
+        data, motion = from_dict(ckpt["train_config"]).data, np.asarray(ckpt["mean_motion"])
+        run = functools.partial(
+            evaluate_sequence,
+            model,
+            data=data,
+            mean_motion=motion,
+            device=torch_device,
+            seed=seed,
+            reset_every=reset_every,
+        )
+        results = [run(records[s], perturbations=parse_perturbations(perturb)) for s in sequences]
+        for result in results:
+            write_poses(out / name, result)
+            summary["plots"] += [str(p) for p in plot_sequence(out / name, result, name)]
+        summary["tables"][name] = metrics_table(results)
+        summary["latency"][name] = latency_summary([ms for r in results for ms in r.latency_ms])
+        if robustness:
+            summary["robustness"][name] = robustness_table(run, records, sequences)
+    summary["table_md"] = format_table(summary["tables"])
+    if robustness:
+        summary["table_md"] += "\n\n" + format_robustness(summary["robustness"])
+    (out / "table.md").write_text(summary["table_md"] + "\n")
+    write_json(out / "metrics.json", summary)
+    return summary
+
+
+def comparisons(tables: Mapping[str, dict], baselines: Sequence[str]) -> list[tuple[str, str, float, float, bool]]:
+    """(model, baseline, model t_rel, baseline t_rel, model better) for each model and baseline,
+    on the mean-over-sequences t_rel; a nan figure is never better."""
+    rows = []
+    for model, table in tables.items():
+        ours = table["deepvio"]["mean"]["t_rel"]
+        for baseline in baselines:
+            if baseline not in table:
+                raise ValueError(f"no baseline {baseline!r}; the table has {', '.join(table)}")
+            theirs = table[baseline]["mean"]["t_rel"]
+            better = bool(np.isfinite(ours) and (not np.isfinite(theirs) or ours < theirs))
+            rows.append((model, baseline, ours, theirs, better))
+    return rows
+
+
+def robustness_table(run, records: Mapping[str, list], sequences: Sequence[str]) -> dict:
+    """Mean-over-sequences t_rel / r_rel of the model and IMU-only for the clean data and each test."""
+    from trainer.evaluate import metrics_table
+    from trainer.perturb import parse_perturbations
+
+    table = {}
+    for spec in ("",) + ROBUSTNESS:
+        perturbations = parse_perturbations(spec)
+        results = [run(records[s], perturbations=perturbations) for s in sequences]
+        methods = metrics_table(results)
+        label = perturbations[0].label if perturbations else "clean"
+        table[label] = {m: methods[m]["mean"] for m in ("deepvio", "imu-only") if m in methods}
+    return table
+
+
+def format_robustness(tables: Mapping[str, dict]) -> str:
+    """Markdown: one row per model, method and test (the paper's Table IV)."""
+    lines = ["| model | test | method | t_rel | r_rel |", "|---|---|---|---|---|"]
+    for model, table in tables.items():
+        for test, methods in table.items():
+            for method, v in methods.items():
+                lines.append(f"| {model} | {test} | {method} | {_cell(v['t_rel'])} | {_cell(v['r_rel'])} |")
+    return "\n".join(lines)
