@@ -8,7 +8,7 @@ TORCH_SPEC ?= torch==2.13.0
 DATA ?= datasets/synthetic
 REALDATA ?= $(wildcard ../shared/realdata)
 
-.PHONY: all setup test demo train lint bench clean
+.PHONY: all setup test demo train ablation lint bench clean
 
 all: test
 
@@ -43,15 +43,27 @@ DEMO_LABELS ?= labels/demo
 DEMO_RUNS ?= runs/demo
 DEMO_CAMERA := --width 640 --height 192 --fx 370 --fy 370 --cx 320 --cy 95
 demo: setup
-	$(VENV)/bin/labelgen synth --out $(DATA)/train $(DEMO_CAMERA) --frames 600 --seed 1 -j 2
+	$(VENV)/bin/labelgen synth --out $(DATA)/street_a $(DEMO_CAMERA) --frames 600 --seed 1 -j 2
+	$(VENV)/bin/labelgen synth --out $(DATA)/street_b $(DEMO_CAMERA) --frames 300 --seed 3 -j 2
 	$(VENV)/bin/labelgen synth --out $(DATA)/heldout $(DEMO_CAMERA) --frames 300 --seed 2 -j 2
-	$(VENV)/bin/labelgen synthetic --root $(DATA) --seq train,heldout --out $(DEMO_LABELS) \
+	$(VENV)/bin/labelgen synthetic --root $(DATA) --seq street_a,street_b,heldout --out $(DEMO_LABELS) \
 		--width 320 --height 128 -j 2
 	$(VENV)/bin/labelgen inspect $(DEMO_LABELS) --png $(DEMO_RUNS)/pairs --pairs 0,100,200 \
 		--plot $(DEMO_RUNS)/label_trajectory.png
 	$(VENV)/bin/trainer train --config configs/demo.yaml --labels $(DEMO_LABELS) --out $(DEMO_RUNS)/train
 	$(VENV)/bin/trainer eval --ckpt VIO-U=$(DEMO_RUNS)/train/best.pt --labels $(DEMO_LABELS) --seq heldout \
 		--out $(DEMO_RUNS)/eval --expect-better imu-only,constant-velocity
+
+# The paper's ablation (Fig. 8) on the demo's labels: VO-F (vision only), VIO-N (no status update)
+# and VIO-U trained with the same settings, evaluated in one table, with the Table IV robustness tests.
+ablation: setup
+	$(VENV)/bin/trainer train --config configs/demo.yaml --labels $(DEMO_LABELS) --out $(DEMO_RUNS)/vo-f \
+		--set model.use_imu=false --set model.status_update=false
+	$(VENV)/bin/trainer train --config configs/demo.yaml --labels $(DEMO_LABELS) --out $(DEMO_RUNS)/vio-n \
+		--set model.status_update=false
+	$(VENV)/bin/trainer eval --ckpt VO-F=$(DEMO_RUNS)/vo-f/best.pt --ckpt VIO-N=$(DEMO_RUNS)/vio-n/best.pt \
+		--ckpt VIO-U=$(DEMO_RUNS)/train/best.pt --labels $(DEMO_LABELS) --seq heldout --out $(DEMO_RUNS)/ablation \
+		--robustness
 
 # The paper's KITTI training (Adam, batch 32, 640x192, 200 epochs, 00-08 without 03).
 LABELS ?= labels/kitti
@@ -69,6 +81,7 @@ bench: setup
 	$(PY) bench/throughput.py
 	DEEPVIO_REALDATA="$${DEEPVIO_REALDATA:-$(abspath $(REALDATA))}" $(PY) bench/label_accuracy.py
 	$(PY) bench/train.py
+	$(PY) bench/latency.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -1,11 +1,14 @@
 # The demo's training run (make demo): the small network on synthetic KITTI-like labels at 320x128,
 # sized for a few minutes on two CPU cores. Everything not set here is the paper's default.
 labels: [labels/demo]
-sequences: train
+sequences: street_a,street_b
 out: runs/demo/train
 preset: small
 model:
   in_channels: 2          # grey pairs, as labelgen writes by default
+loss:                     # the paper publishes no beta; 0.1 weighs rotation (~0.01 rad/pair) against
+  beta_imu: 0.1           # translation (~1 m/pair) enough for the networks to learn turns
+  beta_vio: 0.1
 batch_size: 8
 steps: 800
 lr: 0.001
@@ -16,4 +19,4 @@ data:
   window: 4
   workers: 1
   val_fraction: 0.05
-  flip: 0.0
+  flip: 0.5               # left and right turns equally often (the held-out street turns left)

@@ -28,7 +28,7 @@ def invoke(cli, args: list[str]) -> str:
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("demo")
-    for name, frames, seed in (("train", 260, 1), ("heldout", 140, 2)):
+    for name, frames, seed in (("street_a", 200, 1), ("street_b", 100, 3), ("heldout", 140, 2)):
         invoke(labelgen, ["synth", "--out", str(root / "data" / name), *CAMERA, "--frames", str(frames),
                           "--seed", str(seed), "-j", "2"])  # fmt: skip
     labels = ["synthetic", "--root", str(root / "data"), "--out", str(root / "labels"), "-j", "2"]

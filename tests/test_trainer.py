@@ -113,6 +113,7 @@ def test_training_writes_logs_checkpoints_and_keeps_the_best(trainer_labels, tmp
 def test_bf16_autocast_step_on_cpu(trainer_labels, tmp_path):
     result = train(from_dict(small_config(trainer_labels, tmp_path, steps=2, precision="bf16")))
     assert all(np.isfinite(v) for v in result.train.values())
+    assert result.best == tmp_path / "best.pt" and not np.isfinite(result.best_val)  # no validation: the last
 
 
 def windows_seen(shards, rank: int, world: int, workers: int) -> list[tuple]:

@@ -16,6 +16,7 @@ import contextlib
 import logging
 import math
 import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -243,6 +244,11 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
         if step % ckpt_every == 0 or step in (total, stop):
             save(out / "last.pt", config, core, optimizer, scheduler, scaler, step, best, ctx, **extra)
     run_log.close()
+    if not math.isfinite(best) and ctx.main and step == total:
+        log.warning(
+            "no validation windows (data.val_fraction %s): best.pt is the last checkpoint", config.data.val_fraction
+        )
+        shutil.copyfile(out / "last.pt", out / "best.pt")
     best_path = out / "best.pt" if (out / "best.pt").is_file() else None
     return Result(step, last_terms, best, out / "last.pt", best_path)
 
