@@ -47,9 +47,7 @@ def main() -> None:
         ("small 320x128 grey", ModelConfig.small(in_channels=2)),
     ):
         ms = latency_ms(config, device, args.calls)
-        print(
-            f"{args.device} {name}: {ms:.2f} ms per frame (median of {args.calls} calls, batch 1)"
-        )
+        print(f"{args.device} {name}: {ms:.2f} ms per frame (median of {args.calls} calls, batch 1)")
 
 
 if __name__ == "__main__":

@@ -95,7 +95,7 @@ def bench_labels(root: Path, frames: int) -> Path:
     from labelgen.cli import main
     from labelgen.synth.sequence import SynthConfig, render_sequence
 
-    render_sequence(SynthConfig.preset("kitti", frames=frames, seed=4), root / "data" / "s", workers=2)
+    render_sequence(SynthConfig.preset("kitti", frames=frames, seed=4, colour=True), root / "data" / "s", workers=2)
     args = ["synthetic", "--root", str(root / "data"), "--out", str(labels), "--colour", "-j", "2"]
     result = CliRunner().invoke(main, [*args, "--shard-size", "20"])
     if result.exit_code:
@@ -129,22 +129,29 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=0)
     parser.add_argument("--data", type=Path, default=ROOT / "datasets" / "synthetic" / "bench_trainer")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--loader-only", action="store_true", help="skip the training steps")
     args = parser.parse_args()
     precisions = args.precisions.split(",") if args.precisions else (
         ["fp32", "bf16"] if args.device == "cpu" else ["fp32", "bf16", "fp16"]
     )  # fmt: skip
-    rows = [measured_in_child(args.batch, p, args.steps, args.device, args.threads) for p in precisions]
+    rows = (
+        []
+        if args.loader_only
+        else [measured_in_child(args.batch, p, args.steps, args.device, args.threads) for p in precisions]
+    )
     for r in rows:
         print(f"{r['device']} {r['precision']}: batch {r['batch']} at 640x192, {r['s_per_step']:.2f} s/step, "
               f"{r['samples_per_s']:.2f} samples/s, peak memory {r['peak_gib']:.2f} GiB")  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         labels = bench_labels(args.data if args.data else Path(tmp), frames=81)
         loader = loader_rate(labels, args.batch, workers=2, batches=8)
+    print(f"loader, 2 workers, 640x192 RGB: {loader:.1f} pairs/s")
+    if not rows:
+        return
     fastest = max(r["samples_per_s"] for r in rows)
     ratio = loader / fastest
     verdict = "met" if ratio >= 10 else "MISSED"
-    print(f"loader, 2 workers, 640x192 RGB: {loader:.1f} pairs/s = {ratio:.1f}x the fastest training step "
-          f"({fastest:.2f} samples/s); target >= 10x: {verdict}")  # fmt: skip
+    print(f"loader: {ratio:.1f}x the fastest training step ({fastest:.2f} samples/s); target >= 10x: {verdict}")
     if args.json:
         print(json.dumps({"steps": rows, "loader_pairs_per_s": loader, "loader_ratio": ratio}))
 
