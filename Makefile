@@ -48,7 +48,7 @@ demo: setup
 	$(VENV)/bin/labelgen synth --out $(DATA)/heldout $(DEMO_CAMERA) --frames 300 --seed 2 -j 2
 	$(VENV)/bin/labelgen synthetic --root $(DATA) --seq street_a,street_b,heldout --out $(DEMO_LABELS) \
 		--width 320 --height 128 -j 2
-	$(VENV)/bin/labelgen inspect $(DEMO_LABELS) --png $(DEMO_RUNS)/pairs --pairs 0,100,200 \
+	$(VENV)/bin/labelgen inspect $(DEMO_LABELS) --seq street_a --png $(DEMO_RUNS)/pairs --pairs 0,100,200 \
 		--plot $(DEMO_RUNS)/label_trajectory.png
 	$(VENV)/bin/trainer train --config configs/demo.yaml --labels $(DEMO_LABELS) --out $(DEMO_RUNS)/train
 	$(VENV)/bin/trainer eval --ckpt VIO-U=$(DEMO_RUNS)/train/best.pt --labels $(DEMO_LABELS) --seq heldout \

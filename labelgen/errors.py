@@ -51,3 +51,7 @@ class ConfigError(LabelgenError):
 
 class ShardFormatError(LabelgenError):
     """A label shard is missing, truncated, corrupt, of another schema version, or lacks a field."""
+
+
+class MetricsError(LabelgenError):
+    """Two trajectories cannot be compared: no common timestamps, unequal lengths, degenerate alignment."""

@@ -88,3 +88,9 @@ def interpolate_poses(t_query: np.ndarray, t_keys: np.ndarray, T_keys: np.ndarra
         for k in range(3):
             out[inside, k, 3] = np.interp(tq, t_keys, T_keys[:, k, 3])
     return out, inside
+
+
+def trajectory_distances(poses: np.ndarray) -> np.ndarray:
+    """(N,) cumulative path length (m) along the camera centres."""
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(steps)])

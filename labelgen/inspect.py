@@ -12,8 +12,9 @@ import cv2
 import numpy as np
 
 from labelgen.errors import LabelgenError, ShardFormatError
-from labelgen.metrics import chain, write_kitti, write_tum
+from labelgen.metrics import chain
 from labelgen.shards import flow_to_rgb, iter_records, read_info, verify_shard
+from labelgen.trajectory_io import write_kitti, write_tum
 
 SUFFIXES = (".mcap", ".npz")
 

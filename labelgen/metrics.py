@@ -1,4 +1,5 @@
-"""Trajectory metrics, numpy only: the KITTI devkit's t_rel / r_rel, evo's APE and RPE, pose files.
+"""Trajectory metrics, numpy only: the KITTI devkit's t_rel / r_rel with its breakdowns, and one evaluation
+(devkit, APE, RPE) as ``trainer metrics`` prints it.
 
 KITTI devkit: a faithful port of ``evaluate_odometry.cpp``: segment lengths
 100..800 m starting every 10 frames, distances along the GROUND TRUTH, the
@@ -11,27 +12,19 @@ rigid R^T shortcut: pose files are printed to ~9 digits and are not exactly
 orthonormal, and the rotation error of near-identity segments (acos of a
 trace close to 3) is sensitive to it. On ORB-SLAM2 / KITTI 00 the general
 inverse gives the devkit's r_rel 0.253352 deg/100 m to 1e-4; the rigid
-shortcut gives 0.25356.
-
-evo (``evo_ape`` / ``evo_rpe``): Umeyama SE(3) / Sim(3) alignment of the
-estimate's positions onto the ground truth, the APE translation error, and
-the RPE E = inv(inv(gt_i) gt_j) (inv(est_i) est_j) over pairs picked by
-frame step or travelled path, with evo's rigid inverses and its statistics.
-
-Pose files: KITTI (12 numbers per line) and TUM (t x y z qx qy qz qw) are read
-by the dataset readers after a line-by-line check here that names the file
-and line of a malformed row; TUM pairs are associated by timestamp as evo does.
+shortcut gives 0.25356. APE / RPE: labelgen.evo_metrics; pose files:
+labelgen.trajectory_io.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from labelgen.errors import DatasetError, LabelgenError
-from labelgen.geometry import inv_T, linear, relative_pose
+from labelgen.evo_metrics import ErrorStats, ape, rpe
+from labelgen.geometry import trajectory_distances
+from labelgen.trajectory_io import Trajectory, matched_poses
 
 LENGTHS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)  # m
 STEP = 10  # frames between segment starts
@@ -62,12 +55,6 @@ class SegmentErrors:
         return float(np.degrees(self.r_err.mean()) * 100.0) if len(self) else float("nan")
 
 
-def trajectory_distances(poses: np.ndarray) -> np.ndarray:
-    """(N,) cumulative path length (m) along the camera centres."""
-    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
-    return np.concatenate([[0.0], np.cumsum(steps)])
-
-
 def kitti_segment_errors(gt: np.ndarray, est: np.ndarray, dtype=np.float64) -> SegmentErrors:
     """Devkit segment errors of est against gt, both (N, 4, 4) with the same N, computed in dtype."""
     if gt.shape != est.shape or gt.ndim != 3 or gt.shape[1:] != (4, 4):
@@ -96,10 +83,6 @@ def chain(relative: np.ndarray, first: np.ndarray | None = None) -> np.ndarray:
     for k, T in enumerate(relative):
         poses[k + 1] = poses[k] @ T
     return poses
-
-
-class MetricsError(LabelgenError):
-    """Two trajectories cannot be compared: no common timestamps, unequal lengths, degenerate alignment."""
 
 
 # ---------------------------------------------------------------- devkit breakdowns (the tl/rl and ts/rs plot data)
@@ -181,305 +164,6 @@ def combine_sequences(per_sequence: list[SegmentErrors]) -> CombinedErrors:
         float(np.mean(r_rels)) if evaluated else float("nan"),
         len(evaluated),
     )
-
-
-# ---------------------------------------------------------------- alignment and statistics
-
-
-@dataclass(frozen=True)
-class Similarity:
-    """x_target = scale * R @ x_source + t; R (3, 3), t (3,) in m, scale 1.0 for SE(3)."""
-
-    R: np.ndarray
-    t: np.ndarray
-    scale: float
-
-    def apply_points(self, points: np.ndarray) -> np.ndarray:
-        """(N, 3) points in the source frame -> (N, 3) in the target frame."""
-        return self.scale * linear(self.R, points) + self.t
-
-    def apply_poses(self, poses: np.ndarray) -> np.ndarray:
-        """(N, 4, 4) poses into the target frame as evo moves them: R @ R_i, scale R p_i + t (stays rigid)."""
-        out = poses.copy()
-        out[:, :3, :3] = self.R @ poses[:, :3, :3]
-        out[:, :3, 3] = self.apply_points(poses[:, :3, 3])
-        return out
-
-
-IDENTITY = Similarity(np.eye(3), np.zeros(3), 1.0)
-
-
-def umeyama(source: np.ndarray, target: np.ndarray, with_scale: bool = False) -> Similarity:
-    """Least-squares similarity taking (N, 3) source points onto (N, 3) target points.
-
-    Umeyama, PAMI 1991: means (eqs. 34-35), variance of the source (36),
-    covariance Sigma = sum (y - mu_y)(x - mu_x)^T / N (38) = U D V^T, S = diag(1, 1, -1)
-    when det(U) det(V) < 0 (43), R = U S V^T (40), scale tr(D S) / sigma_x^2 (42),
-    t = mu_y - scale R mu_x (41).
-    """
-    mu_x, mu_y = source.mean(axis=0), target.mean(axis=0)
-    dx, dy = source - mu_x, target - mu_y
-    U, d, Vt = np.linalg.svd(dy.T @ dx / len(source))  # d: the diagonal of D
-    if np.count_nonzero(d > np.finfo(np.float64).eps) < 2:
-        raise MetricsError(f"cannot align {len(source)} positions: they lie on one point or one line")
-    S = np.diag([1.0, 1.0, -1.0 if np.linalg.det(U) * np.linalg.det(Vt) < 0 else 1.0])
-    R = U @ S @ Vt
-    scale = float(np.trace(np.diag(d) @ S) / np.mean(np.sum(dx**2, axis=1))) if with_scale else 1.0
-    return Similarity(R, mu_y - scale * R @ mu_x, scale)
-
-
-ALIGNMENTS = ("se3", "sim3", "none")
-
-
-def alignment(gt: np.ndarray, est: np.ndarray, method: str) -> Similarity:
-    """The transform taking est (N, 4, 4) onto gt (N, 4, 4) positions: 'se3', 'sim3' (with scale) or 'none'."""
-    if method not in ALIGNMENTS:
-        raise MetricsError(f"unknown alignment '{method}'; expected one of {', '.join(ALIGNMENTS)}")
-    if method == "none":
-        return IDENTITY
-    return umeyama(est[:, :3, 3], gt[:, :3, 3], with_scale=method == "sim3")
-
-
-@dataclass(frozen=True)
-class ErrorStats:
-    """evo's statistics of an error array: rmse, mean, median, std (population), min, max, sse; count."""
-
-    rmse: float
-    mean: float
-    median: float
-    std: float
-    min: float
-    max: float
-    sse: float
-    count: int
-
-    @classmethod
-    def of(cls, errors: np.ndarray) -> ErrorStats:
-        """Statistics of (K,) errors; all nan when K == 0."""
-        if not len(errors):
-            return cls(*[float("nan")] * 7, count=0)
-        sse = float(np.sum(errors**2))
-        figures = (np.sqrt(sse / len(errors)), errors.mean(), np.median(errors), errors.std(), errors.min())
-        return cls(*(float(x) for x in figures), float(errors.max()), sse, len(errors))
-
-
-# ---------------------------------------------------------------- APE and RPE
-
-
-@dataclass(frozen=True)
-class Ape:
-    """Absolute position error after alignment: errors (N,) in m, and the alignment applied to est."""
-
-    errors: np.ndarray
-    alignment: Similarity
-
-    @property
-    def stats(self) -> ErrorStats:
-        return ErrorStats.of(self.errors)
-
-
-def ape(gt: np.ndarray, est: np.ndarray, align: str = "se3") -> Ape:
-    """evo_ape's translation part: |p_gt - p_est'| per pose, est' = est aligned onto gt (see alignment)."""
-    transform = alignment(gt, est, align)
-    return Ape(np.linalg.norm(transform.apply_points(est[:, :3, 3]) - gt[:, :3, 3], axis=1), transform)
-
-
-RPE_UNITS = ("frames", "m")
-
-
-def pairs_by_frames(n: int, delta: int) -> np.ndarray:
-    """evo's consecutive pairs every delta frames (filter_pairs_by_index): (P, 2) (0, d), (d, 2d), ..."""
-    ids = np.arange(0, n, delta)
-    return np.column_stack([ids[:-1], ids[1:]]).astype(np.int64)
-
-
-def pairs_by_path(poses: np.ndarray, delta: float, start_at_first_pose: bool = False) -> np.ndarray:
-    """evo's consecutive pairs by travelled path (filter_pairs_by_path, all_pairs=False), (P, 2).
-
-    The path is summed from pose 0; each pose where it reaches delta (m) becomes a pair
-    end and restarts the sum from zero. evo uses these poses only, so its first pair
-    starts at the first of them and the stretch from pose 0 is left out; with
-    start_at_first_pose pose 0 is a pair start too, giving one more pair.
-    """
-    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)  # (N - 1,) m
-    ids, travelled = ([0] if start_at_first_pose else []), 0.0
-    for i, step in enumerate(steps, start=1):
-        travelled += step
-        if travelled >= delta:
-            ids.append(i)
-            travelled = 0.0
-    return np.array(list(zip(ids[:-1], ids[1:], strict=True)), dtype=np.int64).reshape(-1, 2)
-
-
-@dataclass(frozen=True)
-class Rpe:
-    """Relative pose error: pairs (P, 2) of pose indices (i, j) and translation errors (P,) in m."""
-
-    pairs: np.ndarray
-    errors: np.ndarray
-
-    @property
-    def stats(self) -> ErrorStats:
-        return ErrorStats.of(self.errors)
-
-
-def relative_errors(gt: np.ndarray, est: np.ndarray, pairs: np.ndarray) -> np.ndarray:
-    """|t(E)| (P,) m for E = inv(inv(gt_i) gt_j) (inv(est_i) est_j) (evo's RPE.rpe_base, rigid inverses)."""
-    i, j = pairs[:, 0], pairs[:, 1]
-    E = inv_T(relative_pose(gt[i], gt[j])) @ relative_pose(est[i], est[j])  # (P, 4, 4)
-    return np.linalg.norm(E[:, :3, 3], axis=1)
-
-
-def rpe(gt: np.ndarray, est: np.ndarray, delta: float, unit: str = "frames", start_at_first_pose: bool = False) -> Rpe:
-    """evo_rpe's translation part over consecutive pairs delta frames or delta m apart (path of est, as evo).
-
-    gt, est: (N, 4, 4) T_world_cam of the same frames. start_at_first_pose: see pairs_by_path.
-    """
-    if unit not in RPE_UNITS:
-        raise MetricsError(f"unknown RPE unit '{unit}'; expected one of {', '.join(RPE_UNITS)}")
-    if unit == "frames":
-        if delta < 1 or delta != int(delta):
-            raise MetricsError(f"an RPE delta in frames must be a whole number >= 1, found {delta}")
-        pairs = pairs_by_frames(len(est), int(delta))
-    else:
-        if not delta > 0:
-            raise MetricsError(f"an RPE delta in metres must be positive, found {delta}")
-        pairs = pairs_by_path(est, delta, start_at_first_pose)
-    return Rpe(pairs, relative_errors(gt, est, pairs))
-
-
-# ---------------------------------------------------------------- pose files
-
-
-@dataclass(frozen=True)
-class Trajectory:
-    """Poses read from a file: poses (N, 4, 4) T_world_cam, t_ns (N,) int64 (None for KITTI files), path."""
-
-    poses: np.ndarray
-    t_ns: np.ndarray | None
-    path: Path
-
-
-def _data_lines(path: Path, columns: str) -> list[int]:
-    """Line numbers (1-based) of the data rows, after checking each holds the named columns as finite numbers.
-
-    Blank lines and lines starting with '#' are skipped.
-    """
-    if not path.is_file():
-        raise DatasetError("trajectory file is missing", path)
-    names, lines = columns.split(), []
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
-        fields = line.split()
-        if not fields or fields[0].startswith("#"):
-            continue
-        if len(fields) != len(names):
-            raise DatasetError(f"line {n}: expected {len(names)} numbers '{columns}', found {len(fields)}", path)
-        for name, text in zip(names, fields, strict=True):
-            if not _is_finite_number(text):
-                raise DatasetError(f"line {n}: expected a number for {name}, found '{text}'", path)
-        lines.append(n)
-    if not lines:
-        raise DatasetError(f"no poses: expected rows of '{columns}'", path)
-    return lines
-
-
-def _is_finite_number(text: str) -> bool:
-    try:
-        return bool(np.isfinite(float(text)))
-    except ValueError:
-        return False
-
-
-def read_kitti_trajectory(path: Path) -> Trajectory:
-    """KITTI pose file (row-major 3x4 T_world_cam, 12 numbers per line); malformed lines raise naming the line."""
-    from labelgen.readers.kitti import read_kitti_poses
-
-    path = Path(path)
-    _data_lines(path, "r11 r12 r13 tx r21 r22 r23 ty r31 r32 r33 tz")
-    return Trajectory(read_kitti_poses(path), None, path)
-
-
-def read_tum_trajectory(path: Path) -> Trajectory:
-    """TUM trajectory 't_s tx ty tz qx qy qz qw' with strictly increasing times; errors name the line."""
-    from labelgen.readers.euroc import read_tum_trajectory as read_tum_rows
-
-    path = Path(path)
-    lines = _data_lines(path, "t_s tx ty tz qx qy qz qw")
-    t_ns, poses = read_tum_rows(path)
-    late = np.flatnonzero(np.diff(t_ns) <= 0)
-    if len(late):
-        raise DatasetError(f"line {lines[late[0] + 1]}: times must increase strictly", path)
-    return Trajectory(poses, t_ns, path)
-
-
-TRAJECTORY_READERS = {"kitti": read_kitti_trajectory, "tum": read_tum_trajectory}
-
-
-def read_trajectory(path: Path, fmt: str) -> Trajectory:
-    """A pose file in the named format ('kitti' or 'tum')."""
-    if fmt not in TRAJECTORY_READERS:
-        raise DatasetError(f"unknown trajectory format '{fmt}'; expected one of {', '.join(TRAJECTORY_READERS)}")
-    return TRAJECTORY_READERS[fmt](Path(path))
-
-
-def write_kitti(path: Path, poses: np.ndarray) -> None:
-    """(N, 4, 4) T_world_cam as a KITTI pose file: the top 3x4 of each pose, row-major, on one line."""
-    np.savetxt(path, poses[:, :3, :].reshape(len(poses), 12), fmt="%.9e")
-
-
-def write_tum(path: Path, t_ns: np.ndarray, poses: np.ndarray) -> None:
-    """(N,) int64 ns times and (N, 4, 4) T_world_cam as TUM 't_s tx ty tz qx qy qz qw', times exact to the ns."""
-    from scipy.spatial.transform import Rotation
-
-    q = Rotation.from_matrix(poses[:, :3, :3]).as_quat()  # (N, 4) x y z w
-    lines = ["# timestamp tx ty tz qx qy qz qw"]
-    for t, T, qi in zip(t_ns, poses, q, strict=True):
-        stamp = f"{t // 1_000_000_000}.{t % 1_000_000_000:09d}"  # exact ns, no float rounding
-        lines.append(stamp + " " + " ".join(f"{x:.9f}" for x in (*T[:3, 3], *qi)))
-    Path(path).write_text("\n".join(lines) + "\n")
-
-
-# ---------------------------------------------------------------- association
-
-
-def _nearest(query: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For each query (Q,) the index of the nearest of the increasing keys (K,), and |difference|; ties go left."""
-    right = np.clip(np.searchsorted(keys, query), 0, len(keys) - 1)
-    left = np.maximum(right - 1, 0)
-    use_left = np.abs(query - keys[left]) <= np.abs(keys[right] - query)
-    index = np.where(use_left, left, right)
-    return index, np.abs(keys[index] - query)
-
-
-def associate(t_ref_ns: np.ndarray, t_est_ns: np.ndarray, max_diff_s: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
-    """Indices (i_ref, i_est) of matched poses, as evo's sync.associate_trajectories (no time offset).
-
-    Each time of the shorter list takes the nearest time of the longer one when they are
-    at most max_diff_s apart; each kept time of the longer list then takes its nearest
-    time of the shorter one. Both time arrays: (N,) int64 ns, strictly increasing.
-    """
-    max_diff_ns = round(max_diff_s * 1e9)
-    est_longer = len(t_est_ns) > len(t_ref_ns)
-    short, long = (t_ref_ns, t_est_ns) if est_longer else (t_est_ns, t_ref_ns)
-    in_long, diff = _nearest(short, long)
-    in_long = in_long[diff <= max_diff_ns]
-    in_short, _ = _nearest(long[in_long], short)
-    return (in_short, in_long) if est_longer else (in_long, in_short)
-
-
-def matched_poses(gt: Trajectory, est: Trajectory, max_diff_s: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
-    """(M, 4, 4) gt and est poses of the same frames: associated by time, else one pose per line of each file."""
-    if gt.t_ns is not None and est.t_ns is not None:
-        i_gt, i_est = associate(gt.t_ns, est.t_ns, max_diff_s)
-        if not len(i_gt):
-            raise MetricsError(f"no time in {est.path} is within {max_diff_s} s of a time in {gt.path}")
-        return gt.poses[i_gt], est.poses[i_est]
-    if len(gt.poses) != len(est.poses):
-        raise MetricsError(
-            f"{gt.path} has {len(gt.poses)} poses and {est.path} {len(est.poses)}: without timestamps "
-            "the files must hold one pose per frame each (use TUM files to associate by time)"
-        )
-    return gt.poses, est.poses
 
 
 # ---------------------------------------------------------------- one evaluation, as printed by ``trainer metrics``

@@ -12,32 +12,20 @@ import pytest
 from click.testing import CliRunner
 
 from labelgen import se3
-from labelgen.errors import DatasetError
+from labelgen.errors import DatasetError, MetricsError
+from labelgen.evo_metrics import ErrorStats, Similarity, ape, pairs_by_frames, pairs_by_path, rpe, umeyama
 from labelgen.geometry import inv_T, make_T
 from labelgen.metrics import (
-    ErrorStats,
-    MetricsError,
     SegmentErrors,
-    Similarity,
-    Trajectory,
-    ape,
-    associate,
     chain,
     combine_sequences,
     concat_segment_errors,
     errors_by_length,
     errors_by_speed,
     kitti_segment_errors,
-    matched_poses,
-    pairs_by_frames,
-    pairs_by_path,
-    read_trajectory,
-    rpe,
-    umeyama,
-    write_kitti,
-    write_tum,
 )
 from labelgen.readers.kitti import read_kitti_poses
+from labelgen.trajectory_io import Trajectory, associate, matched_poses, read_trajectory, write_kitti, write_tum
 from trainer.cli import main
 
 

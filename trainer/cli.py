@@ -50,10 +50,11 @@ def metrics(
     """
     from labelgen import metrics as m
     from labelgen.errors import LabelgenError
+    from labelgen.trajectory_io import read_trajectory
 
     deltas = m.DEFAULT_RPE if rpe_delta is None else ((rpe_delta, rpe_unit),)
     try:
-        gt_traj, est_traj = m.read_trajectory(gt, fmt), m.read_trajectory(est, fmt)
+        gt_traj, est_traj = read_trajectory(gt, fmt), read_trajectory(est, fmt)
         result = m.evaluate(gt_traj, est_traj, align=align, rpe_deltas=deltas, max_diff_s=max_diff)
     except LabelgenError as exc:
         raise click.ClickException(str(exc)) from None

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from labelgen.metrics import errors_by_length, kitti_segment_errors, write_kitti, write_tum
+from labelgen.metrics import errors_by_length, kitti_segment_errors
+from labelgen.trajectory_io import write_kitti, write_tum
 from trainer.evaluate import SequenceResult
 
 STYLE = {"gt": ("k", "-"), "deepvio": ("tab:red", "-"), "imu-only": ("tab:blue", "--")}
