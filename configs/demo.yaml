@@ -19,4 +19,5 @@ data:
   window: 4
   workers: 1
   val_fraction: 0.05
+  val_block: 2            # blocks of 8 pairs: the short streets still give 5 % of their windows
   flip: 0.5               # left and right turns equally often (the held-out street turns left)

@@ -139,11 +139,14 @@ def windows_of(records: Iterator[PairLabel], size: int) -> Iterator[list[PairLab
 
 
 def is_validation(sequence: str, first_index: int, config: DataConfig) -> bool:
-    """Deterministic split by blocks of windows (hash of sequence and block number)."""
+    """Deterministic split by blocks of ``val_block`` windows: every (1 / val_fraction)-th block of a
+    sequence is held out, from a per-sequence offset (a hash of its name), so each sequence with at
+    least 1 / val_fraction blocks gives its share and held-out blocks spread along the sequence."""
     if config.val_fraction == 0:
         return False
+    period = max(1, round(1 / config.val_fraction))
     block = first_index // (config.window * config.val_block)
-    return zlib.crc32(f"{sequence}:{block}".encode()) % 10_000 < config.val_fraction * 10_000
+    return (block + zlib.crc32(sequence.encode())) % period == 0
 
 
 class ShardWindows(IterableDataset):
