@@ -28,45 +28,40 @@ def step_rate(batch: int, precision: str, steps: int, device: str, threads: int)
     import torch
 
     from trainer.config import from_dict
-    from trainer.losses import deepvio_loss
     from trainer.models import DeepVIO
-    from trainer.train import autocast
+    from trainer.train import Context, optimise
 
     if threads:
         torch.set_num_threads(threads)
     cfg = from_dict({"precision": precision, "device": device, "batch_size": batch})
-    dev = torch.device(device)
-    model = DeepVIO(cfg.model).to(dev).train()
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
-    scaler = torch.amp.GradScaler(dev.type, enabled=precision == "fp16")
+    ctx = Context(0, 1, torch.device(device))
+    model = DeepVIO(cfg.model).to(ctx.device).train()
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    scaler = torch.amp.GradScaler(ctx.device.type, enabled=precision == "fp16")
     H, W = cfg.model.height, cfg.model.width
     g = torch.Generator().manual_seed(0)
-    frames = torch.randn(batch, 1, 6, H, W, generator=g).to(dev)
-    imu = torch.randn(batch, 1, 11, 6, generator=g).to(dev)
-    flow = torch.randn(batch, 1, 2, H, W, generator=g).to(dev)
-    valid = torch.ones(batch, 1, H, W, dtype=torch.bool, device=dev)
-    se3 = 0.1 * torch.randn(batch, 1, 6, generator=g).to(dev)
-    pairs = torch.ones(batch, 1, dtype=torch.bool, device=dev)
+    data = dict(
+        frames=torch.randn(batch, 1, 6, H, W, generator=g),
+        imu=torch.randn(batch, 1, 11, 6, generator=g),
+        imu_valid=torch.ones(batch, 1, dtype=torch.bool),
+        flow=torch.randn(batch, 1, 2, H, W, generator=g),
+        flow_valid=torch.ones(batch, 1, H, W, dtype=torch.bool),
+        se3=0.1 * torch.randn(batch, 1, 6, generator=g),
+        valid_pair=torch.ones(batch, 1, dtype=torch.bool),
+    )
+    data = {k: v.to(ctx.device) for k, v in data.items()}
     times = []
     for k in range(steps + 1):  # the first step warms up
-        if dev.type == "cuda":
+        if ctx.device.type == "cuda":
             torch.cuda.synchronize()
         start = time.perf_counter()
-        with autocast(cfg, dev):
-            out = model(frames, imu)
-        out = {key: [f.float() for f in v] if key == "flows" else v for key, v in out.items()}
-        out = {key: v.float() if isinstance(v, torch.Tensor) else v for key, v in out.items()}
-        loss = deepvio_loss(out, flow, valid, se3, pairs)["total"]
-        optimizer.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
-        scaler.step(optimizer)
-        scaler.update()
-        if dev.type == "cuda":
+        optimise(model, data, cfg, ctx, optimizer, scaler)  # the training loop's own step
+        if ctx.device.type == "cuda":
             torch.cuda.synchronize()
         if k:
             times.append(time.perf_counter() - start)
     seconds = statistics.median(times)
-    peak = torch.cuda.max_memory_allocated() / 2**30 if dev.type == "cuda" else rss_gib()
+    peak = torch.cuda.max_memory_allocated() / 2**30 if ctx.device.type == "cuda" else rss_gib()
     return {"precision": precision, "batch": batch, "s_per_step": seconds, "samples_per_s": batch / seconds,
             "peak_gib": peak, "steps": steps, "device": device}  # fmt: skip
 

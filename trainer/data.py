@@ -277,7 +277,7 @@ def pair_arrays(r: PairLabel, size: tuple[int, int], flip: bool) -> dict[str, np
     flow = r.flow.astype(np.float32).transpose(2, 0, 1)  # [2 x h x w]
     imu, imu_valid = imu_array(r)
     se3 = r.se3.astype(np.float32)
-    valid = r.valid.copy()
+    valid = r.valid
     if flip:
         frames, flow, valid = (
             frames[..., ::-1],

@@ -93,9 +93,7 @@ def run_model(
         readings = torch.from_numpy(arrays["imu"]).to(device)[None, None] if cfg.use_imu else None
         start = time.perf_counter()
         out = model(frames.to(device)[None, None], readings, bias, hidden)
-        vio.append(out["vio_se3"][0, 0].double().cpu().numpy())
-        if device.type == "cuda":
-            torch.cuda.synchronize()
+        vio.append(out["vio_se3"][0, 0].double().cpu().numpy())  # the copy to the host waits for the device
         latency.append(1000 * (time.perf_counter() - start))
         if cfg.use_imu:
             imu.append(out["imu_se3"][0, 0].double().cpu().numpy())

@@ -144,6 +144,7 @@ def run_evaluation(
 
     out.mkdir(parents=True, exist_ok=True)
     records = {s: sequence_records(labels, s) for s in sequences}
+    perturbations = parse_perturbations(perturb)
     torch_device = torch.device(device)
     summary: dict = {"tables": {}, "latency": {}, "plots": [], "robustness": {}, "perturbation": perturb}
     for name, path in checkpoints.items():
@@ -158,7 +159,7 @@ def run_evaluation(
             seed=seed,
             reset_every=reset_every,
         )
-        results = [run(records[s], perturbations=parse_perturbations(perturb)) for s in sequences]
+        results = [run(records[s], perturbations=perturbations) for s in sequences]
         for result in results:
             write_poses(out / name, result)
             summary["plots"] += [str(p) for p in plot_sequence(out / name, result, name)]
