@@ -28,17 +28,17 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from labelgen.depth import DEPTH_BANDS, DepthBand, band_mask, disparity_to_depth
-from labelgen.disparity import DISPARITY, DisparityConfig, compute_disparity
-from labelgen.flow import camera_points, project_flow, resize_labels, rigid_flow_3d
-from labelgen.geometry import inv_T, relative_pose, rotation_angle_deg
-from labelgen.guess import GUESSES
-from labelgen.metrics import chain, kitti_segment_errors
+from labelgen.core.geometry import inv_T, relative_pose, rotation_angle_deg
+from labelgen.eval.kitti_devkit import chain, kitti_segment_errors
 from labelgen.pipeline import LabelConfig, label_sequence
 from labelgen.readers import open_sequence
 from labelgen.readers.euroc import EurocReader
 from labelgen.readers.kitti import KittiReader
-from labelgen.registration import REGISTRATION
+from labelgen.stages.depth import DEPTH_BANDS, DepthBand, band_mask, disparity_to_depth
+from labelgen.stages.disparity import DISPARITY, DisparityConfig, compute_disparity
+from labelgen.stages.flow import camera_points, project_flow, resize_labels, rigid_flow_3d
+from labelgen.stages.guess import GUESSES
+from labelgen.stages.registration import REGISTRATION
 from labelgen.synth.sequence import SynthConfig, render_sequence
 
 ROOT = Path(__file__).resolve().parent.parent

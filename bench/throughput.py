@@ -15,7 +15,7 @@ from pathlib import Path
 
 from labelgen.config import load_config
 from labelgen.run import OutputFolder, RunProgress, plan_shards, run_jobs
-from labelgen.shards import iter_records
+from labelgen.shards import find_shards, iter_records
 from labelgen.synth.sequence import SynthConfig, render_sequence
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -39,7 +39,7 @@ def label_rate(data: Path, out: Path, workers: int, fmt: str, shard_size: int, i
 
 def stream_rate(folder: Path) -> tuple[float, float]:
     """(records/s decoded on one core, MB per pair on disk) of the shards in folder."""
-    shards = sorted(p for p in folder.iterdir() if p.suffix in (".mcap", ".npz"))
+    shards = find_shards([folder])
     size = sum(p.stat().st_size for p in shards)
     rates = []
     for _ in range(3):

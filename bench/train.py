@@ -103,7 +103,8 @@ def loader_rate(labels: Path, batch: int, workers: int, batches: int) -> float:
     import torch
     from torch.utils.data import DataLoader
 
-    from trainer.data import DataConfig, ShardWindows, find_shards
+    from labelgen.shards import find_shards
+    from trainer.data import DataConfig, ShardWindows
 
     data = DataConfig(window=1, workers=workers, val_fraction=0.0)
     ds = ShardWindows(find_shards([labels]), data, (640, 192), split="train", shuffle=True, repeat=True)

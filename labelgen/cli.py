@@ -163,7 +163,8 @@ def format_synth_summary(s: dict, out: Path) -> str:
 @_friendly
 def info(dataset: str, root: Path, selection: str | None, raw_root: Path | None, imu_mat_dir: Path | None) -> None:
     """Summarise dataset sequences as the readers see them (frames, calibration, IMU, ground truth)."""
-    from labelgen.readers import open_sequence, parse_selection, reader_class
+    from labelgen.core.selection import parse_selection
+    from labelgen.readers import open_sequence, reader_class
 
     names = parse_selection(selection) if selection else reader_class(dataset).sequences(root)
     options = {"raw_root": raw_root, "imu_mat_dir": imu_mat_dir} if dataset == "kitti" else {}
@@ -238,7 +239,8 @@ def _overrides(o: dict) -> dict:
 
 def _label(dataset: str, root: Path, reader_options: dict, o: dict) -> None:
     from labelgen.config import load_config
-    from labelgen.readers import open_sequence, parse_selection, reader_class
+    from labelgen.core.selection import parse_selection
+    from labelgen.readers import open_sequence, reader_class
     from labelgen.report import format_table, sequence_summary
     from labelgen.run import OutputFolder, RunProgress, plan_shards, run_jobs
 

@@ -8,17 +8,13 @@ naming the key. ``config_hash`` identifies the label-affecting part.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import tomllib
-import yaml
-
+from labelgen.core import configtree
+from labelgen.core.configtree import to_dict
 from labelgen.errors import ConfigError
 from labelgen.pipeline import LabelConfig
 
@@ -57,110 +53,17 @@ class RunConfig:
             raise ConfigError(f"flow.width/height: expected at least 16x16, found {flow.width}x{flow.height}")
 
 
-def to_dict(cfg) -> dict:
-    """The config tree as plain JSON-serialisable data."""
-    return json.loads(json.dumps(dataclasses.asdict(cfg)))
-
-
 def config_hash(cfg: RunConfig) -> str:
     """sha256 (16 hex digits) of everything that changes a shard's content."""
     return hashlib.sha256(json.dumps(to_dict(cfg), sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _coerce(value, annotation, key: str):
-    """Check and convert one value against a field annotation (str, int, float, bool, tuple, Optional)."""
-    hints = typing.get_args(annotation)
-    origin = typing.get_origin(annotation)
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in hints:
-            return None
-        inner = [h for h in hints if h is not type(None)]
-        return _coerce(value, inner[0], key)
-    if origin is tuple:
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"{key}: expected a list, found {value!r}")
-        item = hints[0] if hints else float
-        return tuple(_coerce(v, item, key) for v in value)
-    if annotation is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{key}: expected true or false, found {value!r}")
-        return value
-    if annotation is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key}: expected an integer, found {value!r}")
-        return value
-    if annotation is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{key}: expected a number, found {value!r}")
-        return float(value)
-    if annotation is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, found {value!r}")
-        return value
-    raise ConfigError(f"{key}: cannot set a value of type {annotation}")
-
-
-def build(cls, data: dict, prefix: str = ""):
-    """Instantiate dataclass cls from nested dict data, defaults for what is missing."""
-    if not isinstance(data, dict):
-        raise ConfigError(f"{prefix or 'config'}: expected a table of settings, found {data!r}")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        where = f"{prefix}." if prefix else ""
-        raise ConfigError(
-            f"unknown setting {', '.join(where + k for k in unknown)}; expected one of: "
-            + ", ".join(sorted(where + k for k in fields))
-        )
-    values = {}
-    for name, value in data.items():
-        key = f"{prefix}.{name}" if prefix else name
-        hint = hints[name]
-        values[name] = build(hint, value, key) if dataclasses.is_dataclass(hint) else _coerce(value, hint, key)
-    try:
-        return cls(**values)
-    except (ValueError, TypeError) as exc:
-        raise ConfigError(f"{prefix or 'config'}: {exc}") from None
-
-
-def _set_dotted(data: dict, dotted: str, value) -> None:
-    node = data
-    parts = dotted.split(".")
-    for part in parts[:-1]:
-        node = node.setdefault(part, {})
-        if not isinstance(node, dict):
-            raise ConfigError(f"{dotted}: '{part}' is a value, not a table")
-    node[parts[-1]] = value
-
-
-def read_config_file(path: Path) -> dict:
-    """A YAML (.yaml/.yml) or TOML (.toml) file -> dict."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError("config file is missing", path)
-    text = path.read_text()
-    try:
-        if path.suffix == ".toml":
-            return tomllib.loads(text)
-        if path.suffix in (".yaml", ".yml"):
-            return yaml.safe_load(text) or {}
-    except (tomllib.TOMLDecodeError, yaml.YAMLError) as exc:
-        raise ConfigError(f"cannot parse config: {exc}", path) from None
-    raise ConfigError(f"expected a .yaml, .yml or .toml file, found '{path.suffix}'", path)
-
-
 def load_config(path: Path | None = None, overrides: dict | None = None) -> RunConfig:
     """Defaults, then the file, then dotted overrides; validated once."""
-    data = read_config_file(path) if path is not None else {}
-    for dotted, value in (overrides or {}).items():
-        if value is not None:
-            _set_dotted(data, dotted, value)
-    try:
-        cfg = build(RunConfig, data)
-        cfg.validate()
-    except ConfigError as exc:
-        if path is None:
-            raise
-        raise ConfigError(str(exc), path) from None
+    return configtree.load(path, overrides, _make)
+
+
+def _make(data: dict) -> RunConfig:
+    cfg = configtree.build(RunConfig, data)
+    cfg.validate()
     return cfg

@@ -53,5 +53,9 @@ class ShardFormatError(LabelgenError):
     """A label shard is missing, truncated, corrupt, of another schema version, or lacks a field."""
 
 
+class ShardNotFoundError(LabelgenError):
+    """No label shards where some were asked for: a missing path, a folder without shards, a sequence without."""
+
+
 class MetricsError(LabelgenError):
     """Two trajectories cannot be compared: no common timestamps, unequal lengths, degenerate alignment."""

@@ -12,31 +12,15 @@ import cv2
 import numpy as np
 
 from labelgen.errors import LabelgenError, ShardFormatError
-from labelgen.metrics import chain
-from labelgen.shards import flow_to_rgb, iter_records, read_info, verify_shard
-from labelgen.trajectory_io import write_kitti, write_tum
-
-SUFFIXES = (".mcap", ".npz")
-
-
-def shard_paths(path: Path) -> list[Path]:
-    """The shard itself, or every shard of an output folder, in (sequence, first pair) order."""
-    path = Path(path)
-    if path.is_file():
-        return [path]
-    if not path.is_dir():
-        raise LabelgenError("no such shard or output folder", path)
-    shards = [p for p in path.iterdir() if p.suffix in SUFFIXES]
-    if not shards:
-        raise LabelgenError("no shards (.mcap or .npz) in this folder", path)
-    infos = {p: read_info(p) for p in shards}
-    return sorted(shards, key=lambda p: (infos[p].sequence, infos[p].first))
+from labelgen.eval.kitti_devkit import chain
+from labelgen.eval.trajectory_io import write_kitti, write_tum
+from labelgen.shards import find_shards, flow_to_rgb, iter_records, read_info, shard_files, verify_shard
 
 
 def summarise(path: Path) -> dict:
     """Per-sequence figures of a shard or folder: pairs, rejections, fitness, coverage, IMU, ground truth."""
     out: dict[str, dict] = {}
-    for shard in shard_paths(path):
+    for shard in find_shards([path]):
         info = read_info(shard)
         s = out.setdefault(
             info.sequence,
@@ -88,7 +72,7 @@ def verify(path: Path) -> dict[str, list[str]]:
     manifest = {}
     if path.is_dir() and (path / "manifest.json").is_file():
         manifest = json.loads((path / "manifest.json").read_text()).get("shards", {})
-    shards = [path] if path.is_file() else sorted(p for p in path.iterdir() if p.suffix in SUFFIXES)
+    shards = shard_files(path)
     problems = {}
     for shard in shards:
         expected = manifest.get(shard.name, {}).get("records")
@@ -100,7 +84,7 @@ def verify(path: Path) -> dict[str, list[str]]:
 
 def sequence_records(path: Path, sequence: str | None):
     """All records of one sequence, in order (the only sequence when None)."""
-    shards = shard_paths(path)
+    shards = find_shards([path])
     sequences = sorted({read_info(p).sequence for p in shards})
     if sequence is None:
         if len(sequences) != 1:
@@ -201,7 +185,8 @@ def recompute_depth(folder: Path, record) -> np.ndarray | None:
     if not config.is_file():
         return None
     saved = json.loads(config.read_text())
-    from labelgen.config import RunConfig, build
+    from labelgen.config import RunConfig
+    from labelgen.core.configtree import build
     from labelgen.pipeline import frame_geometry
     from labelgen.readers import open_sequence
 

@@ -14,11 +14,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import open3d as o3d
 
-from labelgen import se3
-from labelgen.depth import DEPTH_BANDS, DepthBand, back_project, band_mask, disparity_to_depth
-from labelgen.disparity import DisparityConfig, compute_disparity
+from labelgen.core import se3
+from labelgen.core.geometry import inv_T
 from labelgen.errors import ConfigError
-from labelgen.flow import (
+from labelgen.readers.base import SequenceReader, StereoFrame
+from labelgen.stages.depth import DEPTH_BANDS, DepthBand, back_project, band_mask, disparity_to_depth
+from labelgen.stages.disparity import DisparityConfig, compute_disparity
+from labelgen.stages.flow import (
     FlowConfig,
     camera_points,
     dynamic_mask,
@@ -28,10 +30,8 @@ from labelgen.flow import (
     rigid_consistency,
     rigid_flow_3d,
 )
-from labelgen.geometry import inv_T
-from labelgen.guess import PnpInputs, gyro_rotation, initial_guess
-from labelgen.readers.base import SequenceReader, StereoFrame
-from labelgen.registration import RegistrationConfig, prepare_cloud, quality_gate, register
+from labelgen.stages.guess import PnpInputs, gyro_rotation, initial_guess
+from labelgen.stages.registration import RegistrationConfig, prepare_cloud, quality_gate, register
 
 
 @dataclass(frozen=True)

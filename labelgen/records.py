@@ -13,15 +13,17 @@ from dataclasses import asdict, dataclass, field
 import cv2
 import numpy as np
 
-from labelgen import __version__, se3
-from labelgen.config import RunConfig, to_dict
-from labelgen.flow import resize_labels
-from labelgen.geometry import relative_pose
+from labelgen import __version__
+from labelgen.config import RunConfig
+from labelgen.core import se3
+from labelgen.core.configtree import to_dict
+from labelgen.core.geometry import relative_pose
 from labelgen.pipeline import PairResult, label_sequence
 from labelgen.readers import open_sequence
 from labelgen.readers.base import ImuSamples, StereoFrame
 from labelgen.readers.synthetic import SyntheticReader
 from labelgen.shards import PairLabel, ShardInfo, write_shard
+from labelgen.stages.flow import resize_labels
 
 
 def training_K(K: np.ndarray, size: tuple[int, int], train: tuple[int, int]) -> np.ndarray:

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from labelgen import se3
-from labelgen.geometry import inv_T, rotation_angle_deg
-from labelgen.metrics import chain, kitti_segment_errors
+from labelgen.core import se3
+from labelgen.core.geometry import inv_T, rotation_angle_deg
+from labelgen.eval.kitti_devkit import chain, kitti_segment_errors
 
 
 def sequence_summary(sequence: str, stats: list) -> dict:

@@ -21,7 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from labelgen import __version__
-from labelgen.config import RunConfig, config_hash, to_dict
+from labelgen.config import RunConfig, config_hash
+from labelgen.core.configtree import to_dict
 from labelgen.errors import LabelgenError
 from labelgen.records import ShardStats, label_range
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from labelgen.core.geometry import inv_T, is_rigid, make_T, relative_pose, transform_points
 from labelgen.errors import CalibrationError, ImageError, ImuError
-from labelgen.geometry import inv_T, is_rigid, make_T, relative_pose, transform_points
 from labelgen.readers.euroc import (
     EurocReader,
     read_asl_groundtruth,

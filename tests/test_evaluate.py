@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from labelgen.trajectory_io import read_kitti_trajectory, read_tum_trajectory
+from labelgen.eval.trajectory_io import read_kitti_trajectory, read_tum_trajectory
 from trainer.cli import main
 from trainer.config import from_dict
 from trainer.evaluate import sequence_records

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from labelgen.core.geometry import inv_T, is_rigid, make_T
 from labelgen.errors import CalibrationError, DatasetError, ImageError, ImuError, SequenceSelectionError
-from labelgen.geometry import inv_T, is_rigid, make_T
 from labelgen.readers import open_sequence
 from labelgen.readers.kitti import KittiReader
 

@@ -12,8 +12,8 @@ import pytest
 from scipy.io import savemat
 from scipy.spatial.transform import Rotation
 
+from labelgen.core.geometry import is_rigid, make_T, rotation_angle_deg
 from labelgen.errors import CalibrationError, DatasetError, ImuError, NoImuError
-from labelgen.geometry import is_rigid, make_T, rotation_angle_deg
 from labelgen.readers.kitti_raw import (
     ODOMETRY_TO_RAW,
     KittiRawImu,

@@ -6,11 +6,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import RigidTransform, Rotation
 
-from labelgen import se3
-from labelgen.depth import DepthBand, back_project, band_mask, disparity_to_depth, project
-from labelgen.disparity import DisparityConfig, compute_disparity
+from labelgen.core import se3
+from labelgen.core.geometry import inv_T, make_T
 from labelgen.errors import ConfigError
-from labelgen.flow import (
+from labelgen.readers import open_sequence
+from labelgen.stages.depth import DepthBand, back_project, band_mask, disparity_to_depth, project
+from labelgen.stages.disparity import DisparityConfig, compute_disparity
+from labelgen.stages.flow import (
     FlowConfig,
     camera_points,
     dynamic_mask,
@@ -19,8 +21,6 @@ from labelgen.flow import (
     rigid_consistency,
     rigid_flow_3d,
 )
-from labelgen.geometry import inv_T, make_T
-from labelgen.readers import open_sequence
 from labelgen.synth.sequence import SynthConfig, render_sequence
 
 K = np.array([[300.0, 0.0, 160.0], [0.0, 300.0, 48.0], [0.0, 0.0, 1.0]])

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from labelgen import se3
+from labelgen.core import se3
+from labelgen.core.geometry import inv_T, make_T
 from labelgen.errors import DatasetError, MetricsError
-from labelgen.evo_metrics import ErrorStats, Similarity, ape, pairs_by_frames, pairs_by_path, rpe, umeyama
-from labelgen.geometry import inv_T, make_T
-from labelgen.metrics import (
+from labelgen.eval.evo import ErrorStats, Similarity, ape, pairs_by_frames, pairs_by_path, rpe, umeyama
+from labelgen.eval.kitti_devkit import (
     SegmentErrors,
     chain,
     combine_sequences,
@@ -24,8 +24,8 @@ from labelgen.metrics import (
     errors_by_speed,
     kitti_segment_errors,
 )
+from labelgen.eval.trajectory_io import Trajectory, associate, matched_poses, read_trajectory, write_kitti, write_tum
 from labelgen.readers.kitti import read_kitti_poses
-from labelgen.trajectory_io import Trajectory, associate, matched_poses, read_trajectory, write_kitti, write_tum
 from trainer.cli import main
 
 

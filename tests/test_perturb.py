@@ -8,8 +8,8 @@ from functools import reduce
 import numpy as np
 import pytest
 
-from labelgen import se3
-from labelgen.geometry import make_T, relative_pose, rotation_angle_deg
+from labelgen.core import se3
+from labelgen.core.geometry import make_T, relative_pose, rotation_angle_deg
 from labelgen.shards import PairLabel
 from labelgen.shards.record import record_problems
 from trainer.perturb import Perturbation, apply_perturbations, parse_perturbations

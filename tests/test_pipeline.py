@@ -7,8 +7,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from labelgen import se3
-from labelgen.geometry import inv_T, rotation_angle_deg
+from labelgen.core import se3
+from labelgen.core.geometry import inv_T, rotation_angle_deg
 from labelgen.pipeline import LabelConfig, frame_geometry, label_pair, label_sequence
 from labelgen.readers import open_sequence
 from labelgen.synth.sequence import SynthConfig, render_sequence

@@ -10,9 +10,9 @@ import pytest
 import torch
 from torch import nn
 
-from labelgen.disparity import DisparityConfig, compute_disparity
 from labelgen.errors import ConfigError, ImageError
-from labelgen.psmnet import PSMNet, PsmnetMatcher, concat_cost_volume, load_checkpoint
+from labelgen.stages.disparity import DisparityConfig, compute_disparity
+from labelgen.stages.psmnet import PSMNet, PsmnetMatcher, concat_cost_volume, load_checkpoint
 
 MAX_DISPARITY = 48  # the smallest range the hourglasses take is 16; 48 keeps the 3D part cheap
 SIZE = 256  # the smallest input: branch1 pools 64 x 64 cells of the 1/4-resolution map

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from labelgen.core.geometry import inv_T, make_T, rotation_angle_deg, transform_points
 from labelgen.errors import ConfigError
-from labelgen.geometry import inv_T, make_T, rotation_angle_deg, transform_points
-from labelgen.guess import GUESSES, PnpInputs, gyro_rotation, initial_guess, pnp_guess
 from labelgen.readers.base import ImuSamples
-from labelgen.registration import REGISTRATION, RegistrationConfig, quality_gate, register
+from labelgen.stages.guess import GUESSES, PnpInputs, gyro_rotation, initial_guess, pnp_guess
+from labelgen.stages.registration import REGISTRATION, RegistrationConfig, quality_gate, register
 
 # 1 m forward and 2 deg yaw (about the camera's y axis, which points down).
 T_TRUE = make_T(Rotation.from_euler("y", 2.0, degrees=True).as_matrix(), [0.05, 0.0, 1.0])

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import pytest
 
+from labelgen.core.selection import parse_selection
 from labelgen.errors import SequenceSelectionError
-from labelgen.readers import READERS, parse_selection, reader_class
+from labelgen.readers import READERS, reader_class
 from labelgen.readers.kitti import KittiReader
 
 

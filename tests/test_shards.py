@@ -14,7 +14,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from labelgen import se3
+from labelgen.core import se3
 from labelgen.errors import ShardFormatError
 from labelgen.shards import (
     SCHEMA_VERSION,

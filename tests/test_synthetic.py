@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from labelgen.geometry import inv_T, rotation_angle_deg
-from labelgen.imu import integrate
+from labelgen.core.geometry import inv_T, rotation_angle_deg
+from labelgen.core.imu import integrate
 from labelgen.readers import open_sequence
 from labelgen.synth.sequence import SynthConfig, render_sequence
 

@@ -14,11 +14,12 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from labelgen import se3 as np_se3
-from labelgen.shards import iter_records, write_shard
+from labelgen.core import se3 as np_se3
+from labelgen.errors import ShardNotFoundError
+from labelgen.shards import find_shards, iter_records, write_shard
 from trainer import checkpoint
 from trainer.config import from_dict
-from trainer.data import DataConfig, ShardWindows, check_shards, find_shards, flip_imu, pair_arrays
+from trainer.data import DataConfig, ShardWindows, check_shards, flip_imu, pair_arrays
 from trainer.errors import CheckpointError, DataError
 from trainer.losses import deepvio_loss
 from trainer.models import DeepVIO
@@ -180,7 +181,7 @@ def test_channel_mismatch_and_missing_sequence_name_the_shards(trainer_labels):
     shards = find_shards([trainer_labels])
     with pytest.raises(DataError, match="grey images .* set model.in_channels=2"):
         check_shards(shards, use_imu=True, in_channels=6)
-    with pytest.raises(DataError, match="no shards for sequence"):
+    with pytest.raises(ShardNotFoundError, match="no shards for sequence"):
         find_shards([trainer_labels], ["07"])
 
 

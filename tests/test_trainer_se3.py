@@ -1,4 +1,4 @@
-"""trainer.se3 (torch) against labelgen.se3 (numpy): same convention, same numbers, usable gradients."""
+"""trainer.se3 (torch) against labelgen.core.se3 (numpy): same convention, same numbers, usable gradients."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from labelgen import se3 as ref
+from labelgen.core import se3 as ref
 from trainer import se3
 
 

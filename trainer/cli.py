@@ -48,9 +48,9 @@ def metrics(
     other rates its t_rel / r_rel still hold but its speeds do not. RPE pairs in metres
     follow evo (path of the aligned estimate, consecutive pairs).
     """
-    from labelgen import metrics as m
     from labelgen.errors import LabelgenError
-    from labelgen.trajectory_io import read_trajectory
+    from labelgen.eval import kitti_devkit as m
+    from labelgen.eval.trajectory_io import read_trajectory
 
     deltas = m.DEFAULT_RPE if rpe_delta is None else ((rpe_delta, rpe_unit),)
     try:
@@ -152,10 +152,11 @@ def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_eve
     """
     import logging
 
+    from labelgen.core.selection import parse_selection
     from labelgen.errors import LabelgenError
-    from labelgen.readers import parse_selection
     from trainer.errors import TrainerError
-    from trainer.report import comparisons, run_evaluation
+    from trainer.evaluate import run_evaluation
+    from trainer.report import comparisons
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     checkpoints = dict(_checkpoint(c) for c in ckpts)

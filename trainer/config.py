@@ -2,8 +2,8 @@
 
 ``load_train_config(path, overrides)`` reads YAML or TOML, applies dotted
 overrides (``{"model.use_imu": False}``) and validates once; unknown keys and
-badly typed values raise ConfigError naming the key (labelgen's config
-machinery). ``preset: small`` starts the model from ``ModelConfig.small()``.
+badly typed values raise ConfigError naming the key (labelgen.core.configtree).
+``preset: small`` starts the model from ``ModelConfig.small()``.
 """
 
 from __future__ import annotations
@@ -12,7 +12,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from labelgen.config import _set_dotted, build, read_config_file, to_dict
+from labelgen.core import configtree
+from labelgen.core.configtree import build, set_dotted, to_dict
 from labelgen.errors import ConfigError
 from trainer.data import DataConfig
 from trainer.losses import LossConfig
@@ -86,24 +87,14 @@ class TrainConfig:
 
 def load_train_config(path: Path | None = None, overrides: dict | None = None) -> TrainConfig:
     """Defaults (or the file's preset), then the file, then dotted overrides; validated once."""
-    data = read_config_file(path) if path is not None else {}
-    for dotted, value in (overrides or {}).items():
-        if value is not None:
-            _set_dotted(data, dotted, value)
-    try:
-        cfg = from_dict(data)
-    except ConfigError as exc:
-        if path is None:
-            raise
-        raise ConfigError(str(exc), path) from None
-    return cfg
+    return configtree.load(path, overrides, from_dict)
 
 
 def overridden(cfg: TrainConfig, overrides: dict) -> TrainConfig:
     """cfg with dotted overrides applied, validated."""
     data = cfg.to_dict()
     for dotted, value in overrides.items():
-        _set_dotted(data, dotted, value)
+        set_dotted(data, dotted, value)
     return from_dict(data)
 
 

@@ -36,8 +36,6 @@ from torch.utils.data import IterableDataset, get_worker_info
 from labelgen.shards import PairLabel, iter_records, read_info
 from trainer.errors import DataError
 
-SUFFIXES = (".mcap", ".npz")
-
 
 @dataclass(frozen=True)
 class DataConfig:
@@ -71,35 +69,6 @@ class DataConfig:
         if self.shuffle_buffer < 1 or self.val_block < 1 or self.workers < 0:
             out.append("data.shuffle_buffer and val_block must be >= 1 and workers >= 0")
         return out
-
-
-def find_shards(paths: Sequence[str | Path], sequences: Sequence[str] | None = None) -> list[Path]:
-    """Shard files from files and label folders, in (dataset, sequence, first pair) order.
-
-    sequences: keep only these sequence names (None: all). Raises DataError naming the path when a
-    folder has no shards or a requested sequence has none.
-    """
-    found: list[Path] = []
-    for path in map(Path, paths):
-        if path.is_file():
-            found.append(path)
-        elif path.is_dir():
-            shards = [p for p in path.iterdir() if p.suffix in SUFFIXES]
-            if not shards:
-                raise DataError(f"{path}: no label shards (.mcap or .npz) in this folder; run labelgen first")
-            found += shards
-        else:
-            raise DataError(f"{path}: no such label folder or shard")
-    infos = {p: read_info(p) for p in found}
-    if sequences is not None:
-        missing = sorted(set(sequences) - {i.sequence for i in infos.values()})
-        if missing:
-            have = sorted({i.sequence for i in infos.values()})
-            raise DataError(
-                f"no shards for sequence(s) {', '.join(missing)} in {', '.join(map(str, paths))}; have {have}"
-            )
-        found = [p for p in found if infos[p].sequence in sequences]
-    return sorted(found, key=lambda p: (infos[p].dataset, infos[p].sequence, infos[p].first))
 
 
 def check_shards(shards: Sequence[Path], use_imu: bool, in_channels: int) -> None:

@@ -10,28 +10,34 @@ integrated into a trajectory; so are the baselines on the same pairs:
   constant-velocity  every pair moves by the mean training-label motion (stored in the checkpoint)
 
 and the ground truth from the shards' ``gt_T_prev_cur``. Poses are T_world_cam
-with the first camera at the origin.
+with the first camera at the origin. ``run_evaluation(...)`` is the library entry
+point of ``trainer eval``: every checkpoint on every sequence, the artifacts
+written through :mod:`trainer.report`, optionally the Table IV robustness tests.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from labelgen import se3 as np_se3
-from labelgen.metrics import chain, combine_sequences, kitti_segment_errors
-from labelgen.shards import PairLabel, iter_records
-from trainer.data import DataConfig, find_shards, pair_arrays
+from labelgen.core import se3 as np_se3
+from labelgen.eval.kitti_devkit import chain, combine_sequences, kitti_segment_errors
+from labelgen.shards import PairLabel, find_shards, iter_records
+from trainer.checkpoint import load_model
+from trainer.config import from_dict
+from trainer.data import DataConfig, pair_arrays
 from trainer.errors import DataError
 from trainer.models import DeepVIO
-from trainer.perturb import Perturbation, apply_perturbations
+from trainer.perturb import Perturbation, apply_perturbations, parse_perturbations
+from trainer.report import format_robustness, format_table, latency_summary, plot_sequence, write_json, write_poses
 
 log = logging.getLogger(__name__)
 BASELINES = ("imu-only", "stereo-se3", "constant-velocity")
@@ -149,4 +155,67 @@ def metrics_table(results: Sequence[SequenceResult]) -> dict:
             "mean": {"t_rel": combined.sequence_mean_t_rel, "r_rel": combined.sequence_mean_r_rel},
             "pooled": {"t_rel": combined.pooled_t_rel, "r_rel": combined.pooled_r_rel},
         }
+    return table
+
+
+# The paper's Table IV tests (EuRoC MH05 there): 10 deg mis-calibration, 20 ms offset, 90 % IMU and 50 %
+# camera frames dropped.
+ROBUSTNESS = ("miscalib=10", "imu-offset=20", "imu-drop=0.9", "cam-drop=0.5")
+
+
+def run_evaluation(
+    checkpoints: Mapping[str, Path],
+    labels: Sequence[str],
+    sequences: Sequence[str],
+    out: Path,
+    perturb: str = "",
+    robustness: bool = False,
+    device: str = "cpu",
+    reset_every: int = 0,
+    seed: int = 0,
+) -> dict:
+    """Evaluate each named checkpoint on the sequences and write every artifact; returns the summary
+    {tables, latency, plots, robustness, table_md} (also in out/metrics.json, out/table.md)."""
+    out.mkdir(parents=True, exist_ok=True)
+    records = {s: sequence_records(labels, s) for s in sequences}
+    perturbations = parse_perturbations(perturb)
+    torch_device = torch.device(device)
+    summary: dict = {"tables": {}, "latency": {}, "plots": [], "robustness": {}, "perturbation": perturb}
+    for name, path in checkpoints.items():
+        model, ckpt = load_model(path)
+        data, motion = from_dict(ckpt["train_config"]).data, np.asarray(ckpt["mean_motion"])
+        run = functools.partial(
+            evaluate_sequence,
+            model,
+            data=data,
+            mean_motion=motion,
+            device=torch_device,
+            seed=seed,
+            reset_every=reset_every,
+        )
+        results = [run(records[s], perturbations=perturbations) for s in sequences]
+        for result in results:
+            write_poses(out / name, result)
+            summary["plots"] += [str(p) for p in plot_sequence(out / name, result, name)]
+        summary["tables"][name] = metrics_table(results)
+        summary["latency"][name] = latency_summary([ms for r in results for ms in r.latency_ms])
+        if robustness:
+            summary["robustness"][name] = robustness_table(run, records, sequences)
+    summary["table_md"] = format_table(summary["tables"])
+    if robustness:
+        summary["table_md"] += "\n\n" + format_robustness(summary["robustness"])
+    (out / "table.md").write_text(summary["table_md"] + "\n")
+    write_json(out / "metrics.json", summary)
+    return summary
+
+
+def robustness_table(run, records: Mapping[str, list], sequences: Sequence[str]) -> dict:
+    """Mean-over-sequences t_rel / r_rel of the model and IMU-only for the clean data and each test."""
+    table = {}
+    for spec in ("",) + ROBUSTNESS:
+        perturbations = parse_perturbations(spec)
+        results = [run(records[s], perturbations=perturbations) for s in sequences]
+        methods = metrics_table(results)
+        label = perturbations[0].label if perturbations else "clean"
+        table[label] = {m: methods[m]["mean"] for m in ("deepvio", "imu-only") if m in methods}
     return table

@@ -24,8 +24,8 @@ from numbers import Integral, Real
 
 import numpy as np
 
-from labelgen import se3
-from labelgen.geometry import linear
+from labelgen.core import se3
+from labelgen.core.geometry import linear
 from labelgen.shards import PairLabel
 from labelgen.shards.record import record_problems
 

@@ -9,17 +9,19 @@ Layout under the output folder:
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from labelgen.metrics import errors_by_length, kitti_segment_errors
-from labelgen.trajectory_io import write_kitti, write_tum
-from trainer.evaluate import SequenceResult
+from labelgen.eval.kitti_devkit import errors_by_length, kitti_segment_errors
+from labelgen.eval.trajectory_io import write_kitti, write_tum
+
+if TYPE_CHECKING:
+    from trainer.evaluate import SequenceResult
 
 STYLE = {"gt": ("k", "-"), "deepvio": ("tab:red", "-"), "imu-only": ("tab:blue", "--")}
 STYLE |= {"stereo-se3": ("tab:green", ":"), "constant-velocity": ("tab:grey", "-.")}
@@ -117,64 +119,6 @@ def _clean(x):
     return x
 
 
-# The paper's Table IV tests (EuRoC MH05 there): 10 deg mis-calibration, 20 ms offset, 90 % IMU and 50 %
-# camera frames dropped.
-ROBUSTNESS = ("miscalib=10", "imu-offset=20", "imu-drop=0.9", "cam-drop=0.5")
-
-
-def run_evaluation(
-    checkpoints: Mapping[str, Path],
-    labels: Sequence[str],
-    sequences: Sequence[str],
-    out: Path,
-    perturb: str = "",
-    robustness: bool = False,
-    device: str = "cpu",
-    reset_every: int = 0,
-    seed: int = 0,
-) -> dict:
-    """Evaluate each named checkpoint on the sequences and write every artifact; returns the summary
-    {tables, latency, plots, robustness, table_md} (also in out/metrics.json, out/table.md)."""
-    import torch
-
-    from trainer.checkpoint import load_model
-    from trainer.config import from_dict
-    from trainer.evaluate import evaluate_sequence, metrics_table, sequence_records
-    from trainer.perturb import parse_perturbations
-
-    out.mkdir(parents=True, exist_ok=True)
-    records = {s: sequence_records(labels, s) for s in sequences}
-    perturbations = parse_perturbations(perturb)
-    torch_device = torch.device(device)
-    summary: dict = {"tables": {}, "latency": {}, "plots": [], "robustness": {}, "perturbation": perturb}
-    for name, path in checkpoints.items():
-        model, ckpt = load_model(path)
-        data, motion = from_dict(ckpt["train_config"]).data, np.asarray(ckpt["mean_motion"])
-        run = functools.partial(
-            evaluate_sequence,
-            model,
-            data=data,
-            mean_motion=motion,
-            device=torch_device,
-            seed=seed,
-            reset_every=reset_every,
-        )
-        results = [run(records[s], perturbations=perturbations) for s in sequences]
-        for result in results:
-            write_poses(out / name, result)
-            summary["plots"] += [str(p) for p in plot_sequence(out / name, result, name)]
-        summary["tables"][name] = metrics_table(results)
-        summary["latency"][name] = latency_summary([ms for r in results for ms in r.latency_ms])
-        if robustness:
-            summary["robustness"][name] = robustness_table(run, records, sequences)
-    summary["table_md"] = format_table(summary["tables"])
-    if robustness:
-        summary["table_md"] += "\n\n" + format_robustness(summary["robustness"])
-    (out / "table.md").write_text(summary["table_md"] + "\n")
-    write_json(out / "metrics.json", summary)
-    return summary
-
-
 def comparisons(tables: Mapping[str, dict], baselines: Sequence[str]) -> list[tuple[str, str, float, float, bool]]:
     """(model, baseline, model t_rel, baseline t_rel, model better) for each model and baseline,
     on the mean-over-sequences t_rel; a nan figure is never better."""
@@ -188,21 +132,6 @@ def comparisons(tables: Mapping[str, dict], baselines: Sequence[str]) -> list[tu
             better = bool(np.isfinite(ours) and (not np.isfinite(theirs) or ours < theirs))
             rows.append((model, baseline, ours, theirs, better))
     return rows
-
-
-def robustness_table(run, records: Mapping[str, list], sequences: Sequence[str]) -> dict:
-    """Mean-over-sequences t_rel / r_rel of the model and IMU-only for the clean data and each test."""
-    from trainer.evaluate import metrics_table
-    from trainer.perturb import parse_perturbations
-
-    table = {}
-    for spec in ("",) + ROBUSTNESS:
-        perturbations = parse_perturbations(spec)
-        results = [run(records[s], perturbations=perturbations) for s in sequences]
-        methods = metrics_table(results)
-        label = perturbations[0].label if perturbations else "clean"
-        table[label] = {m: methods[m]["mean"] for m in ("deepvio", "imu-only") if m in methods}
-    return table
 
 
 def format_robustness(tables: Mapping[str, dict]) -> str:

@@ -1,4 +1,4 @@
-"""SE(3) exponential and logarithm in torch, in the project's one convention (labelgen.se3).
+"""SE(3) exponential and logarithm in torch, in the project's one convention (labelgen.core.se3).
 
 Convention: ``se3 = [omega, rho]`` (..., 6), rotation first: ``omega`` is the
 rotation vector (axis * angle, rad) and ``rho`` the se(3) translation part,

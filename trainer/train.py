@@ -25,11 +25,11 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader
 
-from labelgen.readers import parse_selection
-from labelgen.shards import read_info
+from labelgen.core.selection import parse_selection
+from labelgen.shards import find_shards, read_info
 from trainer import checkpoint
 from trainer.config import TrainConfig, from_dict
-from trainer.data import ShardWindows, check_shards, find_shards
+from trainer.data import ShardWindows, check_shards
 from trainer.errors import CheckpointError
 from trainer.evaluate import mean_label_motion
 from trainer.losses import deepvio_loss

@@ -24,8 +24,8 @@ import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation
 
+from labelgen.core.geometry import interpolate_poses, inv_T, is_rigid, make_T
 from labelgen.errors import CalibrationError, DatasetError, ImageError, ImuError
-from labelgen.geometry import interpolate_poses, inv_T, is_rigid, make_T
 from labelgen.readers.base import (
     StereoFrame,
     check_imu_arrays,

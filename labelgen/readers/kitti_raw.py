@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from labelgen.core.geometry import is_rigid, make_T
 from labelgen.errors import CalibrationError, DatasetError, ImuError, NoImuError
-from labelgen.geometry import is_rigid, make_T
 from labelgen.readers.base import ImuSamples, check_imu_arrays, check_index, interval_samples
 
 log = logging.getLogger(__name__)

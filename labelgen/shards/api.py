@@ -7,11 +7,44 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from types import ModuleType
 
-from labelgen.errors import ShardFormatError
+from labelgen.errors import ShardFormatError, ShardNotFoundError
 from labelgen.shards import mcap_format, npz_format
 from labelgen.shards.record import IMAGE_CODECS, PairLabel, ShardInfo, record_problems, shard_problems
 
 FORMATS: dict[str, ModuleType] = {"mcap": mcap_format, "npz": npz_format}
+SUFFIXES = tuple(f".{name}" for name in FORMATS)
+
+
+def shard_files(path: Path) -> list[Path]:
+    """The shard itself, or the shard files (.mcap, .npz) of a folder sorted by name; none is opened."""
+    path = Path(path)
+    return [path] if path.is_file() else sorted(p for p in path.iterdir() if p.suffix in SUFFIXES)
+
+
+def find_shards(paths: Sequence[str | Path], sequences: Sequence[str] | None = None) -> list[Path]:
+    """Shard files from files and label folders, in (dataset, sequence, first pair) order.
+
+    sequences: keep only these sequence names (None: all). Raises ShardNotFoundError naming the path when
+    a path is missing, a folder has no shards or a requested sequence has none.
+    """
+    found: list[Path] = []
+    for path in map(Path, paths):
+        if not path.is_file() and not path.is_dir():
+            raise ShardNotFoundError("no such label folder or shard", path)
+        shards = shard_files(path)
+        if not shards:
+            raise ShardNotFoundError("no label shards (.mcap or .npz) in this folder; run labelgen first", path)
+        found += shards
+    infos = {p: read_info(p) for p in found}
+    if sequences is not None:
+        missing = sorted(set(sequences) - {i.sequence for i in infos.values()})
+        if missing:
+            have = sorted({i.sequence for i in infos.values()})
+            raise ShardNotFoundError(
+                f"no shards for sequence(s) {', '.join(missing)} in {', '.join(map(str, paths))}; have {have}"
+            )
+        found = [p for p in found if infos[p].sequence in sequences]
+    return sorted(found, key=lambda p: (infos[p].dataset, infos[p].sequence, infos[p].first))
 
 
 def write_shard(

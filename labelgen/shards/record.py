@@ -30,7 +30,7 @@ class PairLabel:
 
     T_prev_cur: (4, 4) float64, pose of the current left-rectified camera in
     the previous one; se3: (6,) float64, its log in [omega, rho] order
-    (labelgen.se3). valid_pair is False exactly when reject_reason says why.
+    (labelgen.core.se3). valid_pair is False exactly when reject_reason says why.
     flow: (h, w, 2) float16, pixels at the training resolution (h, w);
     valid, dynamic: (h, w) bool. image_prev, image_cur: (h, w) or (h, w, 3)
     uint8 RGB, the left images at the training resolution.

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from labelgen.geometry import inv_T, linear, make_T, transform_points
+from labelgen.core.geometry import inv_T, linear, make_T, transform_points
 from labelgen.synth.scene import MATERIALS, Scene
 
 TEXTURE_SIZE = 512

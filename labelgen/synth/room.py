@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from labelgen.geometry import make_T
+from labelgen.core.geometry import make_T
 from labelgen.synth.scene import MeshBuilder, MovingObject, Scene, box
 
 ROOM = (12.0, 10.0, 4.0)  # m, x, y, z extent; floor at z = 0, centred in x and y

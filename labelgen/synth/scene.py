@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from labelgen.geometry import make_T
+from labelgen.core.geometry import make_T
 from labelgen.synth.trajectory import Trajectory
 
 # name -> (RGB base colour in [0, 1], texture index, metres per texture tile, contrast)

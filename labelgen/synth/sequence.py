@@ -19,8 +19,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from labelgen import __version__
+from labelgen.core.geometry import inv_T, make_T
 from labelgen.errors import ConfigError
-from labelgen.geometry import inv_T, make_T
 from labelgen.synth import imu as imu_model
 from labelgen.synth import trajectory as traj_mod
 from labelgen.synth import writers

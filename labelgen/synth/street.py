@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from labelgen.geometry import make_T
+from labelgen.core.geometry import make_T
 from labelgen.synth.scene import MeshBuilder, MovingObject, Path, Scene, box, car_mesh
 
 ROAD_HALF = 6.0  # m, road from -6 to +6 around the camera path

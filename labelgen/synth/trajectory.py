@@ -14,7 +14,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation, RotationSpline
 
-from labelgen.geometry import make_T
+from labelgen.core.geometry import make_T
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
 # Camera axes in a body frame with x forward, y left, z up (columns: cam x, y, z).

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from labelgen.geometry import linear
+from labelgen.core.geometry import linear
 
 # Per-dataset depth bands in metres (d1, d2), chosen by bench/label_accuracy.py.
 DEPTH_BANDS: dict[str, tuple[float, float]] = {

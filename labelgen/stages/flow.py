@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from labelgen.depth import pixel_rays
-from labelgen.geometry import inv_T, linear, transform_points
+from labelgen.core.geometry import inv_T, linear, transform_points
+from labelgen.stages.depth import pixel_rays
 
 
 @dataclass(frozen=True)

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from labelgen.core.geometry import inv_T, linear, relative_pose
 from labelgen.errors import MetricsError
-from labelgen.geometry import inv_T, linear, relative_pose
 
 
 @dataclass(frozen=True)

@@ -72,8 +72,8 @@ def sgbm(left: np.ndarray, right: np.ndarray, cfg: DisparityConfig) -> np.ndarra
 
 
 def psmnet(left: np.ndarray, right: np.ndarray, cfg: DisparityConfig) -> np.ndarray:
-    """PSMNet (Chang & Chen 2018) from a checkpoint the user gives (see labelgen.psmnet)."""
-    from labelgen.psmnet import PsmnetMatcher
+    """PSMNet (Chang & Chen 2018) from a checkpoint the user gives (see labelgen.stages.psmnet)."""
+    from labelgen.stages.psmnet import PsmnetMatcher
 
     if cfg.checkpoint is None:
         raise ConfigError("the psmnet disparity backend needs a checkpoint file (disparity.checkpoint)")

@@ -12,8 +12,8 @@ rigid R^T shortcut: pose files are printed to ~9 digits and are not exactly
 orthonormal, and the rotation error of near-identity segments (acos of a
 trace close to 3) is sensitive to it. On ORB-SLAM2 / KITTI 00 the general
 inverse gives the devkit's r_rel 0.253352 deg/100 m to 1e-4; the rigid
-shortcut gives 0.25356. APE / RPE: labelgen.evo_metrics; pose files:
-labelgen.trajectory_io.
+shortcut gives 0.25356. APE / RPE: labelgen.eval.evo; pose files:
+labelgen.eval.trajectory_io.
 """
 
 from __future__ import annotations
@@ -22,9 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from labelgen.evo_metrics import ErrorStats, ape, rpe
-from labelgen.geometry import trajectory_distances
-from labelgen.trajectory_io import Trajectory, matched_poses
+from labelgen.core.geometry import trajectory_distances
+from labelgen.eval.evo import ErrorStats, ape, rpe
+from labelgen.eval.trajectory_io import Trajectory, matched_poses
 
 LENGTHS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)  # m
 STEP = 10  # frames between segment starts

@@ -4,9 +4,9 @@ Convention: ``prev`` (N, 3) are the points of frame t-1 in its left camera
 frame, ``cur`` (M, 3) those of frame t in its own; every transform here is
 ``T_prev_cur`` (4, 4) float64, the pose of the current camera in the previous
 one (``x_prev = T_prev_cur @ x_cur``), so ICP aligns ``cur`` (source) onto
-``prev`` (target). Stereo-se3 is ``labelgen.se3.log(T_prev_cur)``.
+``prev`` (target). Stereo-se3 is ``labelgen.core.se3.log(T_prev_cur)``.
 
-A pair is registered in three steps: an initial guess (:data:`labelgen.guess.GUESSES`), ICP
+A pair is registered in three steps: an initial guess (:data:`labelgen.stages.guess.GUESSES`), ICP
 with a robust kernel, in one or more stages from coarse to fine, behind one
 interface (:data:`REGISTRATION`), and a quality gate (:func:`quality_gate`)
 that flags a doubtful pair; flagged pairs are kept, never dropped.
@@ -35,9 +35,9 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
+from labelgen.core.geometry import is_rigid, rotation_angle_deg
 from labelgen.errors import ConfigError
-from labelgen.geometry import is_rigid, rotation_angle_deg
-from labelgen.guess import guess_strategy
+from labelgen.stages.guess import guess_strategy
 
 _reg = o3d.pipelines.registration
 MIN_POINTS = 10  # fewer points after down-sampling: ICP is skipped and the pair fails the gate

@@ -1,4 +1,4 @@
-"""Initial guesses of T_prev_cur for ICP (see labelgen.registration): identity, constant
+"""Initial guesses of T_prev_cur for ICP (see labelgen.stages.registration): identity, constant
 velocity, the gyro's rotation, and PnP on tracked features.
 
 Each strategy falls back to the next simpler one when its inputs are missing
@@ -14,9 +14,9 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
+from labelgen.core.geometry import inv_T
+from labelgen.core.imu import integrate
 from labelgen.errors import ConfigError
-from labelgen.geometry import inv_T
-from labelgen.imu import integrate
 from labelgen.readers.base import ImuSamples
 
 
