@@ -39,7 +39,8 @@ from labelgen.stages.disparity import DISPARITY, DisparityConfig, compute_dispar
 from labelgen.stages.flow import camera_points, project_flow, resize_labels, rigid_flow_3d
 from labelgen.stages.guess import GUESSES
 from labelgen.stages.registration import REGISTRATION
-from labelgen.synth.sequence import SynthConfig, render_sequence
+from labelgen.synth.config import SynthConfig
+from labelgen.synth.sequence import render_sequence
 
 ROOT = Path(__file__).resolve().parent.parent
 SYNTH = ROOT / "datasets" / "synthetic"

@@ -14,8 +14,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from labelgen.synth.config import SynthConfig
 from labelgen.synth.frame import FrameRenderer
-from labelgen.synth.sequence import SynthConfig
 
 
 def main() -> None:

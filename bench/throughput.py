@@ -14,9 +14,10 @@ import time
 from pathlib import Path
 
 from labelgen.config import load_config
-from labelgen.run import OutputFolder, RunProgress, plan_shards, run_jobs
+from labelgen.run import label_dataset
 from labelgen.shards import find_shards, iter_records
-from labelgen.synth.sequence import SynthConfig, render_sequence
+from labelgen.synth.config import SynthConfig
+from labelgen.synth.sequence import render_sequence
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -24,17 +25,14 @@ ROOT = Path(__file__).resolve().parent.parent
 def label_rate(data: Path, out: Path, workers: int, fmt: str, shard_size: int, image_codec: str | None = None) -> float:
     """pairs/s of labelling the rendered sequence through the KITTI reader (as real KITTI would be:
     odometry layout plus raw oxts IMU, no synthetic ground truth to score)."""
-    from labelgen.readers import open_sequence
-
     cfg = load_config(None, {"format": fmt, "shard_size": shard_size, "image_codec": image_codec})
-    options = {"raw_root": data / "s" / "raw"}
-    reader = open_sequence("kitti", data / "s", "00", **options)
-    jobs = plan_shards("kitti", data / "s", "00", options, len(reader), out, cfg)
     start = time.perf_counter()
-    with OutputFolder(out) as folder:
-        run_jobs(jobs, cfg, folder, workers, RunProgress())
+    summary = label_dataset(
+        "kitti", data / "s", out, sequences=["00"], reader_options={"raw_root": data / "s" / "raw"}, config=cfg,
+        workers=workers,
+    )  # fmt: skip
     seconds = time.perf_counter() - start
-    return (len(reader) - 1) / seconds
+    return summary.rows[0]["pairs"] / seconds
 
 
 def stream_rate(folder: Path) -> tuple[float, float]:

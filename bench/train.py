@@ -88,7 +88,8 @@ def bench_labels(root: Path, frames: int) -> Path:
     from click.testing import CliRunner
 
     from labelgen.cli import main
-    from labelgen.synth.sequence import SynthConfig, render_sequence
+    from labelgen.synth.config import SynthConfig
+    from labelgen.synth.sequence import render_sequence
 
     render_sequence(SynthConfig.preset("kitti", frames=frames, seed=4, colour=True), root / "data" / "s", workers=2)
     args = ["synthetic", "--root", str(root / "data"), "--out", str(labels), "--colour", "-j", "2"]

@@ -102,51 +102,19 @@ def synth(out: Path, layout: str, frames: int, workers: int, force: bool, **opti
     frame, dynamic mask, object ids; IMU states with true biases) and
     meta.json. Example: labelgen synth --out datasets/synthetic/kitti_like
     """
-    from labelgen.synth.sequence import SynthConfig, render_sequence
+    from labelgen.synth.config import SynthConfig
+    from labelgen.synth.sequence import already_rendered, format_summary, render_sequence
 
     cfg = SynthConfig.preset(layout, frames=frames, **options)
     cfg.validate()
-    if not force and _already_rendered(out, cfg):
+    if not force and already_rendered(out, cfg):
         click.echo(f"{out} already holds this sequence (same config); nothing to do (--force renders it again)")
         return
     with click.progressbar(
         length=cfg.frames, label="rendering frames", show_pos=True, show_eta=True, file=sys.stderr
     ) as bar:
         summary = render_sequence(cfg, out, workers=workers, progress=bar.update)
-    click.echo(format_synth_summary(summary, out))
-
-
-def _already_rendered(out: Path, cfg) -> bool:
-    import json
-    from dataclasses import asdict
-
-    meta = out / "meta.json"
-    try:
-        return meta.is_file() and json.loads(meta.read_text()).get("config") == json.loads(json.dumps(asdict(cfg)))
-    except json.JSONDecodeError:
-        return False
-
-
-def format_synth_summary(s: dict, out: Path) -> str:
-    c = s["config"]
-    kinds: dict[str, int] = {}
-    for kind in s["objects"].values():
-        kinds[kind] = kinds.get(kind, 0) + 1
-    rows = [
-        ("folder", str(out)),
-        ("layout", f"{s['layout']} ({c['trajectory']} trajectory)"),
-        ("frames", f"{s['frames']} at {c['width']}x{c['height']}, {c['rate_hz']:g} Hz"),
-        ("path", f"{s['path_length_m']:.1f} m, {s['mean_speed_m_per_frame']:.2f} m/frame"),
-        ("max rotation rate", f"{s['max_rotation_rate_deg_s']:.1f} deg/s"),
-        ("stereo", f"f = {c['fx']:.1f} px, baseline = {c['baseline']:.4f} m"),
-        ("IMU", f"{s['imu_samples']} samples at {c['imu_rate_hz']:g} Hz, noise {'on' if c['imu_noise'] else 'off'}"),
-        ("scene", f"{s['triangles']} triangles; " + ", ".join(f"{n} {k}" for k, n in sorted(kinds.items()))),
-        ("moving objects", f"{s['moving_objects']} ({100 * s['dynamic_pixel_fraction']:.1f} % of pixels)"),
-        ("sky", f"{100 * s['sky_pixel_fraction']:.1f} % of pixels"),
-        ("time", f"{s['seconds']:.1f} s ({s['seconds'] / s['frames']:.2f} s/frame)"),
-    ]
-    width = max(len(k) for k, _ in rows)
-    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+    click.echo(format_summary(summary, out))
 
 
 @main.command()
@@ -220,66 +188,73 @@ def _label_options(fn):
     return fn
 
 
-def _overrides(o: dict) -> dict:
+def _overrides(options: dict) -> dict:
+    """The labelling options as dotted config overrides (None: not given)."""
     return {
-        "format": o["fmt"],
-        "image_codec": o["image_codec"],
-        "shard_size": o["shard_size"],
-        "colour": o["colour"],
-        "labels.flow.width": o["width"],
-        "labels.flow.height": o["height"],
-        "labels.disparity.backend": o["disparity"],
-        "labels.disparity.scale": o["disparity_scale"],
-        "labels.disparity.checkpoint": o["psmnet_checkpoint"],
-        "labels.disparity.device": o["device"],
-        "labels.registration.backend": o["registration"],
-        "labels.registration.guess": o["guess"],
+        "format": options["fmt"],
+        "image_codec": options["image_codec"],
+        "shard_size": options["shard_size"],
+        "colour": options["colour"],
+        "labels.flow.width": options["width"],
+        "labels.flow.height": options["height"],
+        "labels.disparity.backend": options["disparity"],
+        "labels.disparity.scale": options["disparity_scale"],
+        "labels.disparity.checkpoint": options["psmnet_checkpoint"],
+        "labels.disparity.device": options["device"],
+        "labels.registration.backend": options["registration"],
+        "labels.registration.guess": options["guess"],
     }
 
 
-def _label(dataset: str, root: Path, reader_options: dict, o: dict) -> None:
+def _label(dataset: str, root: Path, reader_options: dict, options: dict) -> None:
     from labelgen.config import load_config
     from labelgen.core.selection import parse_selection
-    from labelgen.readers import open_sequence, reader_class
-    from labelgen.report import format_table, sequence_summary
-    from labelgen.run import OutputFolder, RunProgress, plan_shards, run_jobs
+    from labelgen.look import format_table
+    from labelgen.run import RunProgress, label_dataset
 
-    cfg = load_config(o["config_file"], _overrides(o))
-    if o["workers"] < 1:
+    cfg = load_config(options["config_file"], _overrides(options))
+    if options["workers"] < 1:
         raise click.BadParameter("must be at least 1", param_hint="--workers")
-    names = parse_selection(o["selection"]) if o["selection"] else reader_class(dataset).sequences(root)
-    readers = {name: open_sequence(dataset, root, name, **reader_options, colour=cfg.colour) for name in names}
-    out = o["out"]
-    jobs = {
-        name: plan_shards(dataset, root, name, reader_options, len(r), out, cfg, name=r.sequence)
-        for name, r in readers.items()
-    }
-    total = sum(job.last - job.first + 1 for js in jobs.values() for job in js)
-    with OutputFolder(out) as folder:
-        folder.save_config(
-            cfg,
-            {
-                "dataset": dataset,
-                "root": str(Path(root).resolve()),
-                "sequences": names,
-                "sequence_keys": {r.sequence: name for name, r in readers.items()},
-                "reader_options": {
-                    k: str(Path(v).resolve()) if v is not None else "None" for k, v in reader_options.items()
-                },
-            },
+    selection = options["selection"]
+    with _ProgressBar("labelling pairs") as bar:
+        summary = label_dataset(
+            dataset,
+            root,
+            options["out"],
+            sequences=parse_selection(selection) if selection else None,
+            reader_options=reader_options,
+            config=cfg,
+            workers=options["workers"],
+            progress=RunProgress(on_start=bar.start, on_pairs=bar.update),
         )
-        with click.progressbar(
-            length=total, label="labelling pairs", show_eta=True, show_pos=True, item_show_func=None, file=sys.stderr
-        ) as bar:
-            progress = RunProgress(on_pairs=bar.update)
-            stats = run_jobs([j for js in jobs.values() for j in js], cfg, folder, o["workers"], progress)
-    if progress.skipped:
-        click.echo(f"skipped {len(progress.skipped)} finished shard(s) with the same config")
-    rows = [sequence_summary(readers[name].sequence, [stats[j.name] for j in jobs[name]]) for name in names]
-    click.echo(format_table(rows))
-    for reader in readers.values():
-        click.echo(f"{reader.sequence} IMU: {reader.imu_status}")
-    click.echo(f"shards and manifest in {out}")
+    if summary.skipped:
+        click.echo(f"skipped {len(summary.skipped)} finished shard(s) with the same config")
+    click.echo(format_table(summary.rows))
+    for sequence, status in summary.imu_status.items():
+        click.echo(f"{sequence} IMU: {status}")
+    click.echo(f"shards and manifest in {summary.out}")
+
+
+class _ProgressBar:
+    """A click progress bar on stderr, opened once the run knows how many items it has."""
+
+    def __init__(self, label: str):
+        self.label = label
+        self._bar = None
+
+    def start(self, total: int) -> None:
+        self._bar = click.progressbar(length=total, label=self.label, show_eta=True, show_pos=True, file=sys.stderr)
+        self._bar.__enter__()
+
+    def update(self, n: int) -> None:
+        self._bar.update(n)
+
+    def __enter__(self) -> _ProgressBar:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._bar is not None:
+            self._bar.__exit__(*exc)
 
 
 @main.command()
@@ -288,27 +263,27 @@ def _label(dataset: str, root: Path, reader_options: dict, o: dict) -> None:
 @click.option("--imu-mat-dir", type=click.Path(path_type=Path), default=None, help="Folder of pre-resampled XX.mat.")
 @_label_options
 @_friendly
-def kitti(root: Path, raw_root: Path | None, imu_mat_dir: Path | None, **o) -> None:
+def kitti(root: Path, raw_root: Path | None, imu_mat_dir: Path | None, **options) -> None:
     """Label KITTI odometry sequences (IMU from KITTI raw when --raw-root is given)."""
-    _label("kitti", root, {"raw_root": raw_root, "imu_mat_dir": imu_mat_dir}, o)
+    _label("kitti", root, {"raw_root": raw_root, "imu_mat_dir": imu_mat_dir}, options)
 
 
 @main.command()
 @click.option("--root", type=click.Path(path_type=Path), required=True, help="Folder of EuRoC sequences (mav0/).")
 @_label_options
 @_friendly
-def euroc(root: Path, **o) -> None:
+def euroc(root: Path, **options) -> None:
     """Label EuRoC MAV sequences (ASL layout)."""
-    _label("euroc", root, {}, o)
+    _label("euroc", root, {}, options)
 
 
 @main.command("synthetic")
 @click.option("--root", type=click.Path(path_type=Path), required=True, help="Folder of `labelgen synth` outputs.")
 @_label_options
 @_friendly
-def synthetic_cmd(root: Path, **o) -> None:
+def synthetic_cmd(root: Path, **options) -> None:
     """Label synthetic sequences; the summary adds flow EPE against the exact ground truth."""
-    _label("synthetic", root, {}, o)
+    _label("synthetic", root, {}, options)
 
 
 # --- looking at labels -------------------------------------------------------------------------------
@@ -334,7 +309,7 @@ def inspect(
     """Summarise a shard or an output folder; optionally write pictures and a trajectory plot."""
     import json
 
-    from labelgen import inspect as look
+    from labelgen import look
 
     summary = look.summarise(path)
     click.echo(json.dumps(summary, indent=2) if as_json else look.format_summary(summary))
@@ -376,7 +351,7 @@ def _write_rgb(path: Path, rgb) -> None:
 @_friendly
 def verify(path: Path) -> None:
     """Check every shard (CRCs, schema, record counts against the manifest); exit 1 naming the bad ones."""
-    from labelgen import inspect as look
+    from labelgen import look
 
     if not path.exists():
         raise LabelgenError("no such shard or output folder", path)
@@ -401,7 +376,7 @@ def verify(path: Path) -> None:
 @_friendly
 def export_poses(path: Path, sequence: str | None, out: Path, tum: bool) -> None:
     """Write the chained label trajectory (KITTI or TUM format) for evo or the KITTI devkit."""
-    from labelgen import inspect as look
+    from labelgen import look
 
     n = look.export_poses(path, sequence, out, tum)
     click.echo(f"wrote {n} poses to {out} ({'TUM' if tum else 'KITTI'} format)")

@@ -15,7 +15,6 @@ from pathlib import Path
 
 from labelgen.core import configtree
 from labelgen.core.configtree import to_dict
-from labelgen.errors import ConfigError
 from labelgen.pipeline import LabelConfig
 
 FORMATS = ("mcap", "npz")
@@ -39,18 +38,21 @@ class RunConfig:
     colour: bool = False
     imu_samples: int = 11
 
-    def validate(self) -> None:
+    def problems(self) -> list[str]:
+        """What is wrong with this config, the label pipeline's included (empty list: nothing)."""
+        out = []
         if self.format not in FORMATS:
-            raise ConfigError(f"format: expected one of {', '.join(FORMATS)}, found '{self.format}'")
+            out.append(f"format: expected one of {', '.join(FORMATS)}, found '{self.format}'")
         if self.image_codec not in IMAGE_CODECS:
-            raise ConfigError(f"image_codec: expected one of {', '.join(IMAGE_CODECS)}, found '{self.image_codec}'")
+            out.append(f"image_codec: expected one of {', '.join(IMAGE_CODECS)}, found '{self.image_codec}'")
         if self.shard_size < 1:
-            raise ConfigError(f"shard_size: expected >= 1 pairs, found {self.shard_size}")
+            out.append(f"shard_size: expected >= 1 pairs, found {self.shard_size}")
         if self.imu_samples < 2:
-            raise ConfigError(f"imu_samples: expected >= 2, found {self.imu_samples}")
-        flow = self.labels.flow
-        if flow.width < 16 or flow.height < 16:
-            raise ConfigError(f"flow.width/height: expected at least 16x16, found {flow.width}x{flow.height}")
+            out.append(f"imu_samples: expected >= 2, found {self.imu_samples}")
+        return out + self.labels.problems()
+
+    def validate(self) -> None:
+        configtree.validate(self)
 
 
 def config_hash(cfg: RunConfig) -> str:

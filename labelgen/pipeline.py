@@ -9,29 +9,27 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from operator import attrgetter
 
 import numpy as np
 import open3d as o3d
 
 from labelgen.core import se3
-from labelgen.core.geometry import inv_T
 from labelgen.errors import ConfigError
 from labelgen.readers.base import SequenceReader, StereoFrame
 from labelgen.stages.depth import DEPTH_BANDS, DepthBand, back_project, band_mask, disparity_to_depth
 from labelgen.stages.disparity import DisparityConfig, compute_disparity
-from labelgen.stages.flow import (
-    FlowConfig,
-    camera_points,
-    dynamic_mask,
-    occluder_pixels,
-    project_flow,
-    resize_labels,
-    rigid_consistency,
-    rigid_flow_3d,
-)
+from labelgen.stages.flow import FlowConfig, FlowLabels, camera_points, flow_labels, grid_K
 from labelgen.stages.guess import PnpInputs, gyro_rotation, initial_guess
-from labelgen.stages.registration import RegistrationConfig, prepare_cloud, quality_gate, register
+from labelgen.stages.registration import (
+    RegistrationConfig,
+    RegistrationResult,
+    prepare_cloud,
+    quality_gate,
+    register,
+)
 
 
 @dataclass(frozen=True)
@@ -42,6 +40,13 @@ class LabelConfig:
     band: tuple[float, float] | None = None
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     flow: FlowConfig = field(default_factory=FlowConfig)
+
+    def problems(self) -> list[str]:
+        """What is wrong with this config (empty list: nothing)."""
+        out = self.disparity.problems() + self.registration.problems() + self.flow.problems()
+        if self.band is not None and (len(self.band) != 2 or not 0.0 <= self.band[0] < self.band[1]):
+            out.append(f"band: expected (d_min, d_max) with 0 <= d_min < d_max m, found {self.band}")
+        return out
 
     def depth_band(self, dataset: str) -> DepthBand:
         if self.band is not None:
@@ -67,60 +72,43 @@ class FrameGeometry:
 class PairResult:
     """Labels of the pair (t-1, t).
 
-    T_prev_cur (4, 4): pose of camera t in camera t-1; se3 (6,) its log [omega, rho].
-    flow (h, w, 2) float32 px at the training resolution, valid and dynamic (h, w) bool.
-    valid_pair False with a reason when the quality gate rejects the registration.
+    registration: the ICP result, whose T_prev_cur (4, 4) is the pose of camera t in camera t-1;
+    se3 (6,) its log [omega, rho]. valid_pair False with a reason when the quality gate rejects the
+    registration. labels: the flow stage's output; its flow (h, w, 2) float32 px at the training
+    resolution, valid and dynamic (h, w) bool are also reachable as result.flow, .valid, .dynamic.
+    seconds: time per step.
     """
 
     index_prev: int
     index_cur: int
-    T_prev_cur: np.ndarray
+    registration: RegistrationResult
     se3: np.ndarray
     valid_pair: bool
     reject_reason: str | None
-    fitness: float
-    inlier_rmse: float
-    inliers: int
-    flow: np.ndarray
-    valid: np.ndarray
-    dynamic: np.ndarray
+    labels: FlowLabels
     seconds: dict[str, float]
-    dense: DenseLabels
 
-
-@dataclass(frozen=True)
-class DenseLabels:
-    """The labels on the flow stage's grid (every stride-th input pixel, (h, w)): flow (h, w, 2)
-    float32 in input pixels (NaN where undefined), valid and dynamic bool, the previous frame's
-    depth (m, inf invalid) there, and the stride."""
-
-    flow: np.ndarray
-    valid: np.ndarray
-    dynamic: np.ndarray
-    depth_prev: np.ndarray
-    stride: int
+    # shorthands for the nested results
+    T_prev_cur = property(attrgetter("registration.T_prev_cur"))
+    flow = property(attrgetter("labels.flow"))
+    valid = property(attrgetter("labels.valid"))
+    dynamic = property(attrgetter("labels.dynamic"))
+    dense = property(attrgetter("labels.dense"))
 
 
 def frame_geometry(frame: StereoFrame, cfg: LabelConfig) -> FrameGeometry:
     """Disparity, depth (eq. 1), back-projection (eq. 2) and the in-band ICP cloud of one frame."""
-    t0 = time.perf_counter()
-    disparity = compute_disparity(frame.left, frame.right, cfg.disparity)
-    t1 = time.perf_counter()
-    depth = disparity_to_depth(disparity, float(frame.K[0, 0]), frame.baseline)
-    points_in_band, _ = back_project(depth, frame.K, band_mask(depth, cfg.depth_band(frame.dataset)))
-    cloud = prepare_cloud(points_in_band, cfg.registration)
-    s = cfg.flow.stride
-    grid_depth = depth[::s, ::s]
-    points = camera_points(grid_depth, grid_K(frame.K, s))
-    t2 = time.perf_counter()
-    return FrameGeometry(depth, grid_depth, points, cloud, {"disparity": t1 - t0, "depth": t2 - t1})
-
-
-def grid_K(K: np.ndarray, stride: int) -> np.ndarray:
-    """Intrinsics of the grid of every stride-th pixel (pixel (u, v) of the grid is (s u, s v))."""
-    out = K.astype(np.float64).copy()
-    out[:2] /= stride
-    return out
+    timer = StepTimer()
+    with timer("disparity"):
+        disparity = compute_disparity(frame.left, frame.right, cfg.disparity)
+    with timer("depth"):
+        depth = disparity_to_depth(disparity, float(frame.K[0, 0]), frame.baseline)
+        points_in_band, _ = back_project(depth, frame.K, band_mask(depth, cfg.depth_band(frame.dataset)))
+        cloud = prepare_cloud(points_in_band, cfg.registration)
+        s = cfg.flow.stride
+        grid_depth = depth[::s, ::s]
+        points = camera_points(grid_depth, grid_K(frame.K, s))
+    return FrameGeometry(depth, grid_depth, points, cloud, timer.seconds)
 
 
 def label_pair(
@@ -132,45 +120,35 @@ def label_pair(
     cfg: LabelConfig,
 ) -> PairResult:
     """Stereo-se3, 3D flow, dynamic mask and 2D flow of one pair (paper Sec. III-A)."""
-    t0 = time.perf_counter()
-    rc = cfg.registration
-    pnp = PnpInputs(prev.left, cur.left, geo_prev.depth, cur.K) if rc.guess == "pnp" else None
-    guess = initial_guess(rc.guess, previous_T, cur.imu, cur.T_cam_imu, pnp)
-    reg = register(geo_prev.cloud, geo_cur.cloud, guess, rc)  # eqs. 3-4
-    valid_pair, reason = quality_gate(reg, rc, previous_T, gyro_rotation(cur.imu, cur.T_cam_imu))
-    t1 = time.perf_counter()
-    stride = cfg.flow.stride
-    K = grid_K(cur.K, stride)
-    flow_3d = rigid_flow_3d(geo_prev.points, reg.T_prev_cur)  # eq. 6 for the static scene
-    T_cur_prev = inv_T(reg.T_prev_cur)
-    forward = rigid_consistency(geo_prev.points, T_cur_prev, geo_cur.points, K, cur.baseline, cfg.flow)
-    backward = rigid_consistency(
-        geo_cur.points, reg.T_prev_cur, geo_prev.points, K, cur.baseline, cfg.flow, only=occluder_pixels(forward)
-    )
-    dynamic = dynamic_mask(forward, backward, cfg.flow)
-    flow, in_front = project_flow(geo_prev.points, flow_3d, K)  # eq. 7, in grid pixels
-    flow *= stride  # in input pixels
-    valid = in_front & (geo_prev.grid_depth < cfg.flow.max_depth) & ~dynamic
-    w, h = cfg.flow.width, cfg.flow.height
-    ratio = (w / geo_prev.depth.shape[1], h / geo_prev.depth.shape[0])
-    flow_s, valid_s, dynamic_s = resize_labels(flow, valid, dynamic, w, h, scale=ratio)
-    t2 = time.perf_counter()
-    return PairResult(
-        index_prev=prev.index,
-        index_cur=cur.index,
-        T_prev_cur=reg.T_prev_cur,
-        se3=se3.log(reg.T_prev_cur),
-        valid_pair=valid_pair,
-        reject_reason=reason,
-        fitness=reg.fitness,
-        inlier_rmse=reg.inlier_rmse,
-        inliers=reg.inliers,
-        flow=flow_s,
-        valid=valid_s,
-        dynamic=dynamic_s,
-        seconds={**geo_cur.seconds, "registration": t1 - t0, "flow": t2 - t1},
-        dense=DenseLabels(flow.astype(np.float32), valid, dynamic, geo_prev.grid_depth, stride),
-    )
+    rc, timer = cfg.registration, StepTimer(dict(geo_cur.seconds))
+    with timer("registration"):
+        # initial guess of T_prev_cur: identity, constant velocity, integrated gyro or PnP
+        pnp = PnpInputs(prev.left, cur.left, geo_prev.depth, cur.K) if rc.guess == "pnp" else None
+        guess = initial_guess(rc.guess, previous_T, cur.imu, cur.T_cam_imu, pnp)
+        # ICP of the current in-band cloud onto the previous one (eqs. 3-4)
+        reg = register(geo_prev.cloud, geo_cur.cloud, guess, rc)
+        # quality gate: fitness, inlier RMSE and count, jump against the previous pair, gyro rotation
+        valid_pair, reason = quality_gate(reg, rc, previous_T, gyro_rotation(cur.imu, cur.T_cam_imu))
+    with timer("flow"):
+        # 3D flow and dynamic mask (eq. 6), projected 2D flow at the training resolution (eq. 7)
+        size = (geo_prev.depth.shape[1], geo_prev.depth.shape[0])
+        labels = flow_labels(
+            geo_prev.points, geo_prev.grid_depth, geo_cur.points, reg.T_prev_cur, cur.K, cur.baseline, size, cfg.flow
+        )
+    return PairResult(prev.index, cur.index, reg, se3.log(reg.T_prev_cur), valid_pair, reason, labels, timer.seconds)
+
+
+class StepTimer:
+    """Seconds per named step: ``with timer("flow"): ...`` adds seconds["flow"]."""
+
+    def __init__(self, seconds: dict[str, float] | None = None):
+        self.seconds = {} if seconds is None else seconds
+
+    @contextmanager
+    def __call__(self, name: str) -> Iterator[None]:
+        start = time.perf_counter()
+        yield
+        self.seconds[name] = time.perf_counter() - start
 
 
 def label_sequence(reader: SequenceReader, cfg: LabelConfig, start: int = 0, stop: int | None = None) -> Iterator:

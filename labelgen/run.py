@@ -6,6 +6,10 @@ its content does not depend on the number of workers or on interruptions.
 Shards are written atomically; ``manifest.json`` lists the finished ones
 with the config hash and code version, so a rerun skips them and a changed
 config recomputes them. A lock file keeps a second run out of the folder.
+
+``label_dataset(...)`` is the library entry point of a labelling run (the CLI
+and the benchmarks call it): open the sequences, plan their shards, make the
+unfinished ones, and return a :class:`RunSummary`.
 """
 
 from __future__ import annotations
@@ -21,10 +25,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from labelgen import __version__
-from labelgen.config import RunConfig, config_hash
+from labelgen.config import RunConfig, config_hash, load_config
 from labelgen.core.configtree import to_dict
 from labelgen.errors import LabelgenError
-from labelgen.records import ShardStats, label_range
+from labelgen.look import sequence_summary
+from labelgen.readers import open_sequence, reader_class
+from labelgen.shard_job import ShardStats, label_range
 
 log = logging.getLogger(__name__)
 
@@ -160,9 +166,11 @@ def _run_job(args: tuple[ShardJob, RunConfig]) -> tuple[str, ShardStats]:
 
 @dataclass
 class RunProgress:
-    """What a run reports while it goes: pairs done, and shards skipped because they are finished."""
+    """What a run reports while it goes: the pair count once at the start (label_dataset), pairs done,
+    and shards skipped because they are finished."""
 
     on_pairs: Callable[[int], None] = lambda n: None
+    on_start: Callable[[int], None] = lambda n: None
     skipped: list[str] = field(default_factory=list)
 
 
@@ -231,3 +239,64 @@ def _drain(ticks, progress: RunProgress) -> None:
             break
     if n:
         progress.on_pairs(n)
+
+
+# --- the entry point -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """What a labelling run made: one row of figures per sequence (:func:`labelgen.look.sequence_summary`,
+    in selection order), each reader's IMU status, the shards skipped as finished, and the output folder."""
+
+    out: Path
+    rows: list[dict]
+    imu_status: dict[str, str]
+    skipped: list[str]
+
+
+def label_dataset(
+    dataset: str,
+    root: str | Path,
+    out: str | Path,
+    *,
+    sequences: list[str] | None = None,
+    reader_options: dict | None = None,
+    config: RunConfig | None = None,
+    workers: int = 1,
+    progress: RunProgress | None = None,
+) -> RunSummary:
+    """Label sequences of one dataset into shards under out (a rerun skips finished shards).
+
+    dataset: a reader name (labelgen.readers.READERS); sequences: the reader's sequence keys (None: all
+    it finds under root); reader_options: keyword arguments of the reader (e.g. KITTI raw_root);
+    config: the labelling config (None: the defaults); workers: labelling processes.
+    """
+    cfg = config if config is not None else load_config()
+    reader_options = dict(reader_options or {})
+    progress = progress if progress is not None else RunProgress()
+    root, out = Path(root), Path(out)
+    names = list(sequences) if sequences else reader_class(dataset).sequences(root)
+    readers = {name: open_sequence(dataset, root, name, **reader_options, colour=cfg.colour) for name in names}
+    jobs = {
+        name: plan_shards(dataset, root, name, reader_options, len(r), out, cfg, name=r.sequence)
+        for name, r in readers.items()
+    }
+    progress.on_start(sum(job.last - job.first + 1 for js in jobs.values() for job in js))
+    with OutputFolder(out) as folder:
+        folder.save_config(cfg, _provenance(dataset, root, names, readers, reader_options))
+        stats = run_jobs([j for js in jobs.values() for j in js], cfg, folder, workers, progress)
+    rows = [sequence_summary(readers[name].sequence, [stats[j.name] for j in jobs[name]]) for name in names]
+    imu = {r.sequence: r.imu_status for r in readers.values()}
+    return RunSummary(out=out, rows=rows, imu_status=imu, skipped=list(progress.skipped))
+
+
+def _provenance(dataset: str, root: Path, names: list[str], readers: dict, reader_options: dict) -> dict:
+    """What config.json records beside the config: where the data came from and how it was read."""
+    return {
+        "dataset": dataset,
+        "root": str(Path(root).resolve()),
+        "sequences": names,
+        "sequence_keys": {r.sequence: name for name, r in readers.items()},
+        "reader_options": {k: str(Path(v).resolve()) if v is not None else "None" for k, v in reader_options.items()},
+    }

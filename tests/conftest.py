@@ -27,7 +27,8 @@ def trainer_labels(tmp_path_factory) -> Path:
     from click.testing import CliRunner
 
     from labelgen.cli import main
-    from labelgen.synth.sequence import SynthConfig, render_sequence
+    from labelgen.synth.config import SynthConfig
+    from labelgen.synth.sequence import render_sequence
 
     root = tmp_path_factory.mktemp("trainer_labels")
     cfg = SynthConfig.preset(

@@ -14,7 +14,6 @@ from pathlib import Path
 
 from labelgen.core import configtree
 from labelgen.core.configtree import build, set_dotted, to_dict
-from labelgen.errors import ConfigError
 from trainer.data import DataConfig
 from trainer.losses import LossConfig
 from trainer.models import ModelConfig
@@ -60,8 +59,9 @@ class TrainConfig:
     val_every: int = 0
     checkpoint_every: int = 0
 
-    def validate(self) -> None:
-        problems = self.model.problems() + self.data.problems()
+    def problems(self) -> list[str]:
+        """What is wrong with this config, model, loss and data included (empty list: nothing)."""
+        problems = self.model.problems() + self.loss.problems() + self.data.problems()
         if self.preset not in PRESETS:
             problems.append(f"preset: expected one of {', '.join(PRESETS)}, found '{self.preset}'")
         if self.precision not in PRECISIONS:
@@ -78,8 +78,10 @@ class TrainConfig:
             problems.append(f"lr > 0, lr_min >= 0, grad_clip >= 0; found {self.lr}, {self.lr_min}, {self.grad_clip}")
         if not self.labels:
             problems.append("labels: give at least one label folder or shard")
-        if problems:
-            raise ConfigError("; ".join(problems))
+        return problems
+
+    def validate(self) -> None:
+        configtree.validate(self)
 
     def to_dict(self) -> dict:
         return to_dict(self)

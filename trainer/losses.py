@@ -34,6 +34,15 @@ class LossConfig:
     flow_weights: tuple[float, ...] = (0.25, 0.25, 0.25, 0.5, 1.0)
     min_valid_fraction: float = 0.5
 
+    def problems(self) -> list[str]:
+        """What is wrong with this config (empty list: nothing)."""
+        if min(self.beta_imu, self.beta_vio, *self.flow_weights, 0.0) < 0 or not 0 <= self.min_valid_fraction <= 1:
+            return [
+                "loss needs non-negative betas and flow_weights and 0 <= min_valid_fraction <= 1; found "
+                f"{self.beta_imu}, {self.beta_vio}, {self.flow_weights}, {self.min_valid_fraction}"
+            ]
+        return []
+
 
 def pool_flow(
     flow: torch.Tensor, valid: torch.Tensor, size: tuple[int, int], min_valid_fraction: float = 0.5

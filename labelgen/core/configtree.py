@@ -114,6 +114,13 @@ def read_config_file(path: Path) -> dict:
     raise ConfigError(f"expected a .yaml, .yml or .toml file, found '{path.suffix}'", path)
 
 
+def validate(cfg) -> None:
+    """Raise one ConfigError listing every problem of a config tree (its root's ``problems()``)."""
+    found = cfg.problems()
+    if found:
+        raise ConfigError("; ".join(found))
+
+
 def load(path: Path | None, overrides: dict | None, make: Callable[[dict], typing.Any]):
     """Defaults, then the file, then dotted overrides (None values skipped), through make(data); a
     ConfigError from make names the file."""

@@ -15,7 +15,8 @@ import numpy as np
 from labelgen.core.geometry import inv_T, make_T
 from labelgen.errors import CalibrationError, DatasetError, NoImuError
 from labelgen.readers.base import StereoFrame, check_index, load_image, load_stereo_pair
-from labelgen.readers.kitti_raw import KittiRawImu, VsvioImu, load_mapping, raw_T_cam_imu
+from labelgen.readers.kitti_mat import VsvioImu
+from labelgen.readers.kitti_raw import KittiRawImu, load_mapping, raw_T_cam_imu
 
 log = logging.getLogger(__name__)
 

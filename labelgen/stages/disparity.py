@@ -30,6 +30,23 @@ class DisparityConfig:
     device: str = "cpu"
     max_disparity: int = 192
 
+    def problems(self) -> list[str]:
+        """What is wrong with this config (empty list: nothing)."""
+        out = []
+        if self.backend not in DISPARITY:
+            out.append(f"unknown disparity backend '{self.backend}'; expected one of: {', '.join(DISPARITY)}")
+        if not 0 < self.scale <= 1 or self.num_disparities < 1 or self.block_size < 1 or self.block_size % 2 == 0:
+            out.append(
+                "disparity needs 0 < scale <= 1, num_disparities >= 1 and an odd block_size; found "
+                f"{self.scale}, {self.num_disparities}, {self.block_size}"
+            )
+        if self.uniqueness < 0 or self.max_disparity <= 0 or self.max_disparity % 16:
+            out.append(
+                "disparity needs uniqueness >= 0 and max_disparity a positive multiple of 16; found "
+                f"{self.uniqueness}, {self.max_disparity}"
+            )
+        return out
+
 
 def _grey(image: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image

@@ -40,6 +40,21 @@ class FlowConfig:
     stride: int = 2  # the flow stage works on every stride-th pixel (labels are at ~half resolution)
     open_px: int = 2  # morphological opening radius that removes thin occlusion strips, px
 
+    def problems(self) -> list[str]:
+        """What is wrong with this config (empty list: nothing)."""
+        out = []
+        if self.width < 16 or self.height < 16:
+            out.append(f"flow.width/height: expected at least 16x16, found {self.width}x{self.height}")
+        sigmas = (self.disparity_sigma_px, self.pixel_sigma_px, self.sigma_floor_m)
+        if not self.max_depth > 0 or not self.dynamic_sigmas > 0 or min(sigmas) < 0:
+            out.append(
+                "flow needs max_depth > 0, dynamic_sigmas > 0 and non-negative sigmas; found "
+                f"{self.max_depth}, {self.dynamic_sigmas}, {sigmas}"
+            )
+        if self.stride < 1 or self.open_px < 0:
+            out.append(f"flow needs stride >= 1 and open_px >= 0; found {self.stride}, {self.open_px}")
+        return out
+
 
 def camera_points(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(H, W, 3) float64 points d K^-1 [u, v, 1] (eq. 2) of every pixel; NaN where depth is not finite."""
@@ -204,3 +219,72 @@ def resize_labels(
     valid_small &= ~dynamic_small  # a label pixel touching a mover carries no flow
     small[~valid_small] = 0.0
     return small.astype(np.float32), valid_small, dynamic_small
+
+
+# --- the flow stage of one pair -----------------------------------------------------------------
+
+
+def grid_K(K: np.ndarray, stride: int) -> np.ndarray:
+    """Intrinsics of the grid of every stride-th pixel (pixel (u, v) of the grid is (s u, s v))."""
+    out = K.astype(np.float64).copy()
+    out[:2] /= stride
+    return out
+
+
+@dataclass(frozen=True)
+class DenseLabels:
+    """The labels on the flow stage's grid (every stride-th input pixel, (h, w)): flow (h, w, 2)
+    float32 in input pixels (NaN where undefined), valid and dynamic bool, the previous frame's
+    depth (m, inf invalid) there, and the stride."""
+
+    flow: np.ndarray
+    valid: np.ndarray
+    dynamic: np.ndarray
+    depth_prev: np.ndarray
+    stride: int
+
+
+@dataclass(frozen=True)
+class FlowLabels:
+    """The flow stage's labels of one pair: flow (h, w, 2) float32 px, valid and dynamic (h, w) bool at
+    the training resolution (FlowConfig.width x height), and the same on the stage's own grid."""
+
+    flow: np.ndarray
+    valid: np.ndarray
+    dynamic: np.ndarray
+    dense: DenseLabels
+
+
+def flow_labels(
+    points_prev: np.ndarray,
+    depth_prev: np.ndarray,
+    points_cur: np.ndarray,
+    T_prev_cur: np.ndarray,
+    K: np.ndarray,
+    baseline: float,
+    source_size: tuple[int, int],
+    cfg: FlowConfig,
+) -> FlowLabels:
+    """3D flow (eq. 6), the dynamic mask and the projected 2D flow (eq. 7) of one registered pair.
+
+    points_prev, points_cur: (h, w, 3) float64 camera points of the grid of every cfg.stride-th pixel
+    of frames t-1 and t (NaN invalid); depth_prev: (h, w) m of frame t-1 on that grid (inf invalid);
+    T_prev_cur: (4, 4) pose of camera t in camera t-1; K: (3, 3) intrinsics at the input resolution;
+    baseline: m; source_size: (W, H) px of the input images.
+    """
+    stride = cfg.stride
+    K = grid_K(K, stride)
+    flow_3d = rigid_flow_3d(points_prev, T_prev_cur)  # eq. 6 for the static scene
+    T_cur_prev = inv_T(T_prev_cur)
+    forward = rigid_consistency(points_prev, T_cur_prev, points_cur, K, baseline, cfg)
+    backward = rigid_consistency(points_cur, T_prev_cur, points_prev, K, baseline, cfg, only=occluder_pixels(forward))
+    dynamic = dynamic_mask(forward, backward, cfg)
+    flow, in_front = project_flow(points_prev, flow_3d, K)  # eq. 7, in grid pixels
+    flow *= stride  # in input pixels
+    valid = in_front & (depth_prev < cfg.max_depth) & ~dynamic
+    w, h = cfg.width, cfg.height
+    ratio = (w / source_size[0], h / source_size[1])
+    flow_s, valid_s, dynamic_s = resize_labels(flow, valid, dynamic, w, h, scale=ratio)
+    return FlowLabels(
+        flow_s, valid_s, dynamic_s, DenseLabels(flow.astype(np.float32), valid, dynamic, depth_prev, stride)
+    )

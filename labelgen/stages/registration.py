@@ -35,9 +35,10 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
+from labelgen.core import configtree
 from labelgen.core.geometry import is_rigid, rotation_angle_deg
 from labelgen.errors import ConfigError
-from labelgen.stages.guess import guess_strategy
+from labelgen.stages.guess import GUESSES
 
 _reg = o3d.pipelines.registration
 MIN_POINTS = 10  # fewer points after down-sampling: ICP is skipped and the pair fails the gate
@@ -88,26 +89,36 @@ class RegistrationConfig:
     max_rotation_vs_gyro: float = 0.5
 
     def __post_init__(self) -> None:
-        _lookup(REGISTRATION, self.backend, "registration backend")
-        guess_strategy(self.guess)
+        configtree.validate(self)  # also on its own: the registration functions take this config directly
+
+    def problems(self) -> list[str]:
+        """What is wrong with this config (empty list: nothing)."""
+        out = []
+        for what, name, table in (
+            ("registration backend", self.backend, REGISTRATION),
+            ("initial-guess strategy", self.guess, GUESSES),
+        ):
+            if name not in table:
+                out.append(f"unknown {what} '{name}'; expected one of: {', '.join(table)}")
         for name, value, allowed in (("kernel", self.kernel, KERNELS), ("sampling", self.sampling, SAMPLINGS)):
             if value not in allowed:
-                raise ConfigError(f"unknown registration.{name} '{value}'; expected one of: {', '.join(allowed)}")
+                out.append(f"unknown registration.{name} '{value}'; expected one of: {', '.join(allowed)}")
         stages, scales = self.max_correspondence_distance, self.kernel_scale
         if not stages or len(scales) != len(stages) or min(*stages, *scales) <= 0:
-            raise ConfigError(
+            out.append(
                 "max_correspondence_distance and kernel_scale need the same number of positive values (m), "
                 f"found {stages} and {scales}"
             )
         positive = ("max_points", "voxel_size", "normal_radius", "max_iterations", "max_inlier_rmse")
         for name in (*positive, "max_translation_jump", "max_rotation_vs_gyro"):
             if not getattr(self, name) > 0:
-                raise ConfigError(f"registration.{name} must be positive, found {getattr(self, name)}")
+                out.append(f"registration.{name} must be positive, found {getattr(self, name)}")
         if not 0 <= self.min_fitness <= 1 or self.min_inliers < 0 or self.kiss_threads < 0:
-            raise ConfigError(
+            out.append(
                 "registration needs 0 <= min_fitness <= 1, min_inliers >= 0 and kiss_threads >= 0, found "
                 f"{self.min_fitness}, {self.min_inliers}, {self.kiss_threads}"
             )
+        return out
 
 
 @dataclass(frozen=True)

@@ -15,8 +15,7 @@ import numpy as np
 
 from labelgen.synth import writers
 from labelgen.synth.render import Renderer, flow_to_next, right_camera
-
-T0_S = 0.5  # s, trajectory time of frame 0 (the IMU starts earlier)
+from labelgen.synth.world import frame_time, make_scene, make_trajectory
 
 
 @dataclass(frozen=True)
@@ -32,11 +31,6 @@ class RenderedFrame:
     object_id: np.ndarray  # int32
 
 
-def frame_time(rate_hz: float, k: int) -> float:
-    """Trajectory time of frame k in seconds."""
-    return T0_S + k / rate_hz
-
-
 def _to_uint8(image: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
     """Linear RGB in [0, 1] -> uint8 with Gaussian sensor noise of sigma grey levels."""
     noisy = image * 255.0 + (rng.normal(0.0, sigma, image.shape) if sigma > 0 else 0.0)
@@ -48,15 +42,13 @@ def _moving_ids(poses: dict[int, np.ndarray], poses_next: dict[int, np.ndarray])
 
 
 class FrameRenderer:
-    """Renders frames of one synthetic config (see :mod:`labelgen.synth.sequence`)."""
+    """Renders frames of one synthetic config (see :mod:`labelgen.synth.config`)."""
 
     def __init__(self, cfg, traj, renderer: Renderer):
         self.cfg, self.traj, self.renderer = cfg, traj, renderer
 
     @classmethod
     def from_config(cls, cfg) -> FrameRenderer:
-        from labelgen.synth.sequence import make_scene, make_trajectory
-
         traj = make_trajectory(cfg)
         return cls(cfg, traj, Renderer(make_scene(cfg, traj), cfg.K, (cfg.width, cfg.height), cfg.seed))
 

@@ -11,7 +11,8 @@ import pytest
 from labelgen.core.geometry import inv_T, rotation_angle_deg
 from labelgen.core.imu import integrate
 from labelgen.readers import open_sequence
-from labelgen.synth.sequence import SynthConfig, render_sequence
+from labelgen.synth.config import SynthConfig
+from labelgen.synth.sequence import render_sequence
 
 # KITTI field of view at a quarter of the resolution keeps the tests fast.
 SMALL_KITTI = dict(

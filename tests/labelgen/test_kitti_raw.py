@@ -14,10 +14,10 @@ from scipy.spatial.transform import Rotation
 
 from labelgen.core.geometry import is_rigid, make_T, rotation_angle_deg
 from labelgen.errors import CalibrationError, DatasetError, ImuError, NoImuError
+from labelgen.readers.kitti_mat import VsvioImu
 from labelgen.readers.kitti_raw import (
     ODOMETRY_TO_RAW,
     KittiRawImu,
-    VsvioImu,
     load_mapping,
     parse_kitti_timestamps,
     raw_T_cam_imu,

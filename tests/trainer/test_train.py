@@ -1,4 +1,4 @@
-"""The trainer's acceptance tests: overfitting, exact resume, data division, flips, errors, partial loading."""
+"""Training: overfitting, exact resume, logs and checkpoints, bf16, VO-F without IMU, torchrun, the CLI."""
 
 from __future__ import annotations
 
@@ -14,13 +14,11 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from labelgen.core import se3 as np_se3
-from labelgen.errors import ShardNotFoundError
 from labelgen.shards import find_shards, iter_records, write_shard
 from trainer import checkpoint
 from trainer.config import from_dict
-from trainer.data import DataConfig, ShardWindows, check_shards, flip_imu, pair_arrays
-from trainer.errors import CheckpointError, DataError
+from trainer.data import ShardWindows, check_shards
+from trainer.errors import DataError
 from trainer.losses import deepvio_loss
 from trainer.models import DeepVIO
 from trainer.train import train
@@ -117,49 +115,6 @@ def test_bf16_autocast_step_on_cpu(trainer_labels, tmp_path):
     assert result.best == tmp_path / "best.pt" and not np.isfinite(result.best_val)  # no validation: the last
 
 
-def windows_seen(shards, rank: int, world: int, workers: int) -> list[tuple]:
-    data = DataConfig(window=2, val_fraction=0.0, workers=workers)
-    ds = ShardWindows(shards, data, (320, 128), split="all", shuffle=False, rank=rank, world=world)
-    loader = DataLoader(ds, batch_size=1, num_workers=workers)
-    return [tuple(batch["index_cur"][0].tolist()) for batch in loader]
-
-
-@pytest.mark.parametrize("world, workers", [(2, 1), (2, 2)])
-def test_windows_are_divided_among_ranks_and_workers(trainer_labels, world, workers):
-    shards = find_shards([trainer_labels])
-    alone = windows_seen(shards, 0, 1, 0)
-    parts = [windows_seen(shards, r, world, workers) for r in range(world)]
-    seen = [w for part in parts for w in part]
-    assert len(alone) == 4 and sorted(seen) == sorted(alone)  # each window exactly once
-    assert all(parts)
-
-
-def test_windows_hold_consecutive_pairs_and_normalised_frames(trainer_labels):
-    shards = find_shards([trainer_labels])
-    ds = ShardWindows(shards, DataConfig(window=4, val_fraction=0.0), (320, 128), split="all", shuffle=False)
-    item = next(iter(ds))
-    assert item["index_cur"].tolist() == [1, 2, 3, 4]
-    assert item["frames"].shape == (4, 2, 128, 320) and item["imu"].shape == (4, 11, 6)
-    assert item["flow"].shape == (4, 2, 128, 320) and item["flow_valid"].dtype == torch.bool
-    assert abs(float(item["frames"].mean())) < 2.0 and item["imu_valid"].all()
-
-
-def test_flip_changes_signs_consistently(trainer_labels):
-    record = next(iter_records(find_shards([trainer_labels])[0]))
-    plain, flipped = pair_arrays(record, (320, 128), False), pair_arrays(record, (320, 128), True)
-    np.testing.assert_array_equal(flipped["frames"], plain["frames"][..., ::-1])
-    np.testing.assert_array_equal(flipped["flow"][0], -plain["flow"][0, :, ::-1])
-    M = np.diag([-1.0, 1.0, 1.0, 1.0])
-    mirrored = np_se3.log(M @ np_se3.exp(record.se3) @ M)
-    np.testing.assert_allclose(flipped["se3"], mirrored, atol=1e-6)
-    # the IMU mirror agrees with the camera mirror: a rotation rate seen in the camera frame mirrors as M
-    R = record.T_cam_imu[:3, :3]
-    gyro_cam = np.array([0.1, -0.2, 0.3])
-    imu = np.concatenate([np.zeros(3), R.T @ gyro_cam])[None]
-    flipped_cam = R @ flip_imu(imu, record.T_cam_imu)[0, 3:]
-    np.testing.assert_allclose(flipped_cam, np_se3.log(M @ np_se3.exp(np.r_[gyro_cam, 0, 0, 0]) @ M)[:3], atol=1e-9)
-
-
 def test_vio_on_shards_without_imu_is_a_clear_error_and_vo_f_trains(trainer_labels, tmp_path):
     folder = tmp_path / "noimu"
     folder.mkdir()
@@ -177,39 +132,7 @@ def test_vio_on_shards_without_imu_is_a_clear_error_and_vo_f_trains(trainer_labe
     assert train(from_dict(vo_f)).steps == 1
 
 
-def test_channel_mismatch_and_missing_sequence_name_the_shards(trainer_labels):
-    shards = find_shards([trainer_labels])
-    with pytest.raises(DataError, match="grey images .* set model.in_channels=2"):
-        check_shards(shards, use_imu=True, in_channels=6)
-    with pytest.raises(ShardNotFoundError, match="no shards for sequence"):
-        find_shards([trainer_labels], ["07"])
-
-
-def test_flownets_encoder_weights_load_partially(tmp_path):
-    cfg = from_dict({"preset": "small"})
-    model = DeepVIO(cfg.model)
-    conv1 = model.cnn_flow.encoder.blocks[0][0].weight
-    source = {
-        "module.conv1.0.weight": torch.randn_like(conv1),  # FlowNetS name, same shape: loads
-        "conv2.0.weight": torch.randn(7, 7, 3, 3),  # wrong shape: skipped with the reason
-        "deconv5.0.weight": torch.randn(2, 2),  # no such parameter: skipped
-    }
-    torch.save({"state_dict": source}, tmp_path / "flownets.pth")
-    report = checkpoint.load_encoder_weights(model, tmp_path / "flownets.pth")
-    assert report.loaded == ["encoder.blocks.0.0.weight"]
-    assert set(report.skipped) == {"conv2.0.weight", "deconv5.0.weight"} and "shape" in report.skipped["conv2.0.weight"]
-    assert torch.equal(model.cnn_flow.encoder.blocks[0][0].weight, source["module.conv1.0.weight"])
-    with pytest.raises(CheckpointError, match="missing"):
-        checkpoint.load_encoder_weights(model, tmp_path / "none.pth")
-
-
-def test_a_corrupt_checkpoint_is_named(tmp_path):
-    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="bad.pt"):
-        checkpoint.load(tmp_path / "bad.pt")
-
-
-SCRIPTS = Path(__file__).parent / "scripts"
+SCRIPTS = Path(__file__).parent.parent / "scripts"
 
 
 def torchrun(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:

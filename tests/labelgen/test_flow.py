@@ -1,17 +1,11 @@
-"""Label stages: se3 convention, depth round trips, 2D flow against exact synthetic flow, dynamic mask."""
+"""Flow stage: 2D flow against exact synthetic flow, resizing, the dynamic mask, rigid flow of a rotation."""
 
 from __future__ import annotations
 
 import numpy as np
-import pytest
-from scipy.spatial.transform import RigidTransform, Rotation
+from scipy.spatial.transform import Rotation
 
-from labelgen.core import se3
 from labelgen.core.geometry import inv_T, make_T
-from labelgen.errors import ConfigError
-from labelgen.readers import open_sequence
-from labelgen.stages.depth import DepthBand, back_project, band_mask, disparity_to_depth, project
-from labelgen.stages.disparity import DisparityConfig, compute_disparity
 from labelgen.stages.flow import (
     FlowConfig,
     camera_points,
@@ -21,45 +15,8 @@ from labelgen.stages.flow import (
     rigid_consistency,
     rigid_flow_3d,
 )
-from labelgen.synth.sequence import SynthConfig, render_sequence
 
 K = np.array([[300.0, 0.0, 160.0], [0.0, 300.0, 48.0], [0.0, 0.0, 1.0]])
-
-
-@pytest.fixture(scope="module")
-def street(tmp_path_factory):
-    root = tmp_path_factory.mktemp("stages")
-    cfg = SynthConfig.preset(
-        "kitti", frames=3, width=414, height=126, fx=239.6, fy=239.6, cx=202.4, cy=61.7, moving=3, seed=11
-    )
-    render_sequence(cfg, root / "s")
-    return open_sequence("synthetic", root, "s")
-
-
-def test_se3_order_is_scipy_exp_coords_and_round_trips():
-    rng = np.random.default_rng(0)
-    xi = rng.normal(size=(500, 6)) * [0.7, 0.7, 0.7, 2.0, 2.0, 2.0]
-    xi[:3, :3] = [[0, 0, 0], [1e-9, 0, 0], [0, np.pi - 1e-6, 0]]
-    T = se3.exp(xi)
-    assert np.allclose(T, RigidTransform.from_exp_coords(xi).as_matrix(), atol=1e-12)
-    assert np.allclose(se3.exp(se3.log(T)), T, atol=1e-10)
-    # rho is not the translation: t = V(omega) rho
-    one = se3.exp([0.0, 0.0, 1.0, 1.0, 0.0, 0.0])
-    assert not np.allclose(one[:3, 3], [1.0, 0.0, 0.0])
-
-
-def test_disparity_depth_points_projection_round_trip():
-    rng = np.random.default_rng(1)
-    disparity = rng.uniform(1.0, 60.0, size=(96, 320)).astype(np.float32)
-    disparity[:5, :5] = np.nan
-    depth = disparity_to_depth(disparity, K[0, 0], 0.54)
-    assert np.all(np.isinf(depth[:5, :5]))
-    mask = band_mask(depth, DepthBand(0.5, 100.0))
-    points, index = back_project(depth, K, mask)
-    uv, z = project(points, K)
-    v, u = np.divmod(index, 320)
-    assert np.allclose(uv, np.stack([u, v], axis=1), atol=1e-9)
-    assert np.allclose(z * disparity.reshape(-1)[index], K[0, 0] * 0.54, rtol=1e-6)
 
 
 def test_2d_flow_from_gt_depth_and_pose_reproduces_synthetic_flow(street):
@@ -118,21 +75,6 @@ def test_dynamic_mask_finds_an_injected_mover_and_leaves_the_static_scene(street
     recall = (mask & interior).sum() / interior.sum()
     false_alarm = (mask & ~box & np.isfinite(depth_prev)).sum() / (~box & np.isfinite(depth_prev)).sum()
     assert recall > 0.9 and false_alarm < 0.01
-
-
-def test_sgbm_on_synthetic_stereo_is_subpixel(street):
-    frame, truth = street[1], street.truth(1)
-    for scale, limit in ((1.0, 0.5), (0.5, 0.8)):
-        d = compute_disparity(frame.left, frame.right, DisparityConfig(scale=scale, num_disparities=64))
-        m = np.isfinite(d) & (truth.disparity > 0)
-        assert m.mean() > 0.4
-        assert np.median(np.abs(d[m] - truth.disparity[m])) < limit
-
-
-def test_unknown_disparity_backend_lists_the_valid_ones():
-    img = np.zeros((32, 64), np.uint8)
-    with pytest.raises(ConfigError, match="psmnet, sgbm|sgbm, psmnet"):
-        compute_disparity(img, img, DisparityConfig(backend="nope"))
 
 
 def test_rigid_flow_of_pure_rotation_matches_homography():

@@ -16,9 +16,9 @@ from labelgen.errors import CalibrationError, ImageError, ImuError
 from labelgen.readers.euroc import (
     EurocReader,
     read_asl_groundtruth,
-    read_camera_yaml,
     read_tum_trajectory,
 )
+from labelgen.readers.euroc_calib import read_camera_yaml
 
 MICRO = "euroc-V1_01-micro"
 

@@ -16,7 +16,8 @@ from click.testing import CliRunner
 from labelgen.cli import main
 from labelgen.run import OutputFolder
 from labelgen.shards import iter_records
-from labelgen.synth.sequence import SynthConfig, render_sequence
+from labelgen.synth.config import SynthConfig
+from labelgen.synth.sequence import render_sequence
 
 ARGS = ["--shard-size", "2", "--width", "320", "--height", "96"]
 

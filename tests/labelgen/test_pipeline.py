@@ -11,7 +11,8 @@ from labelgen.core import se3
 from labelgen.core.geometry import inv_T, rotation_angle_deg
 from labelgen.pipeline import LabelConfig, frame_geometry, label_pair, label_sequence
 from labelgen.readers import open_sequence
-from labelgen.synth.sequence import SynthConfig, render_sequence
+from labelgen.synth.config import SynthConfig
+from labelgen.synth.sequence import render_sequence
 
 
 @pytest.fixture(scope="module")

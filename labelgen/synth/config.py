@@ -1,0 +1,79 @@
+"""The config of a synthetic sequence: everything that determines it (equal configs give equal output)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from labelgen.core import configtree
+from labelgen.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """Everything that determines a synthetic sequence; equal configs give equal output."""
+
+    layout: str = "kitti"  # 'kitti' (street, car) or 'euroc' (room, hand-held)
+    frames: int = 200
+    width: int = 1241
+    height: int = 376
+    fx: float = 718.856
+    fy: float = 718.856
+    cx: float = 607.1928
+    cy: float = 185.2157
+    baseline: float = 0.5371657  # m
+    rate_hz: float = 10.0
+    imu_rate_hz: float = 100.0
+    trajectory: str = "car"  # 'car', 'handheld', or a KITTI pose file to follow
+    speed: float = 10.0  # m/s for 'car'
+    moving: int = 3  # independently moving objects
+    seed: int = 0
+    imu_noise: bool = True
+    image_noise: float = 1.0  # grey levels, std
+    colour: bool = False  # also write the colour pair (KITTI image_2/3)
+
+    @classmethod
+    def preset(cls, layout: str, **overrides) -> SynthConfig:
+        """KITTI-like (1241x376, 10 Hz, car) or EuRoC-like (752x480, 20 Hz, hand-held) defaults."""
+        if layout == "kitti":
+            base = cls()
+        elif layout == "euroc":
+            base = cls(
+                layout="euroc",
+                width=752,
+                height=480,
+                fx=435.2,
+                fy=435.2,
+                cx=367.5,
+                cy=252.2,
+                baseline=0.110,
+                rate_hz=20.0,
+                imu_rate_hz=200.0,
+                trajectory="handheld",
+                moving=2,
+            )
+        else:
+            raise ConfigError(f"unknown layout '{layout}'; expected one of: euroc, kitti")
+        return replace(base, **{k: v for k, v in overrides.items() if v is not None})
+
+    def problems(self) -> list[str]:
+        """What is wrong with this config (empty list: nothing)."""
+        checks = [
+            (self.frames >= 2, "frames must be at least 2"),
+            (self.width >= 16 and self.height >= 16, "image size must be at least 16x16"),
+            (self.fx > 0 and self.fy > 0, "focal lengths must be positive"),
+            (self.baseline > 0, "baseline must be positive"),
+            (self.rate_hz > 0 and self.imu_rate_hz >= self.rate_hz, "IMU rate must be >= frame rate > 0"),
+            (self.moving >= 0, "moving must be >= 0"),
+            (self.image_noise >= 0, "image_noise must be >= 0"),
+            (self.layout in ("kitti", "euroc"), f"unknown layout '{self.layout}'"),
+        ]
+        return [message for ok, message in checks if not ok]
+
+    def validate(self) -> None:
+        configtree.validate(self)
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])

@@ -1,0 +1,110 @@
+"""evo-style APE / RPE and Umeyama alignment against evo's own result files and on synthetic trajectories."""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+
+import numpy as np
+import pytest
+from trajectories import curve, kitti_00
+
+from labelgen.core import se3
+from labelgen.core.geometry import inv_T, make_T
+from labelgen.eval.evo import ErrorStats, Similarity, ape, pairs_by_frames, pairs_by_path, rpe, umeyama
+from labelgen.eval.kitti_devkit import (
+    chain,
+)
+
+
+def _evo_result(realdata, name: str) -> tuple[dict, np.ndarray]:
+    """stats.json and error_array of an evo result zip (the arrays are .npy files named .npz)."""
+    with zipfile.ZipFile(realdata / "evo" / "res_files" / name) as archive:
+        stats = json.loads(archive.read("stats.json"))
+        errors = np.load(io.BytesIO(archive.read("error_array.npz")))
+    return stats, errors
+
+
+def _assert_stats(stats: ErrorStats, evo: dict, rel: float = 1e-6) -> None:
+    for key in ("rmse", "mean", "median", "std", "min", "max", "sse"):
+        assert getattr(stats, key) == pytest.approx(evo[key], rel=rel), key
+
+
+@pytest.mark.parametrize("system", ["ORB", "SPTAM"])
+def test_ape_with_se3_alignment_matches_evo(realdata, system):
+    gt, est = kitti_00(realdata, system)
+    result = ape(gt, est, "se3")
+    evo_stats, evo_errors = _evo_result(realdata, f"{system.lower()}_ape.zip")
+    _assert_stats(result.stats, evo_stats)
+    np.testing.assert_allclose(result.errors, evo_errors, rtol=1e-6, atol=1e-9)
+    if system == "ORB":
+        assert result.stats.rmse == pytest.approx(1.303450, rel=1e-6)
+
+
+@pytest.mark.parametrize("system", ["ORB", "SPTAM"])
+def test_rpe_over_10_m_matches_evo(realdata, system):
+    gt, est = kitti_00(realdata, system)
+    result = rpe(gt, est, 10.0, "m")
+    evo_stats, evo_errors = _evo_result(realdata, f"{system.lower()}_rpe.zip")
+    assert len(result.pairs) == len(evo_errors)  # 353 for ORB-SLAM2
+    _assert_stats(result.stats, evo_stats)
+    np.testing.assert_allclose(result.errors, evo_errors, rtol=1e-6, atol=1e-9)
+
+
+def test_rpe_of_orb_slam2_over_1_frame_and_from_the_first_pose(realdata):
+    gt, est = kitti_00(realdata, "ORB")
+    assert rpe(gt, est, 1, "frames").stats.rmse == pytest.approx(0.028120, rel=1e-4)
+    # counting pose 0 as a pair start too adds the first 10 m: the brief's 354 pairs and rmse 0.236763
+    from_first = rpe(gt, est, 10.0, "m", start_at_first_pose=True)
+    assert len(from_first.pairs) == 354
+    assert from_first.stats.rmse == pytest.approx(0.236763, rel=1e-5)
+    assert from_first.pairs[0, 0] == 0
+
+
+def _random_similarity(seed: int = 3) -> tuple[np.ndarray, np.ndarray, float]:
+    rng = np.random.default_rng(seed)
+    R = se3.exp(np.concatenate([np.zeros(3), rng.normal(size=3)]))[:3, :3]
+    return R, rng.normal(size=3) * 20.0, 0.37
+
+
+def test_sim3_alignment_recovers_a_known_similarity():
+    R, t, s = _random_similarity()
+    source = np.random.default_rng(4).normal(size=(50, 3))
+    found = umeyama(source, s * source @ R.T + t, with_scale=True)
+    np.testing.assert_allclose(found.R, R, atol=1e-12)
+    np.testing.assert_allclose(found.t, t, atol=1e-10)
+    assert found.scale == pytest.approx(s, rel=1e-12)
+
+
+def test_ape_of_a_moved_copy_is_zero_after_alignment():
+    gt = curve()
+    R, t, s = _random_similarity()
+    moved = Similarity(R, t, 1.0).apply_poses(gt)
+    assert ape(gt, moved, "se3").stats.max == pytest.approx(0.0, abs=1e-9)
+    assert ape(gt, moved, "none").stats.min > 1.0
+    shrunk = Similarity(R, t, s).apply_poses(gt)
+    result = ape(gt, shrunk, "sim3")
+    assert result.stats.max == pytest.approx(0.0, abs=1e-9)
+    assert result.alignment.scale == pytest.approx(1.0 / s, rel=1e-12)
+    assert ape(gt, shrunk, "se3").stats.rmse > 1.0
+
+
+def test_rpe_of_a_constant_per_frame_error_is_that_error():
+    gt = curve()
+    D = make_T(se3.exp(np.array([0.002, 0.0, -0.001, 0.0, 0.0, 0.0]))[:3, :3], [0.03, -0.04, 0.0])  # |t| = 0.05 m
+    est = chain(np.array([inv_T(a) @ b @ D for a, b in zip(gt[:-1], gt[1:], strict=True)]))
+    result = rpe(gt, est, 1, "frames")
+    assert len(result.pairs) == len(gt) - 1
+    np.testing.assert_allclose(result.errors, 0.05, rtol=1e-9)
+    assert result.stats.rmse == pytest.approx(0.05, rel=1e-9) and result.stats.std == pytest.approx(0.0, abs=1e-9)
+    assert rpe(gt, gt, 5, "frames").stats.max == pytest.approx(0.0, abs=1e-9)
+
+
+def test_pairs_by_path_restart_at_each_pair_end():
+    z = np.array([0.0, 0.5, 1.0, 1.4, 2.0, 2.5, 3.1])  # steps 0.5 0.5 0.4 0.6 0.5 0.6
+    poses = np.tile(np.eye(4), (len(z), 1, 1))
+    poses[:, 2, 3] = z
+    assert pairs_by_path(poses, 1.0).tolist() == [[2, 4], [4, 6]]
+    assert pairs_by_path(poses, 1.0, start_at_first_pose=True).tolist() == [[0, 2], [2, 4], [4, 6]]
+    assert pairs_by_frames(7, 3).tolist() == [[0, 3], [3, 6]]

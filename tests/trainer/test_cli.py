@@ -1,0 +1,61 @@
+"""trainer metrics: the report, its JSON form and one-line errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from trajectories import curve
+
+from labelgen.core import se3
+from labelgen.core.geometry import inv_T
+from labelgen.eval.evo import ape
+from labelgen.eval.kitti_devkit import (
+    chain,
+)
+from labelgen.eval.trajectory_io import write_kitti
+from labelgen.readers.kitti import read_kitti_poses
+from trainer.cli import main
+
+
+def _kitti_pair(tmp_path: Path, frames: int = 300) -> tuple[Path, Path]:
+    gt = curve(frames)
+    est = chain(np.array([inv_T(a) @ b @ se3.exp(np.full(6, 1e-3)) for a, b in zip(gt[:-1], gt[1:], strict=True)]))
+    write_kitti(tmp_path / "gt.txt", gt)
+    write_kitti(tmp_path / "est.txt", est)
+    return tmp_path / "gt.txt", tmp_path / "est.txt"
+
+
+def test_trainer_metrics_prints_the_report(tmp_path):
+    gt, est = _kitti_pair(tmp_path)
+    result = CliRunner().invoke(main, ["metrics", "--gt", str(gt), "--est", str(est)])
+    assert result.exit_code == 0, result.output
+    assert "KITTI devkit: t_rel" in result.output and "APE (se3 alignment" in result.output
+    assert "RPE over 1 frame (299 pairs)" in result.output and "RPE over 10 m" in result.output
+    assert len([line for line in result.output.splitlines() if line.startswith("  ") and "00 " in line]) == 8
+
+
+def test_trainer_metrics_json(tmp_path):
+    gt, est = _kitti_pair(tmp_path)
+    args = ["metrics", "--gt", str(gt), "--est", str(est), "--json", "--align", "sim3", "--rpe-delta", "5"]
+    result = CliRunner().invoke(main, [*args, "--rpe-unit", "m"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output)
+    assert report["poses"] == 300 and report["ape"]["align"] == "sim3"
+    assert [(r["delta"], r["unit"]) for r in report["rpe"]] == [(5.0, "m")]
+    assert report["kitti_devkit"]["segments"] > 0 and len(report["kitti_devkit"]["by_length"]) == 8
+    expected = ape(read_kitti_poses(gt), read_kitti_poses(est), "sim3").stats.rmse
+    assert report["ape"]["rmse"] == pytest.approx(expected, rel=1e-12)
+
+
+def test_trainer_metrics_errors_are_one_line(tmp_path):
+    gt, est = _kitti_pair(tmp_path)
+    missing = CliRunner().invoke(main, ["metrics", "--gt", str(gt), "--est", str(tmp_path / "none.txt")])
+    assert missing.exit_code == 1 and "none.txt: trajectory file is missing" in missing.output
+    est.write_text("\n".join(est.read_text().splitlines()[:-1]) + "\n")
+    short = CliRunner().invoke(main, ["metrics", "--gt", str(gt), "--est", str(est)])
+    assert short.exit_code == 1 and "300 poses" in short.output and "Traceback" not in short.output
+    assert len(short.output.strip().splitlines()) == 1
