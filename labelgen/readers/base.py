@@ -122,19 +122,37 @@ def load_stereo_pair(left: Path, right: Path, colour: bool) -> tuple[np.ndarray,
     return a, b
 
 
-def check_imu_arrays(t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, path: Path) -> None:
-    """Validate raw IMU arrays before any math sees them: shapes, finiteness, time order."""
+def data_line_numbers(path: Path, comment: str = "#") -> list[int]:
+    """1-based line numbers of a text file's data rows (not blank, not starting with comment), in order."""
+    lines = Path(path).read_text().splitlines()
+    return [n for n, line in enumerate(lines, start=1) if line.strip() and not line.lstrip().startswith(comment)]
+
+
+def check_imu_arrays(
+    t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, path: Path, lines: list[int] | None = None
+) -> None:
+    """Validate raw IMU arrays before any math sees them: shapes, finiteness, time order.
+
+    lines: the file line number of each sample (text files), so that messages name the line;
+    without it they name the 0-based sample.
+    """
     if t_ns.ndim != 1 or gyro.shape != (len(t_ns), 3) or accel.shape != (len(t_ns), 3):
         raise ImuError(
             f"expected N timestamps with (N, 3) gyro and accel, found {t_ns.shape}, {gyro.shape}, {accel.shape}",
             path,
         )
+
+    def where(i: int) -> str:
+        return f"line {lines[i]}" if lines is not None else f"sample {i}"
+
     bad = ~(np.isfinite(gyro).all(axis=1) & np.isfinite(accel).all(axis=1))
     if bad.any():
-        raise ImuError(f"{int(bad.sum())} IMU samples are NaN or infinite (first at row {int(np.argmax(bad))})", path)
+        raise ImuError(
+            f"{int(bad.sum())} IMU samples are NaN or infinite (first at {where(int(np.argmax(bad)))})", path
+        )
     if len(t_ns) > 1 and np.any(np.diff(t_ns) <= 0):
         row = int(np.argmax(np.diff(t_ns) <= 0)) + 1
-        raise ImuError(f"IMU timestamps must increase strictly; row {row} does not", path)
+        raise ImuError(f"IMU timestamps must increase strictly; {where(row)} does not", path)
 
 
 def interval_samples(

@@ -40,39 +40,52 @@ _GT_PATTERNS = ("*tum*.txt", "*groundtruth*.txt")
 _ASL_GT_COLUMNS = "t_ns px py pz qw qx qy qz vx vy vz bwx bwy bwz bax bay baz"
 
 
-def _data_rows(path: Path, sep: str | None, columns: str, error: type) -> list[list[str]]:
-    """Non-comment rows split on sep, each checked to hold the named columns."""
+def _data_rows(path: Path, sep: str | None, columns: str, error: type) -> tuple[list[list[str]], list[int]]:
+    """Non-comment rows split on sep, each checked to hold the named columns, and their 1-based line numbers."""
     if not path.is_file():
         raise error("file is missing", path)
-    lines = [ln.strip() for ln in path.read_text().splitlines()]
-    rows = [ln.split(sep) for ln in lines if ln and not ln.startswith("#")]
+    rows, numbers = [], []
+    for n, line in enumerate(path.read_text().splitlines(), start=1):
+        line = line.strip()
+        if line and not line.startswith("#"):
+            rows.append(line.split(sep))
+            numbers.append(n)
     bad = next((i for i, r in enumerate(rows) if len(r) != len(columns.split())), None)
     if bad is not None or not rows:
-        found = f"{len(rows[bad])} columns in data row {bad}" if bad is not None else "no data"
+        found = f"{len(rows[bad])} columns on line {numbers[bad]}" if bad is not None else "no data"
         raise error(f"expected rows '{columns}', found {found}", path)
-    return rows
+    return rows, numbers
 
 
-def _numeric_csv(path: Path, columns: str, error: type) -> tuple[np.ndarray, np.ndarray]:
-    """Comma-separated rows, '#' comments -> (t_ns (N,) int64, (N, n_columns - 1) float64)."""
-    rows = _data_rows(path, ",", columns, error)
+def _numeric_csv(path: Path, columns: str, error: type) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Comma-separated rows, '#' comments -> (t_ns (N,) int64, (N, n_columns - 1) float64, line numbers)."""
+    rows, lines = _data_rows(path, ",", columns, error)
     try:
         t = np.array([int(r[0]) for r in rows], dtype=np.int64)
-        return t, np.array([r[1:] for r in rows], dtype=np.float64)
+        return t, np.array([r[1:] for r in rows], dtype=np.float64), lines
     except ValueError as exc:
         raise error(f"expected integer ns then numbers in rows '{columns}': {exc}", path) from None
 
 
 def read_imu_csv(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """imu0/data.csv -> t_ns (N,) int64, gyro (N, 3) rad/s, accel (N, 3) m/s^2, IMU frame."""
-    t, values = _numeric_csv(path, "t_ns wx wy wz ax ay az", ImuError)
+    t, values, lines = _numeric_csv(path, "t_ns wx wy wz ax ay az", ImuError)
     gyro, accel = values[:, :3].copy(), values[:, 3:].copy()
-    check_imu_arrays(t, gyro, accel, path)
+    check_imu_arrays(t, gyro, accel, path, lines)
     return t, gyro, accel
 
 
-def _poses(p: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
-    """(N, 3) positions and (N, 4) scalar-last quaternions -> (N, 4, 4) transforms."""
+def _poses(p: np.ndarray, q_xyzw: np.ndarray, lines: list[int], path: Path) -> np.ndarray:
+    """(N, 3) positions and (N, 4) scalar-last quaternions -> (N, 4, 4) transforms.
+
+    Rows that are not finite, or whose quaternion has (near) zero norm, raise DatasetError naming the line.
+    """
+    bad = ~(np.isfinite(p).all(axis=1) & np.isfinite(q_xyzw).all(axis=1))
+    if bad.any():
+        raise DatasetError(f"line {lines[int(np.argmax(bad))]}: the pose holds NaN or infinite numbers", path)
+    zero = np.linalg.norm(q_xyzw, axis=1) < 1e-6
+    if zero.any():
+        raise DatasetError(f"line {lines[int(np.argmax(zero))]}: zero quaternion, expected a rotation", path)
     T = np.tile(np.eye(4), (len(p), 1, 1))
     T[:, :3, :3] = Rotation.from_quat(q_xyzw).as_matrix()
     T[:, :3, 3] = p
@@ -84,8 +97,8 @@ def read_asl_groundtruth(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
     Returns t_ns (N,) int64 and T_world_B (N, 4, 4), body (IMU) pose in the world.
     """
-    t, v = _numeric_csv(path, _ASL_GT_COLUMNS, DatasetError)
-    return t, _poses(v[:, 0:3], v[:, [4, 5, 6, 3]])
+    t, v, lines = _numeric_csv(path, _ASL_GT_COLUMNS, DatasetError)
+    return t, _poses(v[:, 0:3], v[:, [4, 5, 6, 3]], lines, path)
 
 
 def _seconds_to_ns(text: str, path: Path) -> int:
@@ -98,13 +111,13 @@ def _seconds_to_ns(text: str, path: Path) -> int:
 
 def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """TUM trajectory 't_s tx ty tz qx qy qz qw' ('#' comments) -> t_ns (N,) int64, T (N, 4, 4)."""
-    rows = _data_rows(path, None, "t_s tx ty tz qx qy qz qw", DatasetError)
+    rows, lines = _data_rows(path, None, "t_s tx ty tz qx qy qz qw", DatasetError)
     t = np.array([_seconds_to_ns(r[0], path) for r in rows], dtype=np.int64)
     try:
         v = np.array([r[1:] for r in rows], dtype=np.float64)
     except ValueError as exc:
         raise DatasetError(f"expected numeric pose columns: {exc}", path) from None
-    return t, _poses(v[:, :3], v[:, 3:])
+    return t, _poses(v[:, :3], v[:, 3:], lines, path)
 
 
 def _find_groundtruth(seq_dir: Path, explicit: Path | None) -> Path | None:
@@ -122,7 +135,7 @@ def _find_groundtruth(seq_dir: Path, explicit: Path | None) -> Path | None:
 
 def read_frame_csv(path: Path) -> tuple[np.ndarray, list[str]]:
     """cam*/data.csv -> frame times (N,) int64 ns, strictly increasing, and file names."""
-    rows = _data_rows(path, ",", "timestamp_ns filename", ImageError)
+    rows, _ = _data_rows(path, ",", "timestamp_ns filename", ImageError)
     try:
         t = np.array([int(r[0]) for r in rows], dtype=np.int64)
     except ValueError as exc:
@@ -162,8 +175,13 @@ class EurocReader:
     def sequences(cls, root: Path) -> list[str]:
         """Sorted sequence names under root: sub-folders holding mav0, and '.' for root itself."""
         root = Path(root)
-        names = [p.name for p in root.iterdir() if (p / "mav0").is_dir()] if root.is_dir() else []
-        return sorted(names + (["."] if (root / "mav0").is_dir() else []))
+        if not root.is_dir():
+            raise DatasetError("no such folder: expected a folder of EuRoC sequences (each with mav0/)", root)
+        names = [p.name for p in root.iterdir() if (p / "mav0").is_dir()]
+        names = sorted(names + (["."] if (root / "mav0").is_dir() else []))
+        if not names:
+            raise DatasetError("no EuRoC sequences: expected mav0/ here or in its sub-folders", root)
+        return names
 
     def _init_cameras(self) -> None:
         cam0 = read_camera_yaml(self.mav0 / "cam0" / "sensor.yaml")

@@ -14,7 +14,7 @@ import numpy as np
 
 from labelgen.core.geometry import inv_T, make_T
 from labelgen.errors import CalibrationError, DatasetError, NoImuError
-from labelgen.readers.base import StereoFrame, check_index, load_image, load_stereo_pair
+from labelgen.readers.base import StereoFrame, check_index, data_line_numbers, load_image, load_stereo_pair
 from labelgen.readers.kitti_mat import VsvioImu
 from labelgen.readers.kitti_raw import KittiRawImu, load_mapping, raw_T_cam_imu
 
@@ -72,13 +72,17 @@ def read_times(path: Path) -> np.ndarray:
 
 
 def read_kitti_poses(path: Path) -> np.ndarray:
-    """KITTI pose file (12 numbers per line, row-major 3x4 T_world_cam) -> (N, 4, 4)."""
+    """KITTI pose file (12 finite numbers per line, row-major 3x4 T_world_cam) -> (N, 4, 4)."""
     try:
         rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
     except ValueError as exc:
         raise DatasetError(f"expected 12 numbers per line: {exc}", path) from None
     if rows.shape[1] != 12:
         raise DatasetError(f"expected 12 numbers per line, found {rows.shape[1]}", path)
+    bad = ~np.isfinite(rows).all(axis=1)
+    if bad.any():
+        line = data_line_numbers(path)[int(np.argmax(bad))]
+        raise DatasetError(f"line {line}: the pose holds NaN or infinite numbers ({int(bad.sum())} such lines)", path)
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     poses[:, :3, :] = rows.reshape(-1, 3, 4)
     return poses
@@ -117,6 +121,7 @@ class KittiReader:
             raise CalibrationError(f"implausible baseline {self.baseline:.4f} m", self.folder / "calib.txt")
         self.times_ns = read_times(self.folder / "times.txt")
         self._check_image_dirs()
+        self._check_frame_count()
         self.image_size = self._first_image_size()
         self.poses = self._read_poses()
         self._imu, self.imu_status = self._open_imu(raw_root, imu_mat_dir)
@@ -132,7 +137,10 @@ class KittiReader:
         folder = Path(root) / "sequences"
         if not folder.is_dir():
             raise DatasetError("expected a KITTI odometry folder with sequences/XX", root)
-        return sorted(p.name for p in folder.iterdir() if p.is_dir())
+        names = sorted(p.name for p in folder.iterdir() if p.is_dir())
+        if not names:
+            raise DatasetError("no sequences: expected sequence folders such as sequences/00", folder)
+        return names
 
     def __len__(self) -> int:
         return len(self.times_ns)
@@ -160,6 +168,16 @@ class KittiReader:
             if not d.is_dir():
                 kind = "colour" if self.colour else "grey"
                 raise DatasetError(f"image folder for the {kind} pair is missing", d)
+
+    def _check_frame_count(self) -> None:
+        """times.txt must give one time per left image (a short one would silently drop frames)."""
+        images = sum(1 for p in self.image_dirs[0].glob("[0-9]*.png"))
+        if images != len(self.times_ns):
+            raise DatasetError(
+                f"times.txt has {len(self.times_ns)} times, {self.image_dirs[0].name} has {images} images: "
+                "expected one time per image",
+                self.folder / "times.txt",
+            )
 
     def _first_image_size(self) -> tuple[int, int]:
         image = load_image(self.image_dirs[0] / "000000.png", self.colour)

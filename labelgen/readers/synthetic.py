@@ -94,7 +94,10 @@ class SyntheticReader:
             return ["."]
         if not root.is_dir():
             raise DatasetError("expected a folder of synthetic sequences (each with meta.json)", root)
-        return sorted(p.name for p in root.iterdir() if (p / "meta.json").is_file())
+        names = sorted(p.name for p in root.iterdir() if (p / "meta.json").is_file())
+        if not names:
+            raise DatasetError("no synthetic sequences: expected meta.json here or in its sub-folders", root)
+        return names
 
     def __len__(self) -> int:
         return len(self.inner)

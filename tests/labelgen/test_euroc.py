@@ -12,7 +12,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from labelgen.core.geometry import inv_T, is_rigid, make_T, relative_pose, transform_points
-from labelgen.errors import CalibrationError, ImageError, ImuError
+from labelgen.errors import CalibrationError, DatasetError, ImageError, ImuError
 from labelgen.readers.euroc import (
     EurocReader,
     read_asl_groundtruth,
@@ -324,3 +324,49 @@ def test_corrupt_png(synthetic: Path):
     with pytest.raises(ImageError, match="decode") as info:
         reader[0]
     assert info.value.path == path
+
+
+@pytest.mark.parametrize(
+    ("row", "message"),
+    [("0.1 0 1 0 0 0 0", "zero quaternion"), ("nan 0 1 0 0 0 1", "NaN or infinite"), ("0.1 0 inf 0 0 0 1", "NaN")],
+)
+def test_bad_tum_groundtruth_names_file_and_line(synthetic: Path, row: str, message: str):
+    tum = synthetic.parent / "V1_01_easy_groundtruth.txt"
+    lines = tum.read_text().splitlines()
+    lines[3] = f"{lines[3].split()[0]} {row}"
+    tum.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DatasetError, match=f"line 4: .*{message}") as info:
+        EurocReader(synthetic.parents[1], "SYN")
+    assert info.value.path == tum
+
+
+def test_bad_asl_groundtruth_names_file_and_line(synthetic: Path):
+    gt_csv = synthetic / "state_groundtruth_estimate0" / "data.csv"
+    gt_csv.parent.mkdir()
+    rows = [f"{T0_NS + k * 40_000_000},5,6,7,1,0,0,0" + ",0" * 9 for k in range(-2, 6)]
+    rows[2] = rows[2].replace(",5,6,7,1,0,0,0", ",5,6,7,0,0,0,0")
+    gt_csv.write_text("#timestamp,p,q,v,bw,ba\n" + "\n".join(rows) + "\n")
+    with pytest.raises(DatasetError, match="line 4: zero quaternion"):
+        EurocReader(synthetic.parents[1], "SYN")
+    rows[2] = rows[2].replace(",5,6,7,0,0,0,0", ",nan,6,7,1,0,0,0")
+    gt_csv.write_text("#timestamp,p,q,v,bw,ba\n" + "\n".join(rows) + "\n")
+    with pytest.raises(DatasetError, match="line 4: the pose holds NaN"):
+        EurocReader(synthetic.parents[1], "SYN")
+
+
+def test_imu_errors_give_file_line_numbers(synthetic: Path):
+    path = synthetic / "imu0" / "data.csv"
+    lines = path.read_text().splitlines()  # line 1 is the header comment
+    lines[6] = f"{lines[6].split(',')[0]},nan,0,0,0,9.8,0"
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ImuError, match=r"first at line 7\)"):
+        EurocReader(synthetic.parents[1], "SYN")
+
+
+@pytest.mark.parametrize("make", ["missing", "empty"])
+def test_euroc_root_without_sequences_fails(tmp_path: Path, make: str):
+    root = tmp_path / "euroc"
+    if make == "empty":
+        root.mkdir()
+    with pytest.raises(DatasetError, match="no such folder" if make == "missing" else "no EuRoC sequences"):
+        EurocReader.sequences(root)

@@ -321,3 +321,30 @@ def test_raw_imu_nan_gyro_names_the_file(odom: Path, raw: Path):
     with pytest.raises(ImuError, match="0000000005.txt: NaN or infinite IMU field") as err:
         KittiReader(odom, "00", raw_root=raw)
     assert err.value.path == path
+
+
+def test_times_shorter_than_the_images_names_times_txt(odom: Path):
+    times = odom / "sequences" / "00" / "times.txt"
+    times.write_text("0.000000e+00\n1.000000e-01\n")  # 2 times, 3 images, 3 poses
+    with pytest.raises(DatasetError, match="times.txt has 2 times, image_0 has 3 images") as info:
+        KittiReader(odom, "00")
+    assert info.value.path == times
+
+
+@pytest.mark.parametrize("value", ["nan", "inf"])
+def test_non_finite_pose_names_file_and_line(odom: Path, value: str):
+    poses = odom / "poses" / "00.txt"
+    lines = poses.read_text().splitlines()
+    lines.insert(0, "")  # a blank line: the message counts file lines, not data rows
+    lines[2] = " ".join([value] + lines[2].split()[1:])
+    poses.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DatasetError, match="line 3: the pose holds NaN or infinite numbers") as info:
+        KittiReader(odom, "00")
+    assert info.value.path == poses
+
+
+def test_empty_sequences_folder_fails(tmp_path: Path):
+    (tmp_path / "sequences").mkdir()
+    with pytest.raises(DatasetError, match="no sequences") as info:
+        KittiReader.sequences(tmp_path)
+    assert info.value.path == tmp_path / "sequences"
