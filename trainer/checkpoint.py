@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import logging
 import os
+import pickle
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,6 +25,7 @@ from trainer.models import DeepVIO, ModelConfig
 
 log = logging.getLogger(__name__)
 FORMAT = 1
+REQUIRED = ("model_config", "model", "train_config")  # what evaluation and resuming need
 
 
 def rng_states() -> dict:
@@ -49,24 +52,53 @@ def save(path: Path, **state) -> None:
 
 
 def load(path: Path, map_location="cpu") -> dict:
-    """The checkpoint dict; CheckpointError naming the file when missing, unreadable or foreign."""
+    """The checkpoint dict; CheckpointError naming the file when missing, unreadable, unsafe or foreign.
+
+    Read with ``weights_only=True``: a file that holds anything but tensors, numbers, strings, lists
+    and dicts (a pickle that would run code) is refused, and nothing in it runs.
+    """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint file is missing")
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=False)
-    except Exception as exc:  # torch raises many types for a corrupt file
-        raise CheckpointError(f"{path}: cannot read the checkpoint ({type(exc).__name__}: {exc})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT or "model_config" not in ckpt:
-        raise CheckpointError(f"{path}: not a trainer checkpoint of format {FORMAT} (keys: {list(ckpt)[:8]})")
+    ckpt = _safe_load(path, map_location, "checkpoint")
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        found = f"keys: {list(ckpt)[:8]}" if isinstance(ckpt, dict) else f"a {type(ckpt).__name__}"
+        raise CheckpointError(f"{path}: not a trainer checkpoint of format {FORMAT} ({found})")
+    missing = [key for key in REQUIRED if not isinstance(ckpt.get(key), dict)]
+    if missing:
+        raise CheckpointError(f"{path}: the checkpoint lacks {', '.join(missing)} (expected {', '.join(REQUIRED)})")
     return ckpt
+
+
+def _safe_load(path: Path, map_location, what: str):
+    """torch.load with weights_only=True; any failure (a refused object included) -> one-line CheckpointError."""
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        if "weights only load failed" not in str(exc).lower():
+            raise CheckpointError(f"{path}: cannot read the {what} (UnpicklingError: {_first_line(exc)})") from None
+        found = re.search(r"GLOBAL (\S+)", str(exc))
+        raise CheckpointError(
+            f"{path}: refused to load the {what}: it holds objects other than tensors, numbers, strings, lists "
+            f"and dicts ({'found ' + found.group(1) if found else 'unsupported pickle content'}), "
+            "which could run code; nothing in it was run"
+        ) from None
+    except Exception as exc:  # torch raises many types for a corrupt file
+        raise CheckpointError(f"{path}: cannot read the {what} ({type(exc).__name__}: {_first_line(exc)})") from None
+
+
+def _first_line(exc: BaseException) -> str:
+    return next((line.strip() for line in str(exc).splitlines() if line.strip()), "")
 
 
 def load_model(path: Path, map_location="cpu") -> tuple[DeepVIO, dict]:
     """The model a checkpoint describes, with its weights, in eval mode; and the checkpoint dict."""
     ckpt = load(path, map_location)
     model = DeepVIO(ModelConfig.from_dict(ckpt["model_config"]))
-    model.load_state_dict(ckpt["model"])
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as exc:  # missing, unexpected or mis-shaped tensors
+        raise CheckpointError(f"{path}: the weights do not fit the model it describes ({_first_line(exc)})") from None
     return model.eval(), ckpt
 
 
@@ -117,10 +149,7 @@ def _state_dict(path: Path) -> dict[str, torch.Tensor]:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: encoder weights file is missing")
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:
-        raise CheckpointError(f"{path}: cannot read encoder weights ({type(exc).__name__}: {exc})") from None
+    data = _safe_load(path, "cpu", "encoder weights")
     for key in ("state_dict", "model"):
         if isinstance(data, dict) and isinstance(data.get(key), dict):
             data = data[key]
