@@ -13,11 +13,11 @@ from pathlib import Path
 import click
 
 from labelgen import __version__
-from labelgen.errors import LabelgenError
+from labelgen.errors import LabelgenError, describe_os_error
 
 
 def _friendly(fn):
-    """Turn package errors into one clear line and exit code 1."""
+    """Turn package errors (and the system's OSErrors) into one clear line and exit code 1."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -25,6 +25,9 @@ def _friendly(fn):
             return fn(*args, **kwargs)
         except LabelgenError as exc:
             click.echo(f"error: {exc}", err=True)
+            sys.exit(1)
+        except OSError as exc:  # the system's: a full disk, no permission
+            click.echo(f"error: {describe_os_error(exc)}", err=True)
             sys.exit(1)
 
     return wrapper

@@ -59,3 +59,9 @@ class ShardNotFoundError(LabelgenError):
 
 class MetricsError(LabelgenError):
     """Two trajectories cannot be compared: no common timestamps, unequal lengths, degenerate alignment."""
+
+
+def describe_os_error(exc: OSError) -> str:
+    """'<file>: <reason>' for a system error (a full disk, no permission, a file where a folder belongs)."""
+    where = f"{exc.filename}: " if exc.filename else ""
+    return f"{where}{exc.strerror or exc}"

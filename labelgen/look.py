@@ -18,6 +18,7 @@ from labelgen.errors import LabelgenError, ShardFormatError
 from labelgen.eval.kitti_devkit import chain, kitti_segment_errors
 from labelgen.eval.trajectory_io import write_kitti, write_tum
 from labelgen.shards import find_shards, flow_to_rgb, iter_records, read_info, shard_files, verify_shard
+from labelgen.shards.manifest import file_digest, read_manifest
 
 
 def summarise(path: Path) -> dict:
@@ -70,19 +71,34 @@ def format_summary(summary: dict) -> str:
 
 
 def verify(path: Path) -> dict[str, list[str]]:
-    """Problems of every shard (empty lists for good ones), with record counts checked against the manifest."""
+    """Problems of every shard (empty lists for good ones). In a folder with a manifest, each shard's record
+    count, size and content digest are checked against it, and shards it does not list are problems."""
     path = Path(path)
-    manifest = {}
-    if path.is_dir() and (path / "manifest.json").is_file():
-        manifest = json.loads((path / "manifest.json").read_text()).get("shards", {})
+    manifest = read_manifest(path) if path.is_dir() else None
+    listed = {} if manifest is None else manifest["shards"]
     shards = shard_files(path)
+    if not shards and not listed:
+        raise LabelgenError("no shards (.mcap or .npz) in this folder", path)
     problems = {}
     for shard in shards:
-        expected = manifest.get(shard.name, {}).get("records")
-        problems[shard.name] = verify_shard(shard, expected_records=expected)
-    for name in sorted(set(manifest) - {p.name for p in shards}):
+        entry = listed.get(shard.name)
+        problems[shard.name] = verify_shard(shard, expected_records=None if entry is None else entry.get("records"))
+        if manifest is not None:
+            problems[shard.name] += _manifest_problems(shard, entry)
+    for name in sorted(set(listed) - {p.name for p in shards}):
         problems[name] = ["listed in manifest.json but missing"]
     return problems
+
+
+def _manifest_problems(shard: Path, entry: dict | None) -> list[str]:
+    """A shard against its manifest entry: listed, same size, same sha256."""
+    if entry is None:
+        return [f"{shard}: not listed in manifest.json (unfinished or foreign); the trainer ignores it"]
+    if shard.stat().st_size != entry.get("bytes"):
+        return [f"{shard}: {shard.stat().st_size} bytes, manifest.json lists {entry.get('bytes')}"]
+    if "sha256" in entry and file_digest(shard) != entry["sha256"]:
+        return [f"{shard}: content differs from manifest.json (sha256 mismatch): changed after it was written"]
+    return []
 
 
 def sequence_records(path: Path, sequence: str | None):

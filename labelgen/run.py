@@ -31,10 +31,11 @@ from labelgen.errors import LabelgenError
 from labelgen.look import sequence_summary
 from labelgen.readers import open_sequence, reader_class
 from labelgen.shard_job import ShardStats, label_range
+from labelgen.shards import SUFFIXES, verify_shard
+from labelgen.shards.manifest import MANIFEST, file_digest, read_manifest
 
 log = logging.getLogger(__name__)
 
-MANIFEST = "manifest.json"
 LOCK = ".labelgen.lock"
 
 
@@ -87,15 +88,24 @@ class OutputFolder:
         self._lock = None
 
     def __enter__(self) -> OutputFolder:
-        self.path.mkdir(parents=True, exist_ok=True)
-        self._lock = open(self.path / LOCK, "w")  # noqa: SIM115 - held for the whole run
+        if self.path.exists() and not self.path.is_dir():
+            raise LabelgenError("the output folder is an existing file; expected a folder", self.path)
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+            # opened without truncating: a run that loses the race must not wipe the holder's PID
+            self._lock = os.fdopen(os.open(self.path / LOCK, os.O_RDWR | os.O_CREAT, 0o644), "r+")
+        except OSError as exc:
+            raise LabelgenError(f"cannot create or write the output folder ({exc.strerror})", self.path) from None
         try:
             fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
+            holder = self._lock.read().strip()
             self._lock.close()
             raise LabelgenError(
-                "another labelgen run is using this output folder (its lock is held)", self.path
+                f"another labelgen run is using this output folder (its lock is held by PID {holder or '?'})",
+                self.path,
             ) from None
+        self._lock.truncate(0)
         self._lock.write(f"{os.getpid()}\n")
         self._lock.flush()
         return self
@@ -105,14 +115,14 @@ class OutputFolder:
         self._lock.close()
 
     def manifest(self) -> dict:
-        path = self.path / MANIFEST
-        if not path.is_file():
-            return {"shards": {}}
-        try:
-            return json.loads(path.read_text())
-        except json.JSONDecodeError:
-            log.warning("%s is not valid JSON: every shard will be remade", path)
-            return {"shards": {}}
+        """The manifest ({"shards": {}} when there is none); ShardFormatError naming it when malformed."""
+        return read_manifest(self.path) or {"shards": {}}
+
+    def remove_temporary_files(self) -> None:
+        """Leftovers of an interrupted run (shards and manifest being written when it died)."""
+        for tmp in self.path.glob("*.tmp"):
+            if tmp.name.startswith(MANIFEST) or any(f"{s}." in tmp.name for s in SUFFIXES):
+                tmp.unlink(missing_ok=True)
 
     def save_manifest(self, manifest: dict) -> None:
         _atomic_text(self.path / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
@@ -124,23 +134,40 @@ class OutputFolder:
 
 
 def _atomic_text(path: Path, text: str) -> None:
+    """Write text to path through a temporary file and a rename; a failure leaves path as it was."""
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def is_finished(entry: dict | None, job: ShardJob, digest: str) -> bool:
-    """A shard counts as done when the manifest lists it with this config and code, and it exists."""
-    return (
+    """A shard counts as done when the manifest lists it with this config and code, and the file has the
+    listed size and content digest (a shard corrupted in place is remade).
+
+    An entry written before digests were recorded is adopted when every CRC of its shard holds: its
+    digest is added to the entry.
+    """
+    if not (
         entry is not None
         and entry.get("config_hash") == digest
         and entry.get("code_version") == __version__
         and job.path.is_file()
         and job.path.stat().st_size == entry.get("bytes")
-    )
+    ):
+        return False
+    if "sha256" not in entry:
+        if verify_shard(job.path, expected_records=entry.get("records")):
+            return False
+        entry["sha256"] = file_digest(job.path)
+        return True
+    return file_digest(job.path) == entry["sha256"]
 
 
 # --- workers ---------------------------------------------------------------------------------------
@@ -180,7 +207,8 @@ def run_jobs(
     """Make every unfinished shard; returns the stats of every shard (finished ones from the manifest)."""
     digest = config_hash(cfg)
     manifest = folder.manifest()
-    shards = manifest.setdefault("shards", {})
+    shards = manifest["shards"]
+    folder.remove_temporary_files()
     results: dict[str, ShardStats] = {}
     todo = []
     for job in jobs:
@@ -200,6 +228,7 @@ def run_jobs(
             "code_version": __version__,
             "records": stats.pairs,
             "bytes": job.path.stat().st_size,
+            "sha256": file_digest(job.path),
             "sequence": job.sequence,
             "first": job.first,
             "last": job.last,

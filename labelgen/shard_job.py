@@ -18,6 +18,7 @@ from labelgen.config import RunConfig
 from labelgen.core import se3
 from labelgen.core.configtree import to_dict
 from labelgen.core.geometry import relative_pose
+from labelgen.errors import LabelgenError
 from labelgen.pipeline import PairResult, label_sequence
 from labelgen.readers import open_sequence
 from labelgen.readers.base import ImuSamples, StereoFrame
@@ -159,5 +160,10 @@ def label_range(job, cfg: RunConfig, tick=None) -> ShardStats:
         records=len(records),
         format=cfg.format,
     )
-    write_shard(job.path, records, info, fmt=cfg.format, image_codec=cfg.image_codec)
+    try:
+        write_shard(job.path, records, info, fmt=cfg.format, image_codec=cfg.image_codec)
+    except OSError as exc:  # a full disk, a file size limit, a folder made read-only meanwhile
+        raise LabelgenError(
+            f"cannot write the shard ({exc.strerror or exc}); no partial file is left", job.path
+        ) from None
     return stats

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -9,8 +10,10 @@ from types import ModuleType
 
 from labelgen.errors import ShardFormatError, ShardNotFoundError
 from labelgen.shards import mcap_format, npz_format
+from labelgen.shards.manifest import MANIFEST, read_manifest
 from labelgen.shards.record import IMAGE_CODECS, PairLabel, ShardInfo, record_problems, shard_problems
 
+log = logging.getLogger(__name__)
 FORMATS: dict[str, ModuleType] = {"mcap": mcap_format, "npz": npz_format}
 SUFFIXES = tuple(f".{name}" for name in FORMATS)
 
@@ -19,6 +22,24 @@ def shard_files(path: Path) -> list[Path]:
     """The shard itself, or the shard files (.mcap, .npz) of a folder sorted by name; none is opened."""
     path = Path(path)
     return [path] if path.is_file() else sorted(p for p in path.iterdir() if p.suffix in SUFFIXES)
+
+
+def listed_shards(folder: Path) -> list[Path]:
+    """The shard files of a label folder that its manifest lists (all of them without a manifest).
+
+    A shard the manifest does not list (written by a run interrupted before listing it, or copied in) is
+    left out with a warning naming it.
+    """
+    manifest = read_manifest(folder)
+    shards = shard_files(folder)
+    if manifest is None:
+        return shards
+    unlisted = [p.name for p in shards if p.name not in manifest["shards"]]
+    if unlisted:
+        log.warning(
+            "%s: ignoring %d shard(s) not listed in %s: %s", folder, len(unlisted), MANIFEST, ", ".join(unlisted)
+        )
+    return [p for p in shards if p.name in manifest["shards"]]
 
 
 def find_shards(paths: Sequence[str | Path], sequences: Sequence[str] | None = None) -> list[Path]:
@@ -31,7 +52,7 @@ def find_shards(paths: Sequence[str | Path], sequences: Sequence[str] | None = N
     for path in map(Path, paths):
         if not path.is_file() and not path.is_dir():
             raise ShardNotFoundError("no such label folder or shard", path)
-        shards = shard_files(path)
+        shards = shard_files(path) if path.is_file() else listed_shards(path)
         if not shards:
             raise ShardNotFoundError("no label shards (.mcap or .npz) in this folder; run labelgen first", path)
         found += shards
@@ -50,12 +71,13 @@ def find_shards(paths: Sequence[str | Path], sequences: Sequence[str] | None = N
 def write_shard(
     path: Path, records: Sequence[PairLabel], info: ShardInfo, fmt: str = "mcap", image_codec: str = "raw"
 ) -> None:
-    """Write one shard atomically: checked records -> ``<path>.tmp`` -> fsync -> rename onto path.
+    """Write one shard atomically: checked records -> ``<path>.<pid>.tmp`` -> fsync -> rename onto path.
 
     path must end in ``.<fmt>``. info must describe the records (count, first
     and last index_cur, dataset, sequence, format). Invalid input raises
-    ValueError before any file is touched; a failure while writing removes the
-    temporary file and leaves an existing shard at path as it was.
+    ValueError before any file is touched; a failure while writing (a full
+    disk, say) removes the temporary file, leaves an existing shard at path as
+    it was and raises the OSError.
     """
     path = Path(path)
     module = _module(fmt, path.suffix)
@@ -65,7 +87,7 @@ def write_shard(
     if problems:
         more = f"; and {len(problems) - 5} more" if len(problems) > 5 else ""
         raise ValueError(f"cannot write shard {path}: {'; '.join(problems[:5])}{more}")
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # one per process: writers never share it
     try:
         with open(tmp, "wb") as f:
             module.write(f, records, info, image_codec)

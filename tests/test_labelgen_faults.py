@@ -1,0 +1,239 @@
+"""labelgen under faults: shards corrupted in place, broken manifests, unusable output folders, a full
+disk, a lost lock race, empty dataset roots, and SIGKILL at random points of a run."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from labelgen.cli import main
+from labelgen.errors import LabelgenError
+from labelgen.run import LOCK, OutputFolder
+from labelgen.synth.sequence import SynthConfig, render_sequence
+
+ARGS = ["--shard-size", "2", "--width", "320", "--height", "96"]
+SHARDS = ["s_000001-000002.mcap", "s_000003-000004.mcap", "s_000005-000005.mcap"]
+
+
+@pytest.fixture(scope="module")
+def data() -> Path:
+    """A rendered 6-frame KITTI-like sequence (5 pairs, 3 shards) in a folder other users may read."""
+    root = Path(tempfile.mkdtemp(prefix="labelgen-faults-"))
+    root.chmod(0o755)  # the non-root test reads it as another user
+    cfg = SynthConfig.preset(
+        "kitti", frames=6, width=496, height=150, fx=287.5, fy=287.5, cx=242.9, cy=74.1, moving=2, seed=9
+    )
+    render_sequence(cfg, root / "data" / "s")
+    yield root
+    shutil.rmtree(root, ignore_errors=True)
+
+
+def label(data: Path, out: Path, *extra: str):
+    return CliRunner().invoke(main, ["synthetic", "--root", str(data / "data"), "--out", str(out), *ARGS, *extra])
+
+
+def command(data: Path, out: Path, *extra: str) -> list[str]:
+    args = ["synthetic", "--root", str(data / "data"), "--out", str(out), *ARGS, *extra]
+    return [sys.executable, "-m", "labelgen.cli", *args]
+
+
+def shard_bytes(folder: Path) -> dict[str, bytes]:
+    if not folder.is_dir():  # a run killed before it made its output folder
+        return {}
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.suffix in (".mcap", ".npz")}
+
+
+def one_line_error(result) -> str:
+    output = result.output if hasattr(result, "output") else result.stdout + result.stderr
+    code = result.exit_code if hasattr(result, "exit_code") else result.returncode
+    lines = output.strip().splitlines()
+    assert code == 1 and "Traceback" not in output, output
+    assert lines and lines[-1].startswith("error: "), output
+    return lines[-1]
+
+
+def flip_bytes(path: Path) -> None:
+    """Corrupt a file in place without changing its size."""
+    blob = bytearray(path.read_bytes())
+    middle = len(blob) // 2
+    blob[middle : middle + 16] = bytes(b ^ 0xFF for b in blob[middle : middle + 16])
+    path.write_bytes(bytes(blob))
+
+
+@pytest.fixture(scope="module")
+def reference(data) -> Path:
+    out = data / "reference"
+    result = label(data, out)
+    assert result.exit_code == 0, result.output
+    assert sorted(shard_bytes(out)) == SHARDS
+    return out
+
+
+@pytest.fixture
+def labelled(data, reference, tmp_path) -> Path:
+    """A finished copy of the reference output folder."""
+    out = tmp_path / "out"
+    shutil.copytree(reference, out)
+    return out
+
+
+# --- the cache never keeps a corrupt shard -------------------------------------------------------------
+
+
+def test_a_shard_corrupted_in_place_is_reported_and_remade(data, reference, labelled):
+    bad = labelled / SHARDS[1]
+    size = bad.stat().st_size
+    flip_bytes(bad)
+    assert bad.stat().st_size == size
+    verify = CliRunner().invoke(main, ["verify", str(labelled)])
+    assert verify.exit_code == 1 and f"BAD {SHARDS[1]}" in verify.output, verify.output
+    assert "sha256 mismatch" in verify.output and f"BAD {SHARDS[0]}" not in verify.output
+    rerun = label(data, labelled)
+    assert rerun.exit_code == 0 and "skipped 2 finished shard(s)" in rerun.output, rerun.output
+    assert shard_bytes(labelled) == shard_bytes(reference)
+    assert CliRunner().invoke(main, ["verify", str(labelled)]).exit_code == 0
+
+
+def test_a_shard_the_manifest_does_not_list_is_reported(labelled):
+    shutil.copyfile(labelled / SHARDS[0], labelled / "s_000007-000008.mcap")
+    verify = CliRunner().invoke(main, ["verify", str(labelled)])
+    assert verify.exit_code == 1 and "BAD s_000007-000008.mcap" in verify.output
+    assert "not listed in manifest.json" in verify.output
+
+
+def test_entries_written_before_digests_are_adopted_when_their_crcs_hold(data, reference, labelled):
+    manifest = json.loads((labelled / "manifest.json").read_text())
+    for entry in manifest["shards"].values():
+        del entry["sha256"]
+    (labelled / "manifest.json").write_text(json.dumps(manifest))
+    rerun = label(data, labelled)
+    assert rerun.exit_code == 0 and "skipped 3 finished shard(s)" in rerun.output, rerun.output
+    after = json.loads((labelled / "manifest.json").read_text())
+    assert all(len(e["sha256"]) == 64 for e in after["shards"].values())
+
+
+def test_verify_fails_on_a_folder_without_shards(tmp_path):
+    assert "no shards (.mcap or .npz) in this folder" in one_line_error(
+        CliRunner().invoke(main, ["verify", str(tmp_path)])
+    )
+
+
+# --- broken manifests, unusable output folders ------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("text", "found"), [("{not json", "not valid JSON"), ("[1, 2]", "found list")])
+def test_a_broken_manifest_is_one_line_for_verify_and_rerun(data, labelled, text, found):
+    (labelled / "manifest.json").write_text(text)
+    verify = one_line_error(CliRunner().invoke(main, ["verify", str(labelled)]))
+    assert "manifest.json" in verify and found in verify
+    rerun = one_line_error(label(data, labelled))
+    assert "manifest.json" in rerun and found in rerun and "remove it to remake every shard" in rerun
+
+
+def test_out_that_is_a_file_or_under_a_file_is_one_line(data, tmp_path):
+    file = tmp_path / "file"
+    file.write_text("x")
+    assert f"{file}: the output folder is an existing file" in one_line_error(label(data, file))
+    message = one_line_error(label(data, file / "sub"))
+    assert str(file / "sub") in message and "cannot create or write the output folder" in message
+
+
+def test_an_output_folder_this_user_cannot_write_is_one_line(data):
+    if os.geteuid() != 0 or shutil.which("setpriv") is None:
+        pytest.skip("needs root and setpriv to run labelgen as another user")
+    parent = data / "read-only"
+    parent.mkdir(mode=0o755, exist_ok=True)  # root's: user 65534 may read it but not write in it
+    as_nobody = ["setpriv", "--reuid", "65534", "--regid", "65534", "--clear-groups"]
+    probe = subprocess.run([*as_nobody, "true"], capture_output=True)
+    if probe.returncode != 0:
+        pytest.skip(f"setpriv cannot switch user here: {probe.stderr.decode().strip()}")
+    env = {**os.environ, "HOME": str(parent), "PYTHONDONTWRITEBYTECODE": "1"}
+    result = subprocess.run(
+        [*as_nobody, *command(data, parent / "out")], capture_output=True, text=True, timeout=300, env=env
+    )
+    message = one_line_error(result)
+    assert str(parent / "out") in message and "Permission denied" in message
+
+
+def test_a_full_disk_leaves_no_partial_file_and_the_manifest_intact(data, reference, labelled):
+    if shutil.which("prlimit") is None:
+        pytest.skip("needs prlimit to limit the file size")
+    (labelled / SHARDS[1]).unlink()
+    manifest = (labelled / "manifest.json").read_text()
+    limit = max(len(manifest), (labelled / "config.json").stat().st_size) + 4096  # below any shard's size
+    assert limit < min(len(b) for b in shard_bytes(reference).values())
+    result = subprocess.run(
+        ["prlimit", f"--fsize={limit}", *command(data, labelled)], capture_output=True, text=True, timeout=300
+    )
+    message = one_line_error(result)
+    assert f"{labelled / SHARDS[1]}: cannot write the shard (File too large)" in message
+    assert not list(labelled.glob("*.tmp")) and sorted(shard_bytes(labelled)) == [SHARDS[0], SHARDS[2]]
+    listed = json.loads((labelled / "manifest.json").read_text())["shards"]
+    assert sorted(listed) == [SHARDS[0], SHARDS[2]]
+    rerun = label(data, labelled)
+    assert rerun.exit_code == 0 and "skipped 2 finished shard(s)" in rerun.output, rerun.output
+    assert shard_bytes(labelled) == shard_bytes(reference)
+
+
+def test_a_run_that_loses_the_lock_leaves_the_holders_pid(tmp_path):
+    with OutputFolder(tmp_path / "out"):
+        with pytest.raises(LabelgenError, match=f"PID {os.getpid()}"), OutputFolder(tmp_path / "out"):
+            pass
+        assert (tmp_path / "out" / LOCK).read_text() == f"{os.getpid()}\n"
+
+
+@pytest.mark.parametrize("dataset", ["euroc", "kitti", "synthetic"])
+def test_a_root_without_sequences_fails(tmp_path, dataset):
+    root = tmp_path / "root"
+    (root / "sequences").mkdir(parents=True)
+    result = CliRunner().invoke(main, [dataset, "--root", str(root), "--out", str(tmp_path / "out")])
+    assert "no" in one_line_error(result) and not (tmp_path / "out").exists()
+    missing = CliRunner().invoke(main, [dataset, "--root", str(tmp_path / "none"), "--out", str(tmp_path / "out")])
+    one_line_error(missing)
+
+
+# --- SIGKILL at random points ----------------------------------------------------------------------------
+
+
+def killed_at(cmd: list[str], delay_s: float) -> None:
+    """Start a labelling run and SIGKILL it, workers included, after delay_s (or let it end if sooner)."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        proc.wait(timeout=delay_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_sigkill_at_random_points_and_a_corrupt_shard_end_in_identical_shards(data, reference, tmp_path, workers):
+    out = tmp_path / "killed"
+    cmd = command(data, out, "-j", str(workers))
+    started = time.perf_counter()
+    killed_at(cmd, 600)  # an uninterrupted run sets the scale of the kill times
+    whole = time.perf_counter() - started
+    assert shard_bytes(out) == shard_bytes(reference)
+    shutil.rmtree(out)
+    rng = random.Random(1000 + workers)
+    for fraction in sorted(rng.uniform(0.2, 1.0) for _ in range(3)):
+        killed_at(cmd, fraction * whole)
+        assert not any(name not in SHARDS for name in shard_bytes(out))
+    finished = sorted(shard_bytes(out))
+    if finished:  # corrupt one that a run has finished, keeping its size
+        flip_bytes(out / rng.choice(finished))
+    result = label(data, out, "-j", str(workers))
+    assert result.exit_code == 0, result.output
+    assert shard_bytes(out) == shard_bytes(reference)
+    assert not list(out.glob("*.tmp"))
+    assert CliRunner().invoke(main, ["verify", str(out)]).exit_code == 0
