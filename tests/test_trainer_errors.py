@@ -7,19 +7,26 @@ this machine does not have.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import pickle
+import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
 
+from labelgen.errors import ConfigError
+from labelgen.shards import find_shards, iter_records, read_info, write_shard
 from trainer import checkpoint
+from trainer import train as train_module
 from trainer.cli import main
 from trainer.config import from_dict
-from trainer.errors import CheckpointError
+from trainer.errors import CheckpointError, DataError, DivergedError
+from trainer.guard import check_finite_loss
 from trainer.train import train
 
 
@@ -94,3 +101,89 @@ def test_own_checkpoints_load_safely_and_incomplete_ones_are_named(trainer_label
             checkpoint.load(broken)
         run = CliRunner().invoke(main, ["train", "--resume", str(broken)])
         assert f"lacks {key}" in one_line_error(run)
+
+
+@pytest.mark.parametrize("setting", ["lr=.inf", "lr=.nan", "loss.beta_vio=.nan", "lr_min=-.inf"])
+def test_non_finite_settings_are_refused(trainer_labels, tmp_path, setting):
+    key = setting.split("=")[0]
+    with pytest.raises(ConfigError, match="lr: expected a finite number, found inf"):
+        from_dict(small_config(trainer_labels, tmp_path, lr=float("inf")))
+    config = tmp_path / "run.yaml"
+    config.write_text(json.dumps(small_config(trainer_labels, tmp_path / "run")))
+    run = CliRunner().invoke(main, ["train", "--config", str(config), "--set", setting])
+    assert f"{key}: expected a finite number" in one_line_error(run)
+    assert not (tmp_path / "run" / "last.pt").exists()
+
+
+def test_a_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(trainer_labels, tmp_path, monkeypatch):
+    calls = {"n": 0}
+    real = train_module.deepvio_loss
+
+    def poisoned(*args, **kwargs):  # the third training step's loss is NaN
+        terms = real(*args, **kwargs)
+        calls["n"] += 1
+        return {k: v * float("nan") for k, v in terms.items()} if calls["n"] == 3 else terms
+
+    monkeypatch.setattr(train_module, "deepvio_loss", poisoned)
+    cfg = from_dict(small_config(trainer_labels, tmp_path, steps=5, checkpoint_every=1))
+    with pytest.raises(DivergedError, match=r"step 3: the loss is not finite \(.*total nan.*last.pt") as info:
+        train(cfg)
+    assert "\n" not in str(info.value)
+    ckpt = checkpoint.load(tmp_path / "last.pt")
+    assert ckpt["step"] == 2
+    assert all(torch.isfinite(t).all() for t in ckpt["model"].values())
+
+
+def test_finite_loss_guard_ignores_the_gradient_norm_only_when_asked(tmp_path):
+    check_finite_loss({"total": 1.0, "grad_norm": float("inf")}, 7, tmp_path / "last.pt", with_grad_norm=False)
+    with pytest.raises(DivergedError, match=r"step 7: .*grad_norm inf.*none \(no checkpoint was written yet\)"):
+        check_finite_loss({"total": 1.0, "grad_norm": float("inf")}, 7, tmp_path / "last.pt")
+
+
+def test_labels_with_every_pair_rejected_are_refused(trainer_labels, tmp_path):
+    out = tmp_path / "rejected"
+    out.mkdir()
+    for shard in find_shards([trainer_labels]):
+        records = [
+            dataclasses.replace(r, valid_pair=False, reject_reason="too few points", valid=np.zeros_like(r.valid))
+            for r in iter_records(shard)
+        ]
+        write_shard(out / shard.name, records, read_info(shard))
+    with pytest.raises(DataError, match=r"0 of 8 label pairs are valid and 0 flow pixels .*too few points x8"):
+        train(from_dict(small_config(out, tmp_path / "run")))
+    listed = tmp_path / "listed"  # the same figures from a manifest's statistics
+    shutil.copytree(trainer_labels, listed)
+    manifest = json.loads((listed / "manifest.json").read_text())
+    for entry in manifest["shards"].values():
+        entry["stats"] |= {"rejected": {"too few": entry["stats"]["pairs"]}, "coverage_sum": 0.0}
+    (listed / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DataError, match="0 of 8 label pairs are valid"):
+        train(from_dict(small_config(listed, tmp_path / "run")))
+
+
+def test_shards_not_in_the_manifest_are_not_trained_on(trainer_labels, tmp_path):
+    labels = tmp_path / "labels"
+    shutil.copytree(trainer_labels, labels)
+    first = sorted(labels.glob("*.mcap"))[0]
+    shutil.copyfile(first, labels / "s_999999-999999.mcap")  # e.g. written by a run killed before listing it
+    assert [p.name for p in find_shards([labels])] == sorted(p.name for p in trainer_labels.glob("*.mcap"))
+
+
+@pytest.mark.parametrize(
+    ("setting", "message"), [("lr=[1,", "not valid YAML"), ("model=5", "model: expected a table of settings")]
+)
+def test_broken_set_values_are_one_line(trainer_labels, tmp_path, setting, message):
+    config = tmp_path / "run.yaml"
+    config.write_text(json.dumps(small_config(trainer_labels, tmp_path / "run")))
+    run = CliRunner().invoke(main, ["train", "--config", str(config), "--set", setting])
+    assert run.exit_code != 0 and message in run.output and "Traceback" not in run.output, run.output
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_a_device_this_machine_lacks_is_one_line(trainer_labels, tmp_path):
+    config = tmp_path / "run.yaml"
+    config.write_text(json.dumps(small_config(trainer_labels, tmp_path / "run")))
+    run = CliRunner().invoke(main, ["train", "--config", str(config), "--device", "cuda"])
+    assert "device cuda asked for, but this torch build sees no CUDA device" in one_line_error(run)
+    fp16 = CliRunner().invoke(main, ["train", "--config", str(config), "--device", "cpu", "--precision", "fp16"])
+    assert "precision fp16 needs CUDA" in one_line_error(fp16)

@@ -2,13 +2,35 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
+import sys
 from pathlib import Path
 
 import click
 
 from trainer import __version__
+
+
+def _friendly(fn):
+    """Turn known errors (the trainer's, labelgen's, and the system's: disk full, no permission) into one
+    line on stderr and exit code 1."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from labelgen.errors import LabelgenError, describe_os_error
+        from trainer.errors import TrainerError
+
+        try:
+            return fn(*args, **kwargs)
+        except (TrainerError, LabelgenError) as exc:
+            click.echo(f"error: {exc}", err=True)
+        except OSError as exc:
+            click.echo(f"error: {describe_os_error(exc)}", err=True)
+        sys.exit(1)
+
+    return wrapper
 
 
 @click.group()
@@ -39,6 +61,7 @@ def main() -> None:
 @click.option("--rpe-unit", type=click.Choice(["frames", "m"]), default="frames", show_default=True)
 @click.option("--max-diff", type=float, default=0.01, show_default=True, help="TUM: largest time difference (s).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@_friendly
 def metrics(
     gt: Path, est: Path, fmt: str, align: str, rpe_delta: float | None, rpe_unit: str, max_diff: float, as_json: bool
 ) -> None:
@@ -48,16 +71,12 @@ def metrics(
     other rates its t_rel / r_rel still hold but its speeds do not. RPE pairs in metres
     follow evo (path of the aligned estimate, consecutive pairs).
     """
-    from labelgen.errors import LabelgenError
     from labelgen.eval import kitti_devkit as m
     from labelgen.eval.trajectory_io import read_trajectory
 
     deltas = m.DEFAULT_RPE if rpe_delta is None else ((rpe_delta, rpe_unit),)
-    try:
-        gt_traj, est_traj = read_trajectory(gt, fmt), read_trajectory(est, fmt)
-        result = m.evaluate(gt_traj, est_traj, align=align, rpe_deltas=deltas, max_diff_s=max_diff)
-    except LabelgenError as exc:
-        raise click.ClickException(str(exc)) from None
+    gt_traj, est_traj = read_trajectory(gt, fmt), read_trajectory(est, fmt)
+    result = m.evaluate(gt_traj, est_traj, align=align, rpe_deltas=deltas, max_diff_s=max_diff)
     click.echo(json.dumps(result, indent=2) if as_json else m.format_evaluation(result))
 
 
@@ -68,7 +87,11 @@ def _setting(text: str) -> tuple[str, object]:
     key, sep, value = text.partition("=")
     if not sep or not key:
         raise click.BadParameter(f"expected KEY=VALUE (e.g. model.use_imu=false), found {text!r}", param_hint="--set")
-    return key.strip(), yaml.safe_load(value)
+    try:
+        return key.strip(), yaml.safe_load(value)
+    except yaml.YAMLError as exc:
+        reason = " ".join(str(exc).split())
+        raise click.BadParameter(f"{text!r}: the value is not valid YAML ({reason})", param_hint="--set") from None
 
 
 @main.command("train")
@@ -86,6 +109,7 @@ def _setting(text: str) -> tuple[str, object]:
 @click.option("--resume", type=click.Path(path_type=Path), help="Continue the run of this checkpoint exactly.")
 @click.option("--until", type=int, help="Stop (with a checkpoint) at this step; resume later.")
 @click.option("-v", "--verbose", count=True, help="More log output (-v: debug).")
+@_friendly
 def train_command(config_file, labels, seq, out, epochs, steps, batch_size, device, precision, workers, settings,
                   resume, until, verbose) -> None:  # fmt: skip
     """Train DeepVIO on label shards (defaults: the paper's KITTI set-up: Adam, batch 32, 640x192, 200 epochs).
@@ -96,8 +120,8 @@ def train_command(config_file, labels, seq, out, epochs, steps, batch_size, devi
     """
     import logging
 
-    from labelgen.errors import LabelgenError
-    from trainer.errors import TrainerError
+    from trainer.config import load_train_config, overridden
+    from trainer.train import config_of_checkpoint, train
 
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(message)s")
     overrides = dict(_setting(s) for s in settings)
@@ -106,17 +130,11 @@ def train_command(config_file, labels, seq, out, epochs, steps, batch_size, devi
     overrides.update({k: v for k, v in named.items() if v is not None})
     if labels:
         overrides["labels"] = list(labels)
-    try:
-        from trainer.config import load_train_config, overridden
-        from trainer.train import config_of_checkpoint, train
-
-        if resume is not None and config_file is None:
-            cfg = overridden(config_of_checkpoint(resume), overrides)
-        else:
-            cfg = load_train_config(config_file, overrides)
-        result = train(cfg, resume=resume, until=until)
-    except (TrainerError, LabelgenError) as exc:
-        raise click.ClickException(str(exc)) from None
+    if resume is not None and config_file is None:
+        cfg = overridden(config_of_checkpoint(resume), overrides)
+    else:
+        cfg = load_train_config(config_file, overrides)
+    result = train(cfg, resume=resume, until=until)
     best = f", best validation loss {result.best_val:.4g} in {result.best}" if result.best else ""
     if os.environ.get("RANK", "0") == "0":  # under torchrun, say it once
         click.echo(f"trained {result.steps} steps: last checkpoint {result.last}{best}")
@@ -144,6 +162,7 @@ def _checkpoint(text: str) -> tuple[str, Path]:
 )
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the perturbations.")
 @click.option("--expect-better", default="", help="Fail unless the model's t_rel beats these, e.g. imu-only.")
+@_friendly
 def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_every, seed, expect_better) -> None:
     """Run trained models over whole sequences; write poses (KITTI, TUM), the Table-I metrics table with
     the IMU-only, Stereo-se3 and constant-velocity baselines, trajectory and error plots.
@@ -153,8 +172,6 @@ def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_eve
     import logging
 
     from labelgen.core.selection import parse_selection
-    from labelgen.errors import LabelgenError
-    from trainer.errors import TrainerError
     from trainer.evaluate import run_evaluation
     from trainer.report import comparisons
 
@@ -165,7 +182,7 @@ def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_eve
             checkpoints, labels, parse_selection(seq), out, perturb=perturb, robustness=robustness,
             device=device, reset_every=reset_every, seed=seed,
         )  # fmt: skip
-    except (TrainerError, LabelgenError, ValueError) as exc:
+    except ValueError as exc:  # a malformed --perturb
         raise click.ClickException(str(exc)) from None
     click.echo(summary["table_md"])
     for name, lat in summary["latency"].items():

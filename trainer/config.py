@@ -112,7 +112,9 @@ def from_dict(data: dict) -> TrainConfig:
     return cfg
 
 
-def _merge(base: dict, top: dict) -> dict:
+def _merge(base: dict, top) -> dict:
+    if not isinstance(top, dict):  # build() names the key that needs a table
+        return top
     out = dict(base)
     for key, value in top.items():
         out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value

@@ -17,3 +17,11 @@ class DataError(TrainerError):
 
 class CheckpointError(TrainerError):
     """A checkpoint or weights file that cannot be used."""
+
+
+class DeviceError(TrainerError):
+    """A device or precision that this machine or torch build cannot provide."""
+
+
+class DivergedError(TrainerError):
+    """A training run whose loss or weights stopped being finite."""

@@ -30,8 +30,9 @@ from labelgen.shards import find_shards, read_info
 from trainer import checkpoint
 from trainer.config import TrainConfig, from_dict
 from trainer.data import ShardWindows, check_shards
-from trainer.errors import CheckpointError
+from trainer.errors import CheckpointError, DeviceError
 from trainer.evaluate import mean_label_motion
+from trainer.guard import check_finite_loss, check_finite_weights, check_precision, check_supervision
 from trainer.losses import deepvio_loss
 from trainer.models import DeepVIO, ModelConfig
 from trainer.train_log import RunLog
@@ -69,6 +70,7 @@ def setup(config: TrainConfig) -> Context:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
     device = resolve_device(config.device, local)
+    check_precision(config.precision, device)
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     if config.threads:
@@ -81,7 +83,7 @@ def resolve_device(name: str, local_rank: int = 0) -> torch.device:
         name = "cuda" if torch.cuda.is_available() else "cpu"
     if name.startswith("cuda"):
         if not torch.cuda.is_available():
-            raise RuntimeError(f"device {name} asked for, but this torch build sees no CUDA device")
+            raise DeviceError(f"device {name} asked for, but this torch build sees no CUDA device")
         return torch.device(name if ":" in name else f"cuda:{local_rank}")
     return torch.device("cpu")
 
@@ -91,7 +93,7 @@ def autocast(config: TrainConfig, device: torch.device):
     if config.precision == "fp32":
         return contextlib.nullcontext()
     if config.precision == "fp16" and device.type != "cuda":
-        raise RuntimeError("precision fp16 needs CUDA; use bf16 on CPU")
+        raise DeviceError("precision fp16 needs CUDA; use bf16 on CPU")
     dtype = torch.bfloat16 if config.precision == "bf16" else torch.float16
     return torch.autocast(device.type, dtype=dtype)
 
@@ -207,6 +209,7 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
     out = Path(config.out)
     shards = find_shards(config.labels, parse_selection(config.sequences) if config.sequences else None)
     check_shards(shards, config.model.use_imu, config.model.in_channels)
+    check_supervision(shards)
     total = total_steps(shards, config, ctx.world)
     extra = {"mean_motion": mean_label_motion(shards).tolist()}  # the constant-velocity baseline of evaluation
     model, optimizer, scheduler, scaler = build(config, ctx, total)
@@ -231,6 +234,7 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
         scheduler.step()
         step += 1
         last_terms = {k: float(v) for k, v in terms.items()}
+        check_finite_loss(last_terms, step, out / "last.pt", with_grad_norm=config.precision != "fp16")
         if step % config.log_every == 0 or step == total:
             rate = step_rate(started, step, resume is not None)
             run_log.write(step, "train", {**last_terms, "lr": scheduler.get_last_lr()[0], "steps_per_s": rate})
@@ -285,6 +289,7 @@ def save(
     path: Path, config, model, optimizer, scheduler, scaler, step: int, best: float, ctx: Context, **extra
 ) -> None:
     """Write a checkpoint from rank 0 (every rank takes part in gathering the RNG states)."""
+    check_finite_weights(model, step, path)  # in every rank: their weights are the same
     rng = gather_rng(ctx)
     if not ctx.main:
         return

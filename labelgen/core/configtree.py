@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import types
 import typing
 from collections.abc import Callable
@@ -56,6 +57,8 @@ def coerce(value, annotation, key: str):
     if annotation is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{key}: expected a number, found {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{key}: expected a finite number, found {value!r}")
         return float(value)
     if annotation is str:
         if not isinstance(value, str):
