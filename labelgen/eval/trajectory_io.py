@@ -59,8 +59,26 @@ def read_kitti_trajectory(path: Path) -> Trajectory:
     from labelgen.readers.kitti import read_kitti_poses
 
     path = Path(path)
-    _data_lines(path, "r11 r12 r13 tx r21 r22 r23 ty r31 r32 r33 tz")
-    return Trajectory(read_kitti_poses(path), None, path)
+    lines = _data_lines(path, "r11 r12 r13 tx r21 r22 r23 ty r31 r32 r33 tz")
+    poses = read_kitti_poses(path)
+    check_rotations(poses[:, :3, :3], lines, path)
+    return Trajectory(poses, None, path)
+
+
+ROTATION_TOL = 1e-3  # real KITTI pose files are orthonormal to ~3e-7; printed estimates to ~1e-6
+
+
+def check_rotations(R: np.ndarray, lines: list[int], path: Path, tol: float = ROTATION_TOL) -> None:
+    """DatasetError naming the first line whose (3, 3) block is not a rotation: |R^T R - I| or |det R - 1| > tol."""
+    gram = np.einsum("nji,njk->nik", R, R)  # (N, 3, 3) R^T R
+    error = np.maximum(np.abs(gram - np.eye(3)).max(axis=(1, 2)), np.abs(np.linalg.det(R) - 1))
+    bad = np.flatnonzero(error > tol)
+    if len(bad):
+        raise DatasetError(
+            f"line {lines[bad[0]]}: the 3x3 block is not a rotation (|R^T R - I| or |det R - 1| is "
+            f"{error[bad[0]]:.2g}, tolerance {tol:g}; {len(bad)} such lines)",
+            path,
+        )
 
 
 def read_tum_trajectory(path: Path) -> Trajectory:

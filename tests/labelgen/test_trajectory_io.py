@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 from trajectories import curve, kitti_00
 
 from labelgen.errors import DatasetError, MetricsError
@@ -60,6 +61,10 @@ def test_kitti_and_tum_files_round_trip(tmp_path):
         ("tum", "# t x y z qx qy qz qw\n0.0 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 1\n", "line 3: expected 8 numbers"),
         ("tum", "0.0 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 0 1\n", "line 3: times must increase"),
         ("tum", "# only a comment\n", "no poses"),
+        ("tum", "0.0 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 0 0\n", "line 2: zero quaternion"),
+        ("kitti", "1 0 0 0 0 1 0 0 0 0 1 0\n2 0 0 0 0 1 0 0 0 0 1 0\n", "line 2: the 3x3 block is not a rotation"),
+        ("kitti", "1 0 0 0 0 1 0 0 0 0 -1 0\n", "line 1: the 3x3 block is not a rotation"),  # a reflection
+        ("kitti", "1 0 0 0 0 1 0 0 0 0 1 0\n1 0.01 0 0 0 1 0 0 0 0 1 0\n", "line 2: .*not a rotation"),
     ],
 )
 def test_malformed_trajectory_files_name_the_file_and_line(tmp_path, fmt, text, message):
@@ -68,6 +73,14 @@ def test_malformed_trajectory_files_name_the_file_and_line(tmp_path, fmt, text, 
     with pytest.raises(DatasetError, match=message) as error:
         read_trajectory(path, fmt)
     assert str(path) in str(error.value)
+
+
+def test_rotations_printed_to_seven_digits_pass(tmp_path):
+    """Real KITTI files are orthonormal to ~3e-7 only (printed digits); such rows are accepted."""
+    R = Rotation.from_rotvec([0.3, -1.2, 0.4]).as_matrix()
+    row = " ".join(f"{v:.6e}" for v in np.hstack([R, [[1.0], [2.0], [3.0]]]).ravel())
+    (tmp_path / "k.txt").write_text(row + "\n")
+    assert read_trajectory(tmp_path / "k.txt", "kitti").poses.shape == (1, 4, 4)
 
 
 def test_a_missing_trajectory_file_is_named(tmp_path):
