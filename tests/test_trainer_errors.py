@@ -101,6 +101,11 @@ def test_own_checkpoints_load_safely_and_incomplete_ones_are_named(trainer_label
             checkpoint.load(broken)
         run = CliRunner().invoke(main, ["train", "--resume", str(broken)])
         assert f"lacks {key}" in one_line_error(run)
+    weights_only = tmp_path / "weights_only.pt"
+    torch.save({k: v for k, v in ckpt.items() if k not in ("optimizer", "rng")}, weights_only)
+    assert checkpoint.load_model(weights_only)[0].config.in_channels == 2  # enough to evaluate
+    run = CliRunner().invoke(main, ["train", "--resume", str(weights_only)])
+    assert "cannot resume from this checkpoint: it lacks optimizer, rng" in one_line_error(run)
 
 
 @pytest.mark.parametrize("setting", ["lr=.inf", "lr=.nan", "loss.beta_vio=.nan", "lr_min=-.inf"])

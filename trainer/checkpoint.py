@@ -26,6 +26,7 @@ from trainer.models import DeepVIO, ModelConfig
 log = logging.getLogger(__name__)
 FORMAT = 1
 REQUIRED = ("model_config", "model", "train_config")  # what evaluation and resuming need
+RESUME = ("optimizer", "scheduler", "scaler", "step", "best_val", "rng", "world")  # and what resuming needs too
 
 
 def rng_states() -> dict:
@@ -68,6 +69,13 @@ def load(path: Path, map_location="cpu") -> dict:
     if missing:
         raise CheckpointError(f"{path}: the checkpoint lacks {', '.join(missing)} (expected {', '.join(REQUIRED)})")
     return ckpt
+
+
+def require_resumable(ckpt: dict, path: Path) -> None:
+    """CheckpointError naming what a checkpoint lacks to continue its run (optimizer state, step, RNG, ...)."""
+    missing = [key for key in RESUME if key not in ckpt]
+    if missing:
+        raise CheckpointError(f"{path}: cannot resume from this checkpoint: it lacks {', '.join(missing)}")
 
 
 def _safe_load(path: Path, map_location, what: str):

@@ -312,6 +312,7 @@ def save(
 def restore(path: Path, config: TrainConfig, ctx: Context, model, optimizer, scheduler, scaler) -> tuple[int, float]:
     """Load a checkpoint into the run's objects; returns (step, best validation loss)."""
     ckpt = checkpoint.load(path, map_location=ctx.device)
+    checkpoint.require_resumable(ckpt, path)
     if ModelConfig.from_dict(ckpt["model_config"]) != config.model:
         raise CheckpointError(f"{path}: the checkpoint's model config differs from this run's")
     if ckpt["world"] != ctx.world:
