@@ -32,11 +32,13 @@ from labelgen.look import sequence_summary
 from labelgen.readers import open_sequence, reader_class
 from labelgen.shard_job import ShardStats, label_range
 from labelgen.shards import SUFFIXES, verify_shard
+from labelgen.shards.api import write_atomically
 from labelgen.shards.manifest import MANIFEST, file_digest, read_manifest
 
 log = logging.getLogger(__name__)
 
 LOCK = ".labelgen.lock"
+CONFIG = "config.json"
 
 
 @dataclass(frozen=True)
@@ -121,30 +123,19 @@ class OutputFolder:
     def remove_temporary_files(self) -> None:
         """Leftovers of an interrupted run (shards and manifest being written when it died)."""
         for tmp in self.path.glob("*.tmp"):
-            if tmp.name.startswith(MANIFEST) or any(f"{s}." in tmp.name for s in SUFFIXES):
+            if tmp.name.startswith((MANIFEST, CONFIG)) or any(f"{s}." in tmp.name for s in SUFFIXES):
                 tmp.unlink(missing_ok=True)
 
     def save_manifest(self, manifest: dict) -> None:
         _atomic_text(self.path / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
 
     def save_config(self, cfg: RunConfig, extra: dict) -> None:
-        _atomic_text(
-            self.path / "config.json", json.dumps({"config": to_dict(cfg), **extra}, indent=2, sort_keys=True) + "\n"
-        )
+        _atomic_text(self.path / CONFIG, json.dumps({"config": to_dict(cfg), **extra}, indent=2, sort_keys=True) + "\n")
 
 
 def _atomic_text(path: Path, text: str) -> None:
     """Write text to path through a temporary file and a rename; a failure leaves path as it was."""
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with open(tmp, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    write_atomically(path, lambda f: f.write(text), binary=False)
 
 
 def is_finished(entry: dict | None, job: ShardJob, digest: str) -> bool:

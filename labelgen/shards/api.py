@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from types import ModuleType
+from typing import IO
 
 from labelgen.errors import ShardFormatError, ShardNotFoundError
 from labelgen.shards import mcap_format, npz_format
@@ -87,10 +88,19 @@ def write_shard(
     if problems:
         more = f"; and {len(problems) - 5} more" if len(problems) > 5 else ""
         raise ValueError(f"cannot write shard {path}: {'; '.join(problems[:5])}{more}")
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # one per process: writers never share it
+    write_atomically(path, lambda f: module.write(f, records, info, image_codec))
+
+
+def write_atomically(path: Path, write: Callable[[IO], object], binary: bool = True) -> None:
+    """write(f) into ``<path>.<pid>.tmp``, fsync, rename onto path, fsync the folder.
+
+    Any failure (a full disk, say) removes the temporary file, leaves path as it was and raises. The
+    temporary name is one per process, so two writers of the same path never share it.
+    """
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     try:
-        with open(tmp, "wb") as f:
-            module.write(f, records, info, image_codec)
+        with open(tmp, "wb" if binary else "w") as f:
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
