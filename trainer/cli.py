@@ -158,14 +158,19 @@ def _checkpoint(text: str) -> tuple[str, Path]:
 @click.option("--robustness", is_flag=True, help="Also run the paper's Table IV tests and print their table.")
 @click.option("--device", default="cpu", show_default=True, help="cpu or cuda[:N].")
 @click.option(
-    "--reset-every", type=int, default=0, show_default=True, help="Restart LSTM and bias state every N pairs."
+    "--reset-every",
+    type=int,
+    default=None,
+    help="Restart LSTM and bias state every N pairs (0: never; default: as the model was trained).",
 )
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the perturbations.")
-@click.option("--expect-better", default="", help="Fail unless the model's t_rel beats these, e.g. imu-only.")
+@click.option(
+    "--expect-better", default="", help="Fail unless the model's t_rel beats these, e.g. lstm-imu,gyro-const-speed."
+)
 @_friendly
 def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_every, seed, expect_better) -> None:
     """Run trained models over whole sequences; write poses (KITTI, TUM), the Table-I metrics table with
-    the IMU-only, Stereo-se3 and constant-velocity baselines, trajectory and error plots.
+    the baselines (trainer.evaluate), trajectory and error plots.
 
     Example: trainer eval --ckpt runs/train/best.pt --labels labels/kitti --seq 09,10 --out runs/eval
     """

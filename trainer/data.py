@@ -46,7 +46,8 @@ class DataConfig:
     blocks of ``val_block`` consecutive windows so that validation windows do not overlap training ones;
     shuffle_buffer: windows held for shuffling; flip: probability of a horizontal flip (with the matching
     sign changes of flow, pose and IMU); jitter: brightness/contrast jitter amplitude (0: off);
-    mean, std: image normalisation of [0, 1] intensities.
+    mean, std: image normalisation of [0, 1] intensities; carry_state: consecutive training windows of a
+    stream carry the LSTM state and S (detached), as evaluation does over a whole sequence.
     """
 
     window: int = 4
@@ -58,6 +59,8 @@ class DataConfig:
     mean: float = 0.45
     std: float = 0.25
     workers: int = 2
+    carry_state: bool = False
+    stream_windows: int = 50
 
     def problems(self) -> list[str]:
         out = []
@@ -67,6 +70,8 @@ class DataConfig:
             out.append(f"data.val_fraction must be in [0, 1), found {self.val_fraction}")
         if not 0.0 <= self.flip <= 1.0 or self.jitter < 0 or self.std <= 0:
             out.append(f"data.flip in [0, 1], jitter >= 0, std > 0; found {self.flip}, {self.jitter}, {self.std}")
+        if self.stream_windows < 1:
+            out.append(f"data.stream_windows must be >= 1, found {self.stream_windows}")
         if self.shuffle_buffer < 1 or self.val_block < 1 or self.workers < 0:
             out.append("data.shuffle_buffer and val_block must be >= 1 and workers >= 0")
         return out

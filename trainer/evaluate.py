@@ -2,10 +2,15 @@
 
 Per sequence the model sees the pairs in order, one pair per call at batch 1
 (as a running VIO would), with the LSTM state and the bias state S carried
-from pair to pair (``reset_every`` restarts them, 0: never). VIO-se3 is
-integrated into a trajectory; so are the baselines on the same pairs:
+from pair to pair as in training (``reset_every`` restarts them: 0 never, None
+as the model was trained). VIO-se3 is integrated into a trajectory; so are the
+baselines on the same pairs:
 
-  imu-only           the LSTM-IMU branch's IMU-se3 (VIO models only)
+  imu-branch         the model's own IMU-se3 (LSTM-IMU fed the status S, which carries vision's
+                     feedback: not an IMU-only estimate); VIO models only
+  lstm-imu           LSTM-IMU alone: S = 0, no status update, no vision (VIO models only)
+  gyro-const-speed   raw gyro strapdown rotation, mean training step along the camera axis
+  strapdown          gyro + accelerometer integration from the true initial velocity (trainer.baselines)
   stereo-se3         the chained Stereo-se3 labels (the teacher)
   constant-velocity  every pair moves by the mean training-label motion (stored in the checkpoint)
 
@@ -31,6 +36,7 @@ import torch
 from labelgen.core import se3 as np_se3
 from labelgen.eval.kitti_devkit import chain, combine_sequences, kitti_segment_errors
 from labelgen.shards import PairLabel, find_shards, iter_records
+from trainer import baselines
 from trainer.checkpoint import load_model
 from trainer.config import from_dict
 from trainer.data import DataConfig, pair_arrays
@@ -40,7 +46,7 @@ from trainer.perturb import Perturbation, apply_perturbations, parse_perturbatio
 from trainer.report import format_robustness, format_table, latency_summary, plot_sequence, write_json, write_poses
 
 log = logging.getLogger(__name__)
-BASELINES = ("imu-only", "stereo-se3", "constant-velocity")
+BASELINES = ("imu-branch", "lstm-imu", "gyro-const-speed", "strapdown", "stereo-se3", "constant-velocity")
 
 
 @dataclass
@@ -83,17 +89,29 @@ def mean_label_motion(shards: Sequence[Path]) -> np.ndarray:
     return np.asarray(motions, dtype=np.float64).mean(axis=0)
 
 
+@dataclass
+class ModelRun:
+    """Per pair (M, 6) float64 [omega, rho]: VIO-se3, the model's IMU-se3 and LSTM-IMU alone (both None
+    for VO-F); and the per-call latency of the whole model (ms)."""
+
+    vio: np.ndarray
+    imu: np.ndarray | None
+    lstm: np.ndarray | None
+    latency_ms: list[float]
+
+
 @torch.no_grad()
 def run_model(
     model: DeepVIO, records: Sequence[PairLabel], data: DataConfig, device: torch.device, reset_every: int = 0
-) -> tuple[np.ndarray, np.ndarray | None, list[float]]:
-    """VIO-se3 and IMU-se3 per pair ((M, 6) float64; IMU None for VO-F) and the per-call latency (ms)."""
+) -> ModelRun:
+    """Run the model over the pairs in order, state carried (restarted every ``reset_every`` pairs, 0: never)."""
     model.eval().to(device)
     cfg, size = model.config, (model.config.width, model.config.height)
     hidden, bias, vio, imu, latency = None, None, [], [], []
+    lstm, lstm_hidden = [], None
     for k, r in enumerate(records):
         if reset_every and k % reset_every == 0:
-            hidden, bias = None, None
+            hidden, bias, lstm_hidden = None, None, None
         arrays = pair_arrays(r, size, flip=False)
         frames = (torch.from_numpy(arrays["frames"]) - data.mean) / data.std
         readings = torch.from_numpy(arrays["imu"]).to(device)[None, None] if cfg.use_imu else None
@@ -104,19 +122,27 @@ def run_model(
         if cfg.use_imu:
             imu.append(out["imu_se3"][0, 0].double().cpu().numpy())
             hidden, bias = out["hidden"], out["next_bias"]
-    return np.array(vio), (np.array(imu) if cfg.use_imu else None), latency
+            alone, lstm_hidden = model.imu_net(readings[:, 0], readings.new_zeros(1, 6), lstm_hidden)
+            lstm.append(alone[0].double().cpu().numpy())
+    if not cfg.use_imu:
+        return ModelRun(np.array(vio), None, None, latency)
+    return ModelRun(np.array(vio), np.array(imu), np.array(lstm), latency)
 
 
-def trajectories(records: Sequence[PairLabel], vio: np.ndarray, imu: np.ndarray | None, mean_motion) -> dict:
+def trajectories(records: Sequence[PairLabel], run: ModelRun, mean_motion, mean_step: float) -> dict:
     """Chained poses of the model, the baselines and the ground truth: method -> (M + 1, 4, 4)."""
     relative = {
         "gt": np.stack([r.gt_T_prev_cur for r in records]),
-        "deepvio": np_se3.exp(vio),
+        "deepvio": np_se3.exp(run.vio),
         "stereo-se3": np.stack([r.T_prev_cur for r in records]),
         "constant-velocity": np.repeat(np_se3.exp(mean_motion)[None], len(records), axis=0),
     }
-    if imu is not None:
-        relative["imu-only"] = np_se3.exp(imu)
+    if run.imu is not None:
+        relative["imu-branch"] = np_se3.exp(run.imu)
+        relative["lstm-imu"] = np_se3.exp(run.lstm)
+    if all(r.has_imu and r.T_cam_imu is not None for r in records):
+        relative["gyro-const-speed"] = baselines.gyro_constant_speed(records, mean_step)
+        relative["strapdown"] = baselines.strapdown(records)
     return {name: chain(T) for name, T in relative.items()}
 
 
@@ -129,6 +155,7 @@ def evaluate_sequence(
     perturbations: Sequence[Perturbation] = (),
     seed: int = 0,
     reset_every: int = 0,
+    mean_step: float | None = None,
 ) -> SequenceResult:
     """Perturb (optionally), run the model and integrate every method over one sequence."""
     summary = ""
@@ -136,10 +163,18 @@ def evaluate_sequence(
         records, report = apply_perturbations(records, perturbations, seed)
         summary = report.summary()
         log.info("%s", summary)
-    vio, imu, latency = run_model(model, records, data, device, reset_every)
+    run = run_model(model, records, data, device, reset_every)
     t_ns = np.array([records[0].t_prev_ns] + [r.t_cur_ns for r in records], dtype=np.int64)
-    poses = trajectories(records, vio, imu, mean_motion)
-    return SequenceResult(records[0].sequence, t_ns, poses, latency, summary)
+    if mean_step is None:  # checkpoints without statistics: the step of the mean motion
+        mean_step = float(np.linalg.norm(np_se3.exp(mean_motion)[:3, 3]))
+    poses = trajectories(records, run, mean_motion, mean_step)
+    return SequenceResult(records[0].sequence, t_ns, poses, run.latency_ms, summary)
+
+
+def trained_reset(data: DataConfig) -> int:
+    """How often evaluation restarts the state to run as the model was trained: never when training
+    carried it from window to window (data.carry_state), else at every training window."""
+    return 0 if data.carry_state else data.window
 
 
 def metrics_table(results: Sequence[SequenceResult]) -> dict:
@@ -171,7 +206,7 @@ def run_evaluation(
     perturb: str = "",
     robustness: bool = False,
     device: str = "cpu",
-    reset_every: int = 0,
+    reset_every: int | None = None,
     seed: int = 0,
 ) -> dict:
     """Evaluate each named checkpoint on the sequences and write every artifact; returns the summary
@@ -184,6 +219,9 @@ def run_evaluation(
     for name, path in checkpoints.items():
         model, ckpt = load_model(path)
         data, motion = from_dict(ckpt["train_config"]).data, np.asarray(ckpt["mean_motion"])
+        step = ckpt.get("statistics", {}).get("mean_step")
+        reset = trained_reset(data) if reset_every is None else reset_every
+        log.info("%s: state restarted every %s pairs", name, reset or "(never)")
         run = functools.partial(
             evaluate_sequence,
             model,
@@ -191,7 +229,8 @@ def run_evaluation(
             mean_motion=motion,
             device=torch_device,
             seed=seed,
-            reset_every=reset_every,
+            reset_every=reset,
+            mean_step=step,
         )
         results = [run(records[s], perturbations=perturbations) for s in sequences]
         for result in results:
@@ -210,12 +249,12 @@ def run_evaluation(
 
 
 def robustness_table(run, records: Mapping[str, list], sequences: Sequence[str]) -> dict:
-    """Mean-over-sequences t_rel / r_rel of the model and IMU-only for the clean data and each test."""
+    """Mean-over-sequences t_rel / r_rel of the model and its IMU branch for the clean data and each test."""
     table = {}
     for spec in ("",) + ROBUSTNESS:
         perturbations = parse_perturbations(spec)
         results = [run(records[s], perturbations=perturbations) for s in sequences]
         methods = metrics_table(results)
         label = perturbations[0].label if perturbations else "clean"
-        table[label] = {m: methods[m]["mean"] for m in ("deepvio", "imu-only") if m in methods}
+        table[label] = {m: methods[m]["mean"] for m in ("deepvio", "imu-branch") if m in methods}
     return table

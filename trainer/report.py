@@ -23,7 +23,7 @@ from labelgen.eval.trajectory_io import write_kitti, write_tum
 if TYPE_CHECKING:
     from trainer.evaluate import SequenceResult
 
-STYLE = {"gt": ("k", "-"), "deepvio": ("tab:red", "-"), "imu-only": ("tab:blue", "--")}
+STYLE = {"gt": ("k", "-"), "deepvio": ("tab:red", "-"), "imu-branch": ("tab:blue", "--")}
 STYLE |= {"stereo-se3": ("tab:green", ":"), "constant-velocity": ("tab:grey", "-.")}
 
 

@@ -35,6 +35,8 @@ from trainer.evaluate import mean_label_motion
 from trainer.guard import check_finite_loss, check_finite_weights, check_precision, check_supervision
 from trainer.losses import deepvio_loss
 from trainer.models import DeepVIO, ModelConfig
+from trainer.stats import Statistics, training_statistics
+from trainer.streams import StreamBatches, StreamState
 from trainer.train_log import RunLog
 
 log = logging.getLogger(__name__)
@@ -99,13 +101,22 @@ def autocast(config: TrainConfig, device: torch.device):
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
-    return {k: batch[k].to(device, non_blocking=True) for k in BATCH_KEYS}
+    """The batch's tensors on the device; stream ids and resets (trainer.streams) stay where they are."""
+    moved = {k: batch[k].to(device, non_blocking=True) for k in BATCH_KEYS}
+    return moved | {k: batch[k] for k in ("stream", "reset") if k in batch}
 
 
-def losses(model, batch: dict, config: TrainConfig, device: torch.device) -> dict[str, torch.Tensor]:
-    """Forward one batch of windows (on device) and return the loss terms (float32)."""
+def losses(
+    model, batch: dict, config: TrainConfig, device: torch.device, state: StreamState | None = None
+) -> dict[str, torch.Tensor]:
+    """Forward one batch of windows (on device) and return the loss terms (float32).
+
+    state: the streams' carried state (data.carry_state): read before the forward, updated after it."""
+    bias, hidden = state.take(batch, device) if state is not None else (None, None)
     with autocast(config, device):
-        out = model(batch["frames"], batch["imu"] if config.model.use_imu else None)
+        out = model(batch["frames"], batch["imu"] if config.model.use_imu else None, bias, hidden)
+    if state is not None:
+        state.put(batch, out)
     out = {k: _float(v) for k, v in out.items()}
     return deepvio_loss(
         out, batch["flow"], batch["flow_valid"], batch["se3"], batch["valid_pair"], config.loss, batch["imu_valid"]
@@ -140,10 +151,15 @@ def total_steps(shards, config: TrainConfig, world: int) -> int:
     return config.epochs * max(1, math.ceil(train_windows(shards, config) / (config.batch_size * world)))
 
 
-def build(config: TrainConfig, ctx: Context, total: int):
-    """Model (wrapped in DDP when distributed), optimizer, LR scheduler and gradient scaler."""
+def build(config: TrainConfig, ctx: Context, total: int, stats: Statistics | None = None):
+    """Model (wrapped in DDP when distributed), optimizer, LR scheduler and gradient scaler.
+
+    stats: training-data statistics for the model's input and output scaling (config.model.normalise)."""
     torch.manual_seed(config.seed)  # the same initial weights in every rank
-    model = DeepVIO(config.model).to(ctx.device)
+    model = DeepVIO(config.model)
+    if stats is not None:
+        model.set_statistics(stats.imu_mean, stats.imu_std, stats.se3_mean, stats.se3_std)
+    model = model.to(ctx.device)
     if config.init_encoder:
         report = checkpoint.load_encoder_weights(model, Path(config.init_encoder))
         if ctx.main:
@@ -166,9 +182,13 @@ def loaders(config: TrainConfig, ctx: Context, shards, start: int):
     )
     val_set = ShardWindows(**common, split="val", shuffle=False)
     generator = torch.Generator().manual_seed(config.seed)  # keeps the loader off the global RNG
+    if config.data.carry_state:  # whole batches of streams (trainer.streams)
+        train_set = StreamBatches(
+            shards, config.data, size, config.batch_size, config.seed, ctx.rank, ctx.world, skip_batches=start
+        )
     loader = DataLoader(
         train_set,
-        batch_size=config.batch_size,
+        batch_size=None if config.data.carry_state else config.batch_size,
         num_workers=config.data.workers,
         generator=generator,
         pin_memory=ctx.device.type == "cuda",
@@ -211,12 +231,19 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
     check_shards(shards, config.model.use_imu, config.model.in_channels)
     check_supervision(shards)
     total = total_steps(shards, config, ctx.world)
-    extra = {"mean_motion": mean_label_motion(shards).tolist()}  # the constant-velocity baseline of evaluation
-    model, optimizer, scheduler, scaler = build(config, ctx, total)
+    stats = training_statistics(shards, config.data.flip)
+    if ctx.main:
+        log.info("training statistics: %s", stats.to_dict())
+    extra = {  # for evaluation's baselines (constant velocity, gyro + constant speed)
+        "mean_motion": mean_label_motion(shards).tolist(),
+        "statistics": stats.to_dict(),
+    }
+    model, optimizer, scheduler, scaler = build(config, ctx, total, stats if config.model.normalise else None)
     core = model.module if ctx.world > 1 else model
     step, best = 0, math.inf
+    streams = StreamState() if config.data.carry_state else None
     if resume is not None:
-        step, best = restore(Path(resume), config, ctx, core, optimizer, scheduler, scaler)
+        step, best = restore(Path(resume), config, ctx, core, optimizer, scheduler, scaler, streams)
     else:
         torch.manual_seed(config.seed + 1000 * (ctx.rank + 1))  # dropout differs between ranks
     loader, val_set = loaders(config, ctx, shards, step)
@@ -230,7 +257,7 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
     stop = total if until is None else min(until, total)
     while step < stop:
         batch = to_device(next(batches), ctx.device)
-        terms = optimise(model, batch, config, ctx, optimizer, scaler)
+        terms = optimise(model, batch, config, ctx, optimizer, scaler, streams)
         scheduler.step()
         step += 1
         last_terms = {k: float(v) for k, v in terms.items()}
@@ -244,9 +271,9 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
                 run_log.write(step, "val", val)
             if val and val["total"] < best:  # the same on every rank: validation is pooled
                 best = val["total"]
-                save(out / "best.pt", config, core, optimizer, scheduler, scaler, step, best, ctx, **extra)
+                save(out / "best.pt", config, core, optimizer, scheduler, scaler, step, best, ctx, streams, **extra)
         if step % ckpt_every == 0 or step in (total, stop):
-            save(out / "last.pt", config, core, optimizer, scheduler, scaler, step, best, ctx, **extra)
+            save(out / "last.pt", config, core, optimizer, scheduler, scaler, step, best, ctx, streams, **extra)
     run_log.close()
     if not math.isfinite(best) and ctx.main and step == total:
         log.warning(
@@ -257,9 +284,11 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
     return Result(step, last_terms, best, out / "last.pt", best_path)
 
 
-def optimise(model, batch, config: TrainConfig, ctx: Context, optimizer, scaler) -> dict[str, torch.Tensor]:
+def optimise(
+    model, batch, config: TrainConfig, ctx: Context, optimizer, scaler, state: StreamState | None = None
+) -> dict[str, torch.Tensor]:
     """One optimiser step on a batch; returns the loss terms (detached) plus the gradient norm."""
-    terms = losses(model, batch, config, ctx.device)
+    terms = losses(model, batch, config, ctx.device, state)
     optimizer.zero_grad(set_to_none=True)
     scaler.scale(terms["total"]).backward()
     scaler.unscale_(optimizer)
@@ -286,11 +315,22 @@ def gather_rng(ctx: Context) -> list[dict] | None:
 
 
 def save(
-    path: Path, config, model, optimizer, scheduler, scaler, step: int, best: float, ctx: Context, **extra
+    path: Path,
+    config,
+    model,
+    optimizer,
+    scheduler,
+    scaler,
+    step: int,
+    best: float,
+    ctx: Context,
+    streams: StreamState | None = None,
+    **extra,
 ) -> None:
-    """Write a checkpoint from rank 0 (every rank takes part in gathering the RNG states)."""
+    """Write a checkpoint from rank 0 (every rank takes part in gathering the RNG and stream states)."""
     check_finite_weights(model, step, path)  # in every rank: their weights are the same
     rng = gather_rng(ctx)
+    stream_states = gather_streams(ctx, streams)
     if not ctx.main:
         return
     checkpoint.save(
@@ -305,12 +345,26 @@ def save(
         best_val=best,
         rng=rng,
         world=ctx.world,
+        streams=stream_states,
         **extra,
     )
 
 
-def restore(path: Path, config: TrainConfig, ctx: Context, model, optimizer, scheduler, scaler) -> tuple[int, float]:
-    """Load a checkpoint into the run's objects; returns (step, best validation loss)."""
+def gather_streams(ctx: Context, streams: StreamState | None) -> list[dict] | None:
+    """Every rank's carried stream states on rank 0 (a collective, like gather_rng); None without streams."""
+    if streams is None:
+        return None
+    if ctx.world == 1:
+        return [streams.to_dict()]
+    gathered = [None] * ctx.world if ctx.main else None
+    dist.gather_object(streams.to_dict(), gathered, dst=0)
+    return gathered
+
+
+def restore(
+    path: Path, config: TrainConfig, ctx: Context, model, optimizer, scheduler, scaler, streams=None
+) -> tuple[int, float]:
+    """Load a checkpoint into the run's objects (and the carried stream states); returns (step, best loss)."""
     ckpt = checkpoint.load(path, map_location=ctx.device)
     checkpoint.require_resumable(ckpt, path)
     if ModelConfig.from_dict(ckpt["model_config"]) != config.model:
@@ -322,6 +376,8 @@ def restore(path: Path, config: TrainConfig, ctx: Context, model, optimizer, sch
     scheduler.load_state_dict(ckpt["scheduler"])
     scaler.load_state_dict(ckpt["scaler"])
     checkpoint.set_rng_states(ckpt["rng"][ctx.rank])
+    if streams is not None and ckpt.get("streams"):
+        streams.states = StreamState.from_dict(ckpt["streams"][ctx.rank]).states
     return int(ckpt["step"]), float(ckpt["best_val"])
 
 

@@ -29,7 +29,8 @@ def test_eval_writes_poses_table_plots_and_latency(trainer_labels, tiny_checkpoi
     assert result.exit_code == 0, result.output
     assert "| VIO-U | deepvio |" in result.output and "ms per frame" in result.output
     folder = tmp_path / "VIO-U" / "s"
-    for method in ("gt", "deepvio", "imu-only", "stereo-se3", "constant-velocity"):
+    methods = ("deepvio", "imu-branch", "lstm-imu", "gyro-const-speed", "strapdown", "stereo-se3", "constant-velocity")
+    for method in ("gt", *methods):
         kitti = read_kitti_trajectory(folder / f"{method}.txt")
         tum = read_tum_trajectory(folder / f"{method}.tum")
         assert len(kitti.poses) == len(tum.poses) == 9  # 8 pairs -> 9 poses
@@ -37,7 +38,7 @@ def test_eval_writes_poses_table_plots_and_latency(trainer_labels, tiny_checkpoi
     for name in ("s_trajectory.png", "s_errors.png"):
         assert (tmp_path / "VIO-U" / name).stat().st_size > 1000
     summary = json.loads((tmp_path / "metrics.json").read_text())
-    assert set(summary["tables"]["VIO-U"]) == {"deepvio", "imu-only", "stereo-se3", "constant-velocity"}
+    assert set(summary["tables"]["VIO-U"]) == set(methods)
     assert summary["latency"]["VIO-U"]["median_ms"] > 0
     assert (tmp_path / "table.md").read_text().startswith("| model | method |")
 

@@ -46,7 +46,7 @@ def test_grey_pairs_take_two_channels():
 
 
 def test_lstm_imu_shapes_and_hidden_state():
-    net = LSTMIMU()
+    net = LSTMIMU(dropout=0.5)  # the paper's value (ModelConfig defaults to 0)
     x, (h, c) = net(torch.randn(3, 11, 6), torch.zeros(3, 6))
     assert x.shape == (3, 6) and h.shape == c.shape == (2, 3, 6)
     assert net.lstm.input_size == 12 and net.lstm.hidden_size == 6 and net.lstm.dropout == 0.5

@@ -29,13 +29,16 @@ class StatusUpdateConfig:
     """Gradient re-estimation of S (eqs. 8-10). The paper gives no values; these defaults are ours.
 
     sigma: diagonal of the information matrix Sigma_I over [e_R (3) rad, e_p (3) m];
-    huber_delta: Huber threshold on the Mahalanobis norm sqrt(e^T Sigma e).
+    huber_delta: Huber threshold on the Mahalanobis norm sqrt(e^T Sigma e);
+    bound: (accelerometer m/s^2, gyroscope rad/s) limits on |S| per component, applied after every
+    update (0: unbounded, as the paper). Without a bound S drifts without limit over a long sequence.
     """
 
     iterations: int = 5
     step_size: float = 1.0
     huber_delta: float = 1.0
     sigma: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+    bound: tuple[float, float] = (0.0, 0.0)
 
     def problems(self) -> list[str]:
         out = []
@@ -45,12 +48,27 @@ class StatusUpdateConfig:
             out.append(f"status step_size and huber_delta must be > 0, found {self.step_size}, {self.huber_delta}")
         if len(self.sigma) != 6 or any(not s >= 0 for s in self.sigma):
             out.append(f"status.sigma must be 6 non-negative weights, found {self.sigma}")
+        if len(self.bound) != 2 or any(not b >= 0 for b in self.bound):
+            out.append(f"status.bound must be 2 non-negative limits (accel, gyro), found {self.bound}")
         return out
+
+    def clamp(self, S: torch.Tensor) -> torch.Tensor:
+        """S [B x 6] limited to the bound (components whose bound is 0 are left free)."""
+        a, g = self.bound
+        if not a and not g:
+            return S
+        limit = S.new_tensor([a or math.inf] * 3 + [g or math.inf] * 3)
+        return torch.maximum(torch.minimum(S, limit), -limit)
 
 
 @dataclass(frozen=True)
 class ModelConfig:
     """The DeepVIO architecture; layer sizes follow from the input resolution.
+
+    Departures from the paper, each one setting away (README, "Training"): lstm_dropout 0 (paper 0.5,
+    which removes most of a 6-unit LSTM's signal); normalise: standardise the IMU input and the se3
+    outputs by training-data statistics (paper: raw); fusion_residual: FC-Fusion corrects IMU-se3 and
+    its input dropout spares IMU-se3 (paper: predicts VIO-se3 from [IMU-se3, OFF] behind one dropout).
 
     encoder: (kernel, stride, channels) per Conv-InstanceNorm-ReLU layer; decoder: up-convolution
     widths coarse to fine (4 levels: flows at strides 64..4). The OFF is
@@ -66,9 +84,11 @@ class ModelConfig:
     imu_dim: int = 6
     lstm_hidden: int = 6
     lstm_layers: int = 2
-    lstm_dropout: float = 0.5
+    lstm_dropout: float = 0.0
     fusion: tuple[int, ...] = (4096, 1024, 128, 32)
     fusion_dropout: float = 0.5
+    fusion_residual: bool = True
+    normalise: bool = True
     use_imu: bool = True
     status_update: bool = True
     status: StatusUpdateConfig = field(default_factory=StatusUpdateConfig)
@@ -136,6 +156,7 @@ class ModelConfig:
         if "status" in v:
             status = dict(v["status"])
             status["sigma"] = tuple(status.get("sigma", StatusUpdateConfig.sigma))
+            status["bound"] = tuple(status.get("bound", StatusUpdateConfig.bound))
             v["status"] = StatusUpdateConfig(**status)
         return cls(**v)
 
@@ -210,7 +231,17 @@ class DeepVIO(nn.Module):
             else None
         )
         c, h, w = config.off_shape
-        self.fusion = FCFusion(c * h * w, config.fusion, 6 if config.use_imu else 0, config.fusion_dropout)
+        self.fusion = FCFusion(
+            c * h * w, config.fusion, 6 if config.use_imu else 0, config.fusion_dropout, config.fusion_residual
+        )
+
+    def set_statistics(self, imu_mean, imu_std, se3_mean, se3_std) -> None:
+        """Training-data statistics (each a 6-vector: [accel, gyro] readings, [omega, rho] labels) that
+        standardise LSTM-IMU's input and both heads' outputs; kept in the state dict."""
+        if self.imu_net is not None:
+            self.imu_net.set_statistics(imu_mean, imu_std, se3_mean, se3_std)
+        self.fusion.se3_mean.copy_(torch.as_tensor(se3_mean, dtype=torch.float32))
+        self.fusion.se3_std.copy_(torch.as_tensor(se3_std, dtype=torch.float32))
 
     def forward(
         self,

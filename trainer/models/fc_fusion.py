@@ -1,6 +1,14 @@
 """FC-Fusion (paper Sec. III-D): [IMU-se3, flattened OFF] -> VIO-se3.
 
 Paper layout: d0.5, f(6 + OFF)-4096-R, d0.5, 4096-1024-R, 1024-128-R, 128-32-R, 32-6.
+
+Two departures, each one setting away (ModelConfig.fusion_residual): IMU-se3
+(omega ~0.01 rad) enters standardised by the training labels' statistics
+(``se3_mean`` / ``se3_std``) and outside the input dropout, which then drops
+OFF features only; and the network predicts a correction on top of IMU-se3
+(VIO-se3 = IMU-se3 + se3_std * out) instead of the whole motion. Without the
+residual the output is still de-standardised (se3_mean + se3_std * out); with
+the statistics never set (0 / 1) and ``residual=False`` this is the paper's layer.
 """
 
 from __future__ import annotations
@@ -16,9 +24,17 @@ class FCFusion(nn.Module):
     inputs from the first layer rather than feeding zeros to dead weights.
     """
 
-    def __init__(self, off_features: int, widths: tuple[int, ...], imu_features: int = 6, dropout: float = 0.5) -> None:
+    def __init__(
+        self,
+        off_features: int,
+        widths: tuple[int, ...],
+        imu_features: int = 6,
+        dropout: float = 0.5,
+        residual: bool = False,
+    ) -> None:
         super().__init__()
         self.imu_features = imu_features
+        self.residual = residual and imu_features > 0
         layers: list[nn.Module] = [nn.Dropout(dropout)]
         c = off_features + imu_features
         for i, width in enumerate(widths):
@@ -28,6 +44,8 @@ class FCFusion(nn.Module):
             c = width
         layers.append(nn.Linear(c, 6))
         self.layers = nn.Sequential(*layers)
+        self.register_buffer("se3_mean", torch.zeros(6))
+        self.register_buffer("se3_std", torch.ones(6))
 
     @property
     def first(self) -> nn.Linear:
@@ -37,6 +55,10 @@ class FCFusion(nn.Module):
     def forward(self, imu_se3: torch.Tensor | None, off: torch.Tensor) -> torch.Tensor:
         """imu_se3: [B x 6] (None when imu_features == 0), off: [B x C x h x w] -> vio_se3: [B x 6] [omega, rho]."""
         x = off.flatten(1)  # [B x C*h*w]
-        if self.imu_features:
-            x = torch.cat([imu_se3, x], 1)  # [B x 6 + C*h*w]
-        return self.layers(x)
+        if not self.residual:  # the paper: one dropout (layers[0]) over [IMU-se3, OFF]
+            x = x if not self.imu_features else torch.cat([imu_se3, x], 1)  # [B x 6 + C*h*w]
+            return self.layers(x) * self.se3_std + self.se3_mean
+        dropout, rest = self.layers[0], self.layers[1:]
+        imu_std = (imu_se3 - self.se3_mean) / self.se3_std  # [B x 6], standardised, never dropped
+        out = rest(torch.cat([imu_std, dropout(x)], 1))  # [B x 6]
+        return imu_se3 + out * self.se3_std

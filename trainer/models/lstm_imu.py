@@ -3,6 +3,15 @@
 IMU sample order: [accel (3) m/s^2, gyro (3) rad/s], the same order as the
 bias state S = [b_a, b_g] (paper's S[Ba, Bg]), so that ``imu - S`` is the
 bias-corrected reading component by component.
+
+Scaling (ours; the paper gives none): accelerations carry gravity (~9.8 m/s^2)
+beside gyro rates of 0.01-0.5 rad/s, and a KITTI pair rotates ~0.01 rad but
+moves ~1 m. The buffers ``imu_mean`` / ``imu_std`` standardise each input
+channel (S is divided by the same std: it lives in reading units) and
+``se3_mean`` / ``se3_std`` map the head's standardised output back to
+[omega, rad; rho, m]. They are set from the training shards before training
+(:meth:`set_statistics`), travel in the state dict, and stay 0 / 1 (no
+scaling) when never set.
 """
 
 from __future__ import annotations
@@ -12,19 +21,30 @@ from torch import nn
 
 
 class LSTMIMU(nn.Module):
-    """2-layer LSTM (hidden 6, dropout 0.5 between layers) over [imu, S] (N x 12), then a 6 -> 6 linear head.
+    """2-layer LSTM (hidden 6) over [imu, S] (N x 12), then a 6 -> 6 linear head.
 
     Why a head although hidden == 6: an LSTM output is o * tanh(c), bounded
     to (-1, 1), while a KITTI pair moves up to ~3 m (rho) in 0.1 s; the
     linear head unbounds and rescales the last hidden state into IMU-se3
     [omega, rho] (42 parameters, no change to the paper's LSTM sizes).
+    The paper's dropout between the layers is 0.5; ours defaults to 0 (see ModelConfig).
     """
 
-    def __init__(self, imu_dim: int = 6, hidden: int = 6, layers: int = 2, dropout: float = 0.5) -> None:
+    def __init__(self, imu_dim: int = 6, hidden: int = 6, layers: int = 2, dropout: float = 0.0) -> None:
         super().__init__()
         self.imu_dim = imu_dim
         self.lstm = nn.LSTM(2 * imu_dim, hidden, num_layers=layers, dropout=dropout, batch_first=True)
         self.head = nn.Linear(hidden, 6)
+        self.register_buffer("imu_mean", torch.zeros(imu_dim))
+        self.register_buffer("imu_std", torch.ones(imu_dim))
+        self.register_buffer("se3_mean", torch.zeros(6))
+        self.register_buffer("se3_std", torch.ones(6))
+
+    def set_statistics(self, imu_mean, imu_std, se3_mean, se3_std) -> None:
+        """Per-channel input (imu_dim,) and output (6,) statistics of the training data."""
+        for name, value in (("imu_mean", imu_mean), ("imu_std", imu_std), ("se3_mean", se3_mean), ("se3_std", se3_std)):
+            buffer = getattr(self, name)
+            buffer.copy_(torch.as_tensor(value, dtype=buffer.dtype))
 
     def forward(
         self,
@@ -35,6 +55,7 @@ class LSTMIMU(nn.Module):
         """imu: [B x N x 6] samples of one frame interval (both ends included), bias: [B x 6] state S,
         hidden: (h, c) each [layers x B x hidden] from the previous pair, or None (zeros)
         -> (imu_se3: [B x 6] [omega, rho], hidden: (h, c) after the last sample)."""
-        x = torch.cat([imu, bias[:, None, :].expand(-1, imu.shape[1], -1)], -1)  # [B x N x 12]
-        out, hidden = self.lstm(x, hidden)  # out: [B x N x hidden]
-        return self.head(out[:, -1]), hidden
+        readings = (imu - self.imu_mean) / self.imu_std  # [B x N x 6], standardised
+        state = (bias / self.imu_std)[:, None, :].expand(-1, imu.shape[1], -1)  # [B x N x 6]
+        out, hidden = self.lstm(torch.cat([readings, state], -1), hidden)  # out: [B x N x hidden]
+        return self.head(out[:, -1]) * self.se3_std + self.se3_mean, hidden

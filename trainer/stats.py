@@ -1,0 +1,72 @@
+"""Training-data statistics that scale the networks' inputs and outputs (ModelConfig.normalise).
+
+Computed once from the training shards before training, stored in the model's
+state dict (and so in every checkpoint) and reused unchanged at evaluation.
+A horizontal flip with probability p changes the signs of some IMU and se3
+components, so the statistics are those of the augmented stream: a mixture of
+the raw and the flipped values with weights 1 - p and p.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from labelgen.core import se3 as np_se3
+from labelgen.shards import iter_records
+from trainer.data import FLIP_SE3, flip_imu
+from trainer.errors import DataError
+
+IMU_STD_FLOOR = 1e-3  # m/s^2 or rad/s: a channel that never moves is not blown up
+SE3_STD_FLOOR = 1e-4  # rad or m
+
+
+@dataclass(frozen=True)
+class Statistics:
+    """Per-channel means and standard deviations: imu over [accel (3) m/s^2, gyro (3) rad/s] readings,
+    se3 over valid Stereo-se3 labels [omega (3) rad, rho (3) m]; mean_step: mean |t| of a pair (m)."""
+
+    imu_mean: np.ndarray
+    imu_std: np.ndarray
+    se3_mean: np.ndarray
+    se3_std: np.ndarray
+    mean_step: float
+
+    def to_dict(self) -> dict:
+        """Plain lists and floats, for checkpoints."""
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else float(v)) for k, v in self.__dict__.items()}
+
+
+def _mixture(raw: np.ndarray, flipped: np.ndarray, p: float, floor: float) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std per column of the mixture (1 - p) raw + p flipped; raw, flipped: [M x 6]."""
+    mean = (1 - p) * raw.mean(0) + p * flipped.mean(0)
+    second = (1 - p) * (raw**2).mean(0) + p * (flipped**2).mean(0)
+    return mean, np.maximum(np.sqrt(np.maximum(second - mean**2, 0.0)), floor)
+
+
+def training_statistics(shards: Sequence[Path], flip: float = 0.0) -> Statistics:
+    """Statistics of the training shards' IMU readings and valid labels (see the module docstring)."""
+    imu, imu_flipped, se3 = [], [], []
+    for path in shards:
+        for r in iter_records(path):
+            if r.valid_pair and np.isfinite(r.se3).all():
+                se3.append(r.se3)
+            if r.has_imu and r.imu_valid:
+                readings = np.concatenate([r.imu_accel, r.imu_gyro], axis=1)  # [N x 6]
+                if np.isfinite(readings).all():
+                    imu.append(readings)
+                    imu_flipped.append(flip_imu(readings, r.T_cam_imu))
+    if not se3:
+        raise DataError(f"no valid pairs in the {len(shards)} training shard(s) to take statistics from")
+    se3 = np.asarray(se3, dtype=np.float64)  # [M x 6]
+    se3_mean, se3_std = _mixture(se3, se3 * FLIP_SE3, flip, SE3_STD_FLOOR)
+    if imu:
+        raw, flipped = np.concatenate(imu), np.concatenate(imu_flipped)
+        imu_mean, imu_std = _mixture(raw, flipped, flip, IMU_STD_FLOOR)
+    else:  # vision only (VO-F) on shards without IMU
+        imu_mean, imu_std = np.zeros(6), np.ones(6)
+    steps = np.linalg.norm(np_se3.exp(se3)[:, :3, 3], axis=1)  # [M] m per pair
+    return Statistics(imu_mean, imu_std, se3_mean, se3_std, float(steps.mean()))
