@@ -8,7 +8,7 @@ TORCH_SPEC ?= torch==2.13.0
 DATA ?= datasets/synthetic
 REALDATA ?= $(wildcard ../shared/realdata)
 
-.PHONY: all setup test demo train ablation lint bench clean
+.PHONY: all setup test demo demo-labels demo-seeds train ablation lint bench clean
 
 all: test
 
@@ -37,22 +37,33 @@ lint: setup
 
 # The main job on the embedded synthetic default: render KITTI-like training and held-out
 # streets (exact ground truth), label them, train the small network, evaluate it on the
-# held-out street against IMU-only, the Stereo-se3 teacher and constant velocity, and check
-# that it beats IMU-only and constant velocity in t_rel.
+# held-out street against the baselines (trainer.evaluate) and check that it beats LSTM-IMU alone,
+# gyro integration with a constant speed, full strapdown integration and constant velocity in t_rel.
 DEMO_LABELS ?= labels/demo
 DEMO_RUNS ?= runs/demo
 DEMO_CAMERA := --width 640 --height 192 --fx 370 --fy 370 --cx 320 --cy 95
-demo: setup
+DEMO_BASELINES := lstm-imu,gyro-const-speed,strapdown,constant-velocity
+demo-labels: setup
 	$(VENV)/bin/labelgen synth --out $(DATA)/street_a $(DEMO_CAMERA) --frames 600 --seed 1 -j 2
 	$(VENV)/bin/labelgen synth --out $(DATA)/street_b $(DEMO_CAMERA) --frames 300 --seed 3 -j 2
 	$(VENV)/bin/labelgen synth --out $(DATA)/heldout $(DEMO_CAMERA) --frames 300 --seed 2 -j 2
 	$(VENV)/bin/labelgen synthetic --root $(DATA) --seq street_a,street_b,heldout --out $(DEMO_LABELS) \
 		--width 320 --height 128 -j 2
+
+demo: demo-labels
 	$(VENV)/bin/labelgen inspect $(DEMO_LABELS) --seq street_a --png $(DEMO_RUNS)/pairs --pairs 0,100,200 \
 		--plot $(DEMO_RUNS)/label_trajectory.png
 	$(VENV)/bin/trainer train --config configs/demo.yaml --labels $(DEMO_LABELS) --out $(DEMO_RUNS)/train
 	$(VENV)/bin/trainer eval --ckpt VIO-U=$(DEMO_RUNS)/train/best.pt --labels $(DEMO_LABELS) --seq heldout \
-		--out $(DEMO_RUNS)/eval --expect-better imu-only,constant-velocity
+		--out $(DEMO_RUNS)/eval --expect-better $(DEMO_BASELINES)
+
+# The demo's headline figures over 3 seeds (seed 0 is the demo's own run): mean and spread per method.
+demo-seeds: demo
+	for s in 1 2; do $(VENV)/bin/trainer train --config configs/demo.yaml --labels $(DEMO_LABELS) \
+		--out $(DEMO_RUNS)/seed$$s --set seed=$$s || exit 1; done
+	$(VENV)/bin/trainer eval --ckpt seed0=$(DEMO_RUNS)/train/best.pt --ckpt seed1=$(DEMO_RUNS)/seed1/best.pt \
+		--ckpt seed2=$(DEMO_RUNS)/seed2/best.pt --labels $(DEMO_LABELS) --seq heldout --out $(DEMO_RUNS)/seeds
+	$(PY) bench/seeds.py $(DEMO_RUNS)/seeds/metrics.json
 
 # The paper's ablation (Fig. 8) on the demo's labels: VO-F (vision only), VIO-N (no status update)
 # and VIO-U trained with the same settings, evaluated in one table, with the Table IV robustness tests.

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from test_trainer import params, small_config
 
 from labelgen.core.geometry import rotation_angle_deg
 from labelgen.shards import iter_records
@@ -17,11 +18,10 @@ from trainer.evaluate import sequence_records, trained_reset
 from trainer.models import DeepVIO, ModelConfig
 from trainer.models.deepvio import StatusUpdateConfig
 from trainer.models.fc_fusion import FCFusion
+from trainer.models.lstm_imu import LSTMIMU
 from trainer.stats import training_statistics
 from trainer.streams import StreamBatches, StreamState
 from trainer.train import train
-
-from test_trainer import params, small_config
 
 
 def _readings(shards):
@@ -170,3 +170,22 @@ def test_carried_state_training_resumes_exactly_and_evaluates_as_trained(trainer
     assert torch.allclose(params(a), params(b), rtol=0, atol=1e-6)
     assert checkpoint.load(rest.last)["streams"][0]  # the carried states are in the checkpoint
     assert trained_reset(cut.data) == 0 and trained_reset(DataConfig(window=4)) == 4
+
+
+def test_imu_skip_starts_as_the_lstm_and_fits_a_linear_preintegration():
+    torch.manual_seed(0)
+    plain, skip = LSTMIMU(), LSTMIMU(skip=True)
+    skip.load_state_dict(plain.state_dict(), strict=False)
+    imu = torch.randn(4, 11, 6)
+    torch.testing.assert_close(skip(imu, torch.zeros(4, 6))[0], plain(imu, torch.zeros(4, 6))[0])  # zero at start
+    # rotation = A * mean gyro: the skip path alone fits it in a few hundred Adam steps
+    A = torch.randn(3, 3) * 0.1
+    opt = torch.optim.Adam(skip.parameters(), lr=1e-2)
+    for _ in range(300):
+        imu = torch.randn(32, 11, 6)
+        target = imu[..., 3:].mean(1) @ A.T
+        loss = (skip(imu, torch.zeros(32, 6))[0][:, :3] - target).abs().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.2 * target.abs().mean().item()  # within 20 % of the rotation

@@ -9,6 +9,7 @@ the raw and the flipped values with weights 1 - p and p.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,17 +28,21 @@ SE3_STD_FLOOR = 1e-4  # rad or m
 @dataclass(frozen=True)
 class Statistics:
     """Per-channel means and standard deviations: imu over [accel (3) m/s^2, gyro (3) rad/s] readings,
-    se3 over valid Stereo-se3 labels [omega (3) rad, rho (3) m]; mean_step: mean |t| of a pair (m)."""
+    se3 over valid Stereo-se3 labels [omega (3) rad, rho (3) m]; mean_step: mean |t| of a pair (m);
+    preintegration: (6, 7) least-squares map [W | b] from a pair's standardised mean reading to its
+    standardised se3 label (None without IMU): the first-order preintegration, e.g. omega ~ R_cam_imu
+    * mean gyro * dt, which starts LSTM-IMU's skip path (ModelConfig.imu_skip)."""
 
     imu_mean: np.ndarray
     imu_std: np.ndarray
     se3_mean: np.ndarray
     se3_std: np.ndarray
     mean_step: float
+    preintegration: np.ndarray | None = None
 
     def to_dict(self) -> dict:
         """Plain lists and floats, for checkpoints."""
-        return {k: (v.tolist() if isinstance(v, np.ndarray) else float(v)) for k, v in self.__dict__.items()}
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in self.__dict__.items()}
 
 
 def _mixture(raw: np.ndarray, flipped: np.ndarray, p: float, floor: float) -> tuple[np.ndarray, np.ndarray]:
@@ -49,16 +54,19 @@ def _mixture(raw: np.ndarray, flipped: np.ndarray, p: float, floor: float) -> tu
 
 def training_statistics(shards: Sequence[Path], flip: float = 0.0) -> Statistics:
     """Statistics of the training shards' IMU readings and valid labels (see the module docstring)."""
-    imu, imu_flipped, se3 = [], [], []
+    imu, imu_flipped, se3, pairs = [], [], [], []
     for path in shards:
         for r in iter_records(path):
-            if r.valid_pair and np.isfinite(r.se3).all():
+            good = r.valid_pair and np.isfinite(r.se3).all()
+            if good:
                 se3.append(r.se3)
             if r.has_imu and r.imu_valid:
                 readings = np.concatenate([r.imu_accel, r.imu_gyro], axis=1)  # [N x 6]
                 if np.isfinite(readings).all():
                     imu.append(readings)
                     imu_flipped.append(flip_imu(readings, r.T_cam_imu))
+                    if good:
+                        pairs.append((readings.mean(0), imu_flipped[-1].mean(0), r.se3))
     if not se3:
         raise DataError(f"no valid pairs in the {len(shards)} training shard(s) to take statistics from")
     se3 = np.asarray(se3, dtype=np.float64)  # [M x 6]
@@ -69,4 +77,18 @@ def training_statistics(shards: Sequence[Path], flip: float = 0.0) -> Statistics
     else:  # vision only (VO-F) on shards without IMU
         imu_mean, imu_std = np.zeros(6), np.ones(6)
     steps = np.linalg.norm(np_se3.exp(se3)[:, :3, 3], axis=1)  # [M] m per pair
-    return Statistics(imu_mean, imu_std, se3_mean, se3_std, float(steps.mean()))
+    stats = Statistics(imu_mean, imu_std, se3_mean, se3_std, float(steps.mean()))
+    return dataclasses.replace(stats, preintegration=_preintegration(pairs, stats, flip)) if pairs else stats
+
+
+def _preintegration(pairs, stats: Statistics, flip: float) -> np.ndarray:
+    """(6, 7) [W | b]: least squares of standardised se3 on standardised mean readings, raw and flipped
+    pairs weighted 1 - p and p (see Statistics)."""
+    raw, flipped, se3 = (np.asarray(x, dtype=np.float64) for x in zip(*pairs, strict=True))
+    X = np.concatenate([raw, flipped])  # [2M x 6]
+    Y = np.concatenate([se3, se3 * FLIP_SE3])  # [2M x 6]
+    w = np.sqrt(np.concatenate([np.full(len(raw), 1 - flip), np.full(len(raw), flip)]))[:, None]
+    X = np.concatenate([(X - stats.imu_mean) / stats.imu_std, np.ones((len(X), 1))], 1) * w  # [2M x 7]
+    Y = (Y - stats.se3_mean) / stats.se3_std * w
+    solution, *_ = np.linalg.lstsq(X, Y, rcond=None)  # [7 x 6]
+    return solution.T

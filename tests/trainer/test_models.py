@@ -126,8 +126,17 @@ def expected_parameters(in_channels, encoder, skips, upconv, fusion, hidden=6, l
 
 @pytest.fixture(scope="module")
 def paper_model() -> DeepVIO:
+    """The paper's layers: no IMU skip path, InstanceNorm in every encoder block (our defaults differ)."""
     with torch.device("meta"):
-        return DeepVIO(ModelConfig())
+        return DeepVIO(ModelConfig(imu_skip=False, off_norm=True))
+
+
+def test_our_defaults_add_the_imu_skip_and_drop_the_off_instance_norm(paper_model):
+    with torch.device("meta"):
+        ours = DeepVIO(ModelConfig())
+    assert count(ours.imu_net) - count(paper_model.imu_net) == 12 * 6 + 6  # the skip path
+    # the two 1024-channel blocks of the OFF: affine InstanceNorm (2 x 1024) replaced by a conv bias (1024)
+    assert count(paper_model.cnn_flow) - count(ours.cnn_flow) == 2 * 1024
 
 
 def test_paper_off_and_first_fusion_layer(paper_model):
@@ -148,7 +157,7 @@ def test_paper_parameter_count(paper_model):
 
 
 def test_small_parameter_count():
-    model = DeepVIO(ModelConfig.small())
+    model = DeepVIO(ModelConfig.small(imu_skip=False, off_norm=True))  # the paper's layers, scaled
     want = expected_parameters(
         6,
         [(k, c // 8) for k, c in PAPER_ENCODER],

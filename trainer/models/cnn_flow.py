@@ -51,25 +51,31 @@ class ConvBlock(nn.Sequential):
     """ckSs-C: k x k convolution (stride s, 'same' padding), InstanceNorm, ReLU.
 
     No convolution bias: the instance norm subtracts the per-channel mean, which cancels it.
+    norm=False: convolution with bias and ReLU, no InstanceNorm (keeps per-sample magnitudes).
     """
 
-    def __init__(self, in_channels: int, out_channels: int, kernel: int, stride: int) -> None:
-        super().__init__(
-            nn.Conv2d(in_channels, out_channels, kernel, stride, padding=kernel // 2, bias=False),
-            nn.InstanceNorm2d(out_channels, affine=True),
-            nn.ReLU(inplace=True),
-        )
+    def __init__(self, in_channels: int, out_channels: int, kernel: int, stride: int, norm: bool = True) -> None:
+        conv = nn.Conv2d(in_channels, out_channels, kernel, stride, padding=kernel // 2, bias=not norm)
+        if norm:
+            super().__init__(conv, nn.InstanceNorm2d(out_channels, affine=True), nn.ReLU(inplace=True))
+        else:
+            super().__init__(conv, nn.ReLU(inplace=True))
 
 
 class FlowEncoder(nn.Module):
-    """The Conv-InstanceNorm-ReLU stack; keeps the last feature map of every stride as a skip."""
+    """The Conv-InstanceNorm-ReLU stack; keeps the last feature map of every stride as a skip.
 
-    def __init__(self, in_channels: int, layers: tuple[tuple[int, int, int], ...]) -> None:
+    off_norm=False: the blocks of the coarsest stride (those that make the OFF) have no InstanceNorm,
+    which would remove each sample's per-channel mean and scale of the OFF, where a uniform flow lives.
+    """
+
+    def __init__(self, in_channels: int, layers: tuple[tuple[int, int, int], ...], off_norm: bool = True) -> None:
         super().__init__()
-        blocks, strides, c = [], [], in_channels
-        for kernel, stride, out in layers:
-            blocks.append(ConvBlock(c, out, kernel, stride))
-            strides.append(stride)
+        strides = [stride for _, stride, _ in layers]
+        last_level = max(i for i, s in enumerate(strides) if s != 1)  # the first block of the OFF's stride
+        blocks, c = [], in_channels
+        for i, (kernel, stride, out) in enumerate(layers):
+            blocks.append(ConvBlock(c, out, kernel, stride, norm=off_norm or i < last_level))
             c = out
         self.blocks = nn.ModuleList(blocks)
         # a block is a skip when the next one changes the stride (or it is the last)
@@ -132,9 +138,11 @@ class FlowDecoder(nn.Module):
 class CNNFlow(nn.Module):
     """Two stacked frames -> multi-scale 2D flow and the OFF (optical flow feature)."""
 
-    def __init__(self, in_channels: int, encoder: tuple = PAPER_ENCODER, decoder: tuple = PAPER_DECODER) -> None:
+    def __init__(
+        self, in_channels: int, encoder: tuple = PAPER_ENCODER, decoder: tuple = PAPER_DECODER, off_norm: bool = True
+    ) -> None:
         super().__init__()
-        self.encoder = FlowEncoder(in_channels, encoder)
+        self.encoder = FlowEncoder(in_channels, encoder, off_norm)
         skip_channels = [c for (_, _, c), keep in zip(encoder, self.encoder.is_skip, strict=True) if keep]
         self.decoder = FlowDecoder(skip_channels, decoder)
 

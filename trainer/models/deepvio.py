@@ -68,7 +68,9 @@ class ModelConfig:
     Departures from the paper, each one setting away (README, "Training"): lstm_dropout 0 (paper 0.5,
     which removes most of a 6-unit LSTM's signal); normalise: standardise the IMU input and the se3
     outputs by training-data statistics (paper: raw); fusion_residual: FC-Fusion corrects IMU-se3 and
-    its input dropout spares IMU-se3 (paper: predicts VIO-se3 from [IMU-se3, OFF] behind one dropout).
+    its input dropout spares IMU-se3 (paper: predicts VIO-se3 from [IMU-se3, OFF] behind one dropout);
+    imu_skip: a linear path from the mean IMU reading to IMU-se3 beside LSTM-IMU (paper: LSTM only);
+    off_norm: InstanceNorm in the blocks that make the OFF (paper: every block).
 
     encoder: (kernel, stride, channels) per Conv-InstanceNorm-ReLU layer; decoder: up-convolution
     widths coarse to fine (4 levels: flows at strides 64..4). The OFF is
@@ -89,6 +91,8 @@ class ModelConfig:
     fusion_dropout: float = 0.5
     fusion_residual: bool = True
     normalise: bool = True
+    imu_skip: bool = True
+    off_norm: bool = False
     use_imu: bool = True
     status_update: bool = True
     status: StatusUpdateConfig = field(default_factory=StatusUpdateConfig)
@@ -224,9 +228,9 @@ class DeepVIO(nn.Module):
     def __init__(self, config: ModelConfig | None = None) -> None:
         super().__init__()
         self.config = config = config or ModelConfig()
-        self.cnn_flow = CNNFlow(config.in_channels, config.encoder, config.decoder)
+        self.cnn_flow = CNNFlow(config.in_channels, config.encoder, config.decoder, config.off_norm)
         self.imu_net = (
-            LSTMIMU(config.imu_dim, config.lstm_hidden, config.lstm_layers, config.lstm_dropout)
+            LSTMIMU(config.imu_dim, config.lstm_hidden, config.lstm_layers, config.lstm_dropout, config.imu_skip)
             if config.use_imu
             else None
         )
@@ -235,11 +239,12 @@ class DeepVIO(nn.Module):
             c * h * w, config.fusion, 6 if config.use_imu else 0, config.fusion_dropout, config.fusion_residual
         )
 
-    def set_statistics(self, imu_mean, imu_std, se3_mean, se3_std) -> None:
+    def set_statistics(self, imu_mean, imu_std, se3_mean, se3_std, preintegration=None) -> None:
         """Training-data statistics (each a 6-vector: [accel, gyro] readings, [omega, rho] labels) that
-        standardise LSTM-IMU's input and both heads' outputs; kept in the state dict."""
+        standardise LSTM-IMU's input and both heads' outputs; kept in the state dict. preintegration:
+        the least-squares start of LSTM-IMU's skip path (trainer.stats)."""
         if self.imu_net is not None:
-            self.imu_net.set_statistics(imu_mean, imu_std, se3_mean, se3_std)
+            self.imu_net.set_statistics(imu_mean, imu_std, se3_mean, se3_std, preintegration)
         self.fusion.se3_mean.copy_(torch.as_tensor(se3_mean, dtype=torch.float32))
         self.fusion.se3_std.copy_(torch.as_tensor(se3_std, dtype=torch.float32))
 

@@ -44,6 +44,9 @@ class FCFusion(nn.Module):
             c = width
         layers.append(nn.Linear(c, 6))
         self.layers = nn.Sequential(*layers)
+        if self.residual:  # start as IMU-se3: vision earns its corrections
+            nn.init.zeros_(self.layers[-1].weight)
+            nn.init.zeros_(self.layers[-1].bias)
         self.register_buffer("se3_mean", torch.zeros(6))
         self.register_buffer("se3_std", torch.ones(6))
 

@@ -30,21 +30,36 @@ class LSTMIMU(nn.Module):
     The paper's dropout between the layers is 0.5; ours defaults to 0 (see ModelConfig).
     """
 
-    def __init__(self, imu_dim: int = 6, hidden: int = 6, layers: int = 2, dropout: float = 0.0) -> None:
+    def __init__(
+        self, imu_dim: int = 6, hidden: int = 6, layers: int = 2, dropout: float = 0.0, skip: bool = False
+    ) -> None:
         super().__init__()
         self.imu_dim = imu_dim
         self.lstm = nn.LSTM(2 * imu_dim, hidden, num_layers=layers, dropout=dropout, batch_first=True)
         self.head = nn.Linear(hidden, 6)
+        # skip: a linear path from the interval's mean [reading, S] to IMU-se3 beside the LSTM, the
+        # first-order preintegration (rotation ~ R_cam_imu * mean gyro * dt); zero at the start.
+        self.skip = nn.Linear(2 * imu_dim, 6) if skip else None
+        if self.skip is not None:
+            nn.init.zeros_(self.skip.weight)
+            nn.init.zeros_(self.skip.bias)
         self.register_buffer("imu_mean", torch.zeros(imu_dim))
         self.register_buffer("imu_std", torch.ones(imu_dim))
         self.register_buffer("se3_mean", torch.zeros(6))
         self.register_buffer("se3_std", torch.ones(6))
 
-    def set_statistics(self, imu_mean, imu_std, se3_mean, se3_std) -> None:
-        """Per-channel input (imu_dim,) and output (6,) statistics of the training data."""
+    def set_statistics(self, imu_mean, imu_std, se3_mean, se3_std, preintegration=None) -> None:
+        """Per-channel input (imu_dim,) and output (6,) statistics of the training data; preintegration:
+        (6, imu_dim + 1) [W | b] starts the skip path (the S half of its input starts at zero weight)."""
         for name, value in (("imu_mean", imu_mean), ("imu_std", imu_std), ("se3_mean", se3_mean), ("se3_std", se3_std)):
             buffer = getattr(self, name)
             buffer.copy_(torch.as_tensor(value, dtype=buffer.dtype))
+        if self.skip is not None and preintegration is not None:
+            W = torch.as_tensor(preintegration, dtype=self.skip.weight.dtype)  # [6 x imu_dim + 1]
+            with torch.no_grad():
+                self.skip.weight.zero_()
+                self.skip.weight[:, : self.imu_dim] = W[:, : self.imu_dim]
+                self.skip.bias.copy_(W[:, self.imu_dim])
 
     def forward(
         self,
@@ -57,5 +72,11 @@ class LSTMIMU(nn.Module):
         -> (imu_se3: [B x 6] [omega, rho], hidden: (h, c) after the last sample)."""
         readings = (imu - self.imu_mean) / self.imu_std  # [B x N x 6], standardised
         state = (bias / self.imu_std)[:, None, :].expand(-1, imu.shape[1], -1)  # [B x N x 6]
-        out, hidden = self.lstm(torch.cat([readings, state], -1), hidden)  # out: [B x N x hidden]
-        return self.head(out[:, -1]) * self.se3_std + self.se3_mean, hidden
+        x = torch.cat([readings, state], -1).float()  # [B x N x 12]
+        hidden = None if hidden is None else tuple(h.float() for h in hidden)
+        with torch.autocast(x.device.type, enabled=False):  # tiny, and oneDNN has no bf16 LSTM on many CPUs
+            out, hidden = self.lstm(x, hidden)  # out: [B x N x hidden]
+        y = self.head(out[:, -1])  # [B x 6], standardised
+        if self.skip is not None:
+            y = y + self.skip(x.mean(1))
+        return y * self.se3_std + self.se3_mean, hidden
