@@ -9,10 +9,9 @@ import torch
 from test_trainer import params, small_config
 
 from labelgen.core.geometry import rotation_angle_deg
-from labelgen.shards import iter_records
+from labelgen.shards import find_shards, iter_records
 from trainer import baselines, checkpoint
 from trainer.config import from_dict
-from labelgen.shards import find_shards
 from trainer.data import FLIP_SE3, DataConfig, flip_imu, is_validation
 from trainer.evaluate import sequence_records, trained_reset
 from trainer.models import DeepVIO, ModelConfig
