@@ -1,13 +1,13 @@
 # The demo's training run (make demo): the small network on synthetic KITTI-like labels at 320x128,
-# sized for a few minutes on two CPU cores. Everything not set here is the paper's default.
+# sized for a few minutes on two CPU cores. Everything not set here is the trainer's default (README, Training).
 labels: [labels/demo]
 sequences: street_a,street_b
 out: runs/demo/train
 preset: small
 model:
   in_channels: 2          # grey pairs, as labelgen writes by default
-loss:                     # the paper publishes no beta; 0.1 weighs rotation (~0.01 rad/pair) against
-  beta_imu: 0.1           # translation (~1 m/pair) enough for the networks to learn turns
+loss:                     # the paper publishes no beta; 0.1 and 1.0 measured the same (README ablation, e8)
+  beta_imu: 0.1
   beta_vio: 0.1
 batch_size: 8
 steps: 800
