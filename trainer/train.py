@@ -305,13 +305,18 @@ def step_rate(started: float, step: int, resumed: bool) -> float:
     return float("nan") if resumed or elapsed <= 0 else step / elapsed
 
 
-def gather_rng(ctx: Context) -> list[dict] | None:
-    """Every rank's RNG states on rank 0 (None elsewhere); a collective: all ranks must call it."""
+def gather_on_main(ctx: Context, value) -> list | None:
+    """Every rank's `value` on rank 0, in rank order (None elsewhere); a collective: all ranks must call it."""
     if ctx.world == 1:
-        return [checkpoint.rng_states()]
+        return [value]
     gathered = [None] * ctx.world if ctx.main else None
-    dist.gather_object(checkpoint.rng_states(), gathered, dst=0)
+    dist.gather_object(value, gathered, dst=0)
     return gathered
+
+
+def gather_rng(ctx: Context) -> list[dict] | None:
+    """Every rank's RNG states on rank 0 (None elsewhere)."""
+    return gather_on_main(ctx, checkpoint.rng_states())
 
 
 def save(
@@ -351,14 +356,8 @@ def save(
 
 
 def gather_streams(ctx: Context, streams: StreamState | None) -> list[dict] | None:
-    """Every rank's carried stream states on rank 0 (a collective, like gather_rng); None without streams."""
-    if streams is None:
-        return None
-    if ctx.world == 1:
-        return [streams.to_dict()]
-    gathered = [None] * ctx.world if ctx.main else None
-    dist.gather_object(streams.to_dict(), gathered, dst=0)
-    return gathered
+    """Every rank's carried stream states on rank 0 (a collective); None without streams."""
+    return None if streams is None else gather_on_main(ctx, streams.to_dict())
 
 
 def restore(
