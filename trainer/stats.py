@@ -18,7 +18,7 @@ import numpy as np
 
 from labelgen.core import se3 as np_se3
 from labelgen.shards import iter_records
-from trainer.data import FLIP_SE3, flip_imu
+from trainer.augment import FLIP_SE3, flip_imu
 from trainer.errors import DataError
 
 IMU_STD_FLOOR = 1e-3  # m/s^2 or rad/s: a channel that never moves is not blown up

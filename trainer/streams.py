@@ -28,7 +28,8 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from labelgen.shards import PairLabel, iter_records, read_info
-from trainer.data import Augmentation, DataConfig, draw_augmentation, is_validation, window_tensors
+from trainer.augment import Augmentation, draw_augmentation
+from trainer.data import DataConfig, is_validation, window_tensors
 
 
 @dataclass(frozen=True)

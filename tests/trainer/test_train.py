@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 from torch.utils.data import DataLoader
+from training import params, small_config
 
 from labelgen.shards import find_shards, iter_records, write_shard
 from trainer import checkpoint
@@ -23,24 +24,6 @@ from trainer.guard import check_precision
 from trainer.losses import deepvio_loss
 from trainer.models import DeepVIO
 from trainer.train import train
-
-
-def small_config(labels, out, **top) -> dict:
-    """A small CPU run on the fixture labels (grey pairs, 320x128)."""
-    base = dict(
-        labels=[str(labels)],
-        sequences="",
-        out=str(out),
-        preset="small",
-        model={"in_channels": 2},
-        batch_size=2,
-        steps=4,
-        lr=1e-3,
-        schedule="cosine",
-        log_every=1,
-        data={"window": 2, "workers": 0, "val_fraction": 0.0},
-    )
-    return {**base, **top}
 
 
 def eval_terms(model: DeepVIO, batch: dict) -> dict[str, float]:
@@ -76,10 +59,6 @@ def test_overfitting_eight_pairs_cuts_pose_loss_by_90_and_epe_by_half(trainer_la
     pose = lambda t: t["imu"] + t["vio"]  # noqa: E731
     assert pose(after) < 0.1 * pose(before), (before, after)
     assert after[finest] < 0.5 * before[finest], (before, after)
-
-
-def params(model) -> torch.Tensor:
-    return torch.cat([p.detach().flatten() for p in model.state_dict().values() if p.is_floating_point()])
 
 
 def test_resume_continues_exactly(trainer_labels, tmp_path):

@@ -72,8 +72,9 @@ class LSTMIMU(nn.Module):
         -> (imu_se3: [B x 6] [omega, rho], hidden: (h, c) after the last sample)."""
         readings = (imu - self.imu_mean) / self.imu_std  # [B x N x 6], standardised
         state = (bias / self.imu_std)[:, None, :].expand(-1, imu.shape[1], -1)  # [B x N x 6]
-        x = torch.cat([readings, state], -1).float()  # [B x N x 12]
-        hidden = None if hidden is None else tuple(h.float() for h in hidden)
+        dtype = self.lstm.weight_ih_l0.dtype  # the weights' own precision, also under autocast
+        x = torch.cat([readings, state], -1).to(dtype)  # [B x N x 12]
+        hidden = None if hidden is None else tuple(h.to(dtype) for h in hidden)
         with torch.autocast(x.device.type, enabled=False):  # tiny, and oneDNN has no bf16 LSTM on many CPUs
             out, hidden = self.lstm(x, hidden)  # out: [B x N x hidden]
         y = self.head(out[:, -1])  # [B x 6], standardised
