@@ -15,7 +15,7 @@ import torch
 
 from labelgen.shards import iter_records, read_info
 from labelgen.shards.manifest import read_manifest
-from trainer.errors import DataError, DeviceError, DivergedError
+from trainer.errors import DataError, DivergedError
 
 
 def check_supervision(shards: Sequence[Path]) -> None:
@@ -81,22 +81,3 @@ def check_finite_weights(model: torch.nn.Module, step: int, path: Path) -> None:
             f"step {step}: {len(bad)} weight tensor(s) are NaN or infinite (first {bad[0]}); the run stopped "
             f"without writing {path}. Lower lr, or check the loss weights"
         )
-
-
-def check_precision(precision: str, device: torch.device) -> None:
-    """DeviceError when autocast at this precision cannot run DeepVIO's layers on the device.
-
-    oneDNN has no bf16 LSTM on CPUs without AVX-512 (its forward fails deep inside torch): a two-step
-    LSTM is tried once here so the run stops at its start with a one-line message.
-    """
-    if precision != "bf16" or device.type != "cpu":
-        return
-    lstm = torch.nn.LSTM(4, 4, batch_first=True)
-    try:
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            lstm(torch.zeros(1, 2, 4))
-    except RuntimeError as exc:
-        raise DeviceError(
-            f"precision bf16 is not supported on this CPU (torch's bf16 LSTM fails: {str(exc).splitlines()[0][:80]}); "
-            "use precision fp32, or bf16 on CUDA"
-        ) from None

@@ -32,7 +32,7 @@ from trainer.config import TrainConfig, from_dict
 from trainer.data import ShardWindows, check_shards
 from trainer.errors import CheckpointError, DeviceError
 from trainer.evaluate import mean_label_motion
-from trainer.guard import check_finite_loss, check_finite_weights, check_precision, check_supervision
+from trainer.guard import check_finite_loss, check_finite_weights, check_supervision
 from trainer.losses import deepvio_loss
 from trainer.models import DeepVIO, ModelConfig
 from trainer.stats import Statistics, training_statistics
@@ -72,7 +72,6 @@ def setup(config: TrainConfig) -> Context:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
     device = resolve_device(config.device, local)
-    check_precision(config.precision, device)
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     if config.threads:

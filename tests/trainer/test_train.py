@@ -19,8 +19,7 @@ from labelgen.shards import find_shards, iter_records, write_shard
 from trainer import checkpoint
 from trainer.config import from_dict
 from trainer.data import ShardWindows, check_shards
-from trainer.errors import DataError, DeviceError
-from trainer.guard import check_precision
+from trainer.errors import DataError
 from trainer.losses import deepvio_loss
 from trainer.models import DeepVIO
 from trainer.train import train
@@ -91,14 +90,7 @@ def test_training_writes_logs_checkpoints_and_keeps_the_best(trainer_labels, tmp
 
 def test_bf16_autocast_step_on_cpu(trainer_labels, tmp_path):
     config = from_dict(small_config(trainer_labels, tmp_path, steps=2, precision="bf16"))
-    try:
-        check_precision("bf16", torch.device("cpu"))
-    except DeviceError as exc:  # CPUs without AVX-512: the run must refuse in one line, before training
-        assert "bf16 is not supported on this CPU" in str(exc) and "\n" not in str(exc)
-        with pytest.raises(DeviceError, match="bf16"):
-            train(config)
-        pytest.skip(f"this CPU has no bf16 LSTM: {exc}")
-    result = train(config)
+    result = train(config)  # LSTM-IMU runs in fp32 inside autocast: oneDNN has no bf16 LSTM on many CPUs
     assert all(np.isfinite(v) for v in result.train.values())
     assert result.best == tmp_path / "best.pt" and not np.isfinite(result.best_val)  # no validation: the last
 
