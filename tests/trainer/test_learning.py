@@ -59,7 +59,7 @@ def test_statistics_travel_in_the_checkpoint_and_scale_both_heads(tmp_path):
     torch.nn.init.zeros_(model.imu_net.head.bias)
     x, _ = model.imu_net(torch.randn(2, 11, 6), torch.zeros(2, 6))
     np.testing.assert_allclose(x.detach().numpy(), np.tile(se3_mean, (2, 1)), atol=1e-7)  # head 0 -> the mean
-    checkpoint.save(tmp_path / "m.pt", model_config=model.config.to_dict(), model=model.state_dict())
+    checkpoint.save(tmp_path / "m.pt", model_config=model.config.to_dict(), model=model.state_dict(), train_config={})
     loaded, _ = checkpoint.load_model(tmp_path / "m.pt")
     np.testing.assert_allclose(loaded.imu_net.imu_std.numpy(), imu_std, rtol=1e-6)
     np.testing.assert_allclose(loaded.fusion.se3_std.numpy(), se3_std, rtol=1e-6)
