@@ -134,10 +134,26 @@ def train_command(config_file, labels, seq, out, epochs, steps, batch_size, devi
         cfg = overridden(config_of_checkpoint(resume), overrides)
     else:
         cfg = load_train_config(config_file, overrides)
-    result = train(cfg, resume=resume, until=until)
+    try:
+        result = train(cfg, resume=resume, until=until)
+    except BaseException:
+        _leave_process_group(wait=False)  # the other ranks may never reach a barrier
+        raise
+    _leave_process_group()
     best = f", best validation loss {result.best_val:.4g} in {result.best}" if result.best else ""
     if os.environ.get("RANK", "0") == "0":  # under torchrun, say it once
         click.echo(f"trained {result.steps} steps: last checkpoint {result.last}{best}")
+
+
+def _leave_process_group(wait: bool = True) -> None:
+    """Under torchrun: wait for every rank, then shut the process group down before the interpreter exits
+    (left to exit, gloo's threads can abort a rank with 'terminate called without an active exception')."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        if wait:
+            dist.barrier()
+        dist.destroy_process_group()
 
 
 def _checkpoint(text: str) -> tuple[str, Path]:
