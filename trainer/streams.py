@@ -30,6 +30,9 @@ from torch.utils.data import IterableDataset, get_worker_info
 from labelgen.shards import PairLabel, iter_records, read_info
 from trainer.augment import Augmentation, draw_augmentation
 from trainer.data import DataConfig, is_validation, window_tensors
+from trainer.errors import DataError
+
+MAX_STARTS = 1000  # random starts in a row that found no window: the data cannot feed a stream
 
 
 @dataclass(frozen=True)
@@ -117,8 +120,14 @@ class StreamBatches(IterableDataset):
         while True:
             windows, resets = [], []
             for b in range(self.batch_size):
-                window, reset = streams[b].next_window(), False
+                window, reset, tries = streams[b].next_window(), False, 0
                 while window is None:
+                    tries += 1
+                    if tries > MAX_STARTS:
+                        raise DataError(
+                            f"no stream of {self.config.window} consecutive training pairs could be started in "
+                            f"{MAX_STARTS} tries: the sequences are shorter than a window or held out for validation"
+                        )
                     streams[b], reset = self._start(rng), True
                     window = streams[b].next_window()
                 windows.append((window, streams[b].augment))

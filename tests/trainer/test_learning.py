@@ -189,3 +189,11 @@ def test_imu_skip_starts_as_the_lstm_and_fits_a_linear_preintegration():
         loss.backward()
         opt.step()
     assert loss.item() < 0.2 * target.abs().mean().item()  # within 20 % of the rotation
+
+
+def test_streams_over_sequences_shorter_than_a_window_fail_with_a_message(trainer_labels):
+    from trainer.errors import DataError
+
+    _, stream = _stream_batches(trainer_labels, window=20)  # the fixture sequence has 8 pairs
+    with pytest.raises(DataError, match="no stream of 20 consecutive training pairs"):
+        next(iter(stream))
