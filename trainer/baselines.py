@@ -1,7 +1,8 @@
 """Baselines that need no learning, integrated on the same pairs as the model (numpy only).
 
   gyro-const-speed  rotation from strapdown integration of the pair's raw gyro through T_cam_imu,
-                    translation the mean training step along the camera's forward (z) axis
+                    translation the mean training speed along the camera's forward (z) axis (the mean
+                    training step, times the pair's duration over the training pairs' duration)
   strapdown         full gyro + accelerometer integration from the true initial pose and velocity,
                     with gravity estimated from the ground truth (the best a bias-blind integrator does)
 
@@ -21,8 +22,15 @@ from labelgen.eval.kitti_devkit import chain
 from labelgen.shards import PairLabel
 
 
-def _usable(r: PairLabel) -> bool:
+def usable(r: PairLabel) -> bool:
+    """Whether the pair's IMU interval can be integrated (present, valid, finite)."""
     return bool(r.has_imu and r.imu_valid and np.isfinite(r.imu_gyro).all() and np.isfinite(r.imu_accel).all())
+
+
+def gyro_integral(r: PairLabel) -> np.ndarray:
+    """(3,) rad: the pair's gyro samples integrated over its interval (trapezoid rule, IMU frame)."""
+    dt = np.diff(r.imu_t_ns) * 1e-9  # [N - 1] s
+    return ((r.imu_gyro[1:] + r.imu_gyro[:-1]) / 2 * dt[:, None]).sum(0)
 
 
 def gyro_rotation(r: PairLabel) -> np.ndarray:
@@ -34,12 +42,21 @@ def gyro_rotation(r: PairLabel) -> np.ndarray:
     return R_ci @ R_imu @ R_ci.T
 
 
-def gyro_constant_speed(records: Sequence[PairLabel], mean_step: float) -> np.ndarray:
-    """Relative poses (M, 4, 4): gyro rotation, mean_step metres along the camera's z axis."""
+def durations(records: Sequence[PairLabel], pair_seconds: float = 0.0) -> np.ndarray:
+    """(M,) each pair's duration in units of pair_seconds (the training pairs' median, s); ones when
+    pair_seconds is 0 (unknown), so that every pair counts as one nominal interval."""
+    if pair_seconds <= 0:
+        return np.ones(len(records))
+    return np.array([(r.t_cur_ns - r.t_prev_ns) * 1e-9 / pair_seconds for r in records])
+
+
+def gyro_constant_speed(records: Sequence[PairLabel], mean_step: float, pair_seconds: float = 0.0) -> np.ndarray:
+    """Relative poses (M, 4, 4): gyro rotation; mean_step metres per training pair along the camera's z
+    axis, scaled by the pair's duration (see durations)."""
     out, R = [], np.eye(3)
-    for r in records:
-        R = gyro_rotation(r) if _usable(r) else R
-        out.append(make_T(R, np.array([0.0, 0.0, mean_step])))
+    for r, k in zip(records, durations(records, pair_seconds), strict=True):
+        R = gyro_rotation(r) if usable(r) else R
+        out.append(make_T(R, np.array([0.0, 0.0, mean_step * k])))
     return np.stack(out)
 
 
@@ -53,7 +70,7 @@ def estimate_gravity(records: Sequence[PairLabel], T_cam_imu: np.ndarray) -> np.
     estimates = []
     for k in range(1, len(records)):
         r = records[k - 1]  # the pair ending at frame k
-        if not _usable(r):
+        if not usable(r):
             continue
         h0, h1 = t[k] - t[k - 1], t[k + 1] - t[k]
         accel = 2 * ((p[k + 1] - p[k]) / h1 - (p[k] - p[k - 1]) / h0) / (h0 + h1)
@@ -75,7 +92,7 @@ def strapdown(records: Sequence[PairLabel]) -> np.ndarray:
     R, v, p = T_wi0[:3, :3], (T_wi1[:3, 3] - T_wi0[:3, 3]) / dt0, T_wi0[:3, 3]
     poses = [T_wi0 @ T_ic]
     for r in records:
-        if _usable(r):
+        if usable(r):
             t_s = (r.imu_t_ns - r.imu_t_ns[0]) * 1e-9
             R, v, p = integrate(t_s, r.imu_gyro, r.imu_accel, R, v, p, gravity)
         else:

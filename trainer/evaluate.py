@@ -52,13 +52,15 @@ BASELINES = ("imu-branch", "lstm-imu", "gyro-const-speed", "strapdown", "stereo-
 @dataclass
 class SequenceResult:
     """One sequence: timestamps (M + 1,) ns, trajectories (M + 1, 4, 4) by method ('gt' included),
-    per-call model latency in ms, and what the perturbations did."""
+    per-call model latency in ms, and what the perturbations did: a summary line and, for those that
+    keep the pairs, how far they moved each pair's integrated gyro (RMS over pairs, deg; None else)."""
 
     sequence: str
     t_ns: np.ndarray
     poses: dict[str, np.ndarray]
     latency_ms: list[float] = field(default_factory=list)
     perturbation: str = ""
+    gyro_change_deg: float | None = None
 
 
 def sequence_records(labels: Sequence[str | Path], sequence: str) -> list[PairLabel]:
@@ -129,19 +131,25 @@ def run_model(
     return ModelRun(np.array(vio), np.array(imu), np.array(lstm), latency)
 
 
-def trajectories(records: Sequence[PairLabel], run: ModelRun, mean_motion, mean_step: float) -> dict:
-    """Chained poses of the model, the baselines and the ground truth: method -> (M + 1, 4, 4)."""
+def trajectories(
+    records: Sequence[PairLabel], run: ModelRun, mean_motion, mean_step: float, pair_seconds: float = 0.0
+) -> dict:
+    """Chained poses of the model, the baselines and the ground truth: method -> (M + 1, 4, 4).
+
+    Constant velocity and gyro + constant speed move by their per-pair motion times the pair's duration
+    over the training pairs' (pair_seconds; 0: every pair is one nominal interval)."""
+    k = baselines.durations(records, pair_seconds)[:, None]  # [M x 1]
     relative = {
         "gt": np.stack([r.gt_T_prev_cur for r in records]),
         "deepvio": np_se3.exp(run.vio),
         "stereo-se3": np.stack([r.T_prev_cur for r in records]),
-        "constant-velocity": np.repeat(np_se3.exp(mean_motion)[None], len(records), axis=0),
+        "constant-velocity": np_se3.exp(np.asarray(mean_motion)[None] * k),
     }
     if run.imu is not None:
         relative["imu-branch"] = np_se3.exp(run.imu)
         relative["lstm-imu"] = np_se3.exp(run.lstm)
     if all(r.has_imu and r.T_cam_imu is not None for r in records):
-        relative["gyro-const-speed"] = baselines.gyro_constant_speed(records, mean_step)
+        relative["gyro-const-speed"] = baselines.gyro_constant_speed(records, mean_step, pair_seconds)
         relative["strapdown"] = baselines.strapdown(records)
     return {name: chain(T) for name, T in relative.items()}
 
@@ -156,19 +164,41 @@ def evaluate_sequence(
     seed: int = 0,
     reset_every: int = 0,
     mean_step: float | None = None,
+    pair_seconds: float = 0.0,
 ) -> SequenceResult:
     """Perturb (optionally), run the model and integrate every method over one sequence."""
-    summary = ""
+    summary, change = "", None
     if perturbations:
+        clean = records
         records, report = apply_perturbations(records, perturbations, seed)
         summary = report.summary()
+        change = gyro_change_deg(clean, records)
         log.info("%s", summary)
     run = run_model(model, records, data, device, reset_every)
     t_ns = np.array([records[0].t_prev_ns] + [r.t_cur_ns for r in records], dtype=np.int64)
     if mean_step is None:  # checkpoints without statistics: the step of the mean motion
         mean_step = float(np.linalg.norm(np_se3.exp(mean_motion)[:3, 3]))
-    poses = trajectories(records, run, mean_motion, mean_step)
-    return SequenceResult(records[0].sequence, t_ns, poses, run.latency_ms, summary)
+    poses = trajectories(records, run, mean_motion, mean_step, pair_seconds)
+    return SequenceResult(records[0].sequence, t_ns, poses, run.latency_ms, summary, change)
+
+
+def gyro_change_deg(clean: Sequence[PairLabel], perturbed: Sequence[PairLabel]) -> float | None:
+    """RMS over pairs of |integral of the perturbed gyro - integral of the clean gyro| (rad -> deg), over
+    the pairs with usable IMU in both: how much a perturbation changes the rotation the IMU reports.
+    None when the perturbation changed the pairs themselves (dropped frames) or no pair has IMU."""
+    if len(clean) != len(perturbed):
+        return None
+    both = [(a, b) for a, b in zip(clean, perturbed, strict=True) if baselines.usable(a) and baselines.usable(b)]
+    if not both:
+        return None
+    diff = [baselines.gyro_integral(b) - baselines.gyro_integral(a) for a, b in both]
+    return float(np.degrees(np.sqrt(np.mean(np.sum(np.square(diff), axis=1)))))
+
+
+def median_pair_seconds(sequences) -> float:
+    """Median pair duration (s) of the clean evaluation records: the nominal interval for checkpoints
+    whose statistics predate pair_seconds."""
+    return float(np.median([(r.t_cur_ns - r.t_prev_ns) * 1e-9 for records in sequences for r in records]))
 
 
 def trained_reset(data: DataConfig) -> int:
@@ -219,7 +249,9 @@ def run_evaluation(
     for name, path in checkpoints.items():
         model, ckpt = load_model(path)
         data, motion = from_dict(ckpt["train_config"]).data, np.asarray(ckpt["mean_motion"])
-        step = ckpt.get("statistics", {}).get("mean_step")
+        stats = ckpt.get("statistics", {})
+        step = stats.get("mean_step")
+        seconds = stats.get("pair_seconds") or median_pair_seconds(records.values())
         reset = trained_reset(data) if reset_every is None else reset_every
         log.info("%s: state restarted every %s pairs", name, reset or "(never)")
         run = functools.partial(
@@ -231,6 +263,7 @@ def run_evaluation(
             seed=seed,
             reset_every=reset,
             mean_step=step,
+            pair_seconds=seconds,
         )
         results = [run(records[s], perturbations=perturbations) for s in sequences]
         for result in results:
@@ -249,12 +282,18 @@ def run_evaluation(
 
 
 def robustness_table(run, records: Mapping[str, list], sequences: Sequence[str]) -> dict:
-    """Mean-over-sequences t_rel / r_rel of the model and its IMU branch for the clean data and each test."""
+    """Per test (clean first): mean-over-sequences t_rel / r_rel of the model, its IMU branch and LSTM-IMU
+    alone ('methods'), and how far the test moved the integrated gyro of a pair ('gyro_change_deg',
+    mean over sequences of the per-sequence RMS; None for clean and camera-frame drops)."""
     table = {}
     for spec in ("",) + ROBUSTNESS:
         perturbations = parse_perturbations(spec)
         results = [run(records[s], perturbations=perturbations) for s in sequences]
         methods = metrics_table(results)
         label = perturbations[0].label if perturbations else "clean"
-        table[label] = {m: methods[m]["mean"] for m in ("deepvio", "imu-branch") if m in methods}
+        changes = [r.gyro_change_deg for r in results if r.gyro_change_deg is not None]
+        table[label] = {
+            "methods": {m: methods[m]["mean"] for m in ("deepvio", "imu-branch", "lstm-imu") if m in methods},
+            "gyro_change_deg": float(np.mean(changes)) if changes else None,
+        }
     return table

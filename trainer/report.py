@@ -135,10 +135,12 @@ def comparisons(tables: Mapping[str, dict], baselines: Sequence[str]) -> list[tu
 
 
 def format_robustness(tables: Mapping[str, dict]) -> str:
-    """Markdown: one row per model, method and test (the paper's Table IV)."""
-    lines = ["| model | test | method | t_rel | r_rel |", "|---|---|---|---|---|"]
+    """Markdown: one row per model, method and test (the paper's Table IV), with how far the test moved
+    a pair's integrated gyro (RMS, deg; '-' where it does not apply)."""
+    lines = ["| model | test | method | t_rel | r_rel | gyro change deg/pair |", "|---|---|---|---|---|---|"]
     for model, table in tables.items():
-        for test, methods in table.items():
-            for method, v in methods.items():
-                lines.append(f"| {model} | {test} | {method} | {_cell(v['t_rel'])} | {_cell(v['r_rel'])} |")
+        for test, entry in table.items():
+            change = "-" if entry["gyro_change_deg"] is None else f"{entry['gyro_change_deg']:.4f}"
+            for method, v in entry["methods"].items():
+                lines.append(f"| {model} | {test} | {method} | {_cell(v['t_rel'])} | {_cell(v['r_rel'])} | {change} |")
     return "\n".join(lines)

@@ -31,7 +31,10 @@ class Statistics:
     se3 over valid Stereo-se3 labels [omega (3) rad, rho (3) m]; mean_step: mean |t| of a pair (m);
     preintegration: (6, 7) least-squares map [W | b] from a pair's standardised mean reading to its
     standardised se3 label (None without IMU): the first-order preintegration, e.g. omega ~ R_cam_imu
-    * mean gyro * dt, which starts LSTM-IMU's skip path (ModelConfig.imu_skip)."""
+    * mean gyro * dt, which starts LSTM-IMU's skip path (ModelConfig.imu_skip). pair_seconds: median
+    duration of a pair (s); pair_intervals: median IMU sampling intervals per pair (samples - 1; 0
+    without IMU). With them a pair that spans more time than the training pairs (a dropped camera
+    frame) is scaled, by LSTM-IMU and the motion baselines, instead of read as one nominal interval."""
 
     imu_mean: np.ndarray
     imu_std: np.ndarray
@@ -39,6 +42,8 @@ class Statistics:
     se3_std: np.ndarray
     mean_step: float
     preintegration: np.ndarray | None = None
+    pair_seconds: float = 0.0
+    pair_intervals: float = 0.0
 
     def to_dict(self) -> dict:
         """Plain lists and floats, for checkpoints."""
@@ -54,9 +59,10 @@ def _mixture(raw: np.ndarray, flipped: np.ndarray, p: float, floor: float) -> tu
 
 def training_statistics(shards: Sequence[Path], flip: float = 0.0) -> Statistics:
     """Statistics of the training shards' IMU readings and valid labels (see the module docstring)."""
-    imu, imu_flipped, se3, pairs = [], [], [], []
+    imu, imu_flipped, se3, pairs, seconds = [], [], [], [], []
     for path in shards:
         for r in iter_records(path):
+            seconds.append((r.t_cur_ns - r.t_prev_ns) * 1e-9)
             good = r.valid_pair and np.isfinite(r.se3).all()
             if good:
                 se3.append(r.se3)
@@ -77,7 +83,16 @@ def training_statistics(shards: Sequence[Path], flip: float = 0.0) -> Statistics
     else:  # vision only (VO-F) on shards without IMU
         imu_mean, imu_std = np.zeros(6), np.ones(6)
     steps = np.linalg.norm(np_se3.exp(se3)[:, :3, 3], axis=1)  # [M] m per pair
-    stats = Statistics(imu_mean, imu_std, se3_mean, se3_std, float(steps.mean()))
+    intervals = float(np.median([len(x) - 1 for x in imu])) if imu else 0.0
+    stats = Statistics(
+        imu_mean,
+        imu_std,
+        se3_mean,
+        se3_std,
+        mean_step=float(steps.mean()),
+        pair_seconds=float(np.median(seconds)),
+        pair_intervals=intervals,
+    )
     return dataclasses.replace(stats, preintegration=_preintegration(pairs, stats, flip)) if pairs else stats
 
 

@@ -157,7 +157,9 @@ def build(config: TrainConfig, ctx: Context, total: int, stats: Statistics | Non
     torch.manual_seed(config.seed)  # the same initial weights in every rank
     model = DeepVIO(config.model)
     if stats is not None:
-        model.set_statistics(stats.imu_mean, stats.imu_std, stats.se3_mean, stats.se3_std, stats.preintegration)
+        model.set_statistics(
+            stats.imu_mean, stats.imu_std, stats.se3_mean, stats.se3_std, stats.preintegration, stats.pair_intervals
+        )
     model = model.to(ctx.device)
     if config.init_encoder:
         report = checkpoint.load_encoder_weights(model, Path(config.init_encoder))

@@ -71,3 +71,31 @@ def test_eval_names_a_missing_sequence(trainer_labels, tiny_checkpoint, tmp_path
     args = ["eval", "--ckpt", str(tiny_checkpoint), "--labels", str(trainer_labels), "--seq", "09", "--out"]
     result = CliRunner().invoke(main, [*args, str(tmp_path)])
     assert result.exit_code == 1 and "no shards for sequence(s) 09" in result.output
+
+
+def test_robustness_table_measures_what_each_imu_fault_did(trainer_labels, tiny_checkpoint, tmp_path):
+    args = ["eval", "--ckpt", f"m={tiny_checkpoint}", "--labels", str(trainer_labels), "--seq", "s", "--out"]
+    result = CliRunner().invoke(main, [*args, str(tmp_path), "--robustness"])
+    assert result.exit_code == 0, result.output
+    table = json.loads((tmp_path / "metrics.json").read_text())["robustness"]["m"]
+    assert set(table) == {"clean", "Mis-c:10°", "Unsyn:20ms", "IMU-D:90%", "Cam-D:50%"}
+    assert table["clean"]["gyro_change_deg"] is None and table["Cam-D:50%"]["gyro_change_deg"] is None
+    assert all(table[t]["gyro_change_deg"] > 0 for t in ("Mis-c:10°", "Unsyn:20ms", "IMU-D:90%"))
+    assert set(table["clean"]["methods"]) == {"deepvio", "imu-branch", "lstm-imu"}
+    assert "gyro change deg/pair" in (tmp_path / "table.md").read_text()
+
+
+def test_gyro_change_of_a_miscalibration_is_the_rotated_integral(trainer_labels):
+    from trainer import baselines
+    from trainer.evaluate import gyro_change_deg
+    from trainer.perturb import apply_perturbations, parse_perturbations
+
+    from labelgen.core import se3
+
+    records = sequence_records([trainer_labels], "s")
+    perturbed, report = apply_perturbations(records, parse_perturbations("miscalib=10"), seed=0)
+    R = se3.exp(np.concatenate([np.radians(10) * np.asarray(report.rotation_axis), np.zeros(3)]))[:3, :3]
+    expected = [(R - np.eye(3)) @ baselines.gyro_integral(r) for r in records]
+    rms = np.degrees(np.sqrt(np.mean(np.sum(np.square(expected), axis=1))))
+    assert gyro_change_deg(records, perturbed) == pytest.approx(rms, rel=1e-6)
+    assert gyro_change_deg(records, records) == 0.0

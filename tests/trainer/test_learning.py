@@ -197,3 +197,13 @@ def test_streams_over_sequences_shorter_than_a_window_fail_with_a_message(traine
     _, stream = _stream_batches(trainer_labels, window=20)  # the fixture sequence has 8 pairs
     with pytest.raises(DataError, match="no stream of 20 consecutive training pairs"):
         next(iter(stream))
+
+
+def test_constant_speed_scales_with_the_pairs_duration(trainer_labels):
+    records = sequence_records([trainer_labels], "s")[:4]
+    seconds = (records[0].t_cur_ns - records[0].t_prev_ns) * 1e-9
+    nominal = baselines.gyro_constant_speed(records, 0.9)
+    half = baselines.gyro_constant_speed(records, 0.9, pair_seconds=2 * seconds)
+    np.testing.assert_allclose(np.linalg.norm(nominal[:, :3, 3], axis=1), 0.9)
+    np.testing.assert_allclose(np.linalg.norm(half[:, :3, 3], axis=1), 0.45, rtol=1e-3)  # stamps jitter < 0.1 %
+    np.testing.assert_allclose(half[:, :3, :3], nominal[:, :3, :3])

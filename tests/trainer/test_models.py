@@ -366,3 +366,23 @@ def test_flow_loss_needs_one_weight_per_scale():
             torch.ones(1, 8, 16, dtype=torch.bool),
             LossConfig(),
         )
+
+
+def test_lstm_imu_scales_a_longer_pair_by_its_sampling_intervals():
+    net = LSTMIMU(skip=True).eval()
+    imu = torch.randn(2, 21, 6)  # 20 intervals: a camera frame lost between two pairs of 10
+    with torch.no_grad():
+        unscaled, _ = net(imu, torch.zeros(2, 6))
+        nominal, _ = net(imu[:, :11], torch.zeros(2, 6))
+        net.set_statistics(torch.zeros(6), torch.ones(6), torch.zeros(6), torch.ones(6), intervals=10)
+        scaled, _ = net(imu, torch.zeros(2, 6))
+        same, _ = net(imu[:, :11], torch.zeros(2, 6))
+    torch.testing.assert_close(scaled, 2 * unscaled)
+    torch.testing.assert_close(same, nominal)  # sampled as in training: exactly unchanged
+
+
+def test_lstm_imu_from_before_the_duration_scaling_loads_unscaled():
+    old = {k: v for k, v in LSTMIMU(skip=True).state_dict().items() if k != "intervals"}
+    net = LSTMIMU(skip=True)
+    net.load_state_dict(old)  # strict: only 'intervals' may be filled in
+    assert float(net.intervals) == 0.0

@@ -239,12 +239,13 @@ class DeepVIO(nn.Module):
             c * h * w, config.fusion, 6 if config.use_imu else 0, config.fusion_dropout, config.fusion_residual
         )
 
-    def set_statistics(self, imu_mean, imu_std, se3_mean, se3_std, preintegration=None) -> None:
+    def set_statistics(self, imu_mean, imu_std, se3_mean, se3_std, preintegration=None, intervals=0.0) -> None:
         """Training-data statistics (each a 6-vector: [accel, gyro] readings, [omega, rho] labels) that
         standardise LSTM-IMU's input and both heads' outputs; kept in the state dict. preintegration:
-        the least-squares start of LSTM-IMU's skip path (trainer.stats)."""
+        the least-squares start of LSTM-IMU's skip path; intervals: IMU sampling intervals of a
+        training pair, which scales IMU-se3 over longer pairs (trainer.stats, trainer.models.lstm_imu)."""
         if self.imu_net is not None:
-            self.imu_net.set_statistics(imu_mean, imu_std, se3_mean, se3_std, preintegration)
+            self.imu_net.set_statistics(imu_mean, imu_std, se3_mean, se3_std, preintegration, intervals)
         self.fusion.se3_mean.copy_(torch.as_tensor(se3_mean, dtype=torch.float32))
         self.fusion.se3_std.copy_(torch.as_tensor(se3_std, dtype=torch.float32))
 

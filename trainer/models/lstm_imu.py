@@ -12,6 +12,13 @@ channel (S is divided by the same std: it lives in reading units) and
 [omega, rad; rho, m]. They are set from the training shards before training
 (:meth:`set_statistics`), travel in the state dict, and stay 0 / 1 (no
 scaling) when never set.
+
+Duration (ours): IMU-se3 is a motion over one interval, so a pair that spans
+k training intervals (a camera frame lost between them) moves about k times
+as far at the same rates. The buffer ``intervals`` holds the training pairs'
+IMU sampling intervals (samples - 1); when set, the output is scaled by
+(N - 1) / intervals, which is exactly 1 on data sampled as in training.
+0 (never set, or a checkpoint from before) leaves the output unscaled.
 """
 
 from __future__ import annotations
@@ -47,10 +54,18 @@ class LSTMIMU(nn.Module):
         self.register_buffer("imu_std", torch.ones(imu_dim))
         self.register_buffer("se3_mean", torch.zeros(6))
         self.register_buffer("se3_std", torch.ones(6))
+        self.register_buffer("intervals", torch.zeros(()))
 
-    def set_statistics(self, imu_mean, imu_std, se3_mean, se3_std, preintegration=None) -> None:
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        # checkpoints written before the duration scaling have no 'intervals': unscaled, as they were trained
+        state_dict.setdefault(prefix + "intervals", torch.zeros(()))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def set_statistics(self, imu_mean, imu_std, se3_mean, se3_std, preintegration=None, intervals=0.0) -> None:
         """Per-channel input (imu_dim,) and output (6,) statistics of the training data; preintegration:
-        (6, imu_dim + 1) [W | b] starts the skip path (the S half of its input starts at zero weight)."""
+        (6, imu_dim + 1) [W | b] starts the skip path (the S half of its input starts at zero weight);
+        intervals: IMU sampling intervals of a training pair (see the module docstring)."""
+        self.intervals.fill_(float(intervals))
         for name, value in (("imu_mean", imu_mean), ("imu_std", imu_std), ("se3_mean", se3_mean), ("se3_std", se3_std)):
             buffer = getattr(self, name)
             buffer.copy_(torch.as_tensor(value, dtype=buffer.dtype))
@@ -80,4 +95,7 @@ class LSTMIMU(nn.Module):
         y = self.head(out[:, -1])  # [B x 6], standardised
         if self.skip is not None:
             y = y + self.skip(x.mean(1))
-        return y * self.se3_std + self.se3_mean, hidden
+        se3 = y * self.se3_std + self.se3_mean  # [B x 6] over one training interval
+        # a longer pair moves proportionally further (module docstring); tensor ops: no host sync
+        scale = torch.where(self.intervals > 0, (imu.shape[1] - 1) / self.intervals.clamp_min(1.0), 1.0)
+        return se3 * scale.to(se3.dtype), hidden

@@ -1,0 +1,25 @@
+# The longer synthetic recipe (make train-synth): the small network on six KITTI-like training streets
+# (seeds 1, 3, 11-14; 6-13 m/s; 2-5 movers; 2,700 pairs) at 320x128, five times the demo's steps.
+# Sized for about 35 minutes of training on two CPU cores; the held-out street (seed 2) shares no seed
+# with a training street. Everything not set here is the trainer's default (README, Training).
+labels: [labels/demo, labels/synth]
+sequences: street_a,street_b,street_c,street_d,street_e,street_f
+out: runs/synth/train
+preset: small
+model:
+  in_channels: 2
+loss:
+  beta_imu: 0.1
+  beta_vio: 0.1
+batch_size: 8
+steps: 4000
+lr: 0.001
+schedule: cosine
+log_every: 100
+val_every: 500
+data:
+  window: 4
+  workers: 1
+  val_fraction: 0.05
+  val_block: 2
+  flip: 0.5
