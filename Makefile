@@ -8,7 +8,7 @@ TORCH_SPEC ?= torch==2.13.0
 DATA ?= datasets/synthetic
 REALDATA ?= $(wildcard ../shared/realdata)
 
-.PHONY: all setup test demo demo-labels demo-seeds train ablation lint bench clean
+.PHONY: all setup test demo demo-labels demo-seeds synth-labels train-synth train ablation lint bench clean
 
 all: test
 
@@ -64,6 +64,27 @@ demo-seeds: demo
 	$(VENV)/bin/trainer eval --ckpt seed0=$(DEMO_RUNS)/train/best.pt --ckpt seed1=$(DEMO_RUNS)/seed1/best.pt \
 		--ckpt seed2=$(DEMO_RUNS)/seed2/best.pt --labels $(DEMO_LABELS) --seq heldout --out $(DEMO_RUNS)/seeds
 	$(PY) bench/seeds.py $(DEMO_RUNS)/seeds/metrics.json
+
+# The longer synthetic recipe: four more training streets (other seeds, speeds and movers) beside the
+# demo's two, a validation street, 4000 steps (configs/synth-long.yaml); about 50 minutes on 2 cores.
+# Evaluated on the demo's held-out street (seed 2, no training street shares it) and the validation one.
+SYNTH_LABELS ?= labels/synth
+SYNTH_RUNS ?= runs/synth
+synth-labels: demo-labels
+	$(VENV)/bin/labelgen synth --out $(DATA)/street_c $(DEMO_CAMERA) --frames 400 --seed 11 --speed 7 --moving 4 -j 2
+	$(VENV)/bin/labelgen synth --out $(DATA)/street_d $(DEMO_CAMERA) --frames 400 --seed 12 --speed 12 --moving 2 -j 2
+	$(VENV)/bin/labelgen synth --out $(DATA)/street_e $(DEMO_CAMERA) --frames 400 --seed 13 --speed 9 --moving 5 -j 2
+	$(VENV)/bin/labelgen synth --out $(DATA)/street_f $(DEMO_CAMERA) --frames 400 --seed 14 --speed 13 --moving 3 -j 2
+	$(VENV)/bin/labelgen synth --out $(DATA)/valstreet $(DEMO_CAMERA) --frames 300 --seed 4 -j 2
+	$(VENV)/bin/labelgen synthetic --root $(DATA) --seq street_c,street_d,street_e,street_f,valstreet \
+		--out $(SYNTH_LABELS) --width 320 --height 128 -j 2
+
+train-synth: synth-labels
+	$(VENV)/bin/trainer train --config configs/synth-long.yaml --labels $(DEMO_LABELS) --labels $(SYNTH_LABELS) \
+		--out $(SYNTH_RUNS)/train
+	$(VENV)/bin/trainer eval --ckpt VIO-U=$(SYNTH_RUNS)/train/best.pt --labels $(DEMO_LABELS) --labels $(SYNTH_LABELS) \
+		--seq heldout,valstreet --out $(SYNTH_RUNS)/eval --expect-better $(DEMO_BASELINES)
+	$(PY) bench/targets.py $(SYNTH_RUNS)/eval/metrics.json --seq heldout --t-rel 5 --r-rel 3
 
 # The paper's ablation (Fig. 8) on the demo's labels: VO-F (vision only), VIO-N (no status update)
 # and VIO-U trained with the same settings, evaluated in one table, with the Table IV robustness tests.

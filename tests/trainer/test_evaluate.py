@@ -86,11 +86,10 @@ def test_robustness_table_measures_what_each_imu_fault_did(trainer_labels, tiny_
 
 
 def test_gyro_change_of_a_miscalibration_is_the_rotated_integral(trainer_labels):
+    from labelgen.core import se3
     from trainer import baselines
     from trainer.evaluate import gyro_change_deg
     from trainer.perturb import apply_perturbations, parse_perturbations
-
-    from labelgen.core import se3
 
     records = sequence_records([trainer_labels], "s")
     perturbed, report = apply_perturbations(records, parse_perturbations("miscalib=10"), seed=0)
