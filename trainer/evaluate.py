@@ -53,14 +53,14 @@ BASELINES = ("imu-branch", "lstm-imu", "gyro-const-speed", "strapdown", "stereo-
 class SequenceResult:
     """One sequence: timestamps (M + 1,) ns, trajectories (M + 1, 4, 4) by method ('gt' included),
     per-call model latency in ms, and what the perturbations did: a summary line and, for those that
-    keep the pairs, how far they moved each pair's integrated gyro (RMS over pairs, deg; None else)."""
+    keep the pairs, how far they moved the integrated gyro (see gyro_change; None else)."""
 
     sequence: str
     t_ns: np.ndarray
     poses: dict[str, np.ndarray]
     latency_ms: list[float] = field(default_factory=list)
     perturbation: str = ""
-    gyro_change_deg: float | None = None
+    gyro_change: dict | None = None
 
 
 def sequence_records(labels: Sequence[str | Path], sequence: str) -> list[PairLabel]:
@@ -172,7 +172,7 @@ def evaluate_sequence(
         clean = records
         records, report = apply_perturbations(records, perturbations, seed)
         summary = report.summary()
-        change = gyro_change_deg(clean, records)
+        change = gyro_change(clean, records)
         log.info("%s", summary)
     run = run_model(model, records, data, device, reset_every)
     t_ns = np.array([records[0].t_prev_ns] + [r.t_cur_ns for r in records], dtype=np.int64)
@@ -182,17 +182,27 @@ def evaluate_sequence(
     return SequenceResult(records[0].sequence, t_ns, poses, run.latency_ms, summary, change)
 
 
-def gyro_change_deg(clean: Sequence[PairLabel], perturbed: Sequence[PairLabel]) -> float | None:
-    """RMS over pairs of |integral of the perturbed gyro - integral of the clean gyro| (rad -> deg), over
-    the pairs with usable IMU in both: how much a perturbation changes the rotation the IMU reports.
-    None when the perturbation changed the pairs themselves (dropped frames) or no pair has IMU."""
+def gyro_change(clean: Sequence[PairLabel], perturbed: Sequence[PairLabel], run: int = 100) -> dict | None:
+    """How much a perturbation changed the rotation the IMU reports, over the pairs with usable IMU in
+    both: d_k = integral of the perturbed gyro - integral of the clean gyro of pair k (rad, IMU frame).
+
+    Returns {'pair_rms_deg': RMS over pairs of |d_k|, 'run_deg': median over runs of ``run`` consecutive
+    pairs (stride run // 10; all pairs when fewer) of |sum of d_k|}: a systematic change adds up over a
+    run, a random one averages out. None when the perturbation changed the pairs themselves (dropped
+    frames) or no pair has IMU.
+    """
     if len(clean) != len(perturbed):
         return None
     both = [(a, b) for a, b in zip(clean, perturbed, strict=True) if baselines.usable(a) and baselines.usable(b)]
     if not both:
         return None
-    diff = [baselines.gyro_integral(b) - baselines.gyro_integral(a) for a, b in both]
-    return float(np.degrees(np.sqrt(np.mean(np.sum(np.square(diff), axis=1)))))
+    d = np.array([baselines.gyro_integral(b) - baselines.gyro_integral(a) for a, b in both])  # [K x 3]
+    n = min(run, len(d))
+    sums = [np.linalg.norm(d[i : i + n].sum(0)) for i in range(0, len(d) - n + 1, max(1, n // 10))]
+    return {
+        "pair_rms_deg": float(np.degrees(np.sqrt(np.mean(np.sum(d**2, axis=1))))),
+        "run_deg": float(np.degrees(np.median(sums))),
+    }
 
 
 def median_pair_seconds(sequences) -> float:
@@ -283,17 +293,17 @@ def run_evaluation(
 
 def robustness_table(run, records: Mapping[str, list], sequences: Sequence[str]) -> dict:
     """Per test (clean first): mean-over-sequences t_rel / r_rel of the model, its IMU branch and LSTM-IMU
-    alone ('methods'), and how far the test moved the integrated gyro of a pair ('gyro_change_deg',
-    mean over sequences of the per-sequence RMS; None for clean and camera-frame drops)."""
+    alone ('methods'), and how far the test moved the integrated gyro ('gyro_change': gyro_change's
+    figures, mean over sequences; None for clean and camera-frame drops)."""
     table = {}
     for spec in ("",) + ROBUSTNESS:
         perturbations = parse_perturbations(spec)
         results = [run(records[s], perturbations=perturbations) for s in sequences]
         methods = metrics_table(results)
         label = perturbations[0].label if perturbations else "clean"
-        changes = [r.gyro_change_deg for r in results if r.gyro_change_deg is not None]
+        changes = [r.gyro_change for r in results if r.gyro_change is not None]
         table[label] = {
             "methods": {m: methods[m]["mean"] for m in ("deepvio", "imu-branch", "lstm-imu") if m in methods},
-            "gyro_change_deg": float(np.mean(changes)) if changes else None,
+            "gyro_change": {k: float(np.mean([c[k] for c in changes])) for k in changes[0]} if changes else None,
         }
     return table

@@ -136,11 +136,17 @@ def comparisons(tables: Mapping[str, dict], baselines: Sequence[str]) -> list[tu
 
 def format_robustness(tables: Mapping[str, dict]) -> str:
     """Markdown: one row per model, method and test (the paper's Table IV), with how far the test moved
-    a pair's integrated gyro (RMS, deg; '-' where it does not apply)."""
-    lines = ["| model | test | method | t_rel | r_rel | gyro change deg/pair |", "|---|---|---|---|---|---|"]
+    the integrated gyro, deg: RMS per pair and over runs of 100 pairs ('-' where it does not apply)."""
+    lines = [
+        "| model | test | method | t_rel | r_rel | gyro change deg/pair | over 100 pairs |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for model, table in tables.items():
         for test, entry in table.items():
-            change = "-" if entry["gyro_change_deg"] is None else f"{entry['gyro_change_deg']:.4f}"
+            change = entry["gyro_change"]
+            moved = "- | -" if change is None else f"{change['pair_rms_deg']:.4f} | {change['run_deg']:.3f}"
             for method, v in entry["methods"].items():
-                lines.append(f"| {model} | {test} | {method} | {_cell(v['t_rel'])} | {_cell(v['r_rel'])} | {change} |")
-    return "\n".join(lines)
+                lines.append(f"| {model} | {test} | {method} | {_cell(v['t_rel'])} | {_cell(v['r_rel'])} | {moved} |")
+    return "\n".join(
+        lines + ["", "gyro change: what the test did to the rotation the IMU reports (100 pairs: the median |sum|)."]
+    )

@@ -79,8 +79,8 @@ def test_robustness_table_measures_what_each_imu_fault_did(trainer_labels, tiny_
     assert result.exit_code == 0, result.output
     table = json.loads((tmp_path / "metrics.json").read_text())["robustness"]["m"]
     assert set(table) == {"clean", "Mis-c:10°", "Unsyn:20ms", "IMU-D:90%", "Cam-D:50%"}
-    assert table["clean"]["gyro_change_deg"] is None and table["Cam-D:50%"]["gyro_change_deg"] is None
-    assert all(table[t]["gyro_change_deg"] > 0 for t in ("Mis-c:10°", "Unsyn:20ms", "IMU-D:90%"))
+    assert table["clean"]["gyro_change"] is None and table["Cam-D:50%"]["gyro_change"] is None
+    assert all(table[t]["gyro_change"]["pair_rms_deg"] > 0 for t in ("Mis-c:10°", "Unsyn:20ms", "IMU-D:90%"))
     assert set(table["clean"]["methods"]) == {"deepvio", "imu-branch", "lstm-imu"}
     assert "gyro change deg/pair" in (tmp_path / "table.md").read_text()
 
@@ -88,7 +88,7 @@ def test_robustness_table_measures_what_each_imu_fault_did(trainer_labels, tiny_
 def test_gyro_change_of_a_miscalibration_is_the_rotated_integral(trainer_labels):
     from labelgen.core import se3
     from trainer import baselines
-    from trainer.evaluate import gyro_change_deg
+    from trainer.evaluate import gyro_change
     from trainer.perturb import apply_perturbations, parse_perturbations
 
     records = sequence_records([trainer_labels], "s")
@@ -96,5 +96,8 @@ def test_gyro_change_of_a_miscalibration_is_the_rotated_integral(trainer_labels)
     R = se3.exp(np.concatenate([np.radians(10) * np.asarray(report.rotation_axis), np.zeros(3)]))[:3, :3]
     expected = [(R - np.eye(3)) @ baselines.gyro_integral(r) for r in records]
     rms = np.degrees(np.sqrt(np.mean(np.sum(np.square(expected), axis=1))))
-    assert gyro_change_deg(records, perturbed) == pytest.approx(rms, rel=1e-6)
-    assert gyro_change_deg(records, records) == 0.0
+    change = gyro_change(records, perturbed)
+    assert change["pair_rms_deg"] == pytest.approx(rms, rel=1e-6)
+    total = np.degrees(np.linalg.norm(np.sum(expected, axis=0)))  # 8 pairs: one run of all of them
+    assert change["run_deg"] == pytest.approx(total, rel=1e-6)
+    assert gyro_change(records, records) == {"pair_rms_deg": 0.0, "run_deg": 0.0}
