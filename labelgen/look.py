@@ -247,13 +247,29 @@ def sequence_summary(sequence: str, stats: list) -> dict:
     return out
 
 
+MOVING_STEP_M = 0.05  # pairs whose true step is shorter do not enter the scale ratio
+
+
 def _pose_figures(est_se3: np.ndarray, gt_se3: np.ndarray) -> dict:
+    """Per-pair label errors against the ground truth (median and 95th percentile), the scale ratio
+    |t_label| / |t_gt| (median, 5th and 95th percentiles over pairs that move), chained t_rel / r_rel."""
     est, gt = se3.exp(est_se3), se3.exp(gt_se3)
     t_err, r_err = [], []
     for E in inv_T(gt) @ est:
         t_err.append(np.linalg.norm(E[:3, 3]))
         r_err.append(rotation_angle_deg(E[:3, :3]))
-    figures = {"t_err_med_cm": float(np.median(t_err) * 100), "r_err_med_deg": float(np.median(r_err))}
+    figures = {
+        "t_err_med_cm": float(np.median(t_err) * 100),
+        "t_err_p95_cm": float(np.percentile(t_err, 95) * 100),
+        "r_err_med_deg": float(np.median(r_err)),
+        "r_err_p95_deg": float(np.percentile(r_err, 95)),
+    }
+    step_est, step_gt = (np.linalg.norm(T[:, :3, 3], axis=1) for T in (est, gt))
+    moving = step_gt > MOVING_STEP_M
+    if moving.any():
+        ratio = step_est[moving] / step_gt[moving]
+        figures.update(scale_med=float(np.median(ratio)), scale_p05=float(np.percentile(ratio, 5)))
+        figures["scale_p95"] = float(np.percentile(ratio, 95))
     segments = kitti_segment_errors(chain(gt), chain(est))
     if len(segments):
         figures.update(t_rel=segments.t_rel, r_rel=segments.r_rel, segments=len(segments))
@@ -270,6 +286,7 @@ def format_table(rows: list[dict]) -> str:
         "coverage",
         "t err cm",
         "r err deg",
+        "scale",
         "t_rel %",
         "r_rel deg/100m",
         "flow EPE px",
@@ -285,6 +302,7 @@ def format_table(rows: list[dict]) -> str:
                 f"{100 * r['coverage']:.1f} %",
                 _fmt(r, "t_err_med_cm", "{:.2f}"),
                 _fmt(r, "r_err_med_deg", "{:.4f}"),
+                _fmt(r, "scale_med", "{:.4f}"),
                 _fmt(r, "t_rel", "{:.3f}"),
                 _fmt(r, "r_rel", "{:.3f}"),
                 _fmt(r, "flow_epe", "{:.3f}"),
@@ -295,6 +313,12 @@ def format_table(rows: list[dict]) -> str:
     for r in rows:
         if r["reasons"]:
             text.append(f"{r['sequence']} rejected: " + ", ".join(f"{k} x{n}" for k, n in sorted(r["reasons"].items())))
+        if "scale_med" in r:
+            text.append(
+                f"{r['sequence']}: label step / true step median {r['scale_med']:.4f} "
+                f"(5-95 % {r['scale_p05']:.4f}-{r['scale_p95']:.4f}); per-pair error p95 "
+                f"{r['t_err_p95_cm']:.2f} cm, {r['r_err_p95_deg']:.4f} deg"
+            )
         if "segments" not in r and "t_err_med_cm" in r:
             text.append(f"{r['sequence']}: t_rel/r_rel need a path of more than 100 m")
     return "\n".join(text)
