@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from labelgen.core import se3 as np_se3
+from labelgen.eval import evo
 from labelgen.eval.kitti_devkit import chain, combine_sequences, kitti_segment_errors
 from labelgen.shards import PairLabel, find_shards, iter_records
 from trainer import baselines
@@ -218,19 +219,38 @@ def trained_reset(data: DataConfig) -> int:
 
 
 def metrics_table(results: Sequence[SequenceResult]) -> dict:
-    """Devkit figures per method: per sequence {t_rel, r_rel, segments} and the averages (mean over
-    sequences, as the paper's Table I, and pooled over all segments)."""
+    """Figures per method: per sequence the devkit {t_rel, r_rel, segments} (None on paths under 100 m),
+    APE after SE(3) and Sim(3) alignment and the 1-frame RPE (translation RMSE, m, as evo computes them);
+    and the averages (mean over sequences, as the paper's Table I; devkit also pooled over segments)."""
     methods = [m for m in results[0].poses if m != "gt"]
     table = {}
     for method in methods:
         errors = {r.sequence: kitti_segment_errors(r.poses["gt"], r.poses[method]) for r in results}
         combined = combine_sequences(list(errors.values()))
+        per = {s: {"t_rel": e.t_rel, "r_rel": e.r_rel, "segments": len(e)} for s, e in errors.items()}
+        for r in results:
+            per[r.sequence].update(trajectory_errors(r.poses["gt"], r.poses[method]))
+        mean = {"t_rel": combined.sequence_mean_t_rel, "r_rel": combined.sequence_mean_r_rel}
+        mean |= {k: float(np.mean([per[s][k] for s in per])) for k in TRAJECTORY_ERRORS}
         table[method] = {
-            "sequences": {s: {"t_rel": e.t_rel, "r_rel": e.r_rel, "segments": len(e)} for s, e in errors.items()},
-            "mean": {"t_rel": combined.sequence_mean_t_rel, "r_rel": combined.sequence_mean_r_rel},
+            "sequences": per,
+            "mean": mean,
             "pooled": {"t_rel": combined.pooled_t_rel, "r_rel": combined.pooled_r_rel},
         }
     return table
+
+
+TRAJECTORY_ERRORS = ("ape_se3_m", "ape_sim3_m", "rpe_m")
+
+
+def trajectory_errors(gt: np.ndarray, est: np.ndarray) -> dict:
+    """RMSE (m) of the APE after SE(3) and after Sim(3) Umeyama alignment, and of the 1-frame RPE
+    (labelgen.eval.evo, as evo_ape / evo_rpe): figures that hold on paths too short for the devkit."""
+    return {
+        "ape_se3_m": evo.ape(gt, est, "se3").stats.rmse,
+        "ape_sim3_m": evo.ape(gt, est, "sim3").stats.rmse,
+        "rpe_m": evo.rpe(gt, est, 1).stats.rmse,
+    }
 
 
 # The paper's Table IV tests (EuRoC MH05 there): 10 deg mis-calibration, 20 ms offset, 90 % IMU and 50 %

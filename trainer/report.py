@@ -72,8 +72,8 @@ def plot_sequence(folder: Path, result: SequenceResult, title: str) -> tuple[Pat
     return top, errors
 
 
-def _cell(x: float | None) -> str:
-    return "-" if x is None or not math.isfinite(x) else f"{x:.2f}"
+def _cell(x: float | None, digits: int = 2) -> str:
+    return "-" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
 
 
 def format_table(tables: Mapping[str, dict]) -> str:
@@ -82,7 +82,7 @@ def format_table(tables: Mapping[str, dict]) -> str:
     first = next(iter(tables.values()))
     sequences = list(next(iter(first.values()))["sequences"])
     head = ["model", "method"] + [f"{s} t_rel" for s in sequences] + [f"{s} r_rel" for s in sequences]
-    head += ["avg t_rel", "avg r_rel"]
+    head += ["avg t_rel", "avg r_rel", "avg APE m", "avg APE sim3 m", "avg RPE m"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for model, table in tables.items():
         for method, row in table.items():
@@ -90,10 +90,12 @@ def format_table(tables: Mapping[str, dict]) -> str:
             cells = [model, method] + [_cell(per[s]["t_rel"]) for s in sequences]
             cells += [_cell(per[s]["r_rel"]) for s in sequences] + [_cell(row["mean"]["t_rel"])]
             cells += [_cell(row["mean"]["r_rel"])]
+            cells += [_cell(row["mean"].get(k), 3) for k in ("ape_se3_m", "ape_sim3_m", "rpe_m")]
             lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
     lines.append(
-        "t_rel: % of distance, r_rel: deg/100 m, KITTI devkit segments of 100..800 m; avg: mean over sequences."
+        "t_rel: % of distance, r_rel: deg/100 m, KITTI devkit segments of 100..800 m ('-': a path under 100 m); "
+        "APE: RMSE after SE(3) / Sim(3) alignment, RPE: 1-frame translation RMSE (as evo); avg: mean over sequences."
     )
     return "\n".join(lines)
 
@@ -138,15 +140,16 @@ def format_robustness(tables: Mapping[str, dict]) -> str:
     """Markdown: one row per model, method and test (the paper's Table IV), with how far the test moved
     the integrated gyro, deg: RMS per pair and over runs of 100 pairs ('-' where it does not apply)."""
     lines = [
-        "| model | test | method | t_rel | r_rel | gyro change deg/pair | over 100 pairs |",
-        "|---|---|---|---|---|---|---|",
+        "| model | test | method | t_rel | r_rel | APE m | gyro change deg/pair | over 100 pairs |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for model, table in tables.items():
         for test, entry in table.items():
             change = entry["gyro_change"]
             moved = "- | -" if change is None else f"{change['pair_rms_deg']:.4f} | {change['run_deg']:.3f}"
             for method, v in entry["methods"].items():
-                lines.append(f"| {model} | {test} | {method} | {_cell(v['t_rel'])} | {_cell(v['r_rel'])} | {moved} |")
+                figures = f"{_cell(v['t_rel'])} | {_cell(v['r_rel'])} | {_cell(v.get('ape_se3_m'), 3)}"
+                lines.append(f"| {model} | {test} | {method} | {figures} | {moved} |")
     return "\n".join(
         lines + ["", "gyro change: what the test did to the rotation the IMU reports (100 pairs: the median |sum|)."]
     )

@@ -40,6 +40,10 @@ def test_eval_writes_poses_table_plots_and_latency(trainer_labels, tiny_checkpoi
     summary = json.loads((tmp_path / "metrics.json").read_text())
     assert set(summary["tables"]["VIO-U"]) == set(methods)
     assert summary["latency"]["VIO-U"]["median_ms"] > 0
+    teacher = summary["tables"]["VIO-U"]["stereo-se3"]["sequences"]["s"]
+    assert teacher["t_rel"] is None and teacher["segments"] == 0  # 8 pairs: too short for the devkit
+    assert 0 < teacher["ape_sim3_m"] <= teacher["ape_se3_m"] < 0.1 and 0 < teacher["rpe_m"] < 0.05, teacher
+    assert "avg APE m" in (tmp_path / "table.md").read_text()
     assert (tmp_path / "table.md").read_text().startswith("| model | method |")
 
 
