@@ -5,7 +5,6 @@ Known errors (LabelgenError) end in one line on stderr and exit code 1.
 
 from __future__ import annotations
 
-import functools
 import logging
 import sys
 from pathlib import Path
@@ -13,24 +12,8 @@ from pathlib import Path
 import click
 
 from labelgen import __version__
-from labelgen.errors import LabelgenError, describe_os_error
-
-
-def _friendly(fn):
-    """Turn package errors (and the system's OSErrors) into one clear line and exit code 1."""
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except LabelgenError as exc:
-            click.echo(f"error: {exc}", err=True)
-            sys.exit(1)
-        except OSError as exc:  # the system's: a full disk, no permission
-            click.echo(f"error: {describe_os_error(exc)}", err=True)
-            sys.exit(1)
-
-    return wrapper
+from labelgen.cli_options import ProgressBar, friendly, label_options, label_overrides, synth_options
+from labelgen.errors import LabelgenError
 
 
 @click.group()
@@ -43,59 +26,8 @@ def main(verbose: int) -> None:
 
 
 @main.command()
-@click.option(
-    "--out",
-    type=click.Path(path_type=Path),
-    required=True,
-    help="Output folder of the sequence (e.g. datasets/synthetic/kitti_like).",
-)
-@click.option(
-    "--layout",
-    type=click.Choice(["kitti", "euroc"]),
-    default="kitti",
-    show_default=True,
-    help="On-disk layout and defaults: 'kitti' = street, car, 1241x376 @ 10 Hz, 100 Hz oxts IMU; "
-    "'euroc' = room, hand-held/MAV motion, 752x480 @ 20 Hz, 200 Hz IMU.",
-)
-@click.option("--frames", type=int, default=200, show_default=True, help="Number of stereo frames.")
-@click.option(
-    "--trajectory",
-    default=None,
-    help="'car' (KITTI-like, ~1 m/frame), 'handheld' (EuRoC-like, strong rotations), or a KITTI "
-    "pose file to follow (e.g. poses/05.txt, read at 10 Hz). Default from --layout.",
-)
-@click.option("--width", type=int, default=None, help="Image width in pixels.")
-@click.option("--height", type=int, default=None, help="Image height in pixels.")
-@click.option("--fx", type=float, default=None, help="Focal length x, pixels.")
-@click.option("--fy", type=float, default=None, help="Focal length y, pixels.")
-@click.option("--cx", type=float, default=None, help="Principal point x, pixels.")
-@click.option("--cy", type=float, default=None, help="Principal point y, pixels.")
-@click.option("--baseline", type=float, default=None, help="Stereo baseline, metres.")
-@click.option("--rate", "rate_hz", type=float, default=None, help="Frame rate, Hz.")
-@click.option("--imu-rate", "imu_rate_hz", type=float, default=None, help="IMU rate, Hz.")
-@click.option("--speed", type=float, default=None, help="Mean speed of the 'car' trajectory, m/s.")
-@click.option("--moving", type=int, default=None, help="Number of independently moving objects.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed; equal seeds give equal output.")
-@click.option(
-    "--imu-noise/--no-imu-noise",
-    default=True,
-    show_default=True,
-    help="White noise and bias random walk (EuRoC imu0 densities) or a perfect IMU.",
-)
-@click.option("--image-noise", type=float, default=None, help="Image noise std in grey levels (default 1).")
-@click.option(
-    "-j",
-    "--workers",
-    type=int,
-    default=1,
-    show_default=True,
-    help="Worker processes; the output is identical for any number.",
-)
-@click.option("--force", is_flag=True, help="Render even when OUT already holds a sequence with this config.")
-@click.option(
-    "--colour/--grey", default=False, show_default=True, help="Also write the colour pair (KITTI image_2/image_3)."
-)
-@_friendly
+@synth_options
+@friendly
 def synth(out: Path, layout: str, frames: int, workers: int, force: bool, **options) -> None:
     """Render a synthetic stereo + IMU sequence with exact ground truth.
 
@@ -131,7 +63,7 @@ def synth(out: Path, layout: str, frames: int, workers: int, force: bool, **opti
     default=None,
     help="KITTI: folder of pre-resampled XX.mat IMU files (instead of raw oxts).",
 )
-@_friendly
+@friendly
 def info(dataset: str, root: Path, selection: str | None, raw_root: Path | None, imu_mat_dir: Path | None) -> None:
     """Summarise dataset sequences as the readers see them (frames, calibration, IMU, ground truth)."""
     from labelgen.core.selection import parse_selection
@@ -155,71 +87,17 @@ def info(dataset: str, root: Path, selection: str | None, raw_root: Path | None,
 # --- labelling ---------------------------------------------------------------------------------------
 
 
-def _label_options(fn):
-    """Options shared by the labelling commands (kitti, euroc, synthetic)."""
-    options = [
-        click.option("--out", type=click.Path(path_type=Path), required=True, help="Output folder of the shards."),
-        click.option("--seq", "selection", default=None, help="Sequences, e.g. '00-08' or '00,02,05-07'; default all."),
-        click.option("-j", "--workers", type=int, default=1, show_default=True, help="Worker processes."),
-        click.option(
-            "--config",
-            "config_file",
-            type=click.Path(path_type=Path),
-            default=None,
-            help="YAML or TOML config file; the options below override it.",
-        ),
-        click.option("--format", "fmt", type=click.Choice(["mcap", "npz"]), default=None, help="Shard format [mcap]."),
-        click.option("--shard-size", type=int, default=None, help="Pairs per shard [100]."),
-        click.option(
-            "--image-codec",
-            type=click.Choice(["raw", "png", "jpeg"]),
-            default=None,
-            help="How images are stored in shards [raw].",
-        ),
-        click.option("--width", type=int, default=None, help="Training resolution width [640]."),
-        click.option("--height", type=int, default=None, help="Training resolution height [192]."),
-        click.option("--colour/--grey", default=None, help="Colour or grey images [grey]."),
-        click.option("--disparity", default=None, help="Disparity backend: sgbm or psmnet [sgbm]."),
-        click.option("--disparity-scale", type=float, default=None, help="SGBM scale: 1.0 full, 0.5 half."),
-        click.option("--psmnet-checkpoint", default=None, help="PSMNet weights file (official format)."),
-        click.option("--device", default=None, help="Torch device for PSMNet: cpu or cuda [cpu]."),
-        click.option("--registration", default=None, help="ICP backend: o3d-point-to-plane, o3d-gicp or kiss-icp."),
-        click.option("--guess", default=None, help="Initial guess: identity, constant-velocity, gyro or pnp."),
-    ]
-    for option in reversed(options):
-        fn = option(fn)
-    return fn
-
-
-def _overrides(options: dict) -> dict:
-    """The labelling options as dotted config overrides (None: not given)."""
-    return {
-        "format": options["fmt"],
-        "image_codec": options["image_codec"],
-        "shard_size": options["shard_size"],
-        "colour": options["colour"],
-        "labels.flow.width": options["width"],
-        "labels.flow.height": options["height"],
-        "labels.disparity.backend": options["disparity"],
-        "labels.disparity.scale": options["disparity_scale"],
-        "labels.disparity.checkpoint": options["psmnet_checkpoint"],
-        "labels.disparity.device": options["device"],
-        "labels.registration.backend": options["registration"],
-        "labels.registration.guess": options["guess"],
-    }
-
-
 def _label(dataset: str, root: Path, reader_options: dict, options: dict) -> None:
     from labelgen.config import load_config
     from labelgen.core.selection import parse_selection
     from labelgen.look import format_table
     from labelgen.run import RunProgress, label_dataset
 
-    cfg = load_config(options["config_file"], _overrides(options))
+    cfg = load_config(options["config_file"], label_overrides(options))
     if options["workers"] < 1:
         raise click.BadParameter("must be at least 1", param_hint="--workers")
     selection = options["selection"]
-    with _ProgressBar("labelling pairs") as bar:
+    with ProgressBar("labelling pairs") as bar:
         summary = label_dataset(
             dataset,
             root,
@@ -238,34 +116,12 @@ def _label(dataset: str, root: Path, reader_options: dict, options: dict) -> Non
     click.echo(f"shards and manifest in {summary.out}")
 
 
-class _ProgressBar:
-    """A click progress bar on stderr, opened once the run knows how many items it has."""
-
-    def __init__(self, label: str):
-        self.label = label
-        self._bar = None
-
-    def start(self, total: int) -> None:
-        self._bar = click.progressbar(length=total, label=self.label, show_eta=True, show_pos=True, file=sys.stderr)
-        self._bar.__enter__()
-
-    def update(self, n: int) -> None:
-        self._bar.update(n)
-
-    def __enter__(self) -> _ProgressBar:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._bar is not None:
-            self._bar.__exit__(*exc)
-
-
 @main.command()
 @click.option("--root", type=click.Path(path_type=Path), required=True, help="KITTI odometry folder (sequences/).")
 @click.option("--raw-root", type=click.Path(path_type=Path), default=None, help="KITTI raw folder for the IMU.")
 @click.option("--imu-mat-dir", type=click.Path(path_type=Path), default=None, help="Folder of pre-resampled XX.mat.")
-@_label_options
-@_friendly
+@label_options
+@friendly
 def kitti(root: Path, raw_root: Path | None, imu_mat_dir: Path | None, **options) -> None:
     """Label KITTI odometry sequences (IMU from KITTI raw when --raw-root is given)."""
     _label("kitti", root, {"raw_root": raw_root, "imu_mat_dir": imu_mat_dir}, options)
@@ -273,8 +129,8 @@ def kitti(root: Path, raw_root: Path | None, imu_mat_dir: Path | None, **options
 
 @main.command()
 @click.option("--root", type=click.Path(path_type=Path), required=True, help="Folder of EuRoC sequences (mav0/).")
-@_label_options
-@_friendly
+@label_options
+@friendly
 def euroc(root: Path, **options) -> None:
     """Label EuRoC MAV sequences (ASL layout)."""
     _label("euroc", root, {}, options)
@@ -282,8 +138,8 @@ def euroc(root: Path, **options) -> None:
 
 @main.command("synthetic")
 @click.option("--root", type=click.Path(path_type=Path), required=True, help="Folder of `labelgen synth` outputs.")
-@_label_options
-@_friendly
+@label_options
+@friendly
 def synthetic_cmd(root: Path, **options) -> None:
     """Label synthetic sequences; the summary adds flow EPE against the exact ground truth."""
     _label("synthetic", root, {}, options)
@@ -305,7 +161,7 @@ def synthetic_cmd(root: Path, **options) -> None:
     help="Draw the chained label trajectory against ground truth into this PNG.",
 )
 @click.option("--seq", "sequence", default=None, help="Sequence for --plot/--png when the folder has several.")
-@_friendly
+@friendly
 def inspect(
     path: Path, as_json: bool, png_dir: Path | None, pairs: str, plot_path: Path | None, sequence: str | None
 ) -> None:
@@ -351,7 +207,7 @@ def _write_rgb(path: Path, rgb) -> None:
 
 @main.command()
 @click.argument("path", type=click.Path(path_type=Path))
-@_friendly
+@friendly
 def verify(path: Path) -> None:
     """Check every shard (CRCs, schema, record counts against the manifest); exit 1 naming the bad ones."""
     from labelgen import look
@@ -376,7 +232,7 @@ def verify(path: Path) -> None:
 @click.option("--seq", "sequence", default=None, help="Sequence (needed when the folder has several).")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Output pose file.")
 @click.option("--tum", is_flag=True, help="TUM format (timestamp tx ty tz qx qy qz qw) instead of KITTI.")
-@_friendly
+@friendly
 def export_poses(path: Path, sequence: str | None, out: Path, tum: bool) -> None:
     """Write the chained label trajectory (KITTI or TUM format) for evo or the KITTI devkit."""
     from labelgen import look
