@@ -15,8 +15,9 @@ import numpy as np
 from labelgen.core.geometry import inv_T, make_T
 from labelgen.errors import CalibrationError, DatasetError, NoImuError
 from labelgen.readers.base import StereoFrame, check_index, data_line_numbers, load_image, load_stereo_pair
+from labelgen.readers.kitti_calib import raw_T_cam_imu
 from labelgen.readers.kitti_mat import VsvioImu
-from labelgen.readers.kitti_raw import KittiRawImu, load_mapping, raw_T_cam_imu
+from labelgen.readers.kitti_raw import KittiRawImu, load_mapping
 
 log = logging.getLogger(__name__)
 
