@@ -194,7 +194,6 @@ def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_eve
 
     from labelgen.core.selection import parse_selection
     from trainer.evaluate import run_evaluation
-    from trainer.report import comparisons
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     checkpoints = dict(_checkpoint(c) for c in ckpts)
@@ -205,13 +204,13 @@ def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_eve
         )  # fmt: skip
     except ValueError as exc:  # a malformed --perturb
         raise click.ClickException(str(exc)) from None
-    click.echo(summary["table_md"])
-    for name, lat in summary["latency"].items():
+    click.echo(summary.table_md)
+    for name, lat in summary.latency.items():
         click.echo(f"{name}: {lat['median_ms']:.2f} ms per frame (median of {lat['calls']} calls, batch 1, {device})")
     click.echo(f"metrics, poses and plots in {out} (table.md, metrics.json, */*_trajectory.png, */*_errors.png)")
     if expect_better:
         try:
-            rows = comparisons(summary["tables"], [b.strip() for b in expect_better.split(",") if b.strip()])
+            rows = summary.checks([b.strip() for b in expect_better.split(",") if b.strip()])
         except ValueError as exc:
             raise click.ClickException(str(exc)) from None
         for model, baseline, ours, theirs, better in rows:

@@ -27,7 +27,7 @@ import json
 import logging
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +43,15 @@ from trainer.data import DataConfig, pair_arrays
 from trainer.errors import DataError
 from trainer.models import DeepVIO
 from trainer.perturb import Perturbation, apply_perturbations, parse_perturbations
-from trainer.report import format_robustness, format_table, latency_summary, plot_sequence, write_json, write_poses
+from trainer.report import (
+    comparisons,
+    format_robustness,
+    format_table,
+    latency_summary,
+    plot_sequence,
+    write_json,
+    write_poses,
+)
 
 log = logging.getLogger(__name__)
 BASELINES = ("imu-branch", "lstm-imu", "gyro-const-speed", "strapdown", "stereo-se3", "constant-velocity")
@@ -198,6 +206,34 @@ def metrics_table(results: Sequence[SequenceResult]) -> dict:
 ROBUSTNESS = ("miscalib=10", "imu-offset=20", "imu-drop=0.9", "cam-drop=0.5")
 
 
+@dataclass(frozen=True)
+class Evaluation:
+    """What ``trainer eval`` ended with; :meth:`to_dict` is out/metrics.json, ``table_md`` out/table.md.
+
+    out: the output folder. tables: per model, the devkit figures per method (:func:`metrics_table`).
+    latency: per model, the per-frame latency summary. plots: the PNG paths written. robustness: per
+    model, the Table IV figures (empty unless asked for). perturbation: the perturbation text applied.
+    table_md: the markdown table (with the robustness table when there is one).
+    """
+
+    out: Path
+    tables: dict[str, dict]
+    latency: dict[str, dict]
+    plots: list[str]
+    robustness: dict[str, dict]
+    perturbation: str
+    table_md: str
+
+    def to_dict(self) -> dict:
+        """The summary as written to metrics.json (every field but ``out``)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "out"}
+
+    def checks(self, baselines: Sequence[str]) -> list[tuple[str, str, float, float, bool]]:
+        """(model, baseline, model t_rel, baseline t_rel, model better) per model and baseline
+        (:func:`trainer.report.comparisons`); ValueError names a baseline the tables lack."""
+        return comparisons(self.tables, baselines)
+
+
 def run_evaluation(
     checkpoints: Mapping[str, Path],
     labels: Sequence[str],
@@ -208,14 +244,14 @@ def run_evaluation(
     device: str = "cpu",
     reset_every: int | None = None,
     seed: int = 0,
-) -> dict:
-    """Evaluate each named checkpoint on the sequences and write every artifact; returns the summary
-    {tables, latency, plots, robustness, table_md} (also in out/metrics.json, out/table.md)."""
+) -> Evaluation:
+    """Evaluate each named checkpoint on the sequences and write every artifact (poses, plots,
+    out/metrics.json, out/table.md); returns their summary."""
     out.mkdir(parents=True, exist_ok=True)
     records = {s: sequence_records(labels, s) for s in sequences}
     perturbations = parse_perturbations(perturb)
     torch_device = torch.device(device)
-    summary: dict = {"tables": {}, "latency": {}, "plots": [], "robustness": {}, "perturbation": perturb}
+    tables, latency, plots, robust = {}, {}, [], {}
     for name, path in checkpoints.items():
         model, ckpt = load_model(path)
         data, motion = from_dict(ckpt["train_config"]).data, np.asarray(ckpt["mean_motion"])
@@ -235,16 +271,17 @@ def run_evaluation(
         results = [run(records[s], perturbations=perturbations) for s in sequences]
         for result in results:
             write_poses(out / name, result)
-            summary["plots"] += [str(p) for p in plot_sequence(out / name, result, name)]
-        summary["tables"][name] = metrics_table(results)
-        summary["latency"][name] = latency_summary([ms for r in results for ms in r.latency_ms])
+            plots += [str(p) for p in plot_sequence(out / name, result, name)]
+        tables[name] = metrics_table(results)
+        latency[name] = latency_summary([ms for r in results for ms in r.latency_ms])
         if robustness:
-            summary["robustness"][name] = robustness_table(run, records, sequences)
-    summary["table_md"] = format_table(summary["tables"])
+            robust[name] = robustness_table(run, records, sequences)
+    table_md = format_table(tables)
     if robustness:
-        summary["table_md"] += "\n\n" + format_robustness(summary["robustness"])
-    (out / "table.md").write_text(summary["table_md"] + "\n")
-    write_json(out / "metrics.json", summary)
+        table_md += "\n\n" + format_robustness(robust)
+    summary = Evaluation(out, tables, latency, plots, robust, perturb, table_md)
+    (out / "table.md").write_text(summary.table_md + "\n")
+    write_json(out / "metrics.json", summary.to_dict())
     return summary
 
 

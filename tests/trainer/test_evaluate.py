@@ -11,7 +11,8 @@ from click.testing import CliRunner
 from labelgen.eval.trajectory_io import read_kitti_trajectory, read_tum_trajectory
 from trainer.cli import main
 from trainer.config import from_dict
-from trainer.evaluate import sequence_records
+from trainer.evaluate import Evaluation, run_evaluation, sequence_records
+from trainer.report import write_json
 from trainer.train import train
 
 
@@ -71,3 +72,15 @@ def test_eval_names_a_missing_sequence(trainer_labels, tiny_checkpoint, tmp_path
     args = ["eval", "--ckpt", str(tiny_checkpoint), "--labels", str(trainer_labels), "--seq", "09", "--out"]
     result = CliRunner().invoke(main, [*args, str(tmp_path)])
     assert result.exit_code == 1 and "no shards for sequence(s) 09" in result.output
+
+
+def test_run_evaluation_returns_the_summary_metrics_json_holds(trainer_labels, tiny_checkpoint, tmp_path):
+    summary = run_evaluation({"m": tiny_checkpoint}, [str(trainer_labels)], ["s"], tmp_path)
+    assert isinstance(summary, Evaluation) and summary.out == tmp_path
+    write_json(tmp_path / "again.json", summary.to_dict())
+    assert (tmp_path / "again.json").read_bytes() == (tmp_path / "metrics.json").read_bytes()
+    assert (tmp_path / "table.md").read_text() == summary.table_md + "\n"
+    [(model, baseline, ours, _, _)] = summary.checks(["constant-velocity"])
+    assert (model, baseline, ours) == ("m", "constant-velocity", summary.tables["m"]["deepvio"]["mean"]["t_rel"])
+    with pytest.raises(ValueError, match="no baseline 'oracle'"):
+        summary.checks(["oracle"])
