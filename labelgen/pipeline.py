@@ -19,7 +19,7 @@ import open3d as o3d
 from labelgen.core import se3
 from labelgen.errors import ConfigError
 from labelgen.readers.base import SequenceReader, StereoFrame
-from labelgen.stages.depth import DEPTH_BANDS, DepthBand, back_project, band_mask, disparity_to_depth
+from labelgen.stages.depth import DEPTH_BANDS, DepthBand, back_project, band_mask, band_problems, disparity_to_depth
 from labelgen.stages.disparity import DisparityConfig, compute_disparity
 from labelgen.stages.flow import FlowConfig, FlowLabels, camera_points, flow_labels, grid_K
 from labelgen.stages.guess import PnpInputs, gyro_rotation, initial_guess
@@ -44,7 +44,7 @@ class LabelConfig:
     def problems(self) -> list[str]:
         """What is wrong with this config (empty list: nothing)."""
         out = self.disparity.problems() + self.registration.problems() + self.flow.problems()
-        if self.band is not None and (len(self.band) != 2 or not 0.0 <= self.band[0] < self.band[1]):
+        if self.band is not None and (len(self.band) != 2 or band_problems(*self.band)):
             out.append(f"band: expected (d_min, d_max) with 0 <= d_min < d_max m, found {self.band}")
         return out
 

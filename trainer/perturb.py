@@ -24,6 +24,7 @@ from numbers import Integral, Real
 
 import numpy as np
 
+from labelgen.core import configtree
 from labelgen.shards import PairLabel
 from labelgen.shards.record import record_problems
 from trainer.faults import STEPS
@@ -79,11 +80,14 @@ class Perturbation:
     value: float
 
     def __post_init__(self) -> None:
+        configtree.validate(self, ValueError)
+
+    def problems(self) -> list[str]:
+        """What is wrong with this perturbation (empty list: nothing)."""
         if self.kind not in _KINDS:
-            raise ValueError(f"unknown perturbation {self.kind!r}; valid: {_valid_forms()}")
+            return [f"unknown perturbation {self.kind!r}; valid: {_valid_forms()}"]
         ok = isinstance(self.value, Real) and not isinstance(self.value, bool) and _KINDS[self.kind].valid(self.value)
-        if not ok:
-            raise ValueError(f"{self.kind} takes {_KINDS[self.kind].expects}, found {self.value!r}")
+        return [] if ok else [f"{self.kind} takes {_KINDS[self.kind].expects}, found {self.value!r}"]
 
     @property
     def label(self) -> str:

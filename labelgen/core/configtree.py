@@ -117,11 +117,15 @@ def read_config_file(path: Path) -> dict:
     raise ConfigError(f"expected a .yaml, .yml or .toml file, found '{path.suffix}'", path)
 
 
-def validate(cfg) -> None:
-    """Raise one ConfigError listing every problem of a config tree (its root's ``problems()``)."""
+def validate(cfg, error: type[Exception] = ConfigError) -> None:
+    """Raise one error listing every problem of a config tree (its root's ``problems()``).
+
+    error: ConfigError, or ValueError for a dataclass that validates itself on construction and
+    whose callers word the message (:func:`build` names the key; parse_perturbations the item).
+    """
     found = cfg.problems()
     if found:
-        raise ConfigError("; ".join(found))
+        raise error("; ".join(found))
 
 
 def load(path: Path | None, overrides: dict | None, make: Callable[[dict], typing.Any]):

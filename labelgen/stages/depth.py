@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from labelgen.core import configtree
 from labelgen.core.geometry import linear
 
 # Per-dataset depth bands in metres (d1, d2), chosen by bench/label_accuracy.py.
@@ -26,8 +27,18 @@ class DepthBand:
     d_max: float
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.d_min < self.d_max:
-            raise ValueError(f"depth band needs 0 <= d_min < d_max, found {self.d_min}, {self.d_max}")
+        configtree.validate(self)  # also on its own: band_mask takes a band directly
+
+    def problems(self) -> list[str]:
+        """What is wrong with this band (empty list: nothing)."""
+        return band_problems(self.d_min, self.d_max)
+
+
+def band_problems(d_min: float, d_max: float) -> list[str]:
+    """The band rule, 0 <= d_min < d_max (m), for a band not yet built (LabelConfig.band)."""
+    if 0.0 <= d_min < d_max:
+        return []
+    return [f"depth band needs 0 <= d_min < d_max, found {d_min}, {d_max}"]
 
 
 def disparity_to_depth(disparity: np.ndarray, f: float, baseline: float) -> np.ndarray:

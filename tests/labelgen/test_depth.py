@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from labelgen.errors import ConfigError
+from labelgen.pipeline import LabelConfig
 from labelgen.stages.depth import DepthBand, back_project, band_mask, disparity_to_depth, project
 
 K = np.array([[300.0, 0.0, 160.0], [0.0, 300.0, 48.0], [0.0, 0.0, 1.0]])
@@ -21,3 +24,13 @@ def test_disparity_depth_points_projection_round_trip():
     v, u = np.divmod(index, 320)
     assert np.allclose(uv, np.stack([u, v], axis=1), atol=1e-9)
     assert np.allclose(z * disparity.reshape(-1)[index], K[0, 0] * 0.54, rtol=1e-6)
+
+
+def test_a_bad_band_fails_by_one_rule_built_or_in_the_config():
+    assert DepthBand(0.5, 100.0).problems() == []
+    with pytest.raises(ConfigError, match=r"0 <= d_min < d_max, found 5.0, 1.0"):
+        DepthBand(5.0, 1.0)
+    assert LabelConfig(band=(0.5, 100.0)).problems() == []
+    assert LabelConfig(band=(5.0, 1.0)).problems() == [
+        "band: expected (d_min, d_max) with 0 <= d_min < d_max m, found (5.0, 1.0)"
+    ]

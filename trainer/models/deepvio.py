@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, field, fields
 import torch
 from torch import nn
 
+from labelgen.core import configtree
 from trainer import se3
 from trainer.models.cnn_flow import PAPER_DECODER, PAPER_ENCODER, CNNFlow
 from trainer.models.fc_fusion import FCFusion
@@ -98,9 +99,7 @@ class ModelConfig:
     status: StatusUpdateConfig = field(default_factory=StatusUpdateConfig)
 
     def __post_init__(self) -> None:
-        problems = self.problems()
-        if problems:
-            raise ValueError(f"bad model config: {'; '.join(problems)}")
+        configtree.validate(self, ValueError)  # also on its own: DeepVIO(...) takes a ModelConfig directly
 
     def problems(self) -> list[str]:
         """What is wrong with this config (empty list: nothing)."""
