@@ -40,7 +40,7 @@ from labelgen.stages.flow import camera_points, project_flow, resize_labels, rig
 from labelgen.stages.guess import GUESSES
 from labelgen.stages.registration import REGISTRATION
 from labelgen.synth.config import SynthConfig
-from labelgen.synth.sequence import render_sequence
+from labelgen.synth.sequence import already_rendered, render_sequence
 
 ROOT = Path(__file__).resolve().parent.parent
 SYNTH = ROOT / "datasets" / "synthetic"
@@ -49,8 +49,7 @@ SYNTH = ROOT / "datasets" / "synthetic"
 def synthetic(name: str, cfg: SynthConfig, workers: int):
     """The reader of a benchmark sequence, rendered first unless an identical one exists."""
     folder = SYNTH / name
-    meta = folder / "meta.json"
-    if not (meta.is_file() and json.loads(meta.read_text()).get("config") == asdict(cfg)):
+    if not already_rendered(folder, cfg):
         print(f"rendering {name}: {cfg.frames} frames ({cfg.layout}) ...", flush=True)
         render_sequence(cfg, folder, workers=workers)
     return open_sequence("synthetic", SYNTH, name)
