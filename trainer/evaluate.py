@@ -27,24 +27,33 @@ import json
 import logging
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from labelgen.core import se3 as np_se3
-from labelgen.eval import evo
-from labelgen.eval.kitti_devkit import chain, combine_sequences, kitti_segment_errors
+from labelgen.eval.kitti_devkit import chain
 from labelgen.shards import PairLabel, find_shards, iter_records
 from trainer import baselines
 from trainer.checkpoint import load_model
 from trainer.config import from_dict
 from trainer.data import DataConfig, pair_arrays
 from trainer.errors import DataError
+from trainer.faults import gyro_change
+from trainer.metrics import metrics_table
 from trainer.models import DeepVIO
 from trainer.perturb import Perturbation, apply_perturbations, parse_perturbations
-from trainer.report import format_robustness, format_table, latency_summary, plot_sequence, write_json, write_poses
+from trainer.report import (
+    comparisons,
+    format_robustness,
+    format_table,
+    latency_summary,
+    plot_sequence,
+    write_json,
+    write_poses,
+)
 
 log = logging.getLogger(__name__)
 BASELINES = ("imu-branch", "lstm-imu", "gyro-const-speed", "strapdown", "stereo-se3", "constant-velocity")
@@ -183,29 +192,6 @@ def evaluate_sequence(
     return SequenceResult(records[0].sequence, t_ns, poses, run.latency_ms, summary, change)
 
 
-def gyro_change(clean: Sequence[PairLabel], perturbed: Sequence[PairLabel], run: int = 100) -> dict | None:
-    """How much a perturbation changed the rotation the IMU reports, over the pairs with usable IMU in
-    both: d_k = integral of the perturbed gyro - integral of the clean gyro of pair k (rad, IMU frame).
-
-    Returns {'pair_rms_deg': RMS over pairs of |d_k|, 'run_deg': median over runs of ``run`` consecutive
-    pairs (stride run // 10; all pairs when fewer) of |sum of d_k|}: a systematic change adds up over a
-    run, a random one averages out. None when the perturbation changed the pairs themselves (dropped
-    frames) or no pair has IMU.
-    """
-    if len(clean) != len(perturbed):
-        return None
-    both = [(a, b) for a, b in zip(clean, perturbed, strict=True) if baselines.usable(a) and baselines.usable(b)]
-    if not both:
-        return None
-    d = np.array([baselines.gyro_integral(b) - baselines.gyro_integral(a) for a, b in both])  # [K x 3]
-    n = min(run, len(d))
-    sums = [np.linalg.norm(d[i : i + n].sum(0)) for i in range(0, len(d) - n + 1, max(1, n // 10))]
-    return {
-        "pair_rms_deg": float(np.degrees(np.sqrt(np.mean(np.sum(d**2, axis=1))))),
-        "run_deg": float(np.degrees(np.median(sums))),
-    }
-
-
 def median_pair_seconds(sequences) -> float:
     """Median pair duration (s) of the clean evaluation records: the nominal interval for checkpoints
     whose statistics predate pair_seconds."""
@@ -218,44 +204,37 @@ def trained_reset(data: DataConfig) -> int:
     return 0 if data.carry_state else data.window
 
 
-def metrics_table(results: Sequence[SequenceResult]) -> dict:
-    """Figures per method: per sequence the devkit {t_rel, r_rel, segments} (None on paths under 100 m),
-    APE after SE(3) and Sim(3) alignment and the 1-frame RPE (translation RMSE, m, as evo computes them);
-    and the averages (mean over sequences, as the paper's Table I; devkit also pooled over segments)."""
-    methods = [m for m in results[0].poses if m != "gt"]
-    table = {}
-    for method in methods:
-        errors = {r.sequence: kitti_segment_errors(r.poses["gt"], r.poses[method]) for r in results}
-        combined = combine_sequences(list(errors.values()))
-        per = {s: {"t_rel": e.t_rel, "r_rel": e.r_rel, "segments": len(e)} for s, e in errors.items()}
-        for r in results:
-            per[r.sequence].update(trajectory_errors(r.poses["gt"], r.poses[method]))
-        mean = {"t_rel": combined.sequence_mean_t_rel, "r_rel": combined.sequence_mean_r_rel}
-        mean |= {k: float(np.mean([per[s][k] for s in per])) for k in TRAJECTORY_ERRORS}
-        table[method] = {
-            "sequences": per,
-            "mean": mean,
-            "pooled": {"t_rel": combined.pooled_t_rel, "r_rel": combined.pooled_r_rel},
-        }
-    return table
-
-
-TRAJECTORY_ERRORS = ("ape_se3_m", "ape_sim3_m", "rpe_m")
-
-
-def trajectory_errors(gt: np.ndarray, est: np.ndarray) -> dict:
-    """RMSE (m) of the APE after SE(3) and after Sim(3) Umeyama alignment, and of the 1-frame RPE
-    (labelgen.eval.evo, as evo_ape / evo_rpe): figures that hold on paths too short for the devkit."""
-    return {
-        "ape_se3_m": evo.ape(gt, est, "se3").stats.rmse,
-        "ape_sim3_m": evo.ape(gt, est, "sim3").stats.rmse,
-        "rpe_m": evo.rpe(gt, est, 1).stats.rmse,
-    }
-
-
 # The paper's Table IV tests (EuRoC MH05 there): 10 deg mis-calibration, 20 ms offset, 90 % IMU and 50 %
 # camera frames dropped.
 ROBUSTNESS = ("miscalib=10", "imu-offset=20", "imu-drop=0.9", "cam-drop=0.5")
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """What ``trainer eval`` ended with; :meth:`to_dict` is out/metrics.json, ``table_md`` out/table.md.
+
+    out: the output folder. tables: per model, the devkit figures per method (:func:`metrics_table`).
+    latency: per model, the per-frame latency summary. plots: the PNG paths written. robustness: per
+    model, the Table IV figures (empty unless asked for). perturbation: the perturbation text applied.
+    table_md: the markdown table (with the robustness table when there is one).
+    """
+
+    out: Path
+    tables: dict[str, dict]
+    latency: dict[str, dict]
+    plots: list[str]
+    robustness: dict[str, dict]
+    perturbation: str
+    table_md: str
+
+    def to_dict(self) -> dict:
+        """The summary as written to metrics.json (every field but ``out``)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "out"}
+
+    def checks(self, baselines: Sequence[str]) -> list[tuple[str, str, float, float, bool]]:
+        """(model, baseline, model t_rel, baseline t_rel, model better) per model and baseline
+        (:func:`trainer.report.comparisons`); ValueError names a baseline the tables lack."""
+        return comparisons(self.tables, baselines)
 
 
 def run_evaluation(
@@ -268,14 +247,14 @@ def run_evaluation(
     device: str = "cpu",
     reset_every: int | None = None,
     seed: int = 0,
-) -> dict:
-    """Evaluate each named checkpoint on the sequences and write every artifact; returns the summary
-    {tables, latency, plots, robustness, table_md} (also in out/metrics.json, out/table.md)."""
+) -> Evaluation:
+    """Evaluate each named checkpoint on the sequences and write every artifact (poses, plots,
+    out/metrics.json, out/table.md); returns their summary."""
     out.mkdir(parents=True, exist_ok=True)
     records = {s: sequence_records(labels, s) for s in sequences}
     perturbations = parse_perturbations(perturb)
     torch_device = torch.device(device)
-    summary: dict = {"tables": {}, "latency": {}, "plots": [], "robustness": {}, "perturbation": perturb}
+    tables, latency, plots, robust = {}, {}, [], {}
     for name, path in checkpoints.items():
         model, ckpt = load_model(path)
         data, motion = from_dict(ckpt["train_config"]).data, np.asarray(ckpt["mean_motion"])
@@ -298,16 +277,17 @@ def run_evaluation(
         results = [run(records[s], perturbations=perturbations) for s in sequences]
         for result in results:
             write_poses(out / name, result)
-            summary["plots"] += [str(p) for p in plot_sequence(out / name, result, name)]
-        summary["tables"][name] = metrics_table(results)
-        summary["latency"][name] = latency_summary([ms for r in results for ms in r.latency_ms])
+            plots += [str(p) for p in plot_sequence(out / name, result, name)]
+        tables[name] = metrics_table(results)
+        latency[name] = latency_summary([ms for r in results for ms in r.latency_ms])
         if robustness:
-            summary["robustness"][name] = robustness_table(run, records, sequences)
-    summary["table_md"] = format_table(summary["tables"])
+            robust[name] = robustness_table(run, records, sequences)
+    table_md = format_table(tables)
     if robustness:
-        summary["table_md"] += "\n\n" + format_robustness(summary["robustness"])
-    (out / "table.md").write_text(summary["table_md"] + "\n")
-    write_json(out / "metrics.json", summary)
+        table_md += "\n\n" + format_robustness(robust)
+    summary = Evaluation(out, tables, latency, plots, robust, perturb, table_md)
+    (out / "table.md").write_text(summary.table_md + "\n")
+    write_json(out / "metrics.json", summary.to_dict())
     return summary
 
 

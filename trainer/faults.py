@@ -2,7 +2,8 @@
 
 ``STEPS`` maps a perturbation kind to ``step(records, value, rng) -> (records, facts)``: mis-calibration
 (the IMU rotated), a clock offset, dropped IMU samples and dropped camera frames (pairs merged across a
-lost frame). :func:`trainer.perturb.apply_perturbations` chains them. numpy only (no torch).
+lost frame). :func:`trainer.perturb.apply_perturbations` chains them; :func:`gyro_change` measures
+how far one moved the rotation the IMU reports. numpy only (no torch).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 from labelgen.core import se3
 from labelgen.core.geometry import linear
 from labelgen.shards import PairLabel
+from trainer.baselines import gyro_integral, usable
 
 # --- the IMU stream ---------------------------------------------------------------------------------
 
@@ -211,3 +213,29 @@ STEPS: dict[str, Callable[[list[PairLabel], float, np.random.Generator], tuple[l
     "imu-drop": _drop_imu,
     "cam-drop": _drop_frames,
 }
+
+
+# --- what a fault did -------------------------------------------------------------------------------
+
+
+def gyro_change(clean: Sequence[PairLabel], perturbed: Sequence[PairLabel], run: int = 100) -> dict | None:
+    """How much a perturbation changed the rotation the IMU reports, over the pairs with usable IMU in
+    both: d_k = integral of the perturbed gyro - integral of the clean gyro of pair k (rad, IMU frame).
+
+    Returns {'pair_rms_deg': RMS over pairs of |d_k|, 'run_deg': median over runs of ``run`` consecutive
+    pairs (stride run // 10; all pairs when fewer) of |sum of d_k|}: a systematic change adds up over a
+    run, a random one averages out. None when the perturbation changed the pairs themselves (dropped
+    frames) or no pair has IMU.
+    """
+    if len(clean) != len(perturbed):
+        return None
+    both = [(a, b) for a, b in zip(clean, perturbed, strict=True) if usable(a) and usable(b)]
+    if not both:
+        return None
+    d = np.array([gyro_integral(b) - gyro_integral(a) for a, b in both])  # [K x 3]
+    n = min(run, len(d))
+    sums = [np.linalg.norm(d[i : i + n].sum(0)) for i in range(0, len(d) - n + 1, max(1, n // 10))]
+    return {
+        "pair_rms_deg": float(np.degrees(np.sqrt(np.mean(np.sum(d**2, axis=1))))),
+        "run_deg": float(np.degrees(np.median(sums))),
+    }

@@ -11,7 +11,8 @@ from click.testing import CliRunner
 from labelgen.eval.trajectory_io import read_kitti_trajectory, read_tum_trajectory
 from trainer.cli import main
 from trainer.config import from_dict
-from trainer.evaluate import sequence_records
+from trainer.evaluate import Evaluation, run_evaluation, sequence_records
+from trainer.report import write_json
 from trainer.train import train
 
 
@@ -92,7 +93,7 @@ def test_robustness_table_measures_what_each_imu_fault_did(trainer_labels, tiny_
 def test_gyro_change_of_a_miscalibration_is_the_rotated_integral(trainer_labels):
     from labelgen.core import se3
     from trainer import baselines
-    from trainer.evaluate import gyro_change
+    from trainer.faults import gyro_change
     from trainer.perturb import apply_perturbations, parse_perturbations
 
     records = sequence_records([trainer_labels], "s")
@@ -105,3 +106,15 @@ def test_gyro_change_of_a_miscalibration_is_the_rotated_integral(trainer_labels)
     total = np.degrees(np.linalg.norm(np.sum(expected, axis=0)))  # 8 pairs: one run of all of them
     assert change["run_deg"] == pytest.approx(total, rel=1e-6)
     assert gyro_change(records, records) == {"pair_rms_deg": 0.0, "run_deg": 0.0}
+
+
+def test_run_evaluation_returns_the_summary_metrics_json_holds(trainer_labels, tiny_checkpoint, tmp_path):
+    summary = run_evaluation({"m": tiny_checkpoint}, [str(trainer_labels)], ["s"], tmp_path)
+    assert isinstance(summary, Evaluation) and summary.out == tmp_path
+    write_json(tmp_path / "again.json", summary.to_dict())
+    assert (tmp_path / "again.json").read_bytes() == (tmp_path / "metrics.json").read_bytes()
+    assert (tmp_path / "table.md").read_text() == summary.table_md + "\n"
+    [(model, baseline, ours, _, _)] = summary.checks(["constant-velocity"])
+    assert (model, baseline, ours) == ("m", "constant-velocity", summary.tables["m"]["deepvio"]["mean"]["t_rel"])
+    with pytest.raises(ValueError, match="no baseline 'oracle'"):
+        summary.checks(["oracle"])
