@@ -8,7 +8,8 @@ Synthetic (exact ground truth, rendered once into datasets/synthetic/):
   recall, registration backends x initial guesses side by side, and the
   per-stage time per pair on one core.
 Real (DEEPVIO_REALDATA): EuRoC V1_01 micro pairs against ground truth,
-  Middlebury cones disparity, KITTI 00 frame 0 depth.
+  Middlebury cones disparity, KITTI 00 frame 0 depth, and KITTI 06 frames 0-50 labelled
+  through label_dataset (per-pair errors, p95, scale ratio against the official poses).
 
     .venv/bin/python bench/label_accuracy.py            # full run (~7 min on 2 cores once rendered)
     .venv/bin/python bench/label_accuracy.py --quick    # smaller sequences, for a smoke run
@@ -20,6 +21,7 @@ import argparse
 import json
 import os
 import statistics
+import tempfile
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -28,12 +30,14 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from labelgen.config import RunConfig
 from labelgen.core.geometry import inv_T, relative_pose, rotation_angle_deg
 from labelgen.eval.kitti_devkit import chain, kitti_segment_errors
 from labelgen.pipeline import LabelConfig, label_sequence
 from labelgen.readers import open_sequence
 from labelgen.readers.euroc import EurocReader
 from labelgen.readers.kitti import KittiReader
+from labelgen.run import label_dataset
 from labelgen.stages.depth import DEPTH_BANDS, DepthBand, band_mask, disparity_to_depth
 from labelgen.stages.disparity import DISPARITY, DisparityConfig, compute_disparity
 from labelgen.stages.flow import camera_points, project_flow, resize_labels, rigid_flow_3d
@@ -286,6 +290,21 @@ def real_kitti(realdata: Path) -> dict:
     return dict(valid=float(finite.mean()), in_band=float(band.mean()), histogram=hist.tolist())
 
 
+def real_kitti_06(realdata: Path, base: LabelConfig) -> dict:
+    """Labels of the 51 real frames of KITTI 06 through the library entry point, against the official poses."""
+    with tempfile.TemporaryDirectory() as out:
+        config = RunConfig(labels=base)
+        run = label_dataset("kitti", realdata / "kitti-odom-06-excerpt", out, sequences=["06"], config=config)
+    (row,) = run.rows
+    print(
+        f"\n== real KITTI 06 frames 0-50: {row['pairs']} pairs, {row['rejected']} rejected; per-pair error "
+        f"median {row['t_err_med_cm']:.2f} cm (p95 {row['t_err_p95_cm']:.2f}), {row['r_err_med_deg']:.3f} deg "
+        f"(p95 {row['r_err_p95_deg']:.3f}); label step / true step median {row['scale_med']:.4f} "
+        f"(5-95 % {row['scale_p05']:.4f}-{row['scale_p95']:.4f})"
+    )
+    return {k: v for k, v in row.items() if k != "reasons"} | {"reasons": dict(row["reasons"])}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="60-frame sequences and fewer comparison pairs")
@@ -311,6 +330,7 @@ def main() -> None:
         results["real_euroc"] = real_euroc(Path(realdata), euroc_cfg)
         results["middlebury"] = real_middlebury(Path(realdata))
         results["real_kitti"] = real_kitti(Path(realdata))
+        results["real_kitti_06"] = real_kitti_06(Path(realdata), base)
     else:
         print("\nreal-data figures skipped: DEEPVIO_REALDATA is not set")
     print(f"\nbenchmark took {time.perf_counter() - started:.0f} s")
