@@ -66,7 +66,7 @@ demo-seeds: demo
 	$(PY) bench/seeds.py $(DEMO_RUNS)/seeds/metrics.json
 
 # The longer synthetic recipe: four more training streets (other seeds, speeds and movers) beside the
-# demo's two, a validation street, 4000 steps (configs/synth-long.yaml); about 50 minutes on 2 cores.
+# demo's two, a validation street, 4000 steps (configs/synth-long.yaml); 50-60 minutes on 2 cores.
 # Evaluated on the demo's held-out street (seed 2, no training street shares it) and the validation one.
 SYNTH_LABELS ?= labels/synth
 SYNTH_RUNS ?= runs/synth
