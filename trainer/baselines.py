@@ -27,6 +27,17 @@ def usable(r: PairLabel) -> bool:
     return bool(r.has_imu and r.imu_valid and np.isfinite(r.imu_gyro).all() and np.isfinite(r.imu_accel).all())
 
 
+def teacher(records: Sequence[PairLabel]) -> np.ndarray:
+    """Relative poses (M, 4, 4): the Stereo-se3 labels the student trains on. A pair the quality gate
+    rejected (its label can be anything, e.g. a failed registration 11 km long) keeps the motion of
+    the last accepted pair, as training never sees it; identity before the first accepted pair."""
+    out, T = [], np.eye(4)
+    for r in records:
+        T = r.T_prev_cur if r.valid_pair else T
+        out.append(T)
+    return np.stack(out)
+
+
 def gyro_integral(r: PairLabel) -> np.ndarray:
     """(3,) rad: the pair's gyro samples integrated over its interval (trapezoid rule, IMU frame)."""
     dt = np.diff(r.imu_t_ns) * 1e-9  # [N - 1] s

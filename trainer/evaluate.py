@@ -152,7 +152,7 @@ def trajectories(
     relative = {
         "gt": np.stack([r.gt_T_prev_cur for r in records]),
         "deepvio": np_se3.exp(run.vio),
-        "stereo-se3": np.stack([r.T_prev_cur for r in records]),
+        "stereo-se3": baselines.teacher(records),
         "constant-velocity": np_se3.exp(np.asarray(mean_motion)[None] * k),
     }
     if run.imu is not None:

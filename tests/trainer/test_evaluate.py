@@ -54,9 +54,10 @@ def test_ground_truth_and_teacher_trajectories_chain_the_shard_poses(trainer_lab
     records = sequence_records([trainer_labels], "s")
     folder = next(tmp_path.glob("*/s"))
     gt, teacher = read_kitti_trajectory(folder / "gt.txt").poses, read_kitti_trajectory(folder / "stereo-se3.txt").poses
-    end_gt, end_teacher = np.eye(4), np.eye(4)
+    end_gt, end_teacher, last = np.eye(4), np.eye(4), np.eye(4)
     for r in records:
-        end_gt, end_teacher = end_gt @ r.gt_T_prev_cur, end_teacher @ r.T_prev_cur
+        last = r.T_prev_cur if r.valid_pair else last  # a rejected label is not what the student learns
+        end_gt, end_teacher = end_gt @ r.gt_T_prev_cur, end_teacher @ last
     np.testing.assert_allclose(gt[-1], end_gt, atol=1e-6)
     np.testing.assert_allclose(teacher[-1], end_teacher, atol=1e-6)
 

@@ -207,3 +207,15 @@ def test_constant_speed_scales_with_the_pairs_duration(trainer_labels):
     np.testing.assert_allclose(np.linalg.norm(nominal[:, :3, 3], axis=1), 0.9)
     np.testing.assert_allclose(np.linalg.norm(half[:, :3, 3], axis=1), 0.45, rtol=1e-3)  # stamps jitter < 0.1 %
     np.testing.assert_allclose(half[:, :3, :3], nominal[:, :3, :3])
+
+
+def test_teacher_holds_the_last_accepted_motion_over_rejected_pairs(trainer_labels):
+    from dataclasses import replace
+
+    records = [replace(r, valid_pair=True) for r in sequence_records([trainer_labels], "s")[:4]]
+    broken = np.eye(4)
+    broken[:3, 3] = [0.0, 0.0, 11056.0]  # a failed registration the quality gate rejected
+    records[2] = replace(records[2], T_prev_cur=broken, valid_pair=False, reject_reason="jump")
+    T = baselines.teacher(records)
+    np.testing.assert_allclose(T[2], records[1].T_prev_cur)  # the 11 km label never enters the trajectory
+    np.testing.assert_allclose(T[[0, 1, 3]], np.stack([records[i].T_prev_cur for i in (0, 1, 3)]))
