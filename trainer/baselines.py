@@ -58,7 +58,7 @@ def durations(records: Sequence[PairLabel], pair_seconds: float = 0.0) -> np.nda
     pair_seconds is 0 (unknown), so that every pair counts as one nominal interval."""
     if pair_seconds <= 0:
         return np.ones(len(records))
-    return np.array([(r.t_cur_ns - r.t_prev_ns) * 1e-9 / pair_seconds for r in records])
+    return np.array([r.seconds / pair_seconds for r in records])
 
 
 def gyro_constant_speed(records: Sequence[PairLabel], mean_step: float, pair_seconds: float = 0.0) -> np.ndarray:
@@ -107,7 +107,7 @@ def strapdown(records: Sequence[PairLabel]) -> np.ndarray:
             t_s = (r.imu_t_ns - r.imu_t_ns[0]) * 1e-9
             R, v, p = integrate(t_s, r.imu_gyro, r.imu_accel, R, v, p, gravity)
         else:
-            p = p + v * (r.t_cur_ns - r.t_prev_ns) * 1e-9
+            p = p + v * r.seconds
         poses.append(make_T(R, p) @ T_ic)
     poses = np.stack(poses)
     return inv_T(poses[:-1]) @ poses[1:]

@@ -195,7 +195,7 @@ def evaluate_sequence(
 def median_pair_seconds(sequences) -> float:
     """Median pair duration (s) of the clean evaluation records: the nominal interval for checkpoints
     whose statistics predate pair_seconds."""
-    return float(np.median([(r.t_cur_ns - r.t_prev_ns) * 1e-9 for records in sequences for r in records]))
+    return float(np.median([r.seconds for records in sequences for r in records]))
 
 
 def trained_reset(data: DataConfig) -> int:

@@ -62,7 +62,7 @@ def training_statistics(shards: Sequence[Path], flip: float = 0.0) -> Statistics
     imu, imu_flipped, se3, pairs, seconds = [], [], [], [], []
     for path in shards:
         for r in iter_records(path):
-            seconds.append((r.t_cur_ns - r.t_prev_ns) * 1e-9)
+            seconds.append(r.seconds)
             good = r.valid_pair and np.isfinite(r.se3).all()
             if good:
                 se3.append(r.se3)

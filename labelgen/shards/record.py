@@ -70,6 +70,11 @@ class PairLabel:
         return self.imu_t_ns is not None
 
     @property
+    def seconds(self) -> float:
+        """The pair's duration, from the previous to the current frame (s)."""
+        return (self.t_cur_ns - self.t_prev_ns) * 1e-9
+
+    @property
     def size(self) -> tuple[int, int]:
         """(width, height) of the training resolution."""
         return int(self.flow.shape[1]), int(self.flow.shape[0])
