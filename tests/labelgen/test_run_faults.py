@@ -159,6 +159,9 @@ def test_an_output_folder_this_user_cannot_write_is_one_line(data):
     if probe.returncode != 0:
         pytest.skip(f"setpriv cannot switch user here: {probe.stderr.decode().strip()}")
     env = {**os.environ, "HOME": str(parent), "PYTHONDONTWRITEBYTECODE": "1"}
+    imports = subprocess.run([*as_nobody, sys.executable, "-c", "import labelgen.cli"], capture_output=True, env=env)
+    if imports.returncode != 0:  # e.g. a checkout inside a 0700 folder (mktemp -d): user 65534 cannot read it
+        pytest.skip(f"user 65534 cannot import labelgen from this checkout: {imports.stderr.decode().strip()[-200:]}")
     result = subprocess.run(
         [*as_nobody, *command(data, parent / "out")], capture_output=True, text=True, timeout=300, env=env
     )
