@@ -151,18 +151,25 @@ class StepTimer:
         self.seconds[name] = time.perf_counter() - start
 
 
-def label_sequence(reader: SequenceReader, cfg: LabelConfig, start: int = 0, stop: int | None = None) -> Iterator:
+def label_sequence(
+    reader: SequenceReader,
+    cfg: LabelConfig,
+    start: int = 0,
+    stop: int | None = None,
+    previous_T: np.ndarray | None = None,
+) -> Iterator:
     """Yield (prev frame, cur frame, PairResult) for pairs (k-1, k), start < k < stop.
 
     The previous frame's geometry is reused; the previous accepted motion
-    seeds the next pair's constant-velocity guess.
+    (:func:`accepted_motion`) seeds the next pair's guess and its jump check.
+    previous_T: (4, 4) the accepted motion before pair start + 1 (None: none, as at the start of a
+    sequence or shard). The pairs depend on what came before only through it.
     """
     stop = len(reader) if stop is None else stop
     if not 0 <= start < stop <= len(reader):
         raise ConfigError(f"pair range {start}..{stop} is outside the sequence of {len(reader)} frames")
     prev = reader[start]
     geo_prev = frame_geometry(prev, cfg)
-    previous_T = None
     for k in range(start + 1, stop):
         t0 = time.perf_counter()
         cur = reader[k]
@@ -171,6 +178,11 @@ def label_sequence(reader: SequenceReader, cfg: LabelConfig, start: int = 0, sto
         result = label_pair(prev, cur, geo_prev, geo_cur, previous_T, cfg)
         result.seconds["read"] = read
         yield prev, cur, result
-        if result.valid_pair:
-            previous_T = result.T_prev_cur
+        previous_T = accepted_motion(previous_T, result)
         prev, geo_prev = cur, geo_cur
+
+
+def accepted_motion(previous_T: np.ndarray | None, result) -> np.ndarray | None:
+    """The motion state after a pair: its T_prev_cur (4, 4) when the quality gate accepted it, else
+    previous_T. result: a PairResult, or a shard record (the same valid_pair and T_prev_cur fields)."""
+    return result.T_prev_cur if result.valid_pair else previous_T

@@ -1,11 +1,14 @@
 """Label whole sequences into shards: plan, skip what is finished, work in parallel, never lose work.
 
 Each shard holds a contiguous range of frame pairs and is labelled from
-scratch by one worker (the first pair of a shard has no previous motion), so
-its content does not depend on the number of workers or on interruptions.
-Shards are written atomically; ``manifest.json`` lists the finished ones
-with the config hash and code version, so a rerun skips them and a changed
-config recomputes them. A lock file keeps a second run out of the folder.
+scratch (the first pair of a shard has no previous motion), so its content
+does not depend on the number of workers or on interruptions. Below the shard,
+pair ranges keep every worker busy (labelgen.pieces); the workers are local
+processes or Ray tasks (labelgen.workers, labelgen.ray_workers) and hand their
+results back: this process alone writes the shards, atomically, and
+``manifest.json``, which lists the finished ones with the config hash and code
+version, so a rerun skips them and a changed config recomputes them. A lock
+file keeps a second run out of the folder.
 
 ``label_dataset(...)`` is the library entry point of a labelling run (the CLI
 and the benchmarks call it): open the sequences, plan their shards, make the
@@ -17,9 +20,7 @@ from __future__ import annotations
 import fcntl
 import json
 import logging
-import multiprocessing as mp
 import os
-import queue
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,33 +30,18 @@ from labelgen.config import RunConfig, config_hash, load_config
 from labelgen.core.configtree import to_dict
 from labelgen.errors import LabelgenError
 from labelgen.look import sequence_summary
+from labelgen.pieces import ShardAssembly, plan_pieces
 from labelgen.readers import open_sequence, reader_class
-from labelgen.shard_job import ShardStats, label_range
-from labelgen.shards import SUFFIXES, verify_shard
+from labelgen.shard_job import PieceResult, ShardJob, ShardStats, write_payload
+from labelgen.shards import SUFFIXES, encode_shard, verify_shard
 from labelgen.shards.api import write_atomically
 from labelgen.shards.manifest import MANIFEST, file_digest, read_manifest
+from labelgen.workers import InlinePool, ProcessPool
 
 log = logging.getLogger(__name__)
 
 LOCK = ".labelgen.lock"
 CONFIG = "config.json"
-
-
-@dataclass(frozen=True)
-class ShardJob:
-    """One shard to make: pairs (k-1, k) for first <= k <= last of one sequence."""
-
-    dataset: str
-    root: str
-    sequence: str
-    reader_options: dict
-    first: int
-    last: int
-    path: Path
-
-    @property
-    def name(self) -> str:
-        return self.path.name
 
 
 def plan_shards(
@@ -161,25 +147,7 @@ def is_finished(entry: dict | None, job: ShardJob, digest: str) -> bool:
     return file_digest(job.path) == entry["sha256"]
 
 
-# --- workers ---------------------------------------------------------------------------------------
-
-_TICKS: mp.Queue | None = None
-
-
-def _init_worker(ticks, threads: int) -> None:
-    global _TICKS
-    _TICKS = ticks
-    import cv2
-    import open3d as o3d
-
-    o3d.utility.set_max_threads(threads)
-    cv2.setNumThreads(threads)
-
-
-def _run_job(args: tuple[ShardJob, RunConfig]) -> tuple[str, ShardStats]:
-    job, cfg = args
-    stats = label_range(job, cfg, tick=(lambda: _TICKS.put(1)) if _TICKS is not None else None)
-    return job.name, stats
+# --- making the shards -------------------------------------------------------------------------------
 
 
 @dataclass
@@ -193,9 +161,18 @@ class RunProgress:
 
 
 def run_jobs(
-    jobs: list[ShardJob], cfg: RunConfig, folder: OutputFolder, workers: int, progress: RunProgress
+    jobs: list[ShardJob],
+    cfg: RunConfig,
+    folder: OutputFolder,
+    workers: int,
+    progress: RunProgress,
+    ray: str | None = None,
 ) -> dict[str, ShardStats]:
-    """Make every unfinished shard; returns the stats of every shard (finished ones from the manifest)."""
+    """Make every unfinished shard; returns the stats of every shard (finished ones from the manifest).
+
+    The shards are labelled in pieces by workers local processes, or by Ray tasks on the cluster at
+    ray; this process alone writes shards and manifest.
+    """
     digest = config_hash(cfg)
     manifest = folder.manifest()
     shards = manifest["shards"]
@@ -212,53 +189,62 @@ def run_jobs(
             todo.append(job)
     folder.save_manifest(manifest)
 
-    def finished(name: str, stats: ShardStats) -> None:
-        job = next(j for j in todo if j.name == name)
-        shards[name] = {
+    def finished(job: ShardJob, result: PieceResult) -> None:
+        payload = result.payload
+        if payload is None:
+            payload = encode_shard(result.records, result.info, cfg.format, cfg.image_codec)
+        write_payload(job.path, payload)
+        shards[job.name] = {
             "config_hash": digest,
             "code_version": __version__,
-            "records": stats.pairs,
+            "records": result.stats.pairs,
             "bytes": job.path.stat().st_size,
             "sha256": file_digest(job.path),
             "sequence": job.sequence,
             "first": job.first,
             "last": job.last,
-            "stats": stats.to_dict(),
+            "stats": result.stats.to_dict(),
         }
         folder.save_manifest(manifest)
-        results[name] = stats
+        results[job.name] = result.stats
 
-    if workers <= 1 or len(todo) <= 1:
-        _init_worker(None, 1)  # one thread per labelling process keeps the results bit-reproducible
-        for job in todo:
-            finished(job.name, label_range(job, cfg, tick=lambda: progress.on_pairs(1)))
-        return results
-    ctx = mp.get_context("spawn")
-    ticks = ctx.Queue()
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(ticks, 1)) as pool:
-        pending = pool.imap_unordered(_run_job, [(job, cfg) for job in todo])
-        done = 0
-        while done < len(todo):
-            _drain(ticks, progress)
-            try:
-                name, stats = pending.next(timeout=0.2)
-            except mp.TimeoutError:
-                continue
-            finished(name, stats)
-            done += 1
-        _drain(ticks, progress)
+    if todo:
+        with _pool(todo, cfg, workers, ray, progress) as pool:
+            make_shards(todo, pool, finished)
     return results
 
 
-def _drain(ticks, progress: RunProgress) -> None:
-    n = 0
-    while True:
-        try:
-            n += ticks.get_nowait()
-        except queue.Empty:
-            break
-    if n:
-        progress.on_pairs(n)
+def _pool(todo: list[ShardJob], cfg: RunConfig, workers: int, ray: str | None, progress: RunProgress):
+    """Ray tasks, local processes (no more than there are pieces), or this process when one piece is all."""
+    if ray is not None:
+        from labelgen.ray_workers import RayPool
+
+        return RayPool(ray, cfg, progress.on_pairs)
+    pieces = len(plan_pieces(todo, workers))
+    if workers > 1 and pieces > 1:
+        return ProcessPool(min(workers, pieces), cfg, progress.on_pairs)
+    return InlinePool(cfg, progress.on_pairs)
+
+
+def make_shards(todo: list[ShardJob], pool, finished: Callable[[ShardJob, PieceResult], None]) -> None:
+    """Label the shards in pieces planned for the pool's workers; finished(job, result) gets each
+    shard, in the order they are complete."""
+    pieces = plan_pieces(todo, pool.workers)
+    assemblies = {
+        job.name: ShardAssembly(job, sorted((p for p in pieces if p.shard is job), key=lambda p: p.first))
+        for job in todo
+    }
+    for piece in pieces:
+        pool.submit(piece)
+    waiting = len(assemblies)
+    while waiting:
+        for result in pool.finished():
+            assembly = assemblies[result.piece.shard.name]
+            for piece in assembly.add(result):
+                pool.submit(piece)
+            if assembly.done:
+                finished(assembly.shard, assembly.result())
+                waiting -= 1
 
 
 # --- the entry point -----------------------------------------------------------------------------------
@@ -285,12 +271,16 @@ def label_dataset(
     config: RunConfig | None = None,
     workers: int = 1,
     progress: RunProgress | None = None,
+    ray: str | None = None,
 ) -> RunSummary:
     """Label sequences of one dataset into shards under out (a rerun skips finished shards).
 
     dataset: a reader name (labelgen.readers.READERS); sequences: the reader's sequence keys (None: all
     it finds under root); reader_options: keyword arguments of the reader (e.g. KITTI raw_root);
-    config: the labelling config (None: the defaults); workers: labelling processes.
+    config: the labelling config (None: the defaults); workers: labelling processes; ray: run the
+    labelling as tasks on the Ray cluster at this address ('auto' or the head's HOST:PORT) instead,
+    with as many at a time as it has CPUs (workers does not apply). Every node must see root (and the
+    reader's folders) at the same path; only this process writes into out.
     """
     cfg = config if config is not None else load_config()
     reader_options = dict(reader_options or {})
@@ -298,14 +288,16 @@ def label_dataset(
     root, out = Path(root), Path(out)
     names = list(sequences) if sequences else reader_class(dataset).sequences(root)
     readers = {name: open_sequence(dataset, root, name, **reader_options, colour=cfg.colour) for name in names}
+    # the jobs name folders by absolute paths: a worker on another machine opens them
+    where = {k: v.resolve() if isinstance(v, Path) else v for k, v in reader_options.items()}
     jobs = {
-        name: plan_shards(dataset, root, name, reader_options, len(r), out, cfg, name=r.sequence)
+        name: plan_shards(dataset, root.resolve(), name, where, len(r), out, cfg, name=r.sequence)
         for name, r in readers.items()
     }
     progress.on_start(sum(job.last - job.first + 1 for js in jobs.values() for job in js))
     with OutputFolder(out) as folder:
         folder.save_config(cfg, _provenance(dataset, root, names, readers, reader_options))
-        stats = run_jobs([j for js in jobs.values() for j in js], cfg, folder, workers, progress)
+        stats = run_jobs([j for js in jobs.values() for j in js], cfg, folder, workers, progress, ray=ray)
     rows = [sequence_summary(readers[name].sequence, [stats[j.name] for j in jobs[name]]) for name in names]
     imu = {r.sequence: r.imu_status for r in readers.values()}
     return RunSummary(out=out, rows=rows, imu_status=imu, skipped=list(progress.skipped))

@@ -1,14 +1,19 @@
-"""Turn pipeline results into shard records, and label one shard's range of pairs.
+"""Turn pipeline results into shard records, and label one shard or a pair range of it (a piece).
 
 A record (labelgen.shards.PairLabel) carries the pair's labels at the
 training resolution, the two left images resized to it, the interval's IMU
 resampled to a fixed count (both ends included) and the ground-truth
 relative pose when the dataset has one.
+
+A worker labels a :class:`PieceJob` and hands a :class:`PieceResult` back: the encoded shard when the
+piece is the whole shard, its records otherwise. It never writes files; the run's driver does
+(labelgen.run).
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -19,11 +24,12 @@ from labelgen.core import se3
 from labelgen.core.configtree import to_dict
 from labelgen.core.geometry import relative_pose
 from labelgen.errors import LabelgenError
-from labelgen.pipeline import PairResult, label_sequence
+from labelgen.pipeline import PairResult, accepted_motion, label_sequence
 from labelgen.readers import open_sequence
 from labelgen.readers.base import ImuSamples, StereoFrame
 from labelgen.readers.synthetic import SyntheticReader
-from labelgen.shards import PairLabel, ShardInfo, write_shard
+from labelgen.shards import PairLabel, ShardInfo, encode_shard
+from labelgen.shards.api import write_atomically
 from labelgen.stages.flow import resize_labels
 
 
@@ -131,19 +137,110 @@ def _flow_epe(reader, prev: StereoFrame, res: PairResult) -> float | None:
     return float(np.linalg.norm(res.flow - g_flow, axis=-1)[both].mean()) if both.any() else None
 
 
-def label_range(job, cfg: RunConfig, tick=None) -> ShardStats:
-    """Label pairs job.first..job.last of one sequence and write them as one shard."""
+@dataclass(frozen=True)
+class ShardJob:
+    """One shard to make: pairs (k-1, k) for first <= k <= last of one sequence."""
+
+    dataset: str
+    root: str
+    sequence: str
+    reader_options: dict
+    first: int
+    last: int
+    path: Path
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+
+@dataclass(frozen=True, eq=False)
+class PieceJob:
+    """Pairs first..last of one shard: the whole shard, or a pair range of it that the run's driver
+    assembles with the others in order (labelgen.pieces).
+
+    The labelling starts warmup pairs before first, from the motion state previous_T (the accepted
+    motion before that pair, None as at the shard's first pair): warm-up pairs make no records, they
+    only bring the chain of accepted motions up to first. redo: a range labelled again from the
+    shard's exact state (its pairs were counted by the progress report already).
+    """
+
+    shard: ShardJob
+    first: int
+    last: int
+    warmup: int = 0
+    previous_T: np.ndarray | None = None
+    redo: bool = False
+
+    @property
+    def pairs(self) -> int:
+        return self.last - self.first + 1
+
+    @property
+    def whole_shard(self) -> bool:
+        """Labelled exactly as the shard itself: from its first pair, without a state, to its last."""
+        shard = self.shard
+        return self.previous_T is None and (self.first, self.last, self.warmup) == (shard.first, shard.last, 0)
+
+
+@dataclass(eq=False)
+class PieceResult:
+    """What a labelled piece hands back to the driver (which alone writes files).
+
+    start_state: the accepted motion (4, 4) before pair first as this piece's own chain reached it
+    (None: none). A whole shard comes back encoded: payload holds the shard's bytes and stats its
+    figures; any other piece brings its records, their flow EPE (None without truth) and the shard
+    metadata of its range. code_version: the labelgen version of the process that labelled it.
+    """
+
+    piece: PieceJob
+    start_state: np.ndarray | None
+    info: ShardInfo
+    records: list[PairLabel] = field(default_factory=list)
+    epes: list[float | None] = field(default_factory=list)
+    payload: bytes | None = None
+    stats: ShardStats | None = None
+    code_version: str = __version__
+
+
+def label_piece(piece: PieceJob, cfg: RunConfig, tick=None) -> PieceResult:
+    """Label the piece's pairs (after its warm-up); tick() after each record. A whole shard is encoded."""
+    job = piece.shard
     reader = open_sequence(job.dataset, job.root, job.sequence, **job.reader_options, colour=cfg.colour)
-    records, stats = [], ShardStats()
-    for prev, cur, res in label_sequence(reader, cfg.labels, start=job.first - 1, stop=job.last + 1):
-        record = to_record(prev, cur, res, cfg)
-        records.append(record)
-        stats.add(record, _flow_epe(reader, prev, res))
+    start = piece.first - 1 - piece.warmup
+    state, start_state, records, epes = piece.previous_T, None, [], []
+    for prev, cur, res in label_sequence(reader, cfg.labels, start=start, stop=piece.last + 1, previous_T=state):
+        if cur.index == piece.first:
+            start_state = state
+        state = accepted_motion(state, res)
+        if cur.index < piece.first:  # a warm-up pair
+            continue
+        records.append(to_record(prev, cur, res, cfg))
+        epes.append(_flow_epe(reader, prev, res))
         if tick is not None:
             tick()
+    info = shard_info(reader, cfg, piece.first, piece.last, len(records))
+    result = PieceResult(piece, start_state, info, records, epes)
+    if piece.whole_shard:
+        result.payload, result.stats = encode_shard(records, info, cfg.format, cfg.image_codec), shard_stats(result)
+        result.records, result.epes = [], []
+    return result
+
+
+def shard_stats(*pieces: PieceResult) -> ShardStats:
+    """The figures of a shard from the records of its pieces, added in pair order."""
+    stats = ShardStats()
+    for piece in pieces:
+        for record, epe in zip(piece.records, piece.epes, strict=True):
+            stats.add(record, epe)
+    return stats
+
+
+def shard_info(reader, cfg: RunConfig, first: int, last: int, records: int) -> ShardInfo:
+    """The metadata of a shard of pairs first..last of the reader's sequence."""
     size = reader.image_size
     train = (cfg.labels.flow.width, cfg.labels.flow.height)
-    info = ShardInfo(
+    return ShardInfo(
         schema_version=1,
         code_version=__version__,
         config=to_dict(cfg),
@@ -155,15 +252,16 @@ def label_range(job, cfg: RunConfig, tick=None) -> ShardStats:
         },
         dataset=reader.dataset,
         sequence=reader.sequence,
-        first=job.first,
-        last=job.last,
-        records=len(records),
+        first=first,
+        last=last,
+        records=records,
         format=cfg.format,
     )
+
+
+def write_payload(path: Path, payload: bytes) -> None:
+    """Write a shard's bytes atomically; LabelgenError naming the shard when the system refuses."""
     try:
-        write_shard(job.path, records, info, fmt=cfg.format, image_codec=cfg.image_codec)
+        write_atomically(path, lambda f: f.write(payload))
     except OSError as exc:  # a full disk, a file size limit, a folder made read-only meanwhile
-        raise LabelgenError(
-            f"cannot write the shard ({exc.strerror or exc}); no partial file is left", job.path
-        ) from None
-    return stats
+        raise LabelgenError(f"cannot write the shard ({exc.strerror or exc}); no partial file is left", path) from None

@@ -11,7 +11,16 @@ opens in Foxglove with image, flow-preview and pose topics, see
 This package is imported by the trainer: it must never import torch or open3d.
 """
 
-from labelgen.shards.api import SUFFIXES, find_shards, iter_records, read_info, shard_files, verify_shard, write_shard
+from labelgen.shards.api import (
+    SUFFIXES,
+    encode_shard,
+    find_shards,
+    iter_records,
+    read_info,
+    shard_files,
+    verify_shard,
+    write_shard,
+)
 from labelgen.shards.preview import flow_to_rgb
 from labelgen.shards.record import SCHEMA_VERSION, PairLabel, ShardInfo
 
@@ -20,6 +29,7 @@ __all__ = [
     "SUFFIXES",
     "PairLabel",
     "ShardInfo",
+    "encode_shard",
     "find_shards",
     "flow_to_rgb",
     "iter_records",

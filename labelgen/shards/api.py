@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import logging
 import os
 from collections.abc import Callable, Iterator, Sequence
@@ -81,14 +82,29 @@ def write_shard(
     it was and raises the OSError.
     """
     path = Path(path)
-    module = _module(fmt, path.suffix)
+    module = _writer(records, info, fmt, image_codec, path.suffix, str(path))
+    write_atomically(path, lambda f: module.write(f, records, info, image_codec))
+
+
+def encode_shard(records: Sequence[PairLabel], info: ShardInfo, fmt: str = "mcap", image_codec: str = "raw") -> bytes:
+    """The bytes of the shard write_shard would write, for a process that leaves the writing to another
+    (a labelling worker hands them to the run's driver). Invalid input raises ValueError as there."""
+    module = _writer(records, info, fmt, image_codec, f".{fmt}", f"{info.sequence} {info.first}-{info.last}")
+    stream = io.BytesIO()
+    module.write(stream, records, info, image_codec)
+    return stream.getvalue()
+
+
+def _writer(records: Sequence[PairLabel], info: ShardInfo, fmt: str, image_codec: str, suffix: str, name: str):
+    """The format module that writes these records; ValueError naming the shard when they do not fit info."""
+    module = _module(fmt, suffix)
     if image_codec not in IMAGE_CODECS:
         raise ValueError(f"image_codec must be one of {', '.join(IMAGE_CODECS)}, found {image_codec!r}")
     problems = shard_problems(records, info, fmt)
     if problems:
         more = f"; and {len(problems) - 5} more" if len(problems) > 5 else ""
-        raise ValueError(f"cannot write shard {path}: {'; '.join(problems[:5])}{more}")
-    write_atomically(path, lambda f: module.write(f, records, info, image_codec))
+        raise ValueError(f"cannot write shard {name}: {'; '.join(problems[:5])}{more}")
+    return module
 
 
 def write_atomically(path: Path, write: Callable[[IO], object], binary: bool = True) -> None:

@@ -1,0 +1,107 @@
+"""Work below the shard: cut shards into pair ranges (pieces) that keep every worker busy, and
+assemble a shard from its pieces in order, byte-identical to labelling it in one go.
+
+A shard's pairs depend on what came before them only through the accepted
+motion (labelgen.pipeline.accepted_motion), which seeds each pair's guess and
+jump check. A piece that starts inside a shard cannot know that state before
+the pieces ahead of it are done, so it labels WARMUP_PAIRS pairs before its
+range from no state, and reports the state it reached. The driver, walking the
+shard's pieces in order, knows the true state: when the two are equal (bit for
+bit), every pair of the piece is what one pass over the shard would give, as
+the labelling is deterministic with one thread; when they differ (a warm-up
+pair rejected by the gate, or PnP failed on it), the piece is labelled again
+from the true state. Either way the shard's records are those of one pass.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from labelgen.pipeline import accepted_motion
+from labelgen.shard_job import PieceJob, PieceResult, ShardJob, shard_stats
+
+log = logging.getLogger(__name__)
+
+WARMUP_PAIRS = 1  # pairs a piece labels before its range to reach the shard's motion state
+PIECES_PER_WORKER = 2  # pieces planned per worker when shards alone would leave workers idle
+MIN_PIECE_PAIRS = 10  # no piece shorter (a piece costs a warm-up pair and one frame's geometry more)
+
+
+def plan_pieces(shards: list[ShardJob], workers: int) -> list[PieceJob]:
+    """The pieces of the shards to make, longest first (the order to hand them out in).
+
+    With one worker, or shards enough that each is at most 1 / (PIECES_PER_WORKER x workers) of the
+    pairs, every shard is one piece; a longer shard is cut into near-equal pieces of at least
+    MIN_PIECE_PAIRS pairs.
+    """
+    total = sum(job.last - job.first + 1 for job in shards)
+    longest = max(MIN_PIECE_PAIRS, math.ceil(total / (PIECES_PER_WORKER * max(workers, 1))))
+    pieces = []
+    for job in shards:
+        n = job.last - job.first + 1
+        count = 1 if workers <= 1 else math.ceil(n / longest)
+        starts = [job.first + round(i * n / count) for i in range(count)] + [job.last + 1]
+        for first, end in zip(starts, starts[1:], strict=False):
+            pieces.append(PieceJob(job, first, end - 1, warmup=min(WARMUP_PAIRS, first - job.first)))
+    return sorted(pieces, key=lambda p: -p.pairs)
+
+
+def same_state(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    """Whether two motion states are the same, bit for bit (both None: no motion yet)."""
+    if a is None or b is None:
+        return a is None and b is None
+    return bool(np.array_equal(a, b))
+
+
+@dataclass
+class ShardAssembly:
+    """The pieces of one shard, checked in pair order as they come back.
+
+    add() takes a piece's result and returns the pieces to label again; done is set once every
+    piece of the shard has been accepted, and then result() gives what the driver writes.
+    """
+
+    shard: ShardJob
+    pieces: list[PieceJob]
+    _results: dict[int, PieceResult] = field(default_factory=dict)
+    _accepted: list[PieceResult] = field(default_factory=list)
+    _state: np.ndarray | None = None  # the shard's motion state after the accepted pieces
+    redone: int = 0
+
+    @property
+    def done(self) -> bool:
+        return len(self._accepted) == len(self.pieces)
+
+    def add(self, result: PieceResult) -> list[PieceJob]:
+        self._results[result.piece.first] = result
+        while not self.done:
+            piece = self.pieces[len(self._accepted)]
+            result = self._results.pop(piece.first, None)
+            if result is None:
+                return []
+            if not same_state(result.start_state, self._state):
+                self.redone += 1
+                log.debug(
+                    "%s pairs %d-%d: the warm-up did not reach the shard's motion state; labelling them again from it",
+                    self.shard.name, piece.first, piece.last,
+                )  # fmt: skip
+                return [PieceJob(self.shard, piece.first, piece.last, previous_T=self._state, redo=True)]
+            for record in result.records:
+                self._state = accepted_motion(self._state, record)
+            self._accepted.append(result)
+        return []
+
+    def result(self) -> PieceResult:
+        """The shard as one piece: encoded already when a worker labelled it whole, else its records."""
+        assert self.done
+        if len(self._accepted) == 1 and self._accepted[0].payload is not None:
+            return self._accepted[0]
+        records = [r for piece in self._accepted for r in piece.records]
+        epes = [e for piece in self._accepted for e in piece.epes]
+        info = replace(self._accepted[0].info, last=self.shard.last, records=len(records))
+        whole = PieceJob(self.shard, self.shard.first, self.shard.last)
+        return PieceResult(whole, None, info, records, epes, stats=shard_stats(*self._accepted))

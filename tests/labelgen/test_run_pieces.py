@@ -1,0 +1,126 @@
+"""Work below the shard: pair ranges planned for the workers and assembled in order give the bytes and
+figures of labelling each shard in one pass, whatever order the ranges finish in, and a range whose
+warm-up misses the shard's motion state is labelled again from it."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import pytest
+
+from labelgen import pieces, run
+from labelgen.config import load_config
+from labelgen.run import RunProgress, label_dataset
+from labelgen.shard_job import ShardJob, label_piece
+from labelgen.synth.config import SynthConfig
+from labelgen.synth.sequence import render_sequence
+from labelgen.workers import InlinePool
+
+SIZE = {"labels.flow.width": 320, "labels.flow.height": 96}
+# Pair 1 accepted, every later one rejected by the jump check against it: the shard's motion state stays
+# pair 1's, which no warm-up from no state reaches (its pair is accepted, as nothing came before it).
+STUCK = {"labels.registration.min_fitness": 0.1, "labels.registration.max_translation_jump": 1e-4}
+MISSED = "the warm-up did not reach the shard's motion state"
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("pieces")
+    cfg = SynthConfig.preset(
+        "kitti", frames=7, width=496, height=150, fx=287.5, fy=287.5, cx=242.9, cy=74.1, moving=2, seed=9
+    )
+    render_sequence(cfg, root / "s")
+    return root
+
+
+def shard_job(first: int, last: int, name: str = "s") -> ShardJob:
+    return ShardJob("synthetic", "/data", name, {}, first, last, Path(f"/out/{name}_{first}-{last}.mcap"))
+
+
+def output(folder: Path) -> tuple[dict[str, bytes], dict]:
+    """The shards' bytes and the manifest's entries."""
+    shards = {p.name: p.read_bytes() for p in sorted(folder.glob("*.mcap"))}
+    return shards, json.loads((folder / "manifest.json").read_text())["shards"]
+
+
+@pytest.fixture(scope="module")
+def one_pass(data, tmp_path_factory):
+    """-j 1 outputs (each shard labelled in one pass) for the configs the tests use, made once."""
+    made = {}
+
+    def get(**overrides):
+        key = tuple(sorted(overrides.items()))
+        if key not in made:
+            out = tmp_path_factory.mktemp("one-pass")
+            label_dataset("synthetic", data, out, config=load_config(None, {**SIZE, **overrides}), workers=1)
+            made[key] = output(out)
+        return made[key]
+
+    return get
+
+
+def test_plan_keeps_shards_whole_with_one_worker_and_cuts_them_for_more():
+    jobs = [shard_job(1, 100), shard_job(101, 140)]
+    assert [(p.first, p.last, p.warmup) for p in pieces.plan_pieces(jobs, 1)] == [(1, 100, 0), (101, 140, 0)]
+    assert all(p.whole_shard for p in pieces.plan_pieces(jobs, 1))
+    # 140 pairs, 2 workers: pieces of at most 35 pairs, near-equal within each shard, longest first
+    planned = pieces.plan_pieces(jobs, 2)
+    assert [p.pairs for p in planned] == sorted((p.pairs for p in planned), reverse=True)
+    by_shard = {job.name: sorted((p for p in planned if p.shard is job), key=lambda p: p.first) for job in jobs}
+    for job, cut in zip(jobs, by_shard.values(), strict=True):
+        assert cut[0].first == job.first and cut[-1].last == job.last
+        assert all(a.last + 1 == b.first for a, b in zip(cut, cut[1:], strict=False))
+        assert max(p.pairs for p in cut) <= 35 and max(p.pairs for p in cut) - min(p.pairs for p in cut) <= 1
+        assert [p.warmup for p in cut] == [0] + [pieces.WARMUP_PAIRS] * (len(cut) - 1)
+    assert len(by_shard[jobs[0].name]) == 3 and len(by_shard[jobs[1].name]) == 2
+    # many shards already keep the workers busy: none is cut; no piece is cut below MIN_PIECE_PAIRS
+    many = [shard_job(1 + 100 * i, 100 * (i + 1)) for i in range(8)]
+    assert len(pieces.plan_pieces(many, 2)) == 8
+    assert min(p.pairs for p in pieces.plan_pieces([shard_job(1, 30)], 8)) >= pieces.MIN_PIECE_PAIRS
+
+
+class LastFirstPool(InlinePool):
+    """Labels in this process, but hands back the most recently submitted piece first, as a pool whose
+    early pieces are slow would, and claims `workers` workers for the plan."""
+
+    def __init__(self, cfg, on_pairs, workers: int):
+        super().__init__(cfg, on_pairs)
+        self.workers = workers
+
+    def finished(self):
+        if not self._todo:
+            return []
+        piece = self._todo.pop()
+        return [label_piece(piece, self._cfg, tick=None if piece.redo else lambda: self._on_pairs(1))]
+
+
+@pytest.mark.parametrize(("overrides", "redone"), [({}, None), (STUCK, 2)])
+def test_pieces_finishing_in_any_order_give_the_one_pass_shards(
+    data, tmp_path, monkeypatch, caplog, one_pass, overrides, redone
+):
+    """6 pairs in one shard cut into 3 pieces, handed back last first."""
+    monkeypatch.setattr(pieces, "MIN_PIECE_PAIRS", 1)
+    monkeypatch.setattr(run, "_pool", lambda todo, cfg, workers, ray, run: LastFirstPool(cfg, run.on_pairs, 2))
+    cfg = load_config(None, {**SIZE, **overrides})
+    counted = []
+    with caplog.at_level(logging.DEBUG, logger="labelgen.pieces"):
+        label_dataset("synthetic", data, tmp_path, config=cfg, workers=2, progress=RunProgress(on_pairs=counted.append))
+    assert output(tmp_path) == one_pass(**overrides)
+    assert sum(counted) == 6  # warm-up pairs and pairs labelled again are not counted twice
+    if redone is not None:
+        assert caplog.text.count(MISSED) == redone
+
+
+def test_j2_on_one_shard_uses_both_workers_and_relabels_a_missed_state(data, tmp_path, monkeypatch, one_pass, caplog):
+    monkeypatch.setattr(pieces, "MIN_PIECE_PAIRS", 3)  # two pieces of 3 pairs in worker processes
+    counted = []
+    with caplog.at_level(logging.DEBUG, logger="labelgen.pieces"):
+        label_dataset(
+            "synthetic", data, tmp_path, config=load_config(None, {**SIZE, **STUCK}), workers=2,
+            progress=RunProgress(on_pairs=counted.append),
+        )  # fmt: skip
+    assert output(tmp_path) == one_pass(**STUCK)
+    assert f"s_000001-000006.mcap pairs 4-6: {MISSED}" in caplog.text
+    assert sum(counted) == 6
