@@ -23,7 +23,7 @@ $(PY):
 
 $(VENV)/.installed: pyproject.toml | $(PY) $(VENV)/.system-deps
 	$(PY) -m pip install --quiet "$(TORCH_SPEC)"
-	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -m pip install --quiet -e ".[dev,ray]"
 	@touch $@
 
 setup: $(VENV)/.installed

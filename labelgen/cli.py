@@ -107,6 +107,7 @@ def _label(dataset: str, root: Path, reader_options: dict, options: dict) -> Non
             config=cfg,
             workers=options["workers"],
             progress=RunProgress(on_start=bar.start, on_pairs=bar.update),
+            ray=options["ray_address"],
         )
     if summary.skipped:
         click.echo(f"skipped {len(summary.skipped)} finished shard(s) with the same config")

@@ -131,6 +131,16 @@ def label_options(fn):
         click.option("--device", default=None, help="Torch device for PSMNet: cpu or cuda [cpu]."),
         click.option("--registration", default=None, help="ICP backend: o3d-point-to-plane, o3d-gicp or kiss-icp."),
         click.option("--guess", default=None, help="Initial guess: identity, constant-velocity, gyro or pnp."),
+        click.option(
+            "--ray",
+            "ray_address",
+            default=None,
+            metavar="auto|HOST:PORT",
+            help="Label on a running Ray cluster instead of local workers: 'auto' (the cluster of this machine) "
+            "or its head's address; one task per CPU of the cluster (-j does not apply). Every node must see "
+            "--root (and --raw-root) at the same path; only this process writes --out. Needs pip install "
+            "'deepvio[ray]'.",
+        ),
     ]
     return _apply(options, fn)
 
