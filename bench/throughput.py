@@ -1,13 +1,25 @@
-"""Benchmark: labelling throughput at KITTI resolution (-j 1 vs -j 2) and shard streaming speed.
+"""Benchmark: labelling throughput at KITTI resolution, parallel efficiency, Ray overhead, shard streaming.
 
-Targets (2-core machine, default settings): >= 6 pairs/s with -j 2, parallel
-efficiency (pairs/s at -j 2 / -j 1) >= 0.8 x 2; >= 300 pairs/s decoded on
-one core for both shard formats. Prints MB per pair on disk for both.
+Labelling runs go through ``label_dataset``, the CLI's entry point (config.json and manifest included),
+on 1226x370 grey sequences (the size and intrinsics of KITTI 04-10), default settings (shards of 100
+pairs, so each sequence here is one shard), one thread per worker:
+
+* one sequence of 40 pairs (KITTI odometry layout with raw oxts) at -j 1 and -j 2, and a run over
+  three sequences of 30 pairs (the synthetic reader) at -j 1 and -j 2: parallel efficiency =
+  rate(-j 2) / rate(-j 1) / 2, target >= 0.85 for both;
+* the 40 pairs on a local 2-node Ray cluster (``ray start`` twice, one CPU each) against -j 2 on this
+  machine: rate ratio Ray / -j 2, target >= 0.90 (Ray overhead under 10 %); left out, saying so,
+  when ray is not installed.
+
+The runs of a round alternate and the figures are medians over --repeats rounds, so a load that other
+processes put on the machine weighs on the compared runs alike. Then shard streaming: records/s decoded
+on one core for both formats (target >= 300) and MB per pair on disk.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import statistics
 import tempfile
 import time
@@ -17,22 +29,40 @@ from labelgen.config import load_config
 from labelgen.run import label_dataset
 from labelgen.shards import find_shards, iter_records
 from labelgen.synth.config import SynthConfig
-from labelgen.synth.sequence import render_sequence
+from labelgen.synth.sequence import already_rendered, render_sequence
 
 ROOT = Path(__file__).resolve().parent.parent
+DATA = ROOT / "datasets" / "synthetic" / "bench_throughput"
+# KITTI odometry 04-10: 1226x370, P0 of sequence 04
+KITTI_1226 = {"width": 1226, "height": 370, "fx": 707.0912, "fy": 707.0912, "cx": 601.8873, "cy": 183.1104}
+THREE = ("street_a", "street_b", "street_c")
 
 
-def label_rate(data: Path, out: Path, workers: int, fmt: str, shard_size: int, image_codec: str | None = None) -> float:
-    """pairs/s of labelling the rendered sequence through the KITTI reader (as real KITTI would be:
-    odometry layout plus raw oxts IMU, no synthetic ground truth to score)."""
-    cfg = load_config(None, {"format": fmt, "shard_size": shard_size, "image_codec": image_codec})
+def render(pairs: int, three_pairs: int) -> None:
+    """The 40-pair sequence (kitti/) and the three of the 3-sequence run (streets/), rendered once."""
+    wanted = {DATA / "kitti": (pairs, 3)} | {DATA / "streets" / n: (three_pairs, 5 + i) for i, n in enumerate(THREE)}
+    for folder, (n, seed) in wanted.items():
+        cfg = SynthConfig.preset("kitti", frames=n + 1, seed=seed, **KITTI_1226)
+        if not already_rendered(folder, cfg):
+            print(f"rendering {folder.name}: {n + 1} frames at 1226x370 ...", flush=True)
+            render_sequence(cfg, folder, workers=2)
+
+
+def run_seconds(kind: str, out: Path, workers: int = 1, ray: str | None = None, **overrides) -> tuple[float, int]:
+    """(seconds, pairs) of one labelling run: kind 'one' (the KITTI-layout sequence) or 'three'."""
+    cfg = load_config(None, overrides)
     start = time.perf_counter()
-    summary = label_dataset(
-        "kitti", data / "s", out, sequences=["00"], reader_options={"raw_root": data / "s" / "raw"}, config=cfg,
-        workers=workers,
-    )  # fmt: skip
+    if kind == "one":
+        data = DATA / "kitti"
+        summary = label_dataset(
+            "kitti", data, out, sequences=["00"], reader_options={"raw_root": data / "raw"}, config=cfg,
+            workers=workers, ray=ray,
+        )  # fmt: skip
+    else:
+        summary = label_dataset("synthetic", DATA / "streets", out, sequences=list(THREE), config=cfg, workers=workers)
     seconds = time.perf_counter() - start
-    return summary.rows[0]["pairs"] / seconds
+    assert not summary.skipped and (out / "config.json").is_file()
+    return seconds, sum(row["pairs"] for row in summary.rows)
 
 
 def stream_rate(folder: Path) -> tuple[float, float]:
@@ -49,31 +79,60 @@ def stream_rate(folder: Path) -> tuple[float, float]:
     return statistics.median(rates), size / n / 1e6
 
 
+def rounds(tmp: Path, repeats: int, ray: str | None) -> dict[str, list[float]]:
+    """Seconds of each run over the rounds; the runs of a round alternate."""
+    runs = {"one j1": ("one", 1), "one j2": ("one", 2), "three j1": ("three", 1), "three j2": ("three", 2)}
+    seconds: dict[str, list[float]] = {name: [] for name in runs} | ({"one ray": []} if ray else {})
+    for r in range(repeats):
+        for name, (kind, workers) in runs.items():
+            seconds[name].append(run_seconds(kind, tmp / f"{name}-{r}".replace(" ", "-"), workers)[0])
+        if ray:
+            seconds["one ray"].append(run_seconds("one", tmp / f"ray-{r}", ray=ray)[0])
+        print(f"  round {r + 1}: " + ", ".join(f"{k} {v[-1]:.1f} s" for k, v in seconds.items()), flush=True)
+    return seconds
+
+
+def report(seconds: dict[str, list[float]], pairs: int, three_pairs: int) -> None:
+    n = {"one": pairs, "three": 3 * three_pairs}
+    for kind, label in (("one", f"one sequence, {pairs} pairs"), ("three", f"three sequences of {three_pairs}")):
+        j1, j2 = seconds[f"{kind} j1"], seconds[f"{kind} j2"]
+        efficiency = statistics.median(a / b / 2 for a, b in zip(j1, j2, strict=True))
+        verdict = "met" if efficiency >= 0.85 else "MISSED"
+        print(
+            f"  {label}: -j 1 {n[kind] / statistics.median(j1):.2f} pairs/s, -j 2 {n[kind] / statistics.median(j2):.2f}"
+            f" pairs/s; parallel efficiency {efficiency:.2f} (target >= 0.85: {verdict})"
+        )
+    if "one ray" in seconds:
+        ratio = statistics.median(a / b for a, b in zip(seconds["one j2"], seconds["one ray"], strict=True))
+        print(
+            f"  Ray, 2 local nodes of 1 CPU: {pairs / statistics.median(seconds['one ray']):.2f} pairs/s; rate against "
+            f"-j 2 {ratio:.2f} (target >= 0.90, Ray overhead < 10 %: {'met' if ratio >= 0.9 else 'MISSED'})"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--frames", type=int, default=61, help="frames of the KITTI-like sequence (pairs + 1)")
+    parser.add_argument("--pairs", type=int, default=40, help="pairs of the one-sequence run")
+    parser.add_argument("--three-pairs", type=int, default=30, help="pairs of each sequence of the 3-sequence run")
+    parser.add_argument("--repeats", type=int, default=3, help="rounds; figures are medians over them")
+    parser.add_argument("--no-ray", action="store_true", help="leave out the Ray comparison")
     args = parser.parse_args()
-    data = ROOT / "datasets" / "synthetic" / "bench_throughput"
-    cfg = SynthConfig.preset("kitti", frames=args.frames, seed=3)
-    if not (data / "s" / "meta.json").is_file():
-        render_sequence(cfg, data / "s", workers=2)
-    pairs = args.frames - 1
-    print(f"labelling {pairs} pairs at {cfg.width}x{cfg.height} (default settings, one thread per worker)")
+    render(args.pairs, args.three_pairs)
+    print(f"labelling at 1226x370, default settings, one thread per worker; medians of {args.repeats} rounds")
     with tempfile.TemporaryDirectory() as tmp:
-        rates = {}
-        for workers in (1, 2):
-            out = Path(tmp) / f"j{workers}"
-            rates[workers] = label_rate(data, out, workers, "mcap", shard_size=max(1, pairs // 4))
-            print(f"  -j {workers}: {rates[workers]:.2f} pairs/s")
-        efficiency = rates[2] / rates[1] / 2
-        print(
-            f"  parallel efficiency (j2 / j1 / 2): {efficiency:.2f}   target >= 0.8; -j 2 target >= 6 pairs/s: "
-            f"{'met' if rates[2] >= 6 else 'MISSED'}"
-        )
-        folders = {("mcap", "raw"): Path(tmp) / "j2"}  # the defaults
+        if args.no_ray or importlib.util.find_spec("ray") is None:
+            print("  (Ray left out: " + ("--no-ray)" if args.no_ray else "ray is not installed, pip install '.[ray]')"))
+            seconds = rounds(Path(tmp), args.repeats, None)
+        else:
+            from labelgen.ray_workers import LocalCluster
+
+            with LocalCluster(2) as cluster:
+                seconds = rounds(Path(tmp), args.repeats, cluster.address)
+        report(seconds, args.pairs, args.three_pairs)
+        folders = {("mcap", "raw"): Path(tmp) / "one-j2-0"}  # the defaults
         for fmt, codec in (("mcap", "png"), ("npz", "raw"), ("npz", "png")):
             folders[fmt, codec] = Path(tmp) / f"{fmt}-{codec}"
-            label_rate(data, folders[fmt, codec], 2, fmt, max(1, pairs // 4), image_codec=codec)
+            run_seconds("one", folders[fmt, codec], 2, format=fmt, image_codec=codec)
         for (fmt, codec), folder in folders.items():
             rate, mb = stream_rate(folder)
             print(

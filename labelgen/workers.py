@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import queue
+import threading
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -66,45 +67,84 @@ def _label_in_worker(piece: PieceJob, cfg: RunConfig) -> PieceResult:
 
 
 class ProcessPool:
-    """workers local processes (spawned, so nothing of the driver's state leaks into them)."""
+    """workers labelling processes: this one, on a thread beside the dispatching one, and workers - 1
+    spawned ones (spawned, so nothing of this process's state leaks into them).
+
+    This process labels too, so that none of the N cores waits while a new process imports its
+    libraries (seconds). Pieces are handed out one per worker as workers come free.
+    """
 
     def __init__(self, workers: int, cfg: RunConfig, on_pairs: Callable[[int], None]):
+        assert workers >= 2
         self.workers = workers
         self._cfg, self._on_pairs = cfg, on_pairs
-        self._pending: set[Future] = set()
+        self._todo: list[PieceJob] = []
+        self._remote: set[Future] = set()
+        self._local: Future | None = None
 
     def __enter__(self) -> ProcessPool:
         ctx = mp.get_context("spawn")
         self._ticks = ctx.Queue()
+        self._local_ticks: queue.SimpleQueue = queue.SimpleQueue()
         self._executor = ProcessPoolExecutor(
-            self.workers, mp_context=ctx, initializer=_init_worker, initargs=(self._ticks,)
+            self.workers - 1, mp_context=ctx, initializer=_init_worker, initargs=(self._ticks,)
         )
+        set_threads(1)
         return self
 
     def __exit__(self, *exc) -> None:
+        self._todo.clear()
         self._executor.shutdown(wait=True, cancel_futures=True)
         self._drain()
 
     def submit(self, piece: PieceJob) -> None:
-        self._pending.add(self._executor.submit(_label_in_worker, piece, self._cfg))
+        self._todo.append(piece)
+        self._dispatch()
 
     def finished(self, timeout: float = 0.2) -> list[PieceResult]:
-        done, self._pending = wait(self._pending, timeout=timeout, return_when=FIRST_COMPLETED)
+        running = self._remote | ({self._local} if self._local is not None else set())
+        done, _ = wait(running, timeout=timeout, return_when=FIRST_COMPLETED)
+        self._remote -= done
+        if self._local in done:
+            self._local = None
         self._drain()
         try:
-            return [future.result() for future in done]
+            results = [future.result() for future in done]
         except BrokenProcessPool:
             raise LabelgenError(
                 "a labelling worker process died (killed, or out of memory); the finished shards are kept, "
                 "a rerun makes the others"
             ) from None
+        self._dispatch()
+        return results
+
+    def _dispatch(self) -> None:
+        while self._todo and len(self._remote) < self.workers - 1:
+            self._remote.add(self._executor.submit(_label_in_worker, self._todo.pop(0), self._cfg))
+        if self._todo and self._local is None:
+            self._local = self._label_here(self._todo.pop(0))
+
+    def _label_here(self, piece: PieceJob) -> Future:
+        """Label piece on a daemon thread of this process (an interrupted run need not wait for it)."""
+        future: Future = Future()
+        tick = None if piece.redo else lambda: self._local_ticks.put(1)
+
+        def run() -> None:
+            try:
+                future.set_result(label_piece(piece, self._cfg, tick=tick))
+            except BaseException as exc:  # handed to the dispatching thread, which raises it
+                future.set_exception(exc)
+
+        threading.Thread(target=run, name=f"labelgen {piece.shard.name}", daemon=True).start()
+        return future
 
     def _drain(self) -> None:
         n = 0
-        while True:
-            try:
-                n += self._ticks.get_nowait()
-            except queue.Empty:
-                break
+        for ticks in (self._ticks, self._local_ticks):
+            while True:
+                try:
+                    n += ticks.get_nowait()
+                except queue.Empty:
+                    break
         if n:
             self._on_pairs(n)
