@@ -21,6 +21,7 @@ from labelgen.shards import (
     PairLabel,
     ShardInfo,
     codec,
+    encode_shard,
     flow_to_rgb,
     iter_records,
     proto,
@@ -159,6 +160,15 @@ def test_equal_input_gives_identical_bytes(tmp_path, fmt):
     b = write(tmp_path, fmt, make_records(), name="b").read_bytes()
     assert a == b
     assert a != write(tmp_path, fmt, make_records(seed=1), name="c").read_bytes()
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_encoded_shard_is_the_written_file_and_checked_alike(tmp_path, fmt):
+    """A worker encodes, the run's driver writes the bytes: the same file as write_shard's."""
+    records = make_records()
+    assert encode_shard(records, make_info(records, fmt), fmt=fmt) == write(tmp_path, fmt, records).read_bytes()
+    with pytest.raises(ValueError, match="info.records is 2"):
+        encode_shard(records, dataclasses.replace(make_info(records, fmt), records=2), fmt=fmt)
 
 
 @pytest.mark.parametrize("keep", [0.999, 0.5, 0.02])
