@@ -131,6 +131,7 @@ class ProcessPool:
 
         def run() -> None:
             try:
+                set_threads(1)  # OpenMP's thread count is per thread: this one's too
                 future.set_result(label_piece(piece, self._cfg, tick=tick))
             except BaseException as exc:  # handed to the dispatching thread, which raises it
                 future.set_exception(exc)

@@ -1,0 +1,124 @@
+"""Profile: where one core's time goes when labelling KITTI-resolution pairs with the default settings.
+
+Renders (once) a 1226x370 grey synthetic sequence in the KITTI odometry layout (the size and
+intrinsics of KITTI 04-10) with the raw oxts IMU, labels it through ``label_dataset`` at ``-j 1``
+under cProfile (deterministic profiling: Python-heavy code is inflated a little, C++ calls in
+OpenCV and open3d are not), and prints
+
+* the wall time and ms per pair without the profiler (median and fastest of --repeats runs; other
+  processes on the machine slow single runs down) and with it,
+* the seconds per stage, read from the profile's cumulative times of the stage functions,
+* the top functions by cumulative time and by own (internal) time.
+
+    .venv/bin/python bench/profile_labelling.py                 # 40 pairs
+    .venv/bin/python bench/profile_labelling.py --pairs 20 --top 30 --save /tmp/label.prof
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import pstats
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from labelgen.run import label_dataset
+from labelgen.synth.config import SynthConfig
+from labelgen.synth.sequence import already_rendered, render_sequence
+
+ROOT = Path(__file__).resolve().parent.parent
+DATA = ROOT / "datasets" / "synthetic" / "bench_profile"
+# KITTI odometry 04-10: 1226x370, P0 of sequence 04
+KITTI_1226 = {"width": 1226, "height": 370, "fx": 707.0912, "fy": 707.0912, "cx": 601.8873, "cy": 183.1104}
+
+# stage -> the functions (file suffix, name) whose cumulative time is that stage's, and those inside
+# them that are counted as a stage of their own
+STAGES = {
+    "read (PNG, IMU)": ([("readers/kitti.py", "__getitem__")], []),
+    "disparity (SGBM)": ([("stages/disparity.py", "compute_disparity")], []),
+    "depth + cloud (band, back-projection, sampling, normals)": (
+        [("pipeline.py", "frame_geometry")],
+        [("stages/disparity.py", "compute_disparity")],
+    ),
+    "  of which cloud preparation (normals)": ([("stages/registration.py", "prepare_cloud")], []),
+    "guess (tracking + PnP)": ([("stages/guess.py", "initial_guess")], []),
+    "  of which feature tracking (LK)": ([("stages/guess.py", "track_features")], []),
+    "ICP (GICP)": ([("stages/registration.py", "register")], []),
+    "quality gate": ([("stages/registration.py", "quality_gate")], []),
+    "flow labels": ([("stages/flow.py", "flow_labels")], []),
+    "  of which rigid consistency checks": ([("stages/flow.py", "rigid_consistency")], []),
+    "record (resize images, IMU resampling)": ([("shard_job.py", "to_record")], []),
+    "shard encoding (MCAP, zstd, previews)": ([("shards/api.py", "encode_shard")], []),
+    "shard write (file, fsync, rename)": ([("shard_job.py", "write_payload")], []),
+}
+
+
+def sequence(frames: int) -> Path:
+    """The rendered KITTI-layout sequence (odometry folder s/, raw oxts under s/raw)."""
+    cfg = SynthConfig.preset("kitti", frames=frames, seed=3, **KITTI_1226)
+    folder = DATA / "s"
+    if not already_rendered(folder, cfg):
+        print(f"rendering {frames} frames at {cfg.width}x{cfg.height} ...", flush=True)
+        render_sequence(cfg, folder, workers=1)
+    return folder
+
+
+def label_once(data: Path, out: Path) -> float:
+    """Seconds of one -j 1 run through the library entry point (default config, KITTI reader + oxts)."""
+    start = time.perf_counter()
+    label_dataset("kitti", data, out, sequences=["00"], reader_options={"raw_root": data / "raw"}, workers=1)
+    return time.perf_counter() - start
+
+
+def stage_seconds(stats: pstats.Stats) -> dict[str, float]:
+    """Cumulative seconds of each stage's functions in the profile, less the stages inside them."""
+    table = stats.stats  # (file, line, name) -> (calls, primitive calls, tottime, cumtime, callers)
+
+    def cumulative(functions: list[tuple[str, str]]) -> float:
+        return sum(
+            row[3] for (file, _line, name), row in table.items() for suffix, fn in functions
+            if name == fn and file.endswith(suffix)
+        )  # fmt: skip
+
+    return {stage: cumulative(add) - cumulative(less) for stage, (add, less) in STAGES.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--pairs", type=int, default=40, help="frame pairs to label (frames = pairs + 1)")
+    parser.add_argument("--top", type=int, default=25, help="rows of each function table")
+    parser.add_argument("--repeats", type=int, default=3, help="runs without the profiler (median and fastest)")
+    parser.add_argument("--save", type=Path, default=None, help="also write the raw profile here (pstats format)")
+    args = parser.parse_args()
+    data = sequence(args.pairs + 1)
+    with tempfile.TemporaryDirectory() as tmp:
+        plain = [label_once(data, Path(tmp) / f"plain{i}") for i in range(args.repeats)]
+        profiler = cProfile.Profile()
+        profiler.enable()
+        profiled = label_once(data, Path(tmp) / "profiled")
+        profiler.disable()
+    n, best, median = args.pairs, min(plain), statistics.median(plain)
+    print(
+        f"{n} pairs at 1226x370, default settings, -j 1 (one thread), {args.repeats} runs: median {median:.2f} s = "
+        f"{1000 * median / n:.0f} ms/pair, fastest {best:.2f} s = {1000 * best / n:.0f} ms/pair"
+    )
+    print(f"under cProfile: {profiled:.2f} s = {1000 * profiled / n:.0f} ms/pair")
+    if args.save is not None:
+        profiler.dump_stats(args.save)
+    stats = pstats.Stats(profiler)
+    print("\nseconds per stage (cumulative in the profile, whole run / ms per pair):")
+    for stage, seconds in stage_seconds(stats).items():
+        print(f"  {stage:<58} {seconds:7.2f} s  {1000 * seconds / n:6.1f} ms")
+    for key, title in (("cumulative", "cumulative time"), ("tottime", "own time")):
+        text = io.StringIO()
+        pstats.Stats(profiler, stream=text).strip_dirs().sort_stats(key).print_stats(args.top)
+        body = text.getvalue()
+        print(f"\ntop {args.top} functions by {title}:")
+        print(body[body.index("ncalls") :].rstrip())
+
+
+if __name__ == "__main__":
+    main()
