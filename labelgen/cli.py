@@ -53,7 +53,7 @@ def synth(out: Path, layout: str, frames: int, workers: int, force: bool, **opti
 
 
 @main.command()
-@click.argument("dataset", type=click.Choice(["kitti", "euroc", "synthetic"]))
+@click.argument("dataset", type=click.Choice(["kitti", "kitti-raw", "euroc", "synthetic"]))
 @click.option("--root", type=click.Path(path_type=Path), required=True, help="Dataset root folder.")
 @click.option("--seq", "selection", default=None, help="Sequences, e.g. '00-08' or '00,02,05-07'; default all.")
 @click.option("--raw-root", type=click.Path(path_type=Path), default=None, help="KITTI raw folder (IMU).")
@@ -125,6 +125,18 @@ def _label(dataset: str, root: Path, reader_options: dict, options: dict) -> Non
 def kitti(root: Path, raw_root: Path | None, imu_mat_dir: Path | None, **options) -> None:
     """Label KITTI odometry sequences (IMU from KITTI raw when --raw-root is given)."""
     _label("kitti", root, {"raw_root": raw_root, "imu_mat_dir": imu_mat_dir}, options)
+
+
+@main.command("kitti-raw")
+@click.option(
+    "--root", type=click.Path(path_type=Path), required=True, help="KITTI raw folder (DATE/DATE_drive_NNNN_sync)."
+)
+@label_options(selection=("--drive", "--seq"), what="Drives, e.g. '2011_09_26_drive_0001,2011_09_26_drive_0002'")
+@friendly
+def kitti_raw(root: Path, **options) -> None:
+    """Label KITTI raw drives (_sync); IMU from DRIVE_extract oxts (100 Hz) when present, else the 10 Hz sync
+    oxts; ground truth from the oxts GPS/INS interpolated to the image stamps."""
+    _label("kitti-raw", root, {}, options)
 
 
 @main.command()

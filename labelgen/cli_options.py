@@ -50,11 +50,12 @@ def synth_options(fn):
         ),
         click.option(
             "--layout",
-            type=click.Choice(["kitti", "euroc"]),
+            type=click.Choice(["kitti", "kitti-raw", "euroc"]),
             default="kitti",
             show_default=True,
             help="On-disk layout and defaults: 'kitti' = street, car, 1241x376 @ 10 Hz, 100 Hz oxts IMU; "
-            "'euroc' = room, hand-held/MAV motion, 752x480 @ 20 Hz, 200 Hz IMU.",
+            "'kitti-raw' = the same street as a KITTI raw drive (_sync with 10 Hz oxts, _extract with 100 Hz), "
+            "1242x375 @ 9.7 Hz; 'euroc' = room, hand-held/MAV motion, 752x480 @ 20 Hz, 200 Hz IMU.",
         ),
         click.option("--frames", type=int, default=200, show_default=True, help="Number of stereo frames."),
         click.option(
@@ -101,11 +102,17 @@ def synth_options(fn):
     return _apply(options, fn)
 
 
-def label_options(fn):
-    """Options shared by the labelling commands (kitti, euroc, synthetic)."""
+def label_options(fn=None, *, selection=("--seq",), what="Sequences, e.g. '00-08' or '00,02,05-07'"):
+    """Options shared by the labelling commands (kitti, kitti-raw, euroc, synthetic).
+
+    Used bare (``@label_options``) or with the flags and help of the sequence choice
+    (``@label_options(selection=("--drive", "--seq"), what="Drives, ...")``).
+    """
+    if fn is None:
+        return functools.partial(label_options, selection=selection, what=what)
     options = [
         click.option("--out", type=click.Path(path_type=Path), required=True, help="Output folder of the shards."),
-        click.option("--seq", "selection", default=None, help="Sequences, e.g. '00-08' or '00,02,05-07'; default all."),
+        click.option(*selection, "selection", default=None, help=f"{what}; default all."),
         click.option("-j", "--workers", type=int, default=1, show_default=True, help="Worker processes."),
         click.option(
             "--config",

@@ -13,10 +13,12 @@ from labelgen.errors import SequenceSelectionError
 from labelgen.readers.base import ImuSamples, SequenceReader, StereoFrame
 from labelgen.readers.euroc import EurocReader
 from labelgen.readers.kitti import KittiReader
+from labelgen.readers.kitti_drive import KittiDriveReader
 from labelgen.readers.synthetic import SyntheticReader
 
 READERS: dict[str, type] = {
     "kitti": KittiReader,
+    "kitti-raw": KittiDriveReader,
     "euroc": EurocReader,
     "synthetic": SyntheticReader,
 }

@@ -81,3 +81,18 @@ def raw_T_cam_imu(raw_root: Path, date: str, camera: int = 0) -> np.ndarray:
     if not is_rigid(T):
         raise CalibrationError(f"IMU -> camera {camera} chain is not a rigid transform", folder)
     return T
+
+
+def rectified_projection(path: Path, camera: int) -> np.ndarray:
+    """(3, 4) float64 P_rect_0<camera> of calib_cam_to_cam.txt: K_rect [I | t_i], t_i relative to rectified cam0."""
+    P = _value(read_calib_file(path), f"P_rect_0{camera}", 12, Path(path)).reshape(3, 4)
+    if not (P[0, 0] > 0 and P[1, 1] > 0 and P[2, 2] == 1.0):
+        raise CalibrationError(f"key 'P_rect_0{camera}' is not a rectified projection K [I | t]: {P.tolist()}", path)
+    return P
+
+
+def rectified_size(path: Path, camera: int) -> tuple[int, int] | None:
+    """(width, height) in pixels from S_rect_0<camera>, or None when the file does not give it."""
+    calib = read_calib_file(path)
+    key = f"S_rect_0{camera}"
+    return None if key not in calib else tuple(int(round(x)) for x in _value(calib, key, 2, Path(path)))

@@ -27,6 +27,7 @@ from labelgen.readers.kitti_calib import raw_T_cam_imu, read_calib_file
 __all__ = [
     "ODOMETRY_TO_RAW",
     "KittiRawImu",
+    "OxtsImu",
     "RawImu",
     "find_gaps",
     "load_mapping",
@@ -35,6 +36,8 @@ __all__ = [
     "read_calib_file",
     "read_oxts",
     "read_oxts_records",
+    "read_oxts_table",
+    "repair_oxts",
 ]
 
 # Odometry sequence -> (raw drive, first, last): inclusive frame indices into the _sync folders.
@@ -158,8 +161,9 @@ def read_oxts_records(paths: list[str | Path]) -> np.ndarray:
         raise ImuError(f"expected numbers, found {word!r}", paths[k // OXTS_FIELDS]) from None
 
 
-def read_oxts(folder: Path) -> RawImu:
-    """Read ``folder/timestamps.txt`` and ``folder/data/*.txt``; sort, de-duplicate, find gaps."""
+def read_oxts_table(folder: Path) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """``folder/timestamps.txt`` and ``folder/data/*.txt`` as they are on disk: (N,) int64 ns stamps,
+    (N, 30) float64 records and the record paths, one record per stamp, in file order."""
     folder = Path(folder)
     t_ns = parse_kitti_timestamps(folder / "timestamps.txt")
     files = _data_files(folder / "data")
@@ -168,7 +172,18 @@ def read_oxts(folder: Path) -> RawImu:
             f"expected one data/*.txt per line of timestamps.txt ({len(t_ns)}), found {len(files)}",
             folder,
         )
-    imu = read_oxts_records(files)[:, np.r_[OXTS_GYRO, OXTS_ACCEL]]  # (N, 6): gyro | accel
+    return t_ns, read_oxts_records(files), files
+
+
+def read_oxts(folder: Path) -> RawImu:
+    """Read ``folder/timestamps.txt`` and ``folder/data/*.txt``; sort, de-duplicate, find gaps."""
+    t_ns, records, files = read_oxts_table(folder)
+    return repair_oxts(t_ns, records, files, Path(folder))
+
+
+def repair_oxts(t_ns: np.ndarray, records: np.ndarray, files: list[str], folder: Path) -> RawImu:
+    """The IMU fields of (N, 30) oxts records at (N,) stamps, sorted by time, de-duplicated, gaps found."""
+    imu = records[:, np.r_[OXTS_GYRO, OXTS_ACCEL]]  # (N, 6): gyro | accel
     bad = ~np.isfinite(imu).all(axis=1)
     if bad.any():
         first = files[int(np.argmax(bad))]
@@ -196,7 +211,37 @@ def find_gaps(t_ns: np.ndarray, factor: float = GAP_FACTOR) -> list[tuple[int, i
     return [(int(t_ns[i]), int(t_ns[i + 1])) for i in np.flatnonzero(dt > factor * np.median(dt))]
 
 
-class KittiRawImu:
+class OxtsImu:
+    """A repaired oxts stream cut into the intervals between frame times.
+
+    report: the :class:`RawImu`. frame_times_ns: (N,) int64 frame stamps. T_cam_imu: (4, 4) float64,
+    maps IMU to the rectified camera of the frames. source: the oxts folder's name, for the status.
+    """
+
+    def __init__(self, report: RawImu, frame_times_ns: np.ndarray, T_cam_imu: np.ndarray, source: str):
+        self.report, self.frame_times_ns, self.T_cam_imu = report, frame_times_ns, T_cam_imu
+        period = float(np.median(np.diff(report.t_ns))) if len(report.t_ns) > 1 else float("nan")
+        self.rate_hz = 1e9 / period
+        self.max_gap_ns = int(GAP_FACTOR * period) if np.isfinite(period) else 0
+        self.status = (
+            f"{self.rate_hz:.0f} Hz raw oxts ({source}), {len(report.gaps)} gaps, "
+            f"{report.n_duplicates} duplicates and {report.n_unsorted} unsorted stamps repaired"
+        )
+
+    def __len__(self) -> int:
+        return len(self.frame_times_ns)
+
+    def interval(self, i: int) -> ImuSamples | None:
+        """Samples from frame i-1 to i, ends interpolated (valid=False at a gap); None at 0."""
+        i = check_index(i, len(self), "KITTI raw IMU")
+        if i == 0:
+            return None
+        t0, t1 = int(self.frame_times_ns[i - 1]), int(self.frame_times_ns[i])
+        r = self.report
+        return interval_samples(r.t_ns, r.gyro, r.accel, t0, t1, self.max_gap_ns)
+
+
+class KittiRawImu(OxtsImu):
     """Raw oxts of one odometry sequence, cut into frame intervals.
 
     frame_times_ns: (N,) int64, image_02 stamps of sync frames first..last.
@@ -212,27 +257,9 @@ class KittiRawImu:
             if not folder.is_dir():
                 raise NoImuError(f"raw drive folder for sequence {sequence} is missing", folder)
         stamps = sync / "image_02" / "timestamps.txt"
-        self.frame_times_ns = _frame_times(stamps, first, last, n_frames)
-        self.T_cam_imu = raw_T_cam_imu(raw_root, drive[:10], camera=0)
-        self.report = r = read_oxts(oxts)
-        period = float(np.median(np.diff(r.t_ns)))
-        self.max_gap_ns = int(GAP_FACTOR * period)
-        self.status = (
-            f"{1e9 / period:.0f} Hz raw oxts ({drive}_extract), {len(r.gaps)} gaps, "
-            f"{r.n_duplicates} duplicates and {r.n_unsorted} unsorted stamps repaired"
-        )
-
-    def __len__(self) -> int:
-        return len(self.frame_times_ns)
-
-    def interval(self, i: int) -> ImuSamples | None:
-        """Samples from frame i-1 to i, ends interpolated (valid=False at a gap); None at 0."""
-        i = check_index(i, len(self), "KITTI raw IMU")
-        if i == 0:
-            return None
-        t0, t1 = int(self.frame_times_ns[i - 1]), int(self.frame_times_ns[i])
-        r = self.report
-        return interval_samples(r.t_ns, r.gyro, r.accel, t0, t1, self.max_gap_ns)
+        frame_times = _frame_times(stamps, first, last, n_frames)
+        T_cam_imu = raw_T_cam_imu(raw_root, drive[:10], camera=0)
+        super().__init__(read_oxts(oxts), frame_times, T_cam_imu, f"{drive}_extract")
 
 
 def _resolve_drive(raw_root: Path, sequence: str) -> tuple[str, int, int]:

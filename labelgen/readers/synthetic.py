@@ -1,4 +1,4 @@
-"""Synthetic sequences from ``labelgen synth``: read through the real KITTI or EuRoC
+"""Synthetic sequences from ``labelgen synth``: read through the real KITTI, KITTI raw or EuRoC
 reader, plus a companion reader of the exact ground truth in ``truth/``."""
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from labelgen.errors import DatasetError
 from labelgen.readers.base import StereoFrame, check_index
 from labelgen.readers.euroc import EurocReader
 from labelgen.readers.kitti import KittiReader
+from labelgen.readers.kitti_drive import KittiDriveReader
 
 TRUTH_KEYS = ("depth", "disparity", "flow", "dynamic", "object_id")
 
@@ -75,11 +76,14 @@ class SyntheticReader:
         self.meta = read_meta(self.folder)
         if self.meta.get("layout") == "kitti":
             self.inner = KittiReader(self.folder, "00", raw_root=self.folder / "raw", colour=colour)
+        elif self.meta.get("layout") == "kitti-raw":
+            (drive,) = KittiDriveReader.sequences(self.folder)  # synth writes one drive
+            self.inner = KittiDriveReader(self.folder, drive, colour=colour)
         elif self.meta.get("layout") == "euroc":
             self.inner = EurocReader(self.folder, ".", colour=colour)
         else:
             raise DatasetError(
-                f"meta.json layout must be 'kitti' or 'euroc', found {self.meta.get('layout')!r}",
+                f"meta.json layout must be 'kitti', 'kitti-raw' or 'euroc', found {self.meta.get('layout')!r}",
                 self.folder / "meta.json",
             )
         self.K, self.baseline = self.inner.K, self.inner.baseline

@@ -9,12 +9,15 @@ import numpy as np
 from labelgen.core import configtree
 from labelgen.errors import ConfigError
 
+LAYOUTS = ("kitti", "kitti-raw", "euroc")
+RAW_RATE_HZ = 1.0 / 0.10315  # mean image step of the KITTI raw sync folders (2011_09_26_drive_0001: 103.15 ms)
+
 
 @dataclass(frozen=True)
 class SynthConfig:
     """Everything that determines a synthetic sequence; equal configs give equal output."""
 
-    layout: str = "kitti"  # 'kitti' (street, car) or 'euroc' (room, hand-held)
+    layout: str = "kitti"  # 'kitti' (street, car), 'kitti-raw' (the same, raw _sync layout) or 'euroc' (room)
     frames: int = 200
     width: int = 1241
     height: int = 376
@@ -35,9 +38,21 @@ class SynthConfig:
 
     @classmethod
     def preset(cls, layout: str, **overrides) -> SynthConfig:
-        """KITTI-like (1241x376, 10 Hz, car) or EuRoC-like (752x480, 20 Hz, hand-held) defaults."""
+        """KITTI-like (1241x376, 10 Hz, car), KITTI raw-like (1242x375, ~9.7 Hz, car) or EuRoC-like
+        (752x480, 20 Hz, hand-held) defaults."""
         if layout == "kitti":
             base = cls()
+        elif layout == "kitti-raw":  # the raw release's camera runs at ~9.7 Hz (0.1032 s steps), not 10 Hz
+            base = cls(
+                layout="kitti-raw",
+                width=1242,
+                height=375,
+                fx=721.5377,
+                fy=721.5377,
+                cx=609.5593,
+                cy=172.854,
+                rate_hz=RAW_RATE_HZ,
+            )
         elif layout == "euroc":
             base = cls(
                 layout="euroc",
@@ -54,7 +69,7 @@ class SynthConfig:
                 moving=2,
             )
         else:
-            raise ConfigError(f"unknown layout '{layout}'; expected one of: euroc, kitti")
+            raise ConfigError(f"unknown layout '{layout}'; expected one of: {', '.join(LAYOUTS)}")
         return replace(base, **{k: v for k, v in overrides.items() if v is not None})
 
     def problems(self) -> list[str]:
@@ -67,7 +82,7 @@ class SynthConfig:
             (self.rate_hz > 0 and self.imu_rate_hz >= self.rate_hz, "IMU rate must be >= frame rate > 0"),
             (self.moving >= 0, "moving must be >= 0"),
             (self.image_noise >= 0, "image_noise must be >= 0"),
-            (self.layout in ("kitti", "euroc"), f"unknown layout '{self.layout}'"),
+            (self.layout in LAYOUTS, f"unknown layout '{self.layout}'"),
         ]
         return [message for ok, message in checks if not ok]
 

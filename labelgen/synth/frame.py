@@ -87,6 +87,12 @@ class FrameRenderer:
             for left_dir, right_dir, (left, right) in cams:
                 writers.write_png(seq / left_dir / f"{k:06d}.png", left)
                 writers.write_png(seq / right_dir / f"{k:06d}.png", right)
+        elif cfg.layout == "kitti-raw":
+            sync = out / writers.SYNTH_DATE / f"{writers.SYNTH_DRIVE}_sync"
+            pairs = [(0, 1, frame.grey)] + ([(2, 3, frame.rgb)] if cfg.colour else [])
+            for i, j, images in pairs:
+                for cam, image in zip((i, j), images, strict=True):
+                    writers.write_png(sync / f"image_0{cam}" / "data" / f"{k:010d}.png", image)
         else:
             name = f"{writers.EUROC_EPOCH_NS + round(frame_time(cfg.rate_hz, k) * 1e9)}.png"
             for cam, image in zip(("cam0", "cam1"), frame.grey, strict=True):

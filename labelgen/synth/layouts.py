@@ -1,5 +1,6 @@
-"""The on-disk layouts of a rendered sequence: the real KITTI (odometry + raw oxts) and EuRoC (ASL mav0/)
-formats, one function each, plus truth/imu_state.csv with the true IMU states of either.
+"""The on-disk layouts of a rendered sequence: the real KITTI (odometry + raw oxts), KITTI raw drive
+(``_sync`` + ``_extract`` oxts) and EuRoC (ASL mav0/) formats, one function each, plus
+truth/imu_state.csv with the true IMU states of any.
 
 Both take a :class:`Motion` (frame times and poses, the IMU stream and its true states) and return the
 layout's clock (ns of trajectory time 0) and T_gt_world (the ground-truth frame of its pose files).
@@ -31,7 +32,7 @@ EUROC_T_BODY_CAM0 = make_T(  # EuRoC V1 cam0 extrinsics rounded: camera looks al
 
 def rig_T_cam_imu(layout: str) -> np.ndarray:
     """(4, 4) float64 camera-IMU extrinsics of the layout's rig, maps IMU to camera."""
-    return KITTI_T_CAM_IMU if layout == "kitti" else inv_T(EUROC_T_BODY_CAM0)
+    return KITTI_T_CAM_IMU if layout in ("kitti", "kitti-raw") else inv_T(EUROC_T_BODY_CAM0)
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,38 @@ def write_kitti_layout(cfg: SynthConfig, out: Path, m: Motion) -> tuple[int, np.
     return writers.KITTI_EPOCH_NS, T_gt_world
 
 
+def sync_oxts_rows(frame_t: np.ndarray, imu_t: np.ndarray) -> np.ndarray:
+    """(N,) index of the IMU sample nearest to each frame time: the raw _sync oxts record of that frame
+    (on a 100 Hz stream their stamps step 0.100 or 0.110 s while the ~9.7 Hz frames step 0.103 s)."""
+    right = np.clip(np.searchsorted(imu_t, frame_t), 1, len(imu_t) - 1)
+    return np.where(frame_t - imu_t[right - 1] <= imu_t[right] - frame_t, right - 1, right)
+
+
+def write_kitti_raw_layout(cfg: SynthConfig, out: Path, m: Motion) -> tuple[int, np.ndarray]:
+    """KITTI raw drive (the ``_sync`` release plus ``_extract`` oxts) with out as the raw root: calibration,
+    image timestamps, 10 Hz sync oxts (the stream's records nearest to the frames) and 100 Hz extract oxts.
+    Its ground truth is the oxts GPS/INS, in the first camera's frame."""
+    rows = sync_oxts_rows(m.frame_t, m.stream.t_s)
+    pose6, vel = writers.oxts_fields(m.T_world_imu, m.v_imu, origin=m.T_world_imu[rows[0], :3, 3])
+    writers.write_kitti_raw_drive(
+        out,
+        K=cfg.K,
+        baseline=cfg.baseline,
+        size=(cfg.width, cfg.height),
+        frame_ns=np.round(m.frame_t * 1e9).astype(np.int64),
+        cameras=(0, 1, 2, 3) if cfg.colour else (0, 1),
+        imu_ns=np.round(m.stream.t_s * 1e9).astype(np.int64),
+        gyro=m.stream.gyro,
+        accel=m.stream.accel,
+        oxts_pose=pose6,
+        oxts_vel=vel,
+        sync_rows=rows,
+        T_velo_imu=KITTI_T_VELO_IMU,
+        T_cam_velo=m.T_cam_imu @ inv_T(KITTI_T_VELO_IMU),
+    )
+    return writers.KITTI_EPOCH_NS, inv_T(m.T_world_cam[0])
+
+
 def write_euroc_layout(cfg: SynthConfig, out: Path, m: Motion) -> tuple[int, np.ndarray]:
     """EuRoC ASL mav0/: sensor yamls (with the IMU noise densities), camera and IMU csvs, ground truth."""
     clock = writers.EUROC_EPOCH_NS
@@ -107,7 +140,7 @@ def write_euroc_layout(cfg: SynthConfig, out: Path, m: Motion) -> tuple[int, np.
     return clock, np.eye(4)
 
 
-LAYOUTS = {"kitti": write_kitti_layout, "euroc": write_euroc_layout}
+LAYOUTS = {"kitti": write_kitti_layout, "kitti-raw": write_kitti_raw_layout, "euroc": write_euroc_layout}
 
 
 def write_layout(

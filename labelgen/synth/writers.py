@@ -71,49 +71,84 @@ def write_kitti_raw(
     oxts_pose: (M, 6) lat, lon, alt, roll, pitch, yaw; oxts_vel: (M, 3) velocity in the IMU frame.
     """
     day = raw / SYNTH_DATE
+    write_raw_calib(day, K, baseline, T_velo_imu, T_cam_velo)
+    sync = day / f"{SYNTH_DRIVE}_sync" / "image_02"
+    sync.mkdir(parents=True, exist_ok=True)
+    (sync / "timestamps.txt").write_text("".join(kitti_timestamp(t) + "\n" for t in frame_ns))
+    write_oxts(day / f"{SYNTH_DRIVE}_extract" / "oxts", imu_ns, gyro, accel, oxts_pose, oxts_vel)
+    (raw / "odometry_mapping.txt").write_text(
+        f"# synthetic sequence -> synthetic raw drive\n00 {SYNTH_DRIVE} 0 {len(frame_ns) - 1}\n"
+    )
+
+
+def write_raw_calib(
+    day: Path,
+    K: np.ndarray,
+    baseline: float,
+    T_velo_imu: np.ndarray,
+    T_cam_velo: np.ndarray,
+    size: tuple[int, int] | None = None,
+) -> None:
+    """calib_cam_to_cam.txt (R_rect_00 = I, P_rect_00..03, S_rect_0i when size is given), calib_imu_to_velo.txt
+    and calib_velo_to_cam.txt of one date folder."""
     day.mkdir(parents=True, exist_ok=True)
     P0 = np.hstack([K, np.zeros((3, 1))])
     P1 = np.hstack([K, K @ np.array([[-baseline], [0.0], [0.0]])])
     cam = ["calib_time: 01-Jan-2000 12:00:00", _matrix_line("R_rect_00", np.eye(3))]
-    cam += [_matrix_line(f"P_rect_0{i}", P) for i, P in enumerate((P0, P1, P0, P1))]
+    for i, P in enumerate((P0, P1, P0, P1)):
+        cam += [] if size is None else [_matrix_line(f"S_rect_0{i}", np.array(size, dtype=np.float64))]
+        cam += [_matrix_line(f"P_rect_0{i}", P)]
     (day / "calib_cam_to_cam.txt").write_text("\n".join(cam) + "\n")
     for name, T in (("calib_imu_to_velo.txt", T_velo_imu), ("calib_velo_to_cam.txt", T_cam_velo)):
         (day / name).write_text(
             "\n".join(["calib_time: 01-Jan-2000 12:00:00", _matrix_line("R", T[:3, :3]), _matrix_line("T", T[:3, 3])])
             + "\n"
         )
-    sync = day / f"{SYNTH_DRIVE}_sync" / "image_02"
-    sync.mkdir(parents=True, exist_ok=True)
-    (sync / "timestamps.txt").write_text("".join(kitti_timestamp(t) + "\n" for t in frame_ns))
-    oxts = day / f"{SYNTH_DRIVE}_extract" / "oxts"
-    (oxts / "data").mkdir(parents=True, exist_ok=True)
-    (oxts / "timestamps.txt").write_text("".join(kitti_timestamp(t) + "\n" for t in imu_ns))
-    for k in range(len(imu_ns)):
-        v = oxts_vel[k]
-        fields = [
-            *oxts_pose[k],
-            v[0],
-            v[1],
-            v[0],
-            v[1],
-            v[2],
-            *accel[k],
-            *accel[k],
-            *gyro[k],
-            *gyro[k],
-            0.05,
-            0.02,
-            4,
-            10,
-            5,
-            5,
-            5,
-        ]
-        text = " ".join(f"{x:.10g}" for x in fields[:25]) + " " + " ".join(str(int(x)) for x in fields[25:])
-        (oxts / "data" / f"{k:010d}.txt").write_text(text + "\n")
-    (raw / "odometry_mapping.txt").write_text(
-        f"# synthetic sequence -> synthetic raw drive\n00 {SYNTH_DRIVE} 0 {len(frame_ns) - 1}\n"
-    )
+
+
+def write_oxts(
+    folder: Path, t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, pose: np.ndarray, vel: np.ndarray
+) -> None:
+    """An oxts folder: timestamps.txt and data/NNNNNNNNNN.txt with 30 fields (pose (M, 6), IMU-frame
+    velocity (M, 3), accel and gyro (M, 3) repeated for the f/l/u fields). Lat/lon keep 15 digits
+    (1e-8 m, as in the real files), so the devkit's poses come back exact."""
+    (folder / "data").mkdir(parents=True, exist_ok=True)
+    (folder / "timestamps.txt").write_text("".join(kitti_timestamp(t) + "\n" for t in t_ns))
+    for k in range(len(t_ns)):
+        v = vel[k]
+        fields = [*pose[k], v[0], v[1], v[0], v[1], v[2], *accel[k], *accel[k], *gyro[k], *gyro[k], 0.05, 0.02]
+        text = " ".join(f"{x:.15g}" for x in fields) + " 4 10 5 5 5"
+        (folder / "data" / f"{k:010d}.txt").write_text(text + "\n")
+
+
+def write_kitti_raw_drive(
+    root: Path,
+    K: np.ndarray,
+    baseline: float,
+    size: tuple[int, int],
+    frame_ns: np.ndarray,
+    cameras: tuple[int, ...],
+    imu_ns: np.ndarray,
+    gyro: np.ndarray,
+    accel: np.ndarray,
+    oxts_pose: np.ndarray,
+    oxts_vel: np.ndarray,
+    sync_rows: np.ndarray,
+    T_velo_imu: np.ndarray,
+    T_cam_velo: np.ndarray,
+) -> None:
+    """A KITTI raw drive: root/DATE calibration, DRIVE_sync/image_0i/timestamps.txt for each of cameras,
+    DRIVE_sync/oxts (records sync_rows of the IMU stream, one per frame) and DRIVE_extract/oxts (all of it).
+    The images are written per frame (labelgen.synth.frame)."""
+    day = root / SYNTH_DATE
+    write_raw_calib(day, K, baseline, T_velo_imu, T_cam_velo, size)
+    sync = day / f"{SYNTH_DRIVE}_sync"
+    for i in cameras:
+        (sync / f"image_0{i}" / "data").mkdir(parents=True, exist_ok=True)
+        (sync / f"image_0{i}" / "timestamps.txt").write_text("".join(kitti_timestamp(t) + "\n" for t in frame_ns))
+    r = sync_rows
+    write_oxts(sync / "oxts", imu_ns[r], gyro[r], accel[r], oxts_pose[r], oxts_vel[r])
+    write_oxts(day / f"{SYNTH_DRIVE}_extract" / "oxts", imu_ns, gyro, accel, oxts_pose, oxts_vel)
 
 
 def _yaml_matrix(T: np.ndarray) -> str:
@@ -214,16 +249,24 @@ def write_json(path: Path, value: dict) -> None:
     path.write_text(json.dumps(value, indent=2, sort_keys=True) + "\n")
 
 
-def oxts_fields(T_world_imu: np.ndarray, v_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def oxts_fields(
+    T_world_imu: np.ndarray, v_world: np.ndarray, origin: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """(M, 6) lat, lon, alt, roll, pitch, yaw and (M, 3) IMU-frame velocity for oxts records.
 
-    Positions are mapped to latitude/longitude by an equirectangular projection
-    around 49.0 N, 8.4 E (Karlsruhe), world x = east, y = north.
+    World x = east, y = north, z = up (alt). Positions go through the inverse of the KITTI devkit's
+    Mercator projection with scale cos(49 deg), the world point `origin` (default: the first position)
+    at 49.0 N, 8.4 E (Karlsruhe): the devkit's convertOxtsToPose of records starting at `origin` gives
+    the positions back exactly. roll, pitch, yaw: R = Rz(yaw) Ry(pitch) Rx(roll).
     """
-    lat0, lon0, radius = 49.0, 8.4, 6378137.0
+    lat0, lon0, radius = np.radians(49.0), np.radians(8.4), 6378137.0
     p = T_world_imu[:, :3, 3]
-    lat = lat0 + np.degrees(p[:, 1] / radius)
-    lon = lon0 + np.degrees(p[:, 0] / (radius * np.cos(np.radians(lat0))))
+    o = p[0] if origin is None else np.asarray(origin)
+    sr = np.cos(lat0) * radius
+    mx = sr * lon0 + (p[:, 0] - o[0])
+    my = sr * np.log(np.tan(np.pi / 4 + lat0 / 2)) + (p[:, 1] - o[1])
+    lat = np.degrees(2.0 * np.arctan(np.exp(my / sr)) - np.pi / 2)
+    lon = np.degrees(mx / sr)
     rpy = Rotation.from_matrix(T_world_imu[:, :3, :3]).as_euler("xyz")
     v_imu = np.einsum("mji,mj->mi", T_world_imu[:, :3, :3], v_world)
     return np.column_stack([lat, lon, p[:, 2], rpy]), v_imu
