@@ -31,9 +31,10 @@ def main(verbose: int) -> None:
 def synth(out: Path, layout: str, frames: int, workers: int, force: bool, **options) -> None:
     """Render a synthetic stereo + IMU sequence with exact ground truth.
 
-    Writes the real KITTI (sequences/00, poses/00.txt, raw/ oxts) or EuRoC
-    (mav0/) layout, so `labelgen kitti`/`labelgen euroc` and the readers take
-    it unchanged, plus truth/ (per frame: depth, disparity, flow to the next
+    Writes the real KITTI (sequences/00, poses/00.txt, raw/ oxts), KITTI raw
+    drive (--layout kitti-raw: DATE/DRIVE_sync, DRIVE_extract) or EuRoC (mav0/)
+    layout, so `labelgen kitti`/`kitti-raw`/`euroc` and the readers take it
+    unchanged, plus truth/ (per frame: depth, disparity, flow to the next
     frame, dynamic mask, object ids; IMU states with true biases) and
     meta.json. Example: labelgen synth --out datasets/synthetic/kitti_like
     """

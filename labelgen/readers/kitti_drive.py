@@ -38,6 +38,7 @@ MAX_EXTRAPOLATION_NS = 60_000_000  # an image stamp may lie this far outside the
 COARSE_IMU_HZ = 50.0  # below this the status says the IMU is too coarse for the LSTM-IMU input
 
 _DRIVE = re.compile(r"^(\d{4}_\d{2}_\d{2})_drive_\d{4}$")
+_WARNED: set[Path] = set()  # oxts folders whose coarse IMU has been warned about
 
 
 def oxts_to_poses(records: np.ndarray) -> np.ndarray:
@@ -153,7 +154,8 @@ class KittiDriveReader:
         self.K = P_left[:, :3].copy()
         self.baseline = float(camera_offset(P_left)[0, 3] - camera_offset(P_right)[0, 3])
         if not 0.0 < self.baseline < 10.0:
-            raise CalibrationError(f"implausible baseline {self.baseline:.4f} m from P_rect_0{self.cameras}", path)
+            left, right = self.cameras
+            raise CalibrationError(f"implausible baseline {self.baseline:.4f} m from P_rect_0{left}/0{right}", path)
         self._expected_size = rectified_size(path, self.cameras[0])
         self.calib_path = path
 
@@ -233,7 +235,9 @@ class KittiDriveReader:
                 "about 10 samples per frame interval; here about 1, interpolated to the fixed count): "
                 "add the drive's _extract oxts for 100 Hz IMU"
             )
-            log.warning("%s: %s", self.sequence, self.imu_status)
+            if self.imu_source not in _WARNED:  # once per process, not once per shard
+                _WARNED.add(self.imu_source)
+                log.warning("%s: %s", self.sequence, self.imu_status)
 
     def __len__(self) -> int:
         return len(self.times_ns)

@@ -6,7 +6,9 @@ Two IMU sources share ``frame_times_ns``, ``T_cam_imu``, ``status``, ``interval(
 :class:`KittiRawImu` reads ``<date>/<drive>_extract/oxts`` (~100 Hz with its own
 stamps, gaps, duplicates, unsorted stamps) and aligns it to the frame times of
 ``<date>/<drive>_sync/image_02/timestamps.txt``; ``VsvioImu`` (labelgen.readers.kitti_mat)
-reads the pre-resampled ``<seq>.mat`` of Visual-Selective-VIO.
+reads the pre-resampled ``<seq>.mat`` of Visual-Selective-VIO. :class:`OxtsImu`, the base of
+KittiRawImu, cuts any repaired oxts stream into frame intervals; the raw drive reader
+(labelgen.readers.kitti_drive) uses it for the extract or the sync oxts.
 Frames: IMU x forward, y left, z up; cameras x right, y down, z forward.
 """
 

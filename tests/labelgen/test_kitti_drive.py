@@ -274,6 +274,17 @@ def test_bad_timestamps_are_dataset_errors_naming_the_line(drive, tmp_path, wher
     assert info.value.path == path
 
 
+def test_implausible_baseline_is_a_calibration_error(drive, tmp_path):
+    root, _ = broken_copy(drive, tmp_path)
+    calib = root / "2000_01_01" / "calib_cam_to_cam.txt"
+    lines = calib.read_text().splitlines()
+    left = next(line for line in lines if line.startswith("P_rect_00:"))
+    right = [left.replace("P_rect_00", "P_rect_01") if line.startswith("P_rect_01:") else line for line in lines]
+    calib.write_text("\n".join(right) + "\n")  # the right camera on top of the left one: baseline 0
+    with pytest.raises(CalibrationError, match="implausible baseline"):
+        KittiDriveReader(root, DRIVE)
+
+
 def test_images_of_another_size_than_s_rect_are_named(drive, tmp_path):
     root, _ = broken_copy(drive, tmp_path)
     calib = root / "2000_01_01" / "calib_cam_to_cam.txt"
@@ -287,6 +298,8 @@ def test_unknown_drive_and_the_command_line_give_one_line_errors(drive, tmp_path
         open_sequence("kitti-raw", drive, "2000_01_01_drive_0002")
     with pytest.raises(DatasetError, match="expected a drive name such as 2011_09_26_drive_0001"):
         KittiDriveReader(drive, "drive_0001")
+    with pytest.raises(DatasetError, match="image folder for the colour pair is missing"):
+        KittiDriveReader(drive, DRIVE, colour=True)  # rendered grey only: no image_02/03
     root, _ = broken_copy(drive, tmp_path)
     (root / "2000_01_01" / "calib_velo_to_cam.txt").unlink()
     result = CliRunner().invoke(main, ["kitti-raw", "--root", str(root), "--out", str(tmp_path / "o")])
