@@ -8,7 +8,7 @@ t_rel / r_rel; the same labels against the oxts poses taken at the oxts stamps (
 how far the IMU the LSTM would see (the shards' resampled samples) and the gyro rotation of each pair
 are from the truth with either oxts rate.
 
-    .venv/bin/python bench/kitti_raw_drive.py              # 150 frames at 1242x375
+    .venv/bin/python bench/kitti_raw_drive.py              # 120 frames at 1242x375 (~15 min on 2 busy cores)
     .venv/bin/python bench/kitti_raw_drive.py --frames 40  # a smoke run
 """
 
@@ -77,7 +77,7 @@ def imu_report(root: Path, records) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--frames", type=int, default=150)
+    parser.add_argument("--frames", type=int, default=120)
     parser.add_argument("--workers", type=int, default=1)
     args = parser.parse_args()
     cfg = SynthConfig.preset("kitti-raw", frames=args.frames, seed=21)
