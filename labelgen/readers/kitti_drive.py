@@ -208,7 +208,6 @@ class KittiDriveReader:
         if not self._gt_valid.any():
             raise DatasetError("no image stamp lies within the oxts stamps", self.folder / "oxts" / "timestamps.txt")
         self.T_world_cam = inv_T(T[int(np.argmax(self._gt_valid))]) @ T
-        self.stamp_offset_ms = float(np.abs(self.times_ns - t_oxts).max() / 1e6)
         if not self._gt_valid.all():
             log.warning(
                 "%s: %d image stamps lie more than %d ms outside the oxts stamps: those frames have no ground truth",
