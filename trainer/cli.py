@@ -60,23 +60,30 @@ def main() -> None:
 @click.option("--rpe-delta", type=float, default=None, help="RPE over this delta only [default: 1 frame and 10 m].")
 @click.option("--rpe-unit", type=click.Choice(["frames", "m"]), default="frames", show_default=True)
 @click.option("--max-diff", type=float, default=0.01, show_default=True, help="TUM: largest time difference (s).")
+@click.option(
+    "--evo-2018-pairs",
+    "evo_2018",
+    is_flag=True,
+    help="RPE pairs in metres as evo's 2018 releases picked them (not from pose 0: one pair less).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @_friendly
 def metrics(
-    gt: Path, est: Path, fmt: str, align: str, rpe_delta: float | None, rpe_unit: str, max_diff: float, as_json: bool
-) -> None:
+    gt: Path, est: Path, fmt: str, align: str, rpe_delta: float | None, rpe_unit: str, max_diff: float, evo_2018: bool,
+    as_json: bool,
+) -> None:  # fmt: skip
     """KITTI devkit t_rel / r_rel (with the per-length table), APE and RPE of EST against GT, as evo computes them.
 
     The devkit starts segments every 10 poses and takes speeds at 10 Hz: for TUM files at
     other rates its t_rel / r_rel still hold but its speeds do not. RPE pairs in metres
-    follow evo (path of the aligned estimate, consecutive pairs).
+    follow evo 1.38 (path of the aligned estimate, consecutive pairs from pose 0).
     """
     from labelgen.eval import kitti_devkit as m
     from labelgen.eval.trajectory_io import read_trajectory
 
     deltas = m.DEFAULT_RPE if rpe_delta is None else ((rpe_delta, rpe_unit),)
     gt_traj, est_traj = read_trajectory(gt, fmt), read_trajectory(est, fmt)
-    result = m.evaluate(gt_traj, est_traj, align=align, rpe_deltas=deltas, max_diff_s=max_diff)
+    result = m.evaluate(gt_traj, est_traj, align=align, rpe_deltas=deltas, max_diff_s=max_diff, evo_2018=evo_2018)
     click.echo(json.dumps(result, indent=2) if as_json else m.format_evaluation(result))
 
 

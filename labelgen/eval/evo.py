@@ -123,16 +123,16 @@ def pairs_by_frames(n: int, delta: int) -> np.ndarray:
     return np.column_stack([ids[:-1], ids[1:]]).astype(np.int64)
 
 
-def pairs_by_path(poses: np.ndarray, delta: float, start_at_first_pose: bool = False) -> np.ndarray:
+def pairs_by_path(poses: np.ndarray, delta: float, evo_2018: bool = False) -> np.ndarray:
     """evo's consecutive pairs by travelled path (filter_pairs_by_path, all_pairs=False), (P, 2).
 
     The path is summed from pose 0; each pose where it reaches delta (m) becomes a pair
-    end and restarts the sum from zero. evo uses these poses only, so its first pair
-    starts at the first of them and the stretch from pose 0 is left out; with
-    start_at_first_pose pose 0 is a pair start too, giving one more pair.
+    end and restarts the sum from zero. evo 1.38 counts pose 0 as the first pair start.
+    evo_2018: the older rule of evo's 2018 releases (and of the result files they wrote),
+    which starts at the first pair end, leaving the stretch from pose 0 out: one pair less.
     """
     steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)  # (N - 1,) m
-    ids, travelled = ([0] if start_at_first_pose else []), 0.0
+    ids, travelled = ([] if evo_2018 else [0]), 0.0
     for i, step in enumerate(steps, start=1):
         travelled += step
         if travelled >= delta:
@@ -160,10 +160,10 @@ def relative_errors(gt: np.ndarray, est: np.ndarray, pairs: np.ndarray) -> np.nd
     return np.linalg.norm(E[:, :3, 3], axis=1)
 
 
-def rpe(gt: np.ndarray, est: np.ndarray, delta: float, unit: str = "frames", start_at_first_pose: bool = False) -> Rpe:
+def rpe(gt: np.ndarray, est: np.ndarray, delta: float, unit: str = "frames", evo_2018: bool = False) -> Rpe:
     """evo_rpe's translation part over consecutive pairs delta frames or delta m apart (path of est, as evo).
 
-    gt, est: (N, 4, 4) T_world_cam of the same frames. start_at_first_pose: see pairs_by_path.
+    gt, est: (N, 4, 4) T_world_cam of the same frames. evo_2018: the older pairs in metres, see pairs_by_path.
     """
     if unit not in RPE_UNITS:
         raise MetricsError(f"unknown RPE unit '{unit}'; expected one of {', '.join(RPE_UNITS)}")
@@ -174,5 +174,5 @@ def rpe(gt: np.ndarray, est: np.ndarray, delta: float, unit: str = "frames", sta
     else:
         if not delta > 0:
             raise MetricsError(f"an RPE delta in metres must be positive, found {delta}")
-        pairs = pairs_by_path(est, delta, start_at_first_pose)
+        pairs = pairs_by_path(est, delta, evo_2018)
     return Rpe(pairs, relative_errors(gt, est, pairs))

@@ -197,19 +197,25 @@ def _stats_dict(stats: ErrorStats) -> dict:
 
 
 def evaluate(
-    gt: Trajectory, est: Trajectory, align: str = "se3", rpe_deltas=DEFAULT_RPE, max_diff_s: float = 0.01
+    gt: Trajectory,
+    est: Trajectory,
+    align: str = "se3",
+    rpe_deltas=DEFAULT_RPE,
+    max_diff_s: float = 0.01,
+    evo_2018: bool = False,
 ) -> dict:
     """Devkit t_rel / r_rel with its per-length and per-speed data, APE and RPE of est against gt, as a JSON-able dict.
 
     The poses are matched first (matched_poses). The devkit runs on the unaligned poses;
     APE and RPE on est aligned onto gt with `align` (evo_ape / evo_rpe with --align, and
-    --correct_scale for sim3). rpe_deltas: (delta, unit) pairs, unit 'frames' or 'm'.
+    --correct_scale for sim3). rpe_deltas: (delta, unit) pairs, unit 'frames' or 'm'; pairs in
+    metres as evo 1.38, or as evo's 2018 releases with evo_2018 (labelgen.eval.evo.pairs_by_path).
     Statistics are in m; nan values become None.
     """
     gt_poses, est_poses = matched_poses(gt, est, max_diff_s)
     absolute = ape(gt_poses, est_poses, align)
     aligned = absolute.alignment.apply_poses(est_poses)
-    relative = [(d, u, rpe(gt_poses, aligned, d, u)) for d, u in rpe_deltas]
+    relative = [(d, u, rpe(gt_poses, aligned, d, u, evo_2018)) for d, u in rpe_deltas]
     return {
         "gt": str(gt.path),
         "est": str(est.path),

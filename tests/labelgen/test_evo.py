@@ -43,23 +43,73 @@ def test_ape_with_se3_alignment_matches_evo(realdata, system):
 
 
 @pytest.mark.parametrize("system", ["ORB", "SPTAM"])
-def test_rpe_over_10_m_matches_evo(realdata, system):
+def test_rpe_over_10_m_with_the_2018_pairs_matches_evos_2018_result_files(realdata, system):
     gt, est = kitti_00(realdata, system)
-    result = rpe(gt, est, 10.0, "m")
+    result = rpe(gt, est, 10.0, "m", evo_2018=True)
     evo_stats, evo_errors = _evo_result(realdata, f"{system.lower()}_rpe.zip")
     assert len(result.pairs) == len(evo_errors)  # 353 for ORB-SLAM2
     _assert_stats(result.stats, evo_stats)
     np.testing.assert_allclose(result.errors, evo_errors, rtol=1e-6, atol=1e-9)
 
 
-def test_rpe_of_orb_slam2_over_1_frame_and_from_the_first_pose(realdata):
+def test_rpe_of_orb_slam2_over_1_frame_and_10_m(realdata):
     gt, est = kitti_00(realdata, "ORB")
     assert rpe(gt, est, 1, "frames").stats.rmse == pytest.approx(0.028120, rel=1e-4)
-    # counting pose 0 as a pair start too adds the first 10 m: the brief's 354 pairs and rmse 0.236763
-    from_first = rpe(gt, est, 10.0, "m", start_at_first_pose=True)
-    assert len(from_first.pairs) == 354
-    assert from_first.stats.rmse == pytest.approx(0.236763, rel=1e-5)
-    assert from_first.pairs[0, 0] == 0
+    # evo 1.38 counts pose 0 as a pair start: one pair more than its 2018 result files
+    result = rpe(gt, est, 10.0, "m")
+    assert len(result.pairs) == 354 and result.pairs[0, 0] == 0
+    assert result.stats.rmse == pytest.approx(0.236763, rel=1e-5)
+
+
+def _evo_library():
+    return pytest.importorskip("evo.main_rpe", reason="evo is in the dev extra (pip install -e '.[dev]')")
+
+
+def _real_evo(gt: np.ndarray, est: np.ndarray, delta: float, unit: str, align: str) -> tuple[dict, dict]:
+    """APE and RPE (translation part) of est against gt as the installed evo computes them."""
+    _evo_library()
+    from evo.core.metrics import PoseRelation, Unit
+    from evo.core.trajectory import PosePath3D
+    from evo.main_ape import ape as evo_ape
+    from evo.main_rpe import rpe as evo_rpe
+
+    def paths():
+        return PosePath3D(poses_se3=list(gt)), PosePath3D(poses_se3=list(est))
+
+    options = {"align": align != "none", "correct_scale": align == "sim3"}
+    absolute = evo_ape(*paths(), PoseRelation.translation_part, **options)
+    evo_unit = Unit.meters if unit == "m" else Unit.frames
+    relative = evo_rpe(*paths(), PoseRelation.translation_part, delta=delta, delta_unit=evo_unit, **options)
+    return absolute, relative
+
+
+def _assert_like_evo(result, evo_result) -> None:
+    _assert_stats(result.stats, evo_result.stats, rel=1e-9)
+    np.testing.assert_allclose(result.errors, evo_result.np_arrays["error_array"], rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize(("delta", "unit", "align"), [(10.0, "m", "se3"), (1, "frames", "se3"), (25.0, "m", "sim3")])
+def test_ape_and_rpe_equal_the_installed_evo_on_orb_slam2(realdata, delta, unit, align):
+    gt, est = kitti_00(realdata, "ORB")
+    evo_ape, evo_rpe = _real_evo(gt, est, delta, unit, align)
+    absolute = ape(gt, est, align)
+    _assert_like_evo(absolute, evo_ape)
+    _assert_like_evo(rpe(gt, absolute.alignment.apply_poses(est), delta, unit), evo_rpe)
+    if (delta, unit) == (10.0, "m"):
+        assert len(evo_rpe.np_arrays["error_array"]) == 354
+
+
+@pytest.mark.parametrize(("delta", "unit", "align"), [(7.0, "m", "se3"), (3, "frames", "none"), (12.0, "m", "sim3")])
+def test_ape_and_rpe_equal_the_installed_evo_on_a_synthetic_drift(delta, unit, align):
+    gt = curve(150, seed=5)
+    drift = se3.exp(np.array([0.003, -0.002, 0.001, 0.02, 0.0, -0.03]))
+    est = Similarity(*_random_similarity(7)).apply_poses(
+        chain(np.array([inv_T(a) @ b @ drift for a, b in zip(gt[:-1], gt[1:], strict=True)]))
+    )
+    evo_ape, evo_rpe = _real_evo(gt, est, delta, unit, align)
+    absolute = ape(gt, est, align)
+    _assert_like_evo(absolute, evo_ape)
+    _assert_like_evo(rpe(gt, absolute.alignment.apply_poses(est), delta, unit), evo_rpe)
 
 
 def _random_similarity(seed: int = 3) -> tuple[np.ndarray, np.ndarray, float]:
@@ -105,6 +155,6 @@ def test_pairs_by_path_restart_at_each_pair_end():
     z = np.array([0.0, 0.5, 1.0, 1.4, 2.0, 2.5, 3.1])  # steps 0.5 0.5 0.4 0.6 0.5 0.6
     poses = np.tile(np.eye(4), (len(z), 1, 1))
     poses[:, 2, 3] = z
-    assert pairs_by_path(poses, 1.0).tolist() == [[2, 4], [4, 6]]
-    assert pairs_by_path(poses, 1.0, start_at_first_pose=True).tolist() == [[0, 2], [2, 4], [4, 6]]
+    assert pairs_by_path(poses, 1.0).tolist() == [[0, 2], [2, 4], [4, 6]]
+    assert pairs_by_path(poses, 1.0, evo_2018=True).tolist() == [[2, 4], [4, 6]]
     assert pairs_by_frames(7, 3).tolist() == [[0, 3], [3, 6]]

@@ -59,3 +59,12 @@ def test_trainer_metrics_errors_are_one_line(tmp_path):
     short = CliRunner().invoke(main, ["metrics", "--gt", str(gt), "--est", str(est)])
     assert short.exit_code == 1 and "300 poses" in short.output and "Traceback" not in short.output
     assert len(short.output.strip().splitlines()) == 1
+
+
+def test_trainer_metrics_rpe_pairs_follow_evo_1_38_unless_asked_for_the_2018_ones(realdata):
+    files = ["--gt", str(realdata / "evo" / "KITTI_00_gt.txt"), "--est", str(realdata / "evo" / "KITTI_00_ORB.txt")]
+    args = ["metrics", *files, "--rpe-delta", "10", "--rpe-unit", "m", "--align", "none", "--json"]
+    current = json.loads(CliRunner().invoke(main, args).output)["rpe"][0]
+    old = json.loads(CliRunner().invoke(main, [*args, "--evo-2018-pairs"]).output)["rpe"][0]
+    assert (current["pairs"], old["pairs"]) == (354, 353)
+    assert current["rmse"] == pytest.approx(0.236763, rel=1e-5) and old["rmse"] == pytest.approx(0.226261, rel=1e-5)
