@@ -53,20 +53,20 @@ demo-labels: setup
 demo: demo-labels
 	$(VENV)/bin/labelgen inspect $(DEMO_LABELS) --seq street_a --png $(DEMO_RUNS)/pairs --pairs 0,100,200 \
 		--plot $(DEMO_RUNS)/label_trajectory.png
-	$(VENV)/bin/trainer train --config configs/demo.yaml --labels $(DEMO_LABELS) --out $(DEMO_RUNS)/train
+	$(VENV)/bin/trainer train --config demo --labels $(DEMO_LABELS) --out $(DEMO_RUNS)/train
 	$(VENV)/bin/trainer eval --ckpt VIO-U=$(DEMO_RUNS)/train/best.pt --labels $(DEMO_LABELS) --seq heldout \
 		--out $(DEMO_RUNS)/eval --expect-better $(DEMO_BASELINES)
 
 # The demo's headline figures over 3 seeds (seed 0 is the demo's own run): mean and spread per method.
 demo-seeds: demo
-	for s in 1 2; do $(VENV)/bin/trainer train --config configs/demo.yaml --labels $(DEMO_LABELS) \
+	for s in 1 2; do $(VENV)/bin/trainer train --config demo --labels $(DEMO_LABELS) \
 		--out $(DEMO_RUNS)/seed$$s --set seed=$$s || exit 1; done
 	$(VENV)/bin/trainer eval --ckpt seed0=$(DEMO_RUNS)/train/best.pt --ckpt seed1=$(DEMO_RUNS)/seed1/best.pt \
 		--ckpt seed2=$(DEMO_RUNS)/seed2/best.pt --labels $(DEMO_LABELS) --seq heldout --out $(DEMO_RUNS)/seeds
 	$(PY) bench/seeds.py $(DEMO_RUNS)/seeds/metrics.json
 
 # The longer synthetic recipe: four more training streets (other seeds, speeds and movers) beside the
-# demo's two, a validation street, 4000 steps (configs/synth-long.yaml); 50-60 minutes on 2 cores.
+# demo's two, a validation street, 4000 steps (trainer/configs/synth-long.yaml); 50-60 minutes on 2 cores.
 # Evaluated on the demo's held-out street (seed 2, no training street shares it) and the validation one.
 SYNTH_LABELS ?= labels/synth
 SYNTH_RUNS ?= runs/synth
@@ -80,7 +80,7 @@ synth-labels: demo-labels
 		--out $(SYNTH_LABELS) --width 320 --height 128 -j 2
 
 train-synth: synth-labels
-	$(VENV)/bin/trainer train --config configs/synth-long.yaml --labels $(DEMO_LABELS) --labels $(SYNTH_LABELS) \
+	$(VENV)/bin/trainer train --config synth-long --labels $(DEMO_LABELS) --labels $(SYNTH_LABELS) \
 		--out $(SYNTH_RUNS)/train
 	$(VENV)/bin/trainer eval --ckpt VIO-U=$(SYNTH_RUNS)/train/best.pt --labels $(DEMO_LABELS) --labels $(SYNTH_LABELS) \
 		--seq heldout,valstreet --out $(SYNTH_RUNS)/eval --expect-better $(DEMO_BASELINES)
@@ -89,9 +89,9 @@ train-synth: synth-labels
 # The paper's ablation (Fig. 8) on the demo's labels: VO-F (vision only), VIO-N (no status update)
 # and VIO-U trained with the same settings, evaluated in one table, with the Table IV robustness tests.
 ablation: setup
-	$(VENV)/bin/trainer train --config configs/demo.yaml --labels $(DEMO_LABELS) --out $(DEMO_RUNS)/vo-f \
+	$(VENV)/bin/trainer train --config demo --labels $(DEMO_LABELS) --out $(DEMO_RUNS)/vo-f \
 		--set model.use_imu=false --set model.status_update=false
-	$(VENV)/bin/trainer train --config configs/demo.yaml --labels $(DEMO_LABELS) --out $(DEMO_RUNS)/vio-n \
+	$(VENV)/bin/trainer train --config demo --labels $(DEMO_LABELS) --out $(DEMO_RUNS)/vio-n \
 		--set model.status_update=false
 	$(VENV)/bin/trainer eval --ckpt VO-F=$(DEMO_RUNS)/vo-f/best.pt --ckpt VIO-N=$(DEMO_RUNS)/vio-n/best.pt \
 		--ckpt VIO-U=$(DEMO_RUNS)/train/best.pt --labels $(DEMO_LABELS) --seq heldout --out $(DEMO_RUNS)/ablation \

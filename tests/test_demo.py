@@ -17,7 +17,6 @@ from click.testing import CliRunner
 from labelgen.cli import main as labelgen
 from trainer.cli import main as trainer
 
-ROOT = Path(__file__).resolve().parent.parent
 CAMERA = ["--width", "640", "--height", "192", "--fx", "370", "--fy", "370", "--cx", "320", "--cy", "95"]
 
 
@@ -35,7 +34,7 @@ def demo(tmp_path_factory) -> Path:
                           "--seed", str(seed), "-j", "2"])  # fmt: skip
     labels = ["synthetic", "--root", str(root / "data"), "--out", str(root / "labels"), "-j", "2"]
     invoke(labelgen, [*labels, "--width", "320", "--height", "128"])
-    train = ["train", "--config", str(ROOT / "configs" / "demo.yaml"), "--labels", str(root / "labels")]
+    train = ["train", "--config", "demo", "--labels", str(root / "labels")]
     invoke(trainer, [*train, "--out", str(root / "train"), "--steps", "400"])
     return root
 

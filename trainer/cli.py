@@ -102,7 +102,12 @@ def _setting(text: str) -> tuple[str, object]:
 
 
 @main.command("train")
-@click.option("--config", "config_file", type=click.Path(path_type=Path), help="YAML or TOML training config.")
+@click.option(
+    "--config",
+    "config_file",
+    type=click.Path(path_type=Path),
+    help="YAML or TOML training config, or a shipped config by name: demo, synth-long (trainer/configs/).",
+)
 @click.option("--labels", multiple=True, help="Label folder or shard (repeatable) [labels/kitti].")
 @click.option("--seq", help="Sequence selection, e.g. 00-02,04-08 ('' for all).")
 @click.option("--out", help="Output folder for checkpoints and logs [runs/train].")
@@ -123,7 +128,7 @@ def train_command(config_file, labels, seq, out, epochs, steps, batch_size, devi
 
     With --resume and no --config the run's own config (from the checkpoint) is used. Under
     torchrun each process trains on its share of the shards (DistributedDataParallel).
-    Example: trainer train --config configs/demo.yaml --set data.flip=0.5
+    Example: trainer train --config demo --set data.flip=0.5
     """
     import logging
 

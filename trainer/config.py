@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 
 from labelgen.core import configtree
 from labelgen.core.configtree import build, set_dotted, to_dict
+from labelgen.errors import ConfigError
 from trainer.data import DataConfig
 from trainer.losses import LossConfig
 from trainer.models import ModelConfig
@@ -87,9 +89,28 @@ class TrainConfig:
         return to_dict(self)
 
 
-def load_train_config(path: Path | None = None, overrides: dict | None = None) -> TrainConfig:
-    """Defaults (or the file's preset), then the file, then dotted overrides; validated once."""
-    return configtree.load(path, overrides, from_dict)
+def load_train_config(path: Path | str | None = None, overrides: dict | None = None) -> TrainConfig:
+    """Defaults (or the file's preset), then the file (a path, or a shipped config's name: config_file),
+    then dotted overrides; validated once."""
+    return configtree.load(None if path is None else config_file(path), overrides, from_dict)
+
+
+def shipped_configs() -> dict[str, Path]:
+    """The configs installed with the package (trainer/configs/NAME.yaml), by NAME: demo, synth-long."""
+    folder = resources.files("trainer") / "configs"
+    return {Path(f.name).stem: Path(str(f)) for f in folder.iterdir() if f.name.endswith((".yaml", ".toml"))}
+
+
+def config_file(text: Path | str) -> Path:
+    """A --config value: a file, or the name of a shipped config (``--config demo``) when no file has that name."""
+    path = Path(text)
+    if path.exists() or path.suffix or len(path.parts) > 1:
+        return path
+    shipped = shipped_configs()
+    if str(path) in shipped:
+        return shipped[str(path)]
+    names = ", ".join(sorted(shipped))
+    raise ConfigError(f"no such config file, and no shipped config of that name (shipped: {names})", path)
 
 
 def overridden(cfg: TrainConfig, overrides: dict) -> TrainConfig:

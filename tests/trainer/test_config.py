@@ -1,0 +1,64 @@
+"""Training configs shipped with the package: found by name, from the checkout and from an installed wheel."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from labelgen.errors import ConfigError
+from trainer.config import config_file, load_train_config, shipped_configs
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_a_shipped_config_is_found_by_name():
+    assert sorted(shipped_configs()) == ["demo", "synth-long"]
+    cfg = load_train_config("demo", {"steps": 5})
+    assert (cfg.steps, cfg.batch_size, cfg.model.in_channels) == (5, 8, 2)
+    assert load_train_config("synth-long").steps == 4000
+
+
+def test_a_file_path_wins_and_an_unknown_name_lists_the_shipped_ones(tmp_path, monkeypatch):
+    (tmp_path / "mine.yaml").write_text("steps: 7\n")
+    assert load_train_config(tmp_path / "mine.yaml").steps == 7
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "demo").write_text("steps: 3\n")
+    assert config_file("demo") == Path("demo")  # a file of that name in the working folder
+    with pytest.raises(ConfigError, match=r"demo2: no such config file.*\(shipped: demo, synth-long\)"):
+        config_file("demo2")
+    with pytest.raises(ConfigError, match="config file is missing"):
+        load_train_config("configs/demo.yaml")  # a path is never taken for a name
+
+
+def test_the_wheel_ships_the_configs_and_the_licence(tmp_path):
+    pytest.importorskip("setuptools", reason="building the wheel without network needs setuptools installed")
+    source = tmp_path / "src"
+    source.mkdir()
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
+        shutil.copy(ROOT / name, source / name)
+    for package in ("labelgen", "trainer"):
+        shutil.copytree(ROOT / package, source / package, ignore=shutil.ignore_patterns("__pycache__"))
+    pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
+    build = [*pip, "wheel", "--no-deps", "--no-build-isolation", "-w", str(tmp_path / "dist"), str(source)]
+    subprocess.run(build, check=True, capture_output=True, cwd=tmp_path)
+    (wheel,) = (tmp_path / "dist").glob("deepvio-*.whl")
+    with zipfile.ZipFile(wheel) as archive:
+        names = archive.namelist()
+        metadata = archive.read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
+    assert {"trainer/configs/demo.yaml", "trainer/configs/synth-long.yaml"} <= set(names)
+    assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names)
+    assert "License-Expression: MIT" in metadata
+    target = tmp_path / "site"
+    subprocess.run([*pip, "install", "--no-deps", "--target", str(target), str(wheel)], check=True, capture_output=True)
+    probe = "from trainer.config import config_file, load_train_config; print(config_file('demo')); "
+    probe += "print(load_train_config('demo').steps)"
+    env = {"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"}
+    found = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=tmp_path, env=env)
+    assert found.returncode == 0, found.stderr
+    path, steps = found.stdout.split()
+    assert Path(path) == target / "trainer" / "configs" / "demo.yaml" and steps == "800"
