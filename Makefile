@@ -8,7 +8,7 @@ TORCH_SPEC ?= torch==2.13.0
 DATA ?= datasets/synthetic
 REALDATA ?= $(wildcard ../shared/realdata)
 
-.PHONY: all setup test demo demo-labels demo-seeds synth-labels train-synth train ablation lint bench clean
+.PHONY: all setup test demo demo-labels demo-seeds synth-labels train-synth train train-labels ablation lint bench clean
 
 all: test
 
@@ -104,7 +104,13 @@ EPOCHS ?= 200
 DEVICE ?= auto
 TRAIN_OUT ?= runs/train
 TRAIN_ARGS ?=
-train: setup
+# Without labels, say which labelgen command makes them (before the set-up, so a fresh clone hears it at once).
+LABELS_HINT = $(if $(filter labels/kitti,$(LABELS)),labelgen kitti --seq 00-08 (reads datasets/kitti, see datasets/README.md),$(if \
+	$(filter labels/euroc,$(LABELS)),labelgen euroc (reads datasets/euroc, see datasets/README.md),labelgen kitti|euroc|synthetic --out $(LABELS)))
+train-labels:
+	@test -e "$(LABELS)" || { echo "$(LABELS): no labels yet; make them first with: $(LABELS_HINT)" >&2; exit 1; }
+
+train: train-labels setup
 	$(VENV)/bin/trainer train --labels $(LABELS) --seq "$(SEQ)" --epochs $(EPOCHS) --device $(DEVICE) \
 		--out $(TRAIN_OUT) $(TRAIN_ARGS)
 

@@ -12,7 +12,15 @@ from pathlib import Path
 import click
 
 from labelgen import __version__
-from labelgen.cli_options import ProgressBar, friendly, label_options, label_overrides, synth_options
+from labelgen.cli_options import (
+    DATA_ROOTS,
+    ProgressBar,
+    dataset_root,
+    friendly,
+    label_options,
+    label_overrides,
+    synth_options,
+)
 from labelgen.errors import LabelgenError
 
 
@@ -54,9 +62,21 @@ def synth(out: Path, layout: str, frames: int, workers: int, force: bool, **opti
 
 @main.command()
 @click.argument("dataset", type=click.Choice(["kitti", "euroc", "synthetic"]))
-@click.option("--root", type=click.Path(path_type=Path), required=True, help="Dataset root folder.")
+@click.option(
+    "--root",
+    type=click.Path(path_type=Path),
+    default=None,
+    show_default="datasets/DATASET, as datasets/README.md",
+    help="Dataset root folder.",
+)
 @click.option("--seq", "selection", default=None, help="Sequences, e.g. '00-08' or '00,02,05-07'; default all.")
-@click.option("--raw-root", type=click.Path(path_type=Path), default=None, help="KITTI raw folder (IMU).")
+@click.option(
+    "--raw-root",
+    type=click.Path(path_type=Path),
+    default=None,
+    show_default="datasets/kitti_raw if it exists",
+    help="KITTI raw folder (IMU).",
+)
 @click.option(
     "--imu-mat-dir",
     type=click.Path(path_type=Path),
@@ -69,8 +89,9 @@ def info(dataset: str, root: Path, selection: str | None, raw_root: Path | None,
     from labelgen.core.selection import parse_selection
     from labelgen.readers import open_sequence, reader_class
 
+    root = dataset_root(dataset, root)
     names = parse_selection(selection) if selection else reader_class(dataset).sequences(root)
-    options = {"raw_root": raw_root, "imu_mat_dir": imu_mat_dir} if dataset == "kitti" else {}
+    options = {"raw_root": _raw_root(raw_root, imu_mat_dir), "imu_mat_dir": imu_mat_dir} if dataset == "kitti" else {}
     for name in names:
         reader = open_sequence(dataset, root, name, **options)
         first = reader[0]
@@ -94,14 +115,13 @@ def _label(dataset: str, root: Path, reader_options: dict, options: dict) -> Non
     from labelgen.run import RunProgress, label_dataset
 
     cfg = load_config(options["config_file"], label_overrides(options))
-    if options["workers"] < 1:
-        raise click.BadParameter("must be at least 1", param_hint="--workers")
+    root = dataset_root(dataset, root)
     selection = options["selection"]
     with ProgressBar("labelling pairs") as bar:
         summary = label_dataset(
             dataset,
             root,
-            options["out"],
+            options["out"] or Path("labels") / dataset,
             sequences=parse_selection(selection) if selection else None,
             reader_options=reader_options,
             config=cfg,
@@ -116,19 +136,43 @@ def _label(dataset: str, root: Path, reader_options: dict, options: dict) -> Non
     click.echo(f"shards and manifest in {summary.out}")
 
 
+def _raw_root(raw_root: Path | None, imu_mat_dir: Path | None) -> Path | None:
+    """--raw-root, or the KITTI raw root of datasets/README.md where that folder exists (and no --imu-mat-dir)."""
+    default = DATA_ROOTS["kitti_raw"][0]
+    return default if raw_root is None and imu_mat_dir is None and default.is_dir() else raw_root
+
+
 @main.command()
-@click.option("--root", type=click.Path(path_type=Path), required=True, help="KITTI odometry folder (sequences/).")
-@click.option("--raw-root", type=click.Path(path_type=Path), default=None, help="KITTI raw folder for the IMU.")
+@click.option(
+    "--root",
+    type=click.Path(path_type=Path),
+    default=DATA_ROOTS["kitti"][0],
+    show_default=True,
+    help="KITTI odometry folder (sequences/).",
+)
+@click.option(
+    "--raw-root",
+    type=click.Path(path_type=Path),
+    default=None,
+    show_default="datasets/kitti_raw if it exists",
+    help="KITTI raw folder for the IMU.",
+)
 @click.option("--imu-mat-dir", type=click.Path(path_type=Path), default=None, help="Folder of pre-resampled XX.mat.")
 @label_options
 @friendly
 def kitti(root: Path, raw_root: Path | None, imu_mat_dir: Path | None, **options) -> None:
     """Label KITTI odometry sequences (IMU from KITTI raw when --raw-root is given)."""
-    _label("kitti", root, {"raw_root": raw_root, "imu_mat_dir": imu_mat_dir}, options)
+    _label("kitti", root, {"raw_root": _raw_root(raw_root, imu_mat_dir), "imu_mat_dir": imu_mat_dir}, options)
 
 
 @main.command()
-@click.option("--root", type=click.Path(path_type=Path), required=True, help="Folder of EuRoC sequences (mav0/).")
+@click.option(
+    "--root",
+    type=click.Path(path_type=Path),
+    default=DATA_ROOTS["euroc"][0],
+    show_default=True,
+    help="Folder of EuRoC sequences (mav0/).",
+)
 @label_options
 @friendly
 def euroc(root: Path, **options) -> None:
@@ -137,7 +181,13 @@ def euroc(root: Path, **options) -> None:
 
 
 @main.command("synthetic")
-@click.option("--root", type=click.Path(path_type=Path), required=True, help="Folder of `labelgen synth` outputs.")
+@click.option(
+    "--root",
+    type=click.Path(path_type=Path),
+    default=DATA_ROOTS["synthetic"][0],
+    show_default=True,
+    help="Folder of `labelgen synth` outputs.",
+)
 @label_options
 @friendly
 def synthetic_cmd(root: Path, **options) -> None:

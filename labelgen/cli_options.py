@@ -7,12 +7,13 @@ Only :mod:`labelgen.cli` imports this module.
 from __future__ import annotations
 
 import functools
+import os
 import sys
 from pathlib import Path
 
 import click
 
-from labelgen.errors import LabelgenError, describe_os_error
+from labelgen.errors import DatasetError, LabelgenError, describe_os_error
 
 
 def friendly(fn):
@@ -30,6 +31,37 @@ def friendly(fn):
             sys.exit(1)
 
     return wrapper
+
+
+def available_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask, e.g. a cluster job's share), at least 1."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
+
+
+# Where datasets/README.md puts each dataset (relative to the checkout, where the commands are typed),
+# what goes there, and the README section that shows its layout.
+DATA_ROOTS = {
+    "kitti": (Path("datasets/kitti"), "the KITTI odometry data (sequences/, poses/)", "KITTI odometry"),
+    "kitti_raw": (Path("datasets/kitti_raw"), "the KITTI raw drives (<date>/...)", "KITTI raw, for the IMU"),
+    "euroc": (Path("datasets/euroc"), "the EuRoC MAV sequences (<name>/mav0/)", "EuRoC MAV"),
+    "synthetic": (
+        Path("datasets/synthetic"),
+        "the outputs of `labelgen synth --out datasets/synthetic/NAME`",
+        "Synthetic",
+    ),
+}
+
+
+def dataset_root(dataset: str, root: Path | None) -> Path:
+    """The data root of a command (root, or the one datasets/README.md documents); a missing folder is one
+    line saying where the data goes."""
+    default, what, section = DATA_ROOTS[dataset]
+    root = default if root is None else root
+    if not root.is_dir():
+        raise DatasetError(f'no such folder: put {what} there as datasets/README.md shows under "{section}"', root)
+    return root
 
 
 def _apply(options: list, fn):
@@ -85,10 +117,10 @@ def synth_options(fn):
         click.option(
             "-j",
             "--workers",
-            type=int,
-            default=1,
+            type=click.IntRange(min=1),
+            default=available_cores(),
             show_default=True,
-            help="Worker processes; the output is identical for any number.",
+            help="Worker processes (default: the cores this process may use); the output is identical for any number.",
         ),
         click.option("--force", is_flag=True, help="Render even when OUT already holds a sequence with this config."),
         click.option(
@@ -104,9 +136,22 @@ def synth_options(fn):
 def label_options(fn):
     """Options shared by the labelling commands (kitti, euroc, synthetic)."""
     options = [
-        click.option("--out", type=click.Path(path_type=Path), required=True, help="Output folder of the shards."),
+        click.option(
+            "--out",
+            type=click.Path(path_type=Path),
+            default=None,
+            show_default="labels/<command>",
+            help="Output folder of the shards (make train reads labels/kitti).",
+        ),
         click.option("--seq", "selection", default=None, help="Sequences, e.g. '00-08' or '00,02,05-07'; default all."),
-        click.option("-j", "--workers", type=int, default=1, show_default=True, help="Worker processes."),
+        click.option(
+            "-j",
+            "--workers",
+            type=click.IntRange(min=1),
+            default=available_cores(),
+            show_default=True,
+            help="Worker processes (default: the cores this process may use).",
+        ),
         click.option(
             "--config",
             "config_file",

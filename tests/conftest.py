@@ -35,7 +35,7 @@ def trainer_labels(tmp_path_factory) -> Path:
         "kitti", frames=9, width=496, height=150, fx=287.5, fy=287.5, cx=242.9, cy=74.1, moving=1, seed=5
     )
     render_sequence(cfg, root / "data" / "s")
-    args = ["synthetic", "--root", str(root / "data"), "--out", str(root / "labels"), "--shard-size", "4"]
+    args = ["synthetic", "--root", str(root / "data"), "--out", str(root / "labels"), "--shard-size", "4", "-j", "1"]
     result = CliRunner().invoke(main, [*args, "--width", "320", "--height", "128"])
     assert result.exit_code == 0, result.output
     return root / "labels"

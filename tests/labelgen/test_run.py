@@ -19,7 +19,7 @@ from labelgen.shards import iter_records
 from labelgen.synth.config import SynthConfig
 from labelgen.synth.sequence import render_sequence
 
-ARGS = ["--shard-size", "2", "--width", "320", "--height", "96"]
+ARGS = ["--shard-size", "2", "--width", "320", "--height", "96", "-j", "1"]
 
 
 @pytest.fixture(scope="module")

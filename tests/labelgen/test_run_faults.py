@@ -22,7 +22,7 @@ from labelgen.errors import LabelgenError
 from labelgen.run import LOCK, OutputFolder
 from labelgen.synth.sequence import SynthConfig, render_sequence
 
-ARGS = ["--shard-size", "2", "--width", "320", "--height", "96"]
+ARGS = ["--shard-size", "2", "--width", "320", "--height", "96", "-j", "1"]
 SHARDS = ["s_000001-000002.mcap", "s_000003-000004.mcap", "s_000005-000005.mcap"]
 
 
