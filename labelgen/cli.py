@@ -14,23 +14,23 @@ import click
 from labelgen import __version__
 from labelgen.cli_options import (
     DATA_ROOTS,
-    ProgressBar,
     dataset_root,
     friendly,
     label_options,
     label_overrides,
     synth_options,
 )
+from labelgen.console import Progress, VerbosityGroup
 from labelgen.errors import LabelgenError
 
 
-@click.group()
+@click.group(cls=VerbosityGroup, base_level=logging.WARNING, log_format="%(levelname)s %(name)s: %(message)s")
 @click.version_option(__version__, prog_name="labelgen")
-@click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
-def main(verbose: int) -> None:
-    """DeepVIO label generation: stereo + IMU recordings -> supervision labels."""
-    level = logging.WARNING - 10 * min(verbose, 2)
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+def main() -> None:
+    """DeepVIO label generation: stereo + IMU recordings -> supervision labels.
+
+    Every command takes -v/-q (more or less log output) after its name.
+    """
 
 
 @main.command()
@@ -53,9 +53,7 @@ def synth(out: Path, layout: str, frames: int, workers: int, force: bool, **opti
     if not force and already_rendered(out, cfg):
         click.echo(f"{out} already holds this sequence (same config); nothing to do (--force renders it again)")
         return
-    with click.progressbar(
-        length=cfg.frames, label="rendering frames", show_pos=True, show_eta=True, file=sys.stderr
-    ) as bar:
+    with Progress("rendering frames", total=cfg.frames, unit="frames") as bar:
         summary = render_sequence(cfg, out, workers=workers, progress=bar.update)
     click.echo(format_summary(summary, out))
 
@@ -117,7 +115,7 @@ def _label(dataset: str, root: Path, reader_options: dict, options: dict) -> Non
     cfg = load_config(options["config_file"], label_overrides(options))
     root = dataset_root(dataset, root)
     selection = options["selection"]
-    with ProgressBar("labelling pairs") as bar:
+    with Progress("labelling pairs") as bar:
         summary = label_dataset(
             dataset,
             root,

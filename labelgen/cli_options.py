@@ -1,5 +1,5 @@
 """What the ``labelgen`` commands share: their option lists, the config overrides those options
-stand for, the one-line error handler and the progress bar.
+stand for, the one-line error handler and the data roots (progress and -v/-q: labelgen.console).
 
 Only :mod:`labelgen.cli` imports this module.
 """
@@ -196,25 +196,3 @@ def label_overrides(options: dict) -> dict:
         "labels.registration.backend": options["registration"],
         "labels.registration.guess": options["guess"],
     }
-
-
-class ProgressBar:
-    """A click progress bar on stderr, opened once the run knows how many items it has."""
-
-    def __init__(self, label: str):
-        self.label = label
-        self._bar = None
-
-    def start(self, total: int) -> None:
-        self._bar = click.progressbar(length=total, label=self.label, show_eta=True, show_pos=True, file=sys.stderr)
-        self._bar.__enter__()
-
-    def update(self, n: int) -> None:
-        self._bar.update(n)
-
-    def __enter__(self) -> ProgressBar:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._bar is not None:
-            self._bar.__exit__(*exc)

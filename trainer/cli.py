@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import functools
 import json
+import logging
 import os
 import sys
 from pathlib import Path
 
 import click
 
+from labelgen.console import Progress, VerbosityGroup
 from trainer import __version__
 
 
@@ -33,10 +35,13 @@ def _friendly(fn):
     return wrapper
 
 
-@click.group()
+@click.group(cls=VerbosityGroup, base_level=logging.INFO)
 @click.version_option(__version__, prog_name="trainer")
 def main() -> None:
-    """DeepVIO training and evaluation (CNN-Flow, LSTM-IMU, FC-Fusion) from label shards."""
+    """DeepVIO training and evaluation (CNN-Flow, LSTM-IMU, FC-Fusion) from label shards.
+
+    Every command takes -v/-q (more or less log output) after its name.
+    """
 
 
 @main.command("metrics")
@@ -120,22 +125,18 @@ def _setting(text: str) -> tuple[str, object]:
 @click.option("--set", "settings", multiple=True, help="Any setting as KEY=VALUE, e.g. model.use_imu=false.")
 @click.option("--resume", type=click.Path(path_type=Path), help="Continue the run of this checkpoint exactly.")
 @click.option("--until", type=int, help="Stop (with a checkpoint) at this step; resume later.")
-@click.option("-v", "--verbose", count=True, help="More log output (-v: debug).")
 @_friendly
 def train_command(config_file, labels, seq, out, epochs, steps, batch_size, device, precision, workers, settings,
-                  resume, until, verbose) -> None:  # fmt: skip
+                  resume, until) -> None:  # fmt: skip
     """Train DeepVIO on label shards (defaults: the paper's KITTI set-up: Adam, batch 32, 640x192, 200 epochs).
 
     With --resume and no --config the run's own config (from the checkpoint) is used. Under
     torchrun each process trains on its share of the shards (DistributedDataParallel).
     Example: trainer train --config demo --set data.flip=0.5
     """
-    import logging
-
     from trainer.config import load_train_config, overridden
     from trainer.train import config_of_checkpoint, train
 
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(message)s")
     overrides = dict(_setting(s) for s in settings)
     named = {"sequences": seq, "out": out, "epochs": epochs, "steps": steps, "batch_size": batch_size,
              "device": device, "precision": precision, "data.workers": workers}  # fmt: skip
@@ -202,18 +203,16 @@ def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_eve
 
     Example: trainer eval --ckpt runs/train/best.pt --labels labels/kitti --seq 09,10 --out runs/eval
     """
-    import logging
-
     from labelgen.core.selection import parse_selection
     from trainer.evaluate import run_evaluation
 
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
     checkpoints = dict(_checkpoint(c) for c in ckpts)
     try:
-        summary = run_evaluation(
-            checkpoints, labels, parse_selection(seq), out, perturb=perturb, robustness=robustness,
-            device=device, reset_every=reset_every, seed=seed,
-        )  # fmt: skip
+        with Progress("evaluating pairs") as progress:
+            summary = run_evaluation(
+                checkpoints, labels, parse_selection(seq), out, perturb=perturb, robustness=robustness,
+                device=device, reset_every=reset_every, seed=seed, progress=progress,
+            )  # fmt: skip
     except ValueError as exc:  # a malformed --perturb
         raise click.ClickException(str(exc)) from None
     click.echo(summary.table_md)

@@ -26,7 +26,7 @@ import functools
 import json
 import logging
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -114,9 +114,15 @@ class ModelRun:
 
 @torch.no_grad()
 def run_model(
-    model: DeepVIO, records: Sequence[PairLabel], data: DataConfig, device: torch.device, reset_every: int = 0
+    model: DeepVIO,
+    records: Sequence[PairLabel],
+    data: DataConfig,
+    device: torch.device,
+    reset_every: int = 0,
+    tick: Callable[[int], None] = lambda n: None,
 ) -> ModelRun:
-    """Run the model over the pairs in order, state carried (restarted every ``reset_every`` pairs, 0: never)."""
+    """Run the model over the pairs in order, state carried (restarted every ``reset_every`` pairs, 0: never);
+    tick(1) after each pair."""
     model.eval().to(device)
     cfg, size = model.config, (model.config.width, model.config.height)
     hidden, bias, vio, imu, latency = None, None, [], [], []
@@ -136,6 +142,7 @@ def run_model(
             hidden, bias = out["hidden"], out["next_bias"]
             alone, lstm_hidden = model.imu_net(readings[:, 0], readings.new_zeros(1, 6), lstm_hidden)
             lstm.append(alone[0].double().cpu().numpy())
+        tick(1)
     if not cfg.use_imu:
         return ModelRun(np.array(vio), None, None, latency)
     return ModelRun(np.array(vio), np.array(imu), np.array(lstm), latency)
@@ -175,8 +182,9 @@ def evaluate_sequence(
     reset_every: int = 0,
     mean_step: float | None = None,
     pair_seconds: float = 0.0,
+    tick: Callable[[int], None] = lambda n: None,
 ) -> SequenceResult:
-    """Perturb (optionally), run the model and integrate every method over one sequence."""
+    """Perturb (optionally), run the model and integrate every method over one sequence (tick: run_model)."""
     summary, change = "", None
     if perturbations:
         clean = records
@@ -184,7 +192,7 @@ def evaluate_sequence(
         summary = report.summary()
         change = gyro_change(clean, records)
         log.info("%s", summary)
-    run = run_model(model, records, data, device, reset_every)
+    run = run_model(model, records, data, device, reset_every, tick)
     t_ns = np.array([records[0].t_prev_ns] + [r.t_cur_ns for r in records], dtype=np.int64)
     if mean_step is None:  # checkpoints without statistics: the step of the mean motion
         mean_step = float(np.linalg.norm(np_se3.exp(mean_motion)[:3, 3]))
@@ -247,12 +255,17 @@ def run_evaluation(
     device: str = "cpu",
     reset_every: int | None = None,
     seed: int = 0,
+    progress=None,
 ) -> Evaluation:
     """Evaluate each named checkpoint on the sequences and write every artifact (poses, plots,
-    out/metrics.json, out/table.md); returns their summary."""
+    out/metrics.json, out/table.md); returns their summary. progress: an object with start(total) and
+    update(n) (labelgen.console.Progress), told the pairs the models will run and each pair run."""
     out.mkdir(parents=True, exist_ok=True)
     records = {s: sequence_records(labels, s) for s in sequences}
     perturbations = parse_perturbations(perturb)
+    if progress is not None:
+        passes = len(checkpoints) * (1 + (len(ROBUSTNESS) + 1 if robustness else 0))
+        progress.start(passes * sum(len(r) for r in records.values()))
     torch_device = torch.device(device)
     tables, latency, plots, robust = {}, {}, [], {}
     for name, path in checkpoints.items():
@@ -273,6 +286,7 @@ def run_evaluation(
             reset_every=reset,
             mean_step=step,
             pair_seconds=seconds,
+            tick=progress.update if progress is not None else (lambda n: None),
         )
         results = [run(records[s], perturbations=perturbations) for s in sequences]
         for result in results:

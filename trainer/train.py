@@ -254,7 +254,7 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
     run_log = RunLog(out, config.to_dict(), enabled=ctx.main)
     last_terms: dict[str, float] = {}
     model.train()
-    started, batches = time.perf_counter(), iter(loader)
+    started, batches, first = time.perf_counter(), iter(loader), step
     stop = total if until is None else min(until, total)
     while step < stop:
         batch = to_device(next(batches), ctx.device)
@@ -265,11 +265,13 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
         check_finite_loss(last_terms, step, out / "last.pt", with_grad_norm=config.precision != "fp16")
         if step % config.log_every == 0 or step == total:
             rate = step_rate(started, step, resume is not None)
-            run_log.write(step, "train", {**last_terms, "lr": scheduler.get_last_lr()[0], "steps_per_s": rate})
+            eta = (stop - step) * (time.perf_counter() - started) / (step - first)  # s, at this process's pace
+            values = {**last_terms, "lr": scheduler.get_last_lr()[0], "steps_per_s": rate}
+            run_log.write(step, "train", values, total=total, eta_s=eta)
         if step % val_every == 0 or step == total:
             val = validate(model, val_set, config, ctx)
             if val:
-                run_log.write(step, "val", val)
+                run_log.write(step, "val", val, total=total)
             if val and val["total"] < best:  # the same on every rank: validation is pooled
                 best = val["total"]
                 save(out / "best.pt", config, core, optimizer, scheduler, scaler, step, best, ctx, streams, **extra)

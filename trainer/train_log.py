@@ -12,6 +12,8 @@ import logging
 import math
 from pathlib import Path
 
+from labelgen.console import format_eta
+
 log = logging.getLogger(__name__)
 
 
@@ -33,7 +35,10 @@ class RunLog:
             self._csv.writerow(["step", "split", "name", "value"])
         self._tb = SummaryWriter(str(out / "tb"))
 
-    def write(self, step: int, split: str, values: dict[str, float]) -> None:
+    def write(
+        self, step: int, split: str, values: dict[str, float], total: int | None = None, eta_s: float | None = None
+    ) -> None:
+        """Log values of a step (the log line: 'step 50/800 train: total 0.81, ..., ETA 05:50')."""
         if not self.enabled:
             return
         for name, value in values.items():
@@ -42,7 +47,9 @@ class RunLog:
                 self._tb.add_scalar(f"{split}/{name}", value, step)
         self._file.flush()
         shown = ", ".join(f"{k} {v:.4g}" for k, v in values.items() if k in SHOWN)
-        log.info("step %d %s: %s", step, split, shown)
+        if eta_s is not None:
+            shown += f", ETA {format_eta(eta_s)}"
+        log.info("step %s %s: %s", step if total is None else f"{step}/{total}", split, shown)
 
     def close(self) -> None:
         if self.enabled:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import logging
+import re
 from pathlib import Path
 
 import numpy as np
@@ -68,3 +70,16 @@ def test_trainer_metrics_rpe_pairs_follow_evo_1_38_unless_asked_for_the_2018_one
     old = json.loads(CliRunner().invoke(main, [*args, "--evo-2018-pairs"]).output)["rpe"][0]
     assert (current["pairs"], old["pairs"]) == (354, 353)
     assert current["rmse"] == pytest.approx(0.236763, rel=1e-5) and old["rmse"] == pytest.approx(0.226261, rel=1e-5)
+
+
+def test_train_log_lines_give_the_total_steps_and_an_eta(trainer_labels, tmp_path, caplog):
+    settings = ["log_every=1", "data.workers=0", "data.window=2", "data.val_fraction=0", "preset=small"]
+    args = ["train", "--labels", str(trainer_labels), "--seq", "", "--out", str(tmp_path), "--steps", "3"]
+    args += ["--batch-size", "2", "--set", "model.in_channels=2", *[x for s in settings for x in ("--set", s)]]
+    with caplog.at_level(logging.INFO, logger="trainer.train_log"):
+        result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    lines = [r.getMessage() for r in caplog.records if r.name == "trainer.train_log"]
+    assert [line.split(":")[0] for line in lines] == ["step 1/3 train", "step 2/3 train", "step 3/3 train"]
+    assert re.search(r", steps_per_s [0-9.]+, ETA \d\d:\d\d$", lines[0]), lines[0]
+    assert lines[-1].endswith("ETA 00:00")

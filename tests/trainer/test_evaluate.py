@@ -29,6 +29,7 @@ def test_eval_writes_poses_table_plots_and_latency(trainer_labels, tiny_checkpoi
     result = CliRunner().invoke(main, [*args, "--out", str(tmp_path)])
     assert result.exit_code == 0, result.output
     assert "| VIO-U | deepvio |" in result.output and "ms per frame" in result.output
+    assert "evaluating pairs: 8/8 (100.0 %)" in result.stderr and "done in" in result.stderr  # off a terminal
     folder = tmp_path / "VIO-U" / "s"
     methods = ("deepvio", "imu-branch", "lstm-imu", "gyro-const-speed", "strapdown", "stereo-se3", "constant-velocity")
     for method in ("gt", *methods):
