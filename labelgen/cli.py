@@ -67,7 +67,12 @@ def synth(out: Path, layout: str, frames: int, workers: int, force: bool, **opti
     show_default="datasets/DATASET, as datasets/README.md",
     help="Dataset root folder.",
 )
-@click.option("--seq", "selection", default=None, help="Sequences, e.g. '00-08' or '00,02,05-07'; default all.")
+@click.option(
+    "--seq",
+    "selection",
+    default=None,
+    help="Sequences, e.g. '00-08' or '00,02,05-07' (KITTI), 'MH_01_easy,V1_01_easy' (EuRoC); default all.",
+)
 @click.option(
     "--raw-root",
     type=click.Path(path_type=Path),
@@ -171,7 +176,7 @@ def kitti(root: Path, raw_root: Path | None, imu_mat_dir: Path | None, **options
     show_default=True,
     help="Folder of EuRoC sequences (mav0/).",
 )
-@label_options
+@label_options(seq_example="'MH_01_easy' or 'MH_01_easy,V1_01_easy'")
 @friendly
 def euroc(root: Path, **options) -> None:
     """Label EuRoC MAV sequences (ASL layout)."""
@@ -186,7 +191,7 @@ def euroc(root: Path, **options) -> None:
     show_default=True,
     help="Folder of `labelgen synth` outputs.",
 )
-@label_options
+@label_options(seq_example="'street_a,heldout' (folder names)")
 @friendly
 def synthetic_cmd(root: Path, **options) -> None:
     """Label synthetic sequences; the summary adds flow EPE against the exact ground truth."""
@@ -279,12 +284,24 @@ def verify(path: Path) -> None:
 @click.argument("path", type=click.Path(path_type=Path))
 @click.option("--seq", "sequence", default=None, help="Sequence (needed when the folder has several).")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Output pose file.")
-@click.option("--tum", is_flag=True, help="TUM format (timestamp tx ty tz qx qy qz qw) instead of KITTI.")
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(["kitti", "tum"]),
+    default="kitti",
+    show_default=True,
+    help="KITTI (12 numbers per line, one pose per frame) or TUM (timestamp tx ty tz qx qy qz qw).",
+)
+@click.option("--tum", is_flag=True, hidden=True, help="Deprecated: --format tum.")
 @friendly
-def export_poses(path: Path, sequence: str | None, out: Path, tum: bool) -> None:
+def export_poses(path: Path, sequence: str | None, out: Path, fmt: str, tum: bool) -> None:
     """Write the chained label trajectory (KITTI or TUM format) for evo or the KITTI devkit."""
     from labelgen import look
 
+    if tum:
+        click.echo("warning: --tum is deprecated; use --format tum", err=True)
+        fmt = "tum"
+    tum = fmt == "tum"
     n = look.export_poses(path, sequence, out, tum)
     click.echo(f"wrote {n} poses to {out} ({'TUM' if tum else 'KITTI'} format)")
 

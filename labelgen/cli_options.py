@@ -13,6 +13,7 @@ from pathlib import Path
 
 import click
 
+from labelgen.console import DEVICE_HELP
 from labelgen.errors import DatasetError, LabelgenError, describe_os_error
 
 
@@ -133,8 +134,22 @@ def synth_options(fn):
     return _apply(options, fn)
 
 
-def label_options(fn):
-    """Options shared by the labelling commands (kitti, euroc, synthetic)."""
+# The names the labelling options accept and the config defaults they show, kept here so that --help
+# needs neither open3d nor OpenCV; tests/labelgen/test_cli_options.py holds them to the registries and RunConfig.
+DISPARITY_NAMES = ("sgbm", "psmnet")
+REGISTRATION_NAMES = ("o3d-point-to-plane", "o3d-gicp", "kiss-icp")
+GUESS_NAMES = ("identity", "constant-velocity", "gyro", "pnp")
+LABEL_DEFAULTS = {
+    "fmt": "mcap", "shard_size": "100", "image_codec": "raw", "width": "640", "height": "192", "colour": "grey",
+    "disparity": "sgbm", "disparity_scale": "0.5", "device": "auto", "registration": "o3d-gicp", "guess": "pnp",
+}  # fmt: skip
+
+
+def label_options(fn=None, *, seq_example: str = "'00-08' or '00,02,05-07'"):
+    """Options shared by the labelling commands (kitti, euroc, synthetic); seq_example: for --seq's help."""
+    if fn is None:
+        return functools.partial(label_options, seq_example=seq_example)
+    shown = LABEL_DEFAULTS
     options = [
         click.option(
             "--out",
@@ -143,7 +158,7 @@ def label_options(fn):
             show_default="labels/<command>",
             help="Output folder of the shards (make train reads labels/kitti).",
         ),
-        click.option("--seq", "selection", default=None, help="Sequences, e.g. '00-08' or '00,02,05-07'; default all."),
+        click.option("--seq", "selection", default=None, help=f"Sequences, e.g. {seq_example}; default all."),
         click.option(
             "-j",
             "--workers",
@@ -159,23 +174,36 @@ def label_options(fn):
             default=None,
             help="YAML or TOML config file; the options below override it.",
         ),
-        click.option("--format", "fmt", type=click.Choice(["mcap", "npz"]), default=None, help="Shard format [mcap]."),
-        click.option("--shard-size", type=int, default=None, help="Pairs per shard [100]."),
+        click.option(
+            "--format", "fmt", type=click.Choice(["mcap", "npz"]), show_default=shown["fmt"], help="Shard format."
+        ),
+        click.option("--shard-size", type=int, show_default=shown["shard_size"], help="Pairs per shard."),
         click.option(
             "--image-codec",
             type=click.Choice(["raw", "png", "jpeg"]),
-            default=None,
-            help="How images are stored in shards [raw].",
+            show_default=shown["image_codec"],
+            help="How images are stored in shards.",
         ),
-        click.option("--width", type=int, default=None, help="Training resolution width [640]."),
-        click.option("--height", type=int, default=None, help="Training resolution height [192]."),
-        click.option("--colour/--grey", default=None, help="Colour or grey images [grey]."),
-        click.option("--disparity", default=None, help="Disparity backend: sgbm or psmnet [sgbm]."),
-        click.option("--disparity-scale", type=float, default=None, help="SGBM scale: 1.0 full, 0.5 half."),
+        click.option("--width", type=int, show_default=shown["width"], help="Training resolution width."),
+        click.option("--height", type=int, show_default=shown["height"], help="Training resolution height."),
+        click.option("--colour/--grey", default=None, show_default=shown["colour"], help="Colour or grey images."),
+        click.option(
+            "--disparity", type=click.Choice(DISPARITY_NAMES), show_default=shown["disparity"], help="Stereo matcher."
+        ),
+        click.option(
+            "--disparity-scale",
+            type=float,
+            show_default=shown["disparity_scale"],
+            help="SGBM scale: 1.0 full, 0.5 half resolution.",
+        ),
         click.option("--psmnet-checkpoint", default=None, help="PSMNet weights file (official format)."),
-        click.option("--device", default=None, help="Torch device for PSMNet: cpu or cuda [cpu]."),
-        click.option("--registration", default=None, help="ICP backend: o3d-point-to-plane, o3d-gicp or kiss-icp."),
-        click.option("--guess", default=None, help="Initial guess: identity, constant-velocity, gyro or pnp."),
+        click.option("--device", show_default=shown["device"], help=f"{DEVICE_HELP} For PSMNet."),
+        click.option(
+            "--registration", type=click.Choice(REGISTRATION_NAMES), show_default=shown["registration"], help="ICP."
+        ),
+        click.option(
+            "--guess", type=click.Choice(GUESS_NAMES), show_default=shown["guess"], help="Initial guess of the ICP."
+        ),
     ]
     return _apply(options, fn)
 

@@ -56,8 +56,13 @@ class RunConfig:
 
 
 def config_hash(cfg: RunConfig) -> str:
-    """sha256 (16 hex digits) of everything that changes a shard's content."""
-    return hashlib.sha256(json.dumps(to_dict(cfg), sort_keys=True).encode()).hexdigest()[:16]
+    """sha256 (16 hex digits) of everything that changes a shard's content: the torch device only with
+    PSMNet (SGBM labels hash as they did when the device defaulted to cpu)."""
+    data = to_dict(cfg)
+    disparity = data["labels"]["disparity"]
+    if disparity["backend"] != "psmnet":
+        disparity["device"] = "cpu"
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def load_config(path: Path | None = None, overrides: dict | None = None) -> RunConfig:

@@ -3,7 +3,7 @@ and one verbosity convention (``-v`` / ``-q`` after the subcommand, like every o
 
 Progress goes to stderr: a tqdm bar on a terminal; elsewhere (CI, ``nohup``, a cluster job's log) a
 plain line every ``every_s`` seconds and a last one at the end, e.g.
-``labelling pairs: 120/4540 (2.6 %), 1.31 pairs/s, ETA 56:13``.
+``labelling pairs: 58/119 (48.7 %), 1.93 pairs/s, ETA 00:31``.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from typing import TextIO
 import click
 
 QUIET_KEY = "deepvio.quiet"  # click context meta: -q given, so no progress either
+DEVICE_HELP = "Torch device: auto (cuda where there is one, else cpu), cpu, cuda or cuda:N."
 
 
 def format_eta(seconds: float) -> str:
@@ -74,7 +75,7 @@ class Progress:
             self._line()
 
     def line(self, finished: bool = False) -> str:
-        """'labelling pairs: 120/4540 (2.6 %), 1.31 pairs/s, ETA 56:13'; the time taken instead of the ETA
+        """'labelling pairs: 58/119 (48.7 %), 1.93 pairs/s, ETA 00:31'; the time taken instead of the ETA
         once finished (or all counted)."""
         elapsed = self.clock() - self._started
         rate = self.done / elapsed if elapsed > 0 else float("nan")

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import click
 
-from labelgen.console import Progress, VerbosityGroup
+from labelgen.console import DEVICE_HELP, Progress, VerbosityGroup
 from trainer import __version__
 
 
@@ -113,15 +113,19 @@ def _setting(text: str) -> tuple[str, object]:
     type=click.Path(path_type=Path),
     help="YAML or TOML training config, or a shipped config by name: demo, synth-long (trainer/configs/).",
 )
-@click.option("--labels", multiple=True, help="Label folder or shard (repeatable) [labels/kitti].")
-@click.option("--seq", help="Sequence selection, e.g. 00-02,04-08 ('' for all).")
-@click.option("--out", help="Output folder for checkpoints and logs [runs/train].")
-@click.option("--epochs", type=int, help="Passes over the training windows [200].")
+@click.option("--labels", multiple=True, show_default="labels/kitti", help="Label folder or shard (repeatable).")
+@click.option("--seq", show_default="00-02,04-08", help="Sequence selection, e.g. 00-02,04-08 ('' for all).")
+@click.option("--out", show_default="runs/train", help="Output folder for checkpoints and logs.")
+@click.option("--epochs", type=int, show_default="200", help="Passes over the training windows.")
 @click.option("--steps", type=int, help="Optimiser steps instead of epochs.")
-@click.option("--batch-size", type=int, help="Windows per step and process [32].")
-@click.option("--device", help="cpu, cuda, cuda:N or auto [auto].")
-@click.option("--precision", type=click.Choice(["fp32", "bf16", "fp16"]), help="Autocast precision [fp32].")
-@click.option("--workers", type=int, help="Loader worker processes per process [2].")
+@click.option("--batch-size", type=int, show_default="32", help="Windows per step and process.")
+@click.option("--device", show_default="auto", help=DEVICE_HELP)
+@click.option(
+    "--precision", type=click.Choice(["fp32", "bf16", "fp16"]), show_default="fp32", help="Autocast precision."
+)
+@click.option(
+    "-j", "--workers", type=click.IntRange(min=0), show_default="2", help="Loader worker processes per process."
+)
 @click.option("--set", "settings", multiple=True, help="Any setting as KEY=VALUE, e.g. model.use_imu=false.")
 @click.option("--resume", type=click.Path(path_type=Path), help="Continue the run of this checkpoint exactly.")
 @click.option("--until", type=int, help="Stop (with a checkpoint) at this step; resume later.")
@@ -185,7 +189,7 @@ def _checkpoint(text: str) -> tuple[str, Path]:
     "--perturb", default="", help="Perturb the data, e.g. imu-drop=0.9,miscalib=10 (also imu-offset, cam-drop)."
 )
 @click.option("--robustness", is_flag=True, help="Also run the paper's Table IV tests and print their table.")
-@click.option("--device", default="cpu", show_default=True, help="cpu or cuda[:N].")
+@click.option("--device", default="auto", show_default=True, help=DEVICE_HELP)
 @click.option(
     "--reset-every",
     type=int,
@@ -205,6 +209,9 @@ def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_eve
     """
     from labelgen.core.selection import parse_selection
     from trainer.evaluate import run_evaluation
+    from trainer.train import resolve_device
+
+    device = str(resolve_device(device))
 
     checkpoints = dict(_checkpoint(c) for c in ckpts)
     try:

@@ -19,7 +19,7 @@ from labelgen.errors import ConfigError
 class DisparityConfig:
     """backend: a DISPARITY key. scale: 1.0 full or 0.5 half resolution (SGBM).
     num_disparities: search range at full resolution (multiple of 16 after scaling).
-    checkpoint / device: PSMNet weights file and torch device."""
+    checkpoint / device: PSMNet weights file and torch device (auto: cuda where there is one, else cpu)."""
 
     backend: str = "sgbm"
     scale: float = 0.5
@@ -27,7 +27,7 @@ class DisparityConfig:
     block_size: int = 5
     uniqueness: int = 10
     checkpoint: str | None = None
-    device: str = "cpu"
+    device: str = "auto"
     max_disparity: int = 192
 
     def problems(self) -> list[str]:

@@ -290,7 +290,10 @@ def load_checkpoint(model: PSMNet, path: str | Path) -> LoadReport:
 
 
 def torch_device(name: str) -> torch.device:
-    """'cpu' or 'cuda[:N]' as a torch.device; ConfigError if CUDA is asked for but not available."""
+    """'auto' (cuda where there is one, else cpu), 'cpu' or 'cuda[:N]' as a torch.device; ConfigError if
+    CUDA is asked for but not available."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
     try:
         device = torch.device(name)
     except (RuntimeError, TypeError):

@@ -142,5 +142,5 @@ def test_user_errors_are_one_line(data, tmp_path):
     assert missing.exit_code == 1 and missing.output.startswith("error:") and "Traceback" not in missing.output
     unknown = label(data, tmp_path / "o", "--seq", "zz")
     assert unknown.exit_code == 1 and "no sequence 'zz'" in unknown.output
-    bad = label(data, tmp_path / "o", "--registration", "nope")
-    assert bad.exit_code == 1 and "o3d-gicp" in bad.output
+    bad = label(data, tmp_path / "o", "--registration", "nope")  # a click Choice: a usage error naming the valid ones
+    assert bad.exit_code == 2 and "'nope' is not one of 'o3d-point-to-plane', 'o3d-gicp', 'kiss-icp'" in bad.output

@@ -1,0 +1,96 @@
+"""The labelling options: their choices and shown defaults agree with the registries and RunConfig, the same
+option names and defaults in both programs, and export-poses --format."""
+
+from __future__ import annotations
+
+import click
+import pytest
+from click.testing import CliRunner
+
+from labelgen.cli import main as labelgen
+from labelgen.cli_options import DISPARITY_NAMES, GUESS_NAMES, LABEL_DEFAULTS, REGISTRATION_NAMES
+from labelgen.config import config_hash, load_config
+from labelgen.stages.disparity import DISPARITY
+from labelgen.stages.guess import GUESSES
+from labelgen.stages.psmnet import torch_device
+from labelgen.stages.registration import REGISTRATION
+from trainer.cli import main as trainer
+
+
+def test_choices_and_shown_defaults_are_those_of_the_library():
+    assert (tuple(DISPARITY), tuple(REGISTRATION), tuple(GUESSES)) == (DISPARITY_NAMES, REGISTRATION_NAMES, GUESS_NAMES)
+    cfg = load_config()
+    labels = cfg.labels
+    actual = {
+        "fmt": cfg.format, "shard_size": str(cfg.shard_size), "image_codec": cfg.image_codec,
+        "width": str(labels.flow.width), "height": str(labels.flow.height),
+        "colour": "colour" if cfg.colour else "grey",
+        "disparity": labels.disparity.backend, "disparity_scale": str(labels.disparity.scale),
+        "device": labels.disparity.device, "registration": labels.registration.backend,
+        "guess": labels.registration.guess,
+    }  # fmt: skip
+    assert actual == LABEL_DEFAULTS
+
+
+def test_the_device_defaults_to_auto_and_only_changes_the_hash_with_psmnet():
+    assert torch_device("auto").type in ("cpu", "cuda")
+    sgbm = config_hash(load_config())
+    assert config_hash(load_config(None, {"labels.disparity.device": "cuda"})) == sgbm  # SGBM runs on the CPU
+    psmnet = {"labels.disparity.backend": "psmnet"}
+    assert config_hash(load_config(None, psmnet)) != config_hash(
+        load_config(None, psmnet | {"labels.disparity.device": "cpu"})
+    )
+
+
+def _option(command: click.Command, name: str) -> click.Option:
+    return next(p for p in command.params if isinstance(p, click.Option) and name in p.opts)
+
+
+@pytest.mark.parametrize(("program", "path"), [(labelgen, ["kitti"]), (labelgen, ["euroc"]), (trainer, ["train"]),
+                                               (trainer, ["eval"])])  # fmt: skip
+def test_device_is_auto_and_workers_are_j_everywhere(program, path):
+    device = _option(program.commands[path[0]], "--device")
+    assert (device.show_default if isinstance(device.show_default, str) else device.default) == "auto", path
+    help_text = CliRunner().invoke(program, [*path, "--help"], terminal_width=200).output
+    assert "[default: auto]" in help_text or "[default: (auto)]" in help_text, help_text
+    if path != ["eval"]:
+        assert "-j, --workers" in help_text
+
+
+def test_a_bad_backend_is_a_usage_error_listing_the_valid_names():
+    result = CliRunner().invoke(labelgen, ["euroc", "--guess", "magic"])
+    assert result.exit_code == 2
+    assert "'magic' is not one of 'identity', 'constant-velocity', 'gyro', 'pnp'" in result.output
+
+
+def test_euroc_seq_help_shows_euroc_names():
+    help_text = CliRunner().invoke(labelgen, ["euroc", "--help"], terminal_width=200).output
+    assert "e.g. 'MH_01_easy' or 'MH_01_easy,V1_01_easy'" in help_text and "00-08" not in help_text
+    assert "'00-08'" in CliRunner().invoke(labelgen, ["kitti", "--help"], terminal_width=200).output
+
+
+def test_export_poses_format_and_the_deprecated_tum_flag(trainer_labels, tmp_path):
+    folder = str(trainer_labels)
+    kitti = CliRunner().invoke(labelgen, ["export-poses", folder, "--out", str(tmp_path / "k.txt")])
+    assert kitti.exit_code == 0 and "(KITTI format)" in kitti.output
+    assert len((tmp_path / "k.txt").read_text().splitlines()[-1].split()) == 12
+    tum = CliRunner().invoke(labelgen, ["export-poses", folder, "--out", str(tmp_path / "t.txt"), "--format", "tum"])
+    assert tum.exit_code == 0 and "(TUM format)" in tum.output
+    assert len((tmp_path / "t.txt").read_text().splitlines()[-1].split()) == 8
+    old = CliRunner().invoke(labelgen, ["export-poses", folder, "--out", str(tmp_path / "o.txt"), "--tum"])
+    assert old.exit_code == 0 and "--tum is deprecated; use --format tum" in old.stderr
+    assert (tmp_path / "o.txt").read_text() == (tmp_path / "t.txt").read_text()
+
+
+@pytest.mark.parametrize(("program", "name", "words", "expected"), [
+    (labelgen, "labelgen", "labelgen export-poses x --format ", "plain,kitti\nplain,tum"),
+    (labelgen, "labelgen", "labelgen kitti --guess ", "plain,identity\nplain,constant-velocity\nplain,gyro\nplain,pnp"),
+    (trainer, "trainer", "trainer ev", "plain,eval"),
+])  # fmt: skip
+def test_shell_completion_as_the_readme_shows(program, name, words, expected):
+    variable = f"_{name.upper()}_COMPLETE"
+    script = CliRunner().invoke(program, [], prog_name=name, env={variable: "bash_source"})
+    assert f"{variable}=bash_complete" in script.output
+    assert f"complete -o nosort -F _{name}_completion {name}" in script.output
+    env = {variable: "bash_complete", "COMP_WORDS": words, "COMP_CWORD": str(len(words.split(" ")) - 1)}
+    assert CliRunner().invoke(program, [], prog_name=name, env=env).output.strip() == expected
