@@ -164,7 +164,7 @@ def _raw_root(raw_root: Path | None, imu_mat_dir: Path | None) -> Path | None:
 @label_options
 @friendly
 def kitti(root: Path, raw_root: Path | None, imu_mat_dir: Path | None, **options) -> None:
-    """Label KITTI odometry sequences (IMU from KITTI raw when --raw-root is given)."""
+    """Label KITTI odometry sequences (IMU from KITTI raw: --raw-root, or datasets/kitti_raw where it exists)."""
     _label("kitti", root, {"raw_root": _raw_root(raw_root, imu_mat_dir), "imu_mat_dir": imu_mat_dir}, options)
 
 
