@@ -102,8 +102,8 @@ class Progress:
                 self._tqdm.refresh()
             self._tqdm.close()
             self._tqdm = None
-        elif self.enabled and not self.bar and self._started is not None:
-            self._line(finished)
+        elif self.enabled and not self.bar and self._started is not None and (finished or self.done):
+            self._line(finished)  # (a job stopped before its first item says nothing: its error does)
         self._started = None
 
     def __enter__(self) -> Progress:

@@ -44,6 +44,13 @@ def test_a_stopped_job_ends_on_its_eta_and_a_short_one_on_done():
     except KeyboardInterrupt:
         pass
     assert stream.getvalue() == "evaluating pairs: 4/10 (40.0 %), 1 pairs/s, ETA 00:06\n"
+    silent = io.StringIO()
+    try:
+        with Progress("evaluating pairs", total=10, stream=silent, clock=clock):
+            raise FileNotFoundError  # before the first pair: the error alone speaks
+    except FileNotFoundError:
+        pass
+    assert silent.getvalue() == ""
     stream = io.StringIO()
     with Progress("evaluating pairs", total=10, stream=stream, clock=clock) as progress:
         progress.update(7)  # fewer than announced (dropped frames), but finished: in no time
