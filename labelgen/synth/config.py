@@ -9,6 +9,8 @@ import numpy as np
 from labelgen.core import configtree
 from labelgen.errors import ConfigError
 
+SCENES = ("street", "highway")
+
 
 @dataclass(frozen=True)
 class SynthConfig:
@@ -32,12 +34,14 @@ class SynthConfig:
     imu_noise: bool = True
     image_noise: float = 1.0  # grey levels, std
     colour: bool = False  # also write the colour pair (KITTI image_2/3)
+    scene: str = "street"  # KITTI layout: 'street' (town, ~10 m/s) or 'highway' (open road, ~25 m/s)
 
     @classmethod
     def preset(cls, layout: str, **overrides) -> SynthConfig:
-        """KITTI-like (1241x376, 10 Hz, car) or EuRoC-like (752x480, 20 Hz, hand-held) defaults."""
+        """KITTI-like (1241x376, 10 Hz, car; a highway scene drives at 25 m/s) or EuRoC-like
+        (752x480, 20 Hz, hand-held) defaults."""
         if layout == "kitti":
-            base = cls()
+            base = cls(speed=25.0, scene="highway") if overrides.get("scene") == "highway" else cls()
         elif layout == "euroc":
             base = cls(
                 layout="euroc",
@@ -68,6 +72,11 @@ class SynthConfig:
             (self.moving >= 0, "moving must be >= 0"),
             (self.image_noise >= 0, "image_noise must be >= 0"),
             (self.layout in ("kitti", "euroc"), f"unknown layout '{self.layout}'"),
+            (self.scene in SCENES, f"unknown scene '{self.scene}'; expected one of: {', '.join(SCENES)}"),
+            (
+                self.layout == "kitti" or self.scene == "street",
+                "the euroc layout renders a room; scene must be 'street'",
+            ),
         ]
         return [message for ok, message in checks if not ok]
 

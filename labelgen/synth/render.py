@@ -16,11 +16,15 @@ import numpy as np
 import open3d as o3d
 
 from labelgen.core.geometry import inv_T, linear, make_T, transform_points
-from labelgen.synth.scene import MATERIALS, Scene
+from labelgen.synth.scene import APERIODIC, MATERIALS, Scene
 
 TEXTURE_SIZE = 512
 SUN = np.array([0.45, 0.3, 0.84]) / np.linalg.norm([0.45, 0.3, 0.84])
-_MAT = np.array([(*rgb, tex, tile, contrast) for rgb, tex, tile, contrast in MATERIALS.values()])
+_MAT = np.array(
+    [(*rgb, tex, tile, contrast, name in APERIODIC) for name, (rgb, tex, tile, contrast) in MATERIALS.items()],
+    dtype=np.float64,
+)
+GOLDEN = (1.0 + 5.0**0.5) / 2  # tile ratio of the second texture layer of an APERIODIC material
 
 
 def noise_texture(rng: np.random.Generator, size: int = TEXTURE_SIZE) -> np.ndarray:
@@ -124,20 +128,29 @@ class Renderer:
                 Ti = inv_T(T)
                 local_p[sel] = transform_points(Ti, points[sel])
                 local_n[sel] = linear(Ti[:3, :3], n[sel])
-        props = _MAT[material]  # (N, 7)
+        props = _MAT[material]  # (N, 7): rgb, texture, tile, contrast, aperiodic
         tex = self._texture(local_p, local_n, z, props)
         albedo = props[:, :3] * np.clip(1.0 + props[:, 5:6] * (tex[:, None] - 0.5) * 1.6, 0.05, 2.0)
         shade = 0.35 + 0.65 * np.clip(n @ SUN, 0.0, 1.0)
         return (albedo * shade[:, None]).astype(np.float32)
 
     def _texture(self, p, n, z, props) -> np.ndarray:
-        """(N,) triplanar texture lookup, mip level chosen from the pixel footprint."""
+        """(N,) texture value in [0, 1]; APERIODIC materials add a second layer (see labelgen.synth.scene)."""
+        tex = self._lookup(p, n, z, props[:, 3], props[:, 4])
+        second = props[:, 6] > 0
+        if second.any():
+            other = self._lookup(p[second], n[second], z[second], (props[second, 3] + 1) % 4, props[second, 4] * GOLDEN)
+            tex[second] = np.clip(0.5 + (tex[second] + other - 1.0) / np.sqrt(2.0), 0.0, 1.0)
+        return tex
+
+    def _lookup(self, p, n, z, texture, tile) -> np.ndarray:
+        """(N,) triplanar lookup of texture index (N,) with tile (N,) m, mip level from the pixel footprint."""
         axis = np.argmax(np.abs(n), axis=1)
         uv = np.take_along_axis(p, np.array([[1, 2], [0, 2], [0, 1]])[axis], axis=1)  # (N, 2) metres
-        texel = uv / props[:, 4:5] * TEXTURE_SIZE
-        footprint = z / self.K[0, 0] / props[:, 4] * TEXTURE_SIZE  # texels per pixel
+        texel = uv / tile[:, None] * TEXTURE_SIZE
+        footprint = z / self.K[0, 0] / tile * TEXTURE_SIZE  # texels per pixel
         level = np.clip(np.floor(np.log2(np.maximum(footprint, 1.0))), 0, 6).astype(np.int64)
-        key = props[:, 3].astype(np.int64) * 7 + level
+        key = texture.astype(np.int64) * 7 + level
         order = np.argsort(key, kind="stable")
         bounds = np.searchsorted(key[order], np.arange(len(self.textures) * 7 + 1))
         out = np.empty(len(z), np.float32)

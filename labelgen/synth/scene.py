@@ -31,8 +31,18 @@ MATERIALS: dict[str, tuple[tuple[float, float, float], int, float, float]] = {
     "clutter": ((0.5, 0.38, 0.2), 0, 1.0, 0.9),
     "wall": ((0.78, 0.76, 0.7), 2, 3.0, 0.9),
     "floor": ((0.45, 0.4, 0.35), 0, 2.0, 0.9),
+    "rail": ((0.62, 0.63, 0.66), 1, 3.0, 0.3),
+    "concrete": ((0.7, 0.69, 0.66), 2, 4.0, 0.5),
+    "vegetation": ((0.2, 0.34, 0.16), 3, 3.0, 1.0),
+    "open_asphalt": ((0.33, 0.33, 0.35), 0, 3.0, 0.9),
+    "grass": ((0.35, 0.42, 0.25), 2, 4.0, 0.9),
 }
 MATERIAL_IDS = {name: i for i, name in enumerate(MATERIALS)}
+# Materials whose texture is the sum of two layers with incommensurate tiles (tile and tile x 1.618),
+# so it never repeats within a view. A single tileable layer repeats every tile: at highway speeds
+# (2-3 m per frame against 3-4 m tiles) feature tracking then locks onto the repeat and sees a
+# fraction of the true motion, which real asphalt and grass never cause.
+APERIODIC = frozenset({"rail", "concrete", "vegetation", "open_asphalt", "grass"})
 
 
 @dataclass

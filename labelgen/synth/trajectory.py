@@ -72,8 +72,13 @@ def _smooth_noise(rng: np.random.Generator, n: int, knots: int) -> np.ndarray:
     return CubicSpline(x, rng.uniform(-1.0, 1.0, knots))(np.linspace(0.0, 1.0, n))
 
 
-def car_like(duration: float, speed: float, seed: int, camera_height: float = 1.65) -> Trajectory:
+def car_like(
+    duration: float, speed: float, seed: int, camera_height: float = 1.65, turn_deg: float = 90.0, turn_s: float = 1.2
+) -> Trajectory:
     """KITTI-like drive: about `speed` m/s, gentle curves and a few turns, small pitch and roll.
+
+    Each turn changes the heading by turn_deg over a Gaussian of turn_s seconds (a street corner by
+    default; a highway takes a few degrees over several seconds).
 
     The camera starts at (0, 0, camera_height) looking along world +x.
     """
@@ -84,7 +89,10 @@ def car_like(duration: float, speed: float, seed: int, camera_height: float = 1.
     turn = np.zeros(len(t))
     for centre in rng.uniform(0.15, 0.85, size=max(1, int(duration / 25))) * duration:
         turn += (
-            rng.choice([-1, 1]) * np.exp(-0.5 * ((t - centre) / 1.2) ** 2) * (np.pi / 2) / (1.2 * np.sqrt(2 * np.pi))
+            rng.choice([-1, 1])
+            * np.exp(-0.5 * ((t - centre) / turn_s) ** 2)
+            * np.radians(turn_deg)
+            / (turn_s * np.sqrt(2 * np.pi))
         )
     yaw_rate = 0.03 * _smooth_noise(rng, len(t), max(4, int(duration / 4))) + turn
     yaw = np.cumsum(yaw_rate) * dt

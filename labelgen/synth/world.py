@@ -9,6 +9,7 @@ import numpy as np
 from labelgen.errors import ConfigError
 from labelgen.synth import trajectory as traj_mod
 from labelgen.synth.config import SynthConfig
+from labelgen.synth.highway import build_highway
 from labelgen.synth.room import ROOM, build_room
 from labelgen.synth.scene import Scene, camera_path
 from labelgen.synth.street import build_street
@@ -23,6 +24,8 @@ def frame_time(rate_hz: float, k: int) -> float:
 
 def make_trajectory(cfg: SynthConfig) -> traj_mod.Trajectory:
     duration = frame_time(cfg.rate_hz, cfg.frames) + 1.0
+    if cfg.trajectory == "car" and cfg.scene == "highway":
+        return traj_mod.car_like(duration, cfg.speed, cfg.seed, turn_deg=12.0, turn_s=4.0)
     if cfg.trajectory == "car":
         return traj_mod.car_like(duration, cfg.speed, cfg.seed)
     if cfg.trajectory == "handheld":
@@ -42,4 +45,5 @@ def make_trajectory(cfg: SynthConfig) -> traj_mod.Trajectory:
 def make_scene(cfg: SynthConfig, traj: traj_mod.Trajectory) -> Scene:
     if cfg.layout == "euroc":
         return build_room(cfg.moving, cfg.seed)
-    return build_street(camera_path(traj, 1.65), cfg.moving, cfg.speed, cfg.seed)
+    build = build_highway if cfg.scene == "highway" else build_street
+    return build(camera_path(traj, 1.65), cfg.moving, cfg.speed, cfg.seed)

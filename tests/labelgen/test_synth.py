@@ -10,6 +10,7 @@ import pytest
 
 from labelgen.core.geometry import inv_T, rotation_angle_deg
 from labelgen.core.imu import integrate
+from labelgen.errors import ConfigError
 from labelgen.readers import open_sequence
 from labelgen.synth.config import SynthConfig
 from labelgen.synth.sequence import render_sequence
@@ -163,3 +164,58 @@ def test_follows_a_real_kitti_trajectory(realdata, tmp_path):
         ours = inv_T(reader[k - 1].T_world_cam) @ reader[k].T_world_cam
         theirs = inv_T(kitti[first + k - 1]) @ kitti[first + k]
         assert np.allclose(ours, theirs, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def highway_seq(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("synth")
+    render_sequence(SynthConfig.preset("kitti", **{**SMALL_KITTI, "scene": "highway"}), root / "h")
+    return root
+
+
+def test_highway_scene_is_open_road_at_speed_with_exact_flow(highway_seq):
+    reader = open_sequence("synthetic", highway_seq, "h")
+    meta = reader.meta
+    assert meta["config"]["scene"] == "highway" and meta["config"]["speed"] == 25.0
+    kinds = set(meta["objects"].values())
+    assert {"rail", "rail_post", "barrier", "tree", "car_moving"} <= kinds and "facade" not in kinds
+    assert 2.0 < meta["mean_speed_m_per_frame"] < 3.0  # 25 m/s at 10 Hz, +-20 % speed changes
+    worst = max(static_flow_error(reader, k)[0] for k in range(len(reader) - 1))
+    assert worst < 0.01
+    truth = reader.truth(0)
+    near = np.isfinite(truth.depth) & (truth.depth < 30.0)
+    assert near.mean() < 0.5  # few near features: road, rails; most of the view is far or sky
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [({"scene": "desert"}, "unknown scene 'desert'; expected one of: street, highway")],
+)
+def test_bad_scene_is_named(overrides, message):
+    with pytest.raises(ConfigError, match=message):
+        SynthConfig.preset("kitti", **overrides).validate()
+
+
+def test_euroc_layout_has_no_highway():
+    with pytest.raises(ConfigError, match="euroc layout renders a room"):
+        SynthConfig.preset("euroc", scene="highway").validate()
+
+
+def test_aperiodic_materials_do_not_repeat_at_their_tile():
+    # A single tileable layer repeats every tile; at highway speeds (2-3 m per frame) that fooled the tracker.
+    from labelgen.synth.render import _MAT, Renderer
+    from labelgen.synth.scene import MATERIAL_IDS, MeshBuilder, Scene, box
+
+    b = MeshBuilder()
+    b.add(*box((1.0, 1.0, 1.0), np.eye(4)), "asphalt", 1)
+    renderer = Renderer(Scene(b.arrays(), (), {1: "road"}), SynthConfig().K, (64, 32), seed=0)
+    rng = np.random.default_rng(1)
+    p = np.column_stack([rng.uniform(0, 50, 200), rng.uniform(-5, 5, 200), np.zeros(200)])
+    n = np.tile([0.0, 0.0, 1.0], (200, 1))
+    z = np.full(200, 3.0)
+    for name, repeats in (("asphalt", True), ("open_asphalt", False)):
+        props = _MAT[np.full(200, MATERIAL_IDS[name])]
+        tile = props[0, 4]
+        a = renderer._texture(p, n, z, props)
+        shifted = renderer._texture(p + [tile, 0.0, 0.0], n, z, props)
+        assert np.allclose(a, shifted, atol=1e-4) == repeats, name
