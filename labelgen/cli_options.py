@@ -56,6 +56,13 @@ def synth_options(fn):
             help="On-disk layout and defaults: 'kitti' = street, car, 1241x376 @ 10 Hz, 100 Hz oxts IMU; "
             "'euroc' = room, hand-held/MAV motion, 752x480 @ 20 Hz, 200 Hz IMU.",
         ),
+        click.option(
+            "--scene",
+            type=click.Choice(["street", "highway"]),
+            default=None,
+            help="KITTI layout: 'street' (town, 10 m/s; default) or 'highway' (open road, guard rails, sparse far "
+            "structure, few near features, 25 m/s).",
+        ),
         click.option("--frames", type=int, default=200, show_default=True, help="Number of stereo frames."),
         click.option(
             "--trajectory",
@@ -131,6 +138,13 @@ def label_options(fn):
         click.option("--device", default=None, help="Torch device for PSMNet: cpu or cuda [cpu]."),
         click.option("--registration", default=None, help="ICP backend: o3d-point-to-plane, o3d-gicp or kiss-icp."),
         click.option("--guess", default=None, help="Initial guess: identity, constant-velocity, gyro or pnp."),
+        click.option(
+            "--icp",
+            type=click.Choice(["fallback", "always"]),
+            default=None,
+            help="'fallback': a PnP solution is the label, ICP runs where PnP has none; 'always': ICP refines "
+            "every guess (paper Sec. III-A) [fallback].",
+        ),
     ]
     return _apply(options, fn)
 
@@ -150,6 +164,7 @@ def label_overrides(options: dict) -> dict:
         "labels.disparity.device": options["device"],
         "labels.registration.backend": options["registration"],
         "labels.registration.guess": options["guess"],
+        "labels.registration.icp": options["icp"],
     }
 
 

@@ -22,7 +22,7 @@ from labelgen.readers.base import SequenceReader, StereoFrame
 from labelgen.stages.depth import DEPTH_BANDS, DepthBand, back_project, band_mask, band_problems, disparity_to_depth
 from labelgen.stages.disparity import DisparityConfig, compute_disparity
 from labelgen.stages.flow import FlowConfig, FlowLabels, camera_points, flow_labels, grid_K
-from labelgen.stages.guess import PnpInputs, gyro_rotation, initial_guess
+from labelgen.stages.guess import PnpInputs, gyro_rotation, make_guess
 from labelgen.stages.registration import (
     RegistrationConfig,
     RegistrationResult,
@@ -123,12 +123,19 @@ def label_pair(
     rc, timer = cfg.registration, StepTimer(dict(geo_cur.seconds))
     with timer("registration"):
         # initial guess of T_prev_cur: identity, constant velocity, integrated gyro or PnP
-        pnp = PnpInputs(prev.left, cur.left, geo_prev.depth, cur.K) if rc.guess == "pnp" else None
-        guess = initial_guess(rc.guess, previous_T, cur.imu, cur.T_cam_imu, pnp)
-        # ICP of the current in-band cloud onto the previous one (eqs. 3-4)
-        reg = register(geo_prev.cloud, geo_cur.cloud, guess, rc)
-        # quality gate: fitness, inlier RMSE and count, jump against the previous pair, gyro rotation
-        valid_pair, reason = quality_gate(reg, rc, previous_T, gyro_rotation(cur.imu, cur.T_cam_imu))
+        near = cfg.depth_band(cur.dataset).d_max
+        pnp = (
+            PnpInputs(prev.left, cur.left, geo_prev.depth, cur.K, near, rc.guided_below) if rc.guess == "pnp" else None
+        )
+        guess = make_guess(rc.guess, previous_T, cur.imu, cur.T_cam_imu, pnp)
+        # ICP of the current in-band cloud onto the previous one (eqs. 3-4); by default only where
+        # PnP found no solution (registration.icp: ICP shrinks small steps on stereo clouds)
+        refine = rc.icp == "always" or guess.pnp is None
+        reg = register(geo_prev.cloud, geo_cur.cloud, guess.T, rc, refine=refine)
+        # quality gate: fitness, inlier RMSE and count, jump against the previous pair, gyro rotation,
+        # and whether the PnP guess had enough near inliers to fix the step's length
+        gyro = gyro_rotation(cur.imu, cur.T_cam_imu)
+        valid_pair, reason = quality_gate(reg, rc, previous_T, gyro, guess)
     with timer("flow"):
         # 3D flow and dynamic mask (eq. 6), projected 2D flow at the training resolution (eq. 7)
         size = (geo_prev.depth.shape[1], geo_prev.depth.shape[0])

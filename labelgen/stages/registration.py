@@ -9,7 +9,9 @@ one (``x_prev = T_prev_cur @ x_cur``), so ICP aligns ``cur`` (source) onto
 A pair is registered in three steps: an initial guess (:data:`labelgen.stages.guess.GUESSES`), ICP
 with a robust kernel, in one or more stages from coarse to fine, behind one
 interface (:data:`REGISTRATION`), and a quality gate (:func:`quality_gate`)
-that flags a doubtful pair; flagged pairs are kept, never dropped.
+that flags a doubtful pair; flagged pairs are kept, never dropped. By default
+(``RegistrationConfig.icp = 'fallback'``) a PnP solution is kept as it is and
+ICP runs only where PnP has none; ``'always'`` refines every guess, as the paper does.
 
 Stereo depth noise grows with z^2 and a street canyon barely constrains
 forward motion, so ICP cannot find a motion far from its guess, and a wide
@@ -38,11 +40,12 @@ import open3d as o3d
 from labelgen.core import configtree
 from labelgen.core.geometry import is_rigid, rotation_angle_deg
 from labelgen.errors import ConfigError
-from labelgen.stages.guess import GUESSES
+from labelgen.stages.guess import GUESSES, Guess
 
 _reg = o3d.pipelines.registration
 MIN_POINTS = 10  # fewer points after down-sampling: ICP is skipped and the pair fails the gate
 KERNELS = ("tukey", "huber", "none")
+ICP_MODES = ("fallback", "always")
 SAMPLINGS = ("stride", "voxel")
 
 
@@ -68,7 +71,19 @@ class RegistrationConfig:
     Gate: min_fitness (inlier fraction of the current cloud), max_inlier_rmse
     (m), min_inliers, max_translation_jump (m, translation against the
     previous pair's T_prev_cur), max_rotation_vs_gyro (deg, rotation against
-    the integrated gyro).
+    the integrated gyro), min_scale_inliers (with the 'pnp' guess: PnP inliers inside the depth band,
+    which fix the length of the step; fewer, or no PnP solution at all, and the scale rests on far
+    points or on the previous motion).
+    icp: 'fallback' (default) keeps a PnP solution as the label and runs ICP only when PnP has
+    none; 'always' refines every guess with ICP as paper Sec. III-A does. On stereo clouds ICP
+    pulls small steps towards zero (depth is quantised in layers fixed to the camera, and two
+    clouds align best with the layers on top of each other): bench/label_accuracy.py measures
+    the scale ratio, EuRoC-like 0.969 with ICP against 1.006 without, and per-pair error 12.6 %
+    against 1.3 % of the step; on the KITTI-like street 0.51 % against 0.40 %. The clouds score
+    the label for the gate either way.
+    guided_below: the 'pnp' guess tracks a second time, through its first solution's warp, when the
+    first pass has fewer near inliers than this (labelgen.stages.guess.pnp_solve); 0 keeps the
+    single pass, which loses near features at highway speeds (bench/label_accuracy.py, highway).
     """
 
     backend: str = "o3d-gicp"
@@ -87,6 +102,9 @@ class RegistrationConfig:
     min_inliers: int = 1000
     max_translation_jump: float = 0.3
     max_rotation_vs_gyro: float = 0.5
+    guided_below: int = 100
+    min_scale_inliers: int = 30
+    icp: str = "fallback"
 
     def __post_init__(self) -> None:
         configtree.validate(self)  # also on its own: the registration functions take this config directly
@@ -100,7 +118,11 @@ class RegistrationConfig:
         ):
             if name not in table:
                 out.append(f"unknown {what} '{name}'; expected one of: {', '.join(table)}")
-        for name, value, allowed in (("kernel", self.kernel, KERNELS), ("sampling", self.sampling, SAMPLINGS)):
+        for name, value, allowed in (
+            ("kernel", self.kernel, KERNELS),
+            ("sampling", self.sampling, SAMPLINGS),
+            ("icp", self.icp, ICP_MODES),
+        ):
             if value not in allowed:
                 out.append(f"unknown registration.{name} '{value}'; expected one of: {', '.join(allowed)}")
         stages, scales = self.max_correspondence_distance, self.kernel_scale
@@ -113,6 +135,9 @@ class RegistrationConfig:
         for name in (*positive, "max_translation_jump", "max_rotation_vs_gyro"):
             if not getattr(self, name) > 0:
                 out.append(f"registration.{name} must be positive, found {getattr(self, name)}")
+        for name in ("min_scale_inliers", "guided_below"):
+            if getattr(self, name) < 0:
+                out.append(f"registration.{name} must be >= 0, found {getattr(self, name)}")
         if not 0 <= self.min_fitness <= 1 or self.min_inliers < 0 or self.kiss_threads < 0:
             out.append(
                 "registration needs 0 <= min_fitness <= 1, min_inliers >= 0 and kiss_threads >= 0, found "
@@ -127,7 +152,7 @@ class RegistrationResult:
     cloud within the last correspondence distance; inlier_rmse: m, point-to-plane RMS
     over those inliers; inliers: their number. iterations: None where the backend does
     not report it (none of the current ones does). seconds: down-sampling, normals, ICP
-    and scoring. backend: the REGISTRATION key used."""
+    and scoring. backend: the REGISTRATION key used, 'none' where ICP was skipped (RegistrationConfig.icp)."""
 
     T_prev_cur: np.ndarray
     fitness: float
@@ -245,13 +270,15 @@ def register(
     cur: np.ndarray | o3d.geometry.PointCloud,
     init_T_prev_cur: np.ndarray,
     cfg: RegistrationConfig,
+    refine: bool = True,
 ) -> RegistrationResult:
     """Eq. 3: ICP of cur (M, 3) onto prev (N, 3), both m in their own camera frames, from init (4, 4).
 
     Arrays are prepared with prepare_cloud (down-sampled per cfg.sampling,
     non-finite points dropped, normals); prepared clouds are used as they
     are. With fewer than MIN_POINTS points, ICP is skipped: the result is the
-    guess with no inliers, which the gate flags.
+    guess with no inliers, which the gate flags. refine False keeps the guess
+    (backend 'none'), scored on the clouds like an ICP result.
     """
     backend = _lookup(REGISTRATION, cfg.backend, "registration backend")
     init = np.asarray(init_T_prev_cur, dtype=np.float64)
@@ -262,9 +289,10 @@ def register(
     source = cur if isinstance(cur, o3d.geometry.PointCloud) else prepare_cloud(cur, cfg, "cur")
     if min(len(target.points), len(source.points)) < MIN_POINTS:
         return RegistrationResult(init, 0.0, 0.0, 0, None, time.perf_counter() - start, cfg.backend)
-    T = backend(source, target, init, cfg)
+    T = backend(source, target, init, cfg) if refine else init
     fitness, rmse, inliers = _score(source, target, T, cfg.max_correspondence_distance[-1])
-    return RegistrationResult(T, fitness, rmse, inliers, None, time.perf_counter() - start, cfg.backend)
+    name = cfg.backend if refine else "none"
+    return RegistrationResult(T, fitness, rmse, inliers, None, time.perf_counter() - start, name)
 
 
 def _score(source, target, T: np.ndarray, distance: float) -> tuple[float, float, int]:
@@ -290,12 +318,14 @@ def quality_gate(
     cfg: RegistrationConfig,
     previous_T: np.ndarray | None = None,
     gyro_T: np.ndarray | None = None,
+    guess: Guess | None = None,
 ) -> tuple[bool, str | None]:
     """(valid, reason): whether a registered pair can be trusted, and if not, why ('; '-joined).
 
     previous_T: the previous pair's T_prev_cur (4, 4), None to skip the jump
     check; gyro_T: the gyro's R_prev_cur, (3, 3) from gyro_rotation or the
-    rotation block of a (4, 4) transform, None to skip the gyro check.
+    rotation block of a (4, 4) transform, None to skip the gyro check; guess: the
+    initial guess (make_guess), None to skip the scale check of the 'pnp' guess.
     """
     T = result.T_prev_cur
     if not is_rigid(T, tol=1e-5):
@@ -315,4 +345,12 @@ def quality_gate(
         angle = rotation_angle_deg(np.asarray(gyro_T)[:3, :3].T @ T[:3, :3])
         if angle > cfg.max_rotation_vs_gyro:
             reasons.append(f"rotation disagrees with gyro by {angle:.1f} deg")
+    if guess is not None and cfg.guess == "pnp":
+        if guess.pnp is None:
+            reasons.append("no PnP solution: the step's length comes from the previous motion")
+        elif guess.pnp.near_inliers < cfg.min_scale_inliers:
+            reasons.append(
+                f"scale rests on far points: {guess.pnp.near_inliers} of {guess.pnp.inliers} PnP inliers "
+                f"inside the depth band < {cfg.min_scale_inliers}"
+            )
     return not reasons, "; ".join(reasons) or None

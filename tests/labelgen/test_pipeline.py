@@ -65,3 +65,39 @@ def test_gate_rejects_swapped_frames(street, labels):
     res = label_pair(a, b, frame_geometry(a, cfg), frame_geometry(b, cfg), previous_T, cfg)
     assert not res.valid_pair
     assert "jump" in res.reject_reason or "gyro" in res.reject_reason
+
+
+def test_icp_runs_only_where_pnp_has_no_solution_unless_asked(street, labels):
+    assert {res.registration.backend for _, _, res in labels} == {"none"}  # PnP solved every pair
+    cfg = LabelConfig()
+    always = replace(cfg, registration=replace(cfg.registration, icp="always"))
+    prev, cur = street[0], street[1]
+    res = label_pair(prev, cur, frame_geometry(prev, always), frame_geometry(cur, always), None, always)
+    assert res.registration.backend == "o3d-gicp" and res.valid_pair
+
+
+@pytest.fixture(scope="module")
+def highway(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipeline")
+    # full KITTI resolution: at half resolution the stereo depth of the 10-30 m band is too coarse
+    cfg = SynthConfig.preset("kitti", scene="highway", frames=5, seed=5)
+    render_sequence(cfg, root / "h")
+    return open_sequence("synthetic", root, "h")
+
+
+def test_highway_labels_keep_the_scale_and_the_single_pass_is_flagged(highway):
+    # At 25 m/s near features leave the tracker's reach; the guided second pass brings them back.
+    cfg = LabelConfig()
+    single = replace(cfg, registration=replace(cfg.registration, guided_below=0))
+    for label_cfg, guided in ((cfg, True), (single, False)):
+        ratios, errors, flagged = [], [], 0
+        for prev, cur, res in label_sequence(highway, label_cfg):
+            T_gt = inv_T(prev.T_world_cam) @ cur.T_world_cam
+            step = np.linalg.norm(T_gt[:3, 3])
+            ratios.append(np.linalg.norm(res.T_prev_cur[:3, 3]) / step)
+            errors.append(np.linalg.norm(res.T_prev_cur[:3, 3] - T_gt[:3, 3]) / step)
+            flagged += "scale rests on far points" in (res.reject_reason or "")
+        if guided:
+            assert abs(np.median(ratios) - 1.0) < 0.02 and np.median(errors) < 0.03 and flagged == 0
+        else:
+            assert flagged >= 3

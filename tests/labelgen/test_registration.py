@@ -12,7 +12,17 @@ from scipy.spatial.transform import Rotation
 from labelgen.core.geometry import inv_T, make_T, rotation_angle_deg, transform_points
 from labelgen.errors import ConfigError
 from labelgen.readers.base import ImuSamples
-from labelgen.stages.guess import GUESSES, PnpInputs, gyro_rotation, initial_guess, pnp_guess
+from labelgen.stages.guess import (
+    GUESSES,
+    Guess,
+    PnpInputs,
+    PnpSolution,
+    gyro_rotation,
+    initial_guess,
+    make_guess,
+    pnp_guess,
+    pnp_solve,
+)
 from labelgen.stages.registration import REGISTRATION, RegistrationConfig, quality_gate, register
 
 # 1 m forward and 2 deg yaw (about the camera's y axis, which points down).
@@ -145,12 +155,12 @@ K_PLANE = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
 T_PLANE = make_T(Rotation.from_euler("xyz", [0.3, 1.5, -0.2], degrees=True).as_matrix(), [0.15, -0.05, 0.4])
 
 
-def textured_plane_pair(depth: float = 5.0) -> tuple[np.ndarray, np.ndarray]:
-    """Images of a fronto-parallel textured plane at depth (m) from the first camera and from T_PLANE."""
+def textured_plane_pair(depth: float = 5.0, T: np.ndarray = T_PLANE) -> tuple[np.ndarray, np.ndarray]:
+    """Images of a fronto-parallel textured plane at depth (m) from the first camera and from T."""
     rng = np.random.default_rng(3)
     texture = cv2.GaussianBlur(rng.uniform(0, 255, (480, 640)).astype(np.float32), (0, 0), 2.0)
     prev = cv2.normalize(texture, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
-    T_cur_prev = inv_T(T_PLANE)
+    T_cur_prev = inv_T(T)
     n = np.array([[0.0, 0.0, 1.0]])  # plane n^T x = depth in the first camera
     H = K_PLANE @ (T_cur_prev[:3, :3] + T_cur_prev[:3, 3:] @ n / depth) @ np.linalg.inv(K_PLANE)
     cur = cv2.warpPerspective(prev, H, (640, 480), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
@@ -176,9 +186,57 @@ def test_pnp_guess_without_texture_or_depth_falls_back():
     assert np.array_equal(T, initial_guess("gyro", previous, imu, T_CAM_IMU))
 
 
+def test_guided_second_pass_tracks_what_the_first_loses_at_speed():
+    # 1.2 m towards a plane 5 m away: the image grows by a third and its rim moves 80 px, beyond the
+    # tracker's window and pyramid; tracking again through the first solution's warp recovers it.
+    T = make_T(Rotation.from_euler("xyz", [0.3, 1.5, -0.2], degrees=True).as_matrix(), [0.1, -0.05, 1.2])
+    prev, cur = textured_plane_pair(T=T)
+    depth = np.full(prev.shape, 5.0)
+    single = pnp_solve(PnpInputs(prev, cur, depth, K_PLANE, guided_below=0))
+    guided = pnp_solve(PnpInputs(prev, cur, depth, K_PLANE, guided_below=100_000))
+    assert single is not None and guided is not None
+    assert guided.inliers > 2 * single.inliers, (single.inliers, guided.inliers)
+    dt, dr = pose_error(guided.T, T)
+    assert dt < 0.002 and dr < 0.02, f"{dt * 100:.2f} cm, {dr:.3f} deg"
+    assert guided.near_inliers == guided.inliers  # every point is at 5 m, inside the default 30 m
+
+
+def test_near_inliers_count_only_points_inside_the_near_depth():
+    prev, cur = textured_plane_pair()
+    solution = pnp_solve(PnpInputs(prev, cur, np.full(prev.shape, 5.0), K_PLANE, near_depth=4.0))
+    assert solution is not None and solution.inliers > 100 and solution.near_inliers == 0
+
+
+def test_gate_flags_a_scale_that_rests_on_far_points():
+    rng = np.random.default_rng(0)
+    prev = street_canyon(rng)
+    cur = transform_points(inv_T(T_TRUE), prev)
+    result = register(prev, cur, T_TRUE, COARSE)
+    cfg = replace(COARSE, guess="pnp", min_scale_inliers=30)
+    assert quality_gate(result, cfg, guess=Guess(T_TRUE, PnpSolution(T_TRUE, 300, 30))) == (True, None)
+    valid, reason = quality_gate(result, cfg, guess=Guess(T_TRUE, PnpSolution(T_TRUE, 300, 12)))
+    assert not valid and reason == "scale rests on far points: 12 of 300 PnP inliers inside the depth band < 30"
+    valid, reason = quality_gate(result, cfg, guess=Guess(T_TRUE))
+    assert not valid and reason.startswith("no PnP solution")
+    # other strategies have no PnP solution to check
+    assert quality_gate(result, replace(cfg, guess="gyro"), guess=Guess(T_TRUE)) == (True, None)
+
+
+def test_make_guess_carries_the_pnp_solution_and_falls_back_without_one():
+    prev, cur = textured_plane_pair()
+    depth = np.full(prev.shape, 5.0)
+    guess = make_guess("pnp", None, None, None, PnpInputs(prev, cur, depth, K_PLANE))
+    assert guess.pnp is not None and np.array_equal(guess.T, guess.pnp.T)
+    blank = np.full(prev.shape, 128, np.uint8)
+    fallback = make_guess("pnp", None, None, None, PnpInputs(blank, blank, depth, K_PLANE))
+    assert fallback.pnp is None and np.array_equal(fallback.T, np.eye(4))
+
+
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
+        ({"min_scale_inliers": -1}, "min_scale_inliers"),
+        ({"guided_below": -1}, "guided_below"),
         ({"backend": "icp"}, "o3d-point-to-plane, o3d-gicp, kiss-icp"),
         ({"guess": "oracle"}, ", ".join(GUESSES)),
         ({"kernel": "cauchy"}, "tukey, huber, none"),
@@ -195,3 +253,12 @@ def test_bad_config_raises(kwargs, message):
 def test_unknown_strategy_raises():
     with pytest.raises(ConfigError, match="identity, constant-velocity, gyro, pnp"):
         initial_guess("magic")
+
+
+def test_second_pass_is_skipped_when_the_first_has_near_inliers_enough():
+    prev, cur = textured_plane_pair()  # 0.4 m: the first pass keeps several hundred near inliers
+    depth = np.full(prev.shape, 5.0)
+    default = pnp_solve(PnpInputs(prev, cur, depth, K_PLANE))
+    single = pnp_solve(PnpInputs(prev, cur, depth, K_PLANE, guided_below=0))
+    assert default is not None and default.near_inliers >= 100
+    assert np.array_equal(default.T, single.T)
