@@ -1,7 +1,8 @@
 """Label accuracy benchmark: Stereo-se3, chained trajectory, 2D flow, dynamic mask, timings.
 
 Synthetic (exact ground truth, rendered once into datasets/synthetic/):
-  KITTI-like (>= 300 frames, ~1 m/frame, >= 3 moving cars) and EuRoC-like
+  KITTI-like (>= 300 frames, ~1 m/frame, >= 3 moving cars), a highway (25 m/s, open road, guard
+  rails, sparse far structure; the scale ratio and the PnP guess's tracking passes) and EuRoC-like
   (>= 300 frames at 20 Hz, strong rotations): per-pair Stereo-se3 error,
   the chained labels' KITTI devkit t_rel / r_rel, static-pixel 2D flow EPE
   at the training resolution with coverage, dynamic-mask precision and
@@ -72,14 +73,18 @@ def ego_flow(depth: np.ndarray, K: np.ndarray, T_prev_cur: np.ndarray) -> np.nda
 
 def evaluate(reader, cfg: LabelConfig, stop: int | None = None, truth: bool = True) -> dict:
     """Label pairs of a sequence and score them against ground truth."""
-    rows = {k: [] for k in ("t_err", "r_err", "valid", "epe", "coverage", "image_cov", "tp", "fp", "fn", "fn_all")}
+    keys = ("t_err", "r_err", "step", "scale", "valid", "epe", "coverage", "image_cov", "tp", "fp", "fn", "fn_all")
+    rows = {k: [] for k in keys}
     gt_rel, est_rel, seconds, reasons = [], [], [], {}
     for prev, cur, res in label_sequence(reader, cfg, stop=stop):
         T_gt = relative_pose(prev.T_world_cam, cur.T_world_cam)
         t, r = pose_error(res.T_prev_cur, T_gt)
         rows["t_err"].append(t), rows["r_err"].append(r), rows["valid"].append(res.valid_pair)
+        step = float(np.linalg.norm(T_gt[:3, 3]))
+        rows["step"].append(step), rows["scale"].append(np.linalg.norm(res.T_prev_cur[:3, 3]) / max(step, 1e-9))
         if not res.valid_pair:
-            reasons[res.reject_reason] = reasons.get(res.reject_reason, 0) + 1
+            key = " ".join(res.reject_reason.split(" ")[:2])  # reasons carry figures; count them by kind
+            reasons[key] = reasons.get(key, 0) + 1
         gt_rel.append(T_gt), est_rel.append(res.T_prev_cur), seconds.append(res.seconds)
         if truth:
             _score_flow(reader.truth(prev.index), res, prev.K, T_gt, cfg, rows)
@@ -116,6 +121,12 @@ def summary(name: str, ev: dict, kitti_metric: bool) -> dict:
         "t_p95_cm": float(np.percentile(t, 95)),
         "r_med_deg": float(np.median(r)),
         "r_p95_deg": float(np.percentile(r, 95)),
+        "step_m": float(np.median(ev["step"])),
+        "t_med_pct": float(np.median(t / (100 * ev["step"]))) * 100,
+        "t_p95_pct": float(np.percentile(t / (100 * ev["step"]), 95)) * 100,
+        "scale_med": float(np.median(ev["scale"])),
+        "scale_p05": float(np.percentile(ev["scale"], 5)),
+        "scale_p95": float(np.percentile(ev["scale"], 95)),
         "reasons": ev["reasons"],
     }
     if kitti_metric:
@@ -142,6 +153,10 @@ def print_summary(name: str, s: dict) -> None:
     print(f"\n== {name}: {s['pairs']} pairs, {s['rejected']} rejected {s['reasons'] or ''}")
     print(f"  Stereo-se3 translation error  median {s['t_med_cm']:.2f} cm   p95 {s['t_p95_cm']:.2f} cm")
     print(f"  Stereo-se3 rotation error     median {s['r_med_deg']:.4f} deg p95 {s['r_p95_deg']:.4f} deg")
+    print(
+        f"  per step of {s['step_m']:.2f} m: error median {s['t_med_pct']:.2f} % p95 {s['t_p95_pct']:.2f} %; "
+        f"label step / true step median {s['scale_med']:.4f} (5-95 % {s['scale_p05']:.4f}-{s['scale_p95']:.4f})"
+    )
     if "t_rel" in s:
         print(
             f"  chained labels, KITTI devkit  t_rel {s['t_rel']:.3f} %  r_rel {s['r_rel']:.3f} deg/100 m "
@@ -158,6 +173,53 @@ def print_summary(name: str, s: dict) -> None:
         )
     stages = "  ".join(f"{k} {v:.0f}" for k, v in s["stage_ms"].items())
     print(f"  time per pair (ms, median): {stages}  total {s['total_ms']:.0f}")
+
+
+def label_variants(base: LabelConfig) -> dict[str, LabelConfig]:
+    """The scale fixes one at a time: the earlier single-pass PnP guess refined by ICP, the guided
+    second tracking pass, and the default that keeps a PnP solution without ICP."""
+    r = base.registration
+    return {
+        "single pass, ICP always": replace(base, registration=replace(r, guided_below=0, icp="always")),
+        "guided pass, ICP always": replace(base, registration=replace(r, icp="always")),
+        "guided pass, ICP fallback": base,
+    }
+
+
+def compare_scale_fixes(readers: dict, pairs: int) -> list[dict]:
+    """Scale ratio, per-pair error (% of the step), registration time and rejections of each
+    label_variants entry on each sequence, first `pairs` pairs."""
+    print(f"\n== the scale of the labels: PnP tracking passes and ICP (first {pairs} pairs)")
+    head = f"{'sequence':<12} {'variant':<26} {'scale med':>9} {'5-95 %':>15} {'t err %':>7} {'p95 %':>6} {'reg ms':>6}"
+    print(head + " rejected")
+    out = []
+    for name, (reader, base) in readers.items():
+        for label, cfg in label_variants(base).items():
+            ev = evaluate(reader, cfg, stop=min(pairs + 1, len(reader)), truth=False)
+            s = summary_quiet(ev) | {
+                "registration_ms": statistics.median(x["registration"] for x in ev["seconds"]) * 1000
+            }
+            print(
+                f"{name:<12} {label:<26} {s['scale_med']:>9.4f} {s['scale_p05']:>7.4f}-{s['scale_p95']:.4f} "
+                f"{s['t_med_pct']:>7.2f} {s['t_p95_pct']:>6.2f} {s['registration_ms']:>6.0f} {s['rejected']} "
+                f"{s['reasons'] or ''}"
+            )
+            out.append({"sequence": name, "variant": label} | s)
+    return out
+
+
+def summary_quiet(ev: dict) -> dict:
+    step = ev["step"]
+    return {
+        "pairs": len(step),
+        "rejected": int((~ev["valid"]).sum()),
+        "reasons": ev["reasons"],
+        "scale_med": float(np.median(ev["scale"])),
+        "scale_p05": float(np.percentile(ev["scale"], 5)),
+        "scale_p95": float(np.percentile(ev["scale"], 95)),
+        "t_med_pct": float(np.median(ev["t_err"] / step)) * 100,
+        "t_p95_pct": float(np.percentile(ev["t_err"] / step, 95)) * 100,
+    }
 
 
 def compare_registration(reader, base: LabelConfig, pairs: int) -> list[dict]:
@@ -323,9 +385,16 @@ def main() -> None:
     euroc_cfg = LabelConfig(band=DEPTH_BANDS["euroc"])
     euroc = synthetic("bench_euroc", SynthConfig.preset("euroc", frames=frames, seed=2), args.workers)
     results["euroc_like"] = summary("synthetic EuRoC-like", evaluate(euroc, euroc_cfg), kitti_metric=False)
+    highway_cfg = SynthConfig.preset("kitti", scene="highway", frames=frames, moving=3, seed=5)
+    highway = synthetic("bench_highway", highway_cfg, args.workers)
+    results["highway"] = summary("synthetic highway (25 m/s)", evaluate(highway, base), kitti_metric=True)
+    tracking = {"street": (kitti, base), "highway": (highway, base), "euroc-like": (euroc, euroc_cfg)}
+    realdata = os.environ.get("DEEPVIO_REALDATA")
+    if realdata:
+        tracking["real KITTI 06"] = (open_sequence("kitti", Path(realdata) / "kitti-odom-06-excerpt", "06"), base)
+    results["scale_fixes"] = compare_scale_fixes(tracking, 3 * pairs)
     results["registration"] = compare_registration(kitti, base, pairs)
     results["disparity_scale"] = compare_disparity_scale(kitti, base, pairs)
-    realdata = os.environ.get("DEEPVIO_REALDATA")
     if realdata:
         results["real_euroc"] = real_euroc(Path(realdata), euroc_cfg)
         results["middlebury"] = real_middlebury(Path(realdata))
