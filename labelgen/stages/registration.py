@@ -78,8 +78,8 @@ class RegistrationConfig:
     none; 'always' refines every guess with ICP as paper Sec. III-A does. On stereo clouds ICP
     pulls small steps towards zero (depth is quantised in layers fixed to the camera, and two
     clouds align best with the layers on top of each other): bench/label_accuracy.py measures
-    the scale ratio, EuRoC-like 0.969 with ICP against 1.006 without, and per-pair error 12.6 %
-    against 1.3 % of the step; on the KITTI-like street 0.51 % against 0.40 %. The clouds score
+    on 100 EuRoC-like pairs a scale ratio of 0.967 with ICP against 0.990 without and a per-pair
+    error of 8.7 % against 2.1 % of the step; on the KITTI-like street 0.50 % against 0.45 %. The clouds score
     the label for the gate either way.
     guided_below: the 'pnp' guess tracks a second time, through its first solution's warp, when the
     first pass has fewer near inliers than this (labelgen.stages.guess.pnp_solve); 0 keeps the
