@@ -95,6 +95,13 @@ def synth_options(fn):
             "'kitti-raw' = the same street as a KITTI raw drive (_sync with 10 Hz oxts, _extract with 100 Hz), "
             "1242x375 @ 9.7 Hz; 'euroc' = room, hand-held/MAV motion, 752x480 @ 20 Hz, 200 Hz IMU.",
         ),
+        click.option(
+            "--scene",
+            type=click.Choice(["street", "highway"]),
+            default=None,
+            help="KITTI layout: 'street' (town, 10 m/s; default) or 'highway' (open road, guard rails, sparse far "
+            "structure, few near features, 25 m/s).",
+        ),
         click.option("--frames", type=int, default=200, show_default=True, help="Number of stereo frames."),
         click.option(
             "--trajectory",
@@ -145,9 +152,11 @@ def synth_options(fn):
 DISPARITY_NAMES = ("sgbm", "psmnet")
 REGISTRATION_NAMES = ("o3d-point-to-plane", "o3d-gicp", "kiss-icp")
 GUESS_NAMES = ("identity", "constant-velocity", "gyro", "pnp")
+ICP_NAMES = ("fallback", "always")
 LABEL_DEFAULTS = {
     "fmt": "mcap", "shard_size": "100", "image_codec": "raw", "width": "640", "height": "192", "colour": "grey",
     "disparity": "sgbm", "disparity_scale": "0.5", "device": "auto", "registration": "o3d-gicp", "guess": "pnp",
+    "icp": "fallback",
 }  # fmt: skip
 
 
@@ -214,6 +223,13 @@ def label_options(fn=None, *, seq_example: str = "'00-08' or '00,02,05-07'", sel
         click.option(
             "--guess", type=click.Choice(GUESS_NAMES), show_default=shown["guess"], help="Initial guess of the ICP."
         ),
+        click.option(
+            "--icp",
+            type=click.Choice(ICP_NAMES),
+            show_default=shown["icp"],
+            help="'fallback': a PnP solution is the label, ICP runs only where PnP has none; "
+            "'always': ICP refines every guess (paper Sec. III-A).",
+        ),
     ]
     return _apply(options, fn)
 
@@ -233,4 +249,5 @@ def label_overrides(options: dict) -> dict:
         "labels.disparity.device": options["device"],
         "labels.registration.backend": options["registration"],
         "labels.registration.guess": options["guess"],
+        "labels.registration.icp": options["icp"],
     }

@@ -11,6 +11,7 @@ from labelgen.errors import ConfigError
 
 LAYOUTS = ("kitti", "kitti-raw", "euroc")
 RAW_RATE_HZ = 1.0 / 0.10315  # mean image step of the KITTI raw sync folders (2011_09_26_drive_0001: 103.15 ms)
+SCENES = ("street", "highway")
 
 
 @dataclass(frozen=True)
@@ -35,11 +36,12 @@ class SynthConfig:
     imu_noise: bool = True
     image_noise: float = 1.0  # grey levels, std
     colour: bool = False  # also write the colour pair (KITTI image_2/3)
+    scene: str = "street"  # KITTI layout: 'street' (town, ~10 m/s) or 'highway' (open road, ~25 m/s)
 
     @classmethod
     def preset(cls, layout: str, **overrides) -> SynthConfig:
         """KITTI-like (1241x376, 10 Hz, car), KITTI raw-like (1242x375, ~9.7 Hz, car) or EuRoC-like
-        (752x480, 20 Hz, hand-held) defaults."""
+        (752x480, 20 Hz, hand-held) defaults; a highway scene drives at 25 m/s unless speed is given."""
         if layout == "kitti":
             base = cls()
         elif layout == "kitti-raw":  # the raw release's camera runs at ~9.7 Hz (0.1032 s steps), not 10 Hz
@@ -70,6 +72,8 @@ class SynthConfig:
             )
         else:
             raise ConfigError(f"unknown layout '{layout}'; expected one of: {', '.join(LAYOUTS)}")
+        if overrides.get("scene") == "highway":
+            base = replace(base, speed=25.0)
         return replace(base, **{k: v for k, v in overrides.items() if v is not None})
 
     def problems(self) -> list[str]:
@@ -83,6 +87,11 @@ class SynthConfig:
             (self.moving >= 0, "moving must be >= 0"),
             (self.image_noise >= 0, "image_noise must be >= 0"),
             (self.layout in LAYOUTS, f"unknown layout '{self.layout}'"),
+            (self.scene in SCENES, f"unknown scene '{self.scene}'; expected one of: {', '.join(SCENES)}"),
+            (
+                self.layout != "euroc" or self.scene == "street",
+                "the euroc layout renders a room; scene must be 'street'",
+            ),
         ]
         return [message for ok, message in checks if not ok]
 

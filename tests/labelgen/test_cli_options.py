@@ -8,17 +8,18 @@ import pytest
 from click.testing import CliRunner
 
 from labelgen.cli import main as labelgen
-from labelgen.cli_options import DISPARITY_NAMES, GUESS_NAMES, LABEL_DEFAULTS, REGISTRATION_NAMES
+from labelgen.cli_options import DISPARITY_NAMES, GUESS_NAMES, ICP_NAMES, LABEL_DEFAULTS, REGISTRATION_NAMES
 from labelgen.config import config_hash, load_config
 from labelgen.stages.disparity import DISPARITY
 from labelgen.stages.guess import GUESSES
 from labelgen.stages.psmnet import torch_device
-from labelgen.stages.registration import REGISTRATION
+from labelgen.stages.registration import ICP_MODES, REGISTRATION
 from trainer.cli import main as trainer
 
 
 def test_choices_and_shown_defaults_are_those_of_the_library():
     assert (tuple(DISPARITY), tuple(REGISTRATION), tuple(GUESSES)) == (DISPARITY_NAMES, REGISTRATION_NAMES, GUESS_NAMES)
+    assert ICP_MODES == ICP_NAMES
     cfg = load_config()
     labels = cfg.labels
     actual = {
@@ -27,7 +28,7 @@ def test_choices_and_shown_defaults_are_those_of_the_library():
         "colour": "colour" if cfg.colour else "grey",
         "disparity": labels.disparity.backend, "disparity_scale": str(labels.disparity.scale),
         "device": labels.disparity.device, "registration": labels.registration.backend,
-        "guess": labels.registration.guess,
+        "guess": labels.registration.guess, "icp": labels.registration.icp,
     }  # fmt: skip
     assert actual == LABEL_DEFAULTS
 
