@@ -23,7 +23,7 @@ from labelgen.pipeline import PairResult, label_sequence
 from labelgen.readers import open_sequence
 from labelgen.readers.base import ImuSamples, StereoFrame
 from labelgen.readers.synthetic import SyntheticReader
-from labelgen.shards import PairLabel, ShardInfo, write_shard
+from labelgen.shards import SCHEMA_VERSION, PairLabel, ShardInfo, write_shard
 from labelgen.stages.flow import resize_labels
 
 
@@ -131,6 +131,13 @@ def _flow_epe(reader, prev: StereoFrame, res: PairResult) -> float | None:
     return float(np.linalg.norm(res.flow - g_flow, axis=-1)[both].mean()) if both.any() else None
 
 
+def start_pose(reader, index: int) -> list | None:
+    """Ground-truth pose of frame `index` in the camera frame of the sequence's frame 0 (ShardInfo.start_pose),
+    None when either frame has no ground truth."""
+    origin, frame = reader[0].T_world_cam, reader[index].T_world_cam
+    return None if origin is None or frame is None else relative_pose(origin, frame).tolist()
+
+
 def label_range(job, cfg: RunConfig, tick=None) -> ShardStats:
     """Label pairs job.first..job.last of one sequence and write them as one shard."""
     reader = open_sequence(job.dataset, job.root, job.sequence, **job.reader_options, colour=cfg.colour)
@@ -144,7 +151,7 @@ def label_range(job, cfg: RunConfig, tick=None) -> ShardStats:
     size = reader.image_size
     train = (cfg.labels.flow.width, cfg.labels.flow.height)
     info = ShardInfo(
-        schema_version=1,
+        schema_version=SCHEMA_VERSION,
         code_version=__version__,
         config=to_dict(cfg),
         calibration={
@@ -159,6 +166,7 @@ def label_range(job, cfg: RunConfig, tick=None) -> ShardStats:
         last=job.last,
         records=len(records),
         format=cfg.format,
+        start_pose=start_pose(reader, job.first - 1),
     )
     try:
         write_shard(job.path, records, info, fmt=cfg.format, image_codec=cfg.image_codec)

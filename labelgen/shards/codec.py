@@ -1,12 +1,12 @@
 """Byte encodings shared by both shard formats: images, flow and masks.
 
 Decoders raise ValueError with what was expected and found; the format
-modules add the file and record and raise ShardFormatError.
+modules add the file and record and raise ShardFormatError. OpenCV is
+imported only for PNG and JPEG images: raw-image shards read without it.
 """
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 JPEG_QUALITY = 95
@@ -19,6 +19,8 @@ def encode_image(image: np.ndarray, codec: str) -> bytes:
     MCAP chunk / npz compression then applies), PNG (lossless) or JPEG (quality 95) bytes."""
     if codec == "raw":
         return np.ascontiguousarray(image, dtype=np.uint8).tobytes()
+    import cv2
+
     bgr = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
     if codec == "png":
         ok, data = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
@@ -37,6 +39,8 @@ def decode_image(data: bytes, shape: tuple[int, ...], codec: str = "png") -> np.
         if len(data) != int(np.prod(shape)):
             raise ValueError(f"expected {int(np.prod(shape))} bytes of a raw {tuple(shape)} image, found {len(data)}")
         return np.frombuffer(data, np.uint8).reshape(shape).copy()
+    import cv2
+
     flags = cv2.IMREAD_GRAYSCALE if len(shape) == 2 else cv2.IMREAD_COLOR
     image = cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
     if image is None:

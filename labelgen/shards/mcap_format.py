@@ -2,16 +2,24 @@
 
 Topics, one message per pair on each, all at log_time = publish_time = t_cur_ns:
 
-- ``/labels``: ``deepvio.PairLabel`` (labelgen.shards.proto), the whole record.
-- ``/camera/image``: ``foxglove.RawImage`` of image_cur, mono8 or rgb8, frame ``camera``.
+- ``/labels``: ``deepvio.PairLabel`` (labelgen.shards.proto; the commented
+  ``labelgen/shards/pair_label.proto`` gives every byte layout), the whole record.
+- ``/camera/image``: ``foxglove.RawImage`` of image_cur, mono8 or rgb8, frame ``camera_optical``.
 - ``/camera/flow_preview``: ``foxglove.RawImage`` rgb8, the flow in the Middlebury colour wheel.
-- ``/tf``: ``foxglove.FrameTransforms``, ``shard_origin`` -> ``camera``: the label poses
-  T_prev_cur chained within the shard (rejected pairs included), the identity at the
-  first record's previous frame; ``shard_origin`` -> ``camera_gt`` likewise from the
-  ground truth, for as long as every pair so far has one. A preview only: the chain
-  restarts at every shard.
+- ``/camera/calibration``: ``foxglove.CameraCalibration`` of the images: K at the training
+  resolution, no distortion (the images are rectified), P = [K | 0], frame ``camera_optical``.
+- ``/tf``: ``foxglove.FrameTransforms``. The root ``world`` is z-up: x forward, y left, z up
+  of the sequence's first camera (frame 0). ``world`` -> ``camera`` (same axes, moving with
+  the camera) is the label poses T_prev_cur chained from the shard's start_pose (the
+  ground-truth pose of its first frame, :class:`ShardInfo`), so every shard of a sequence
+  lies in the same world frame; ``camera`` -> ``camera_optical`` (x right, y down, z forward)
+  is the fixed axis change the images and calibration use; ``world`` -> ``camera_gt`` is
+  the ground truth chained likewise, for as long as every pair so far has one. A shard
+  without a start_pose (no ground truth) starts its chain at the world origin.
 
-The shard metadata is one metadata record ``deepvio``: each ShardInfo field as JSON.
+The shard metadata is one metadata record ``deepvio``: the ShardInfo fields as plain strings
+(text as is, integers in decimal, config / calibration / start_pose as JSON), and
+``labels_message`` / ``labels_proto`` naming the /labels schema and its .proto file.
 Bytes are deterministic: fixed chunk size, no wall-clock times anywhere.
 """
 
@@ -25,6 +33,7 @@ from typing import IO
 
 import numpy as np
 import zstandard
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.timestamp_pb2 import Timestamp
@@ -44,7 +53,10 @@ from labelgen.shards.record import PairLabel, ShardInfo
 CHUNK_SIZE = 4 << 20  # bytes of messages per chunk before compression (a few pairs)
 METADATA_NAME = "deepvio"
 LABELS, IMAGE, FLOW_PREVIEW, TF = "/labels", "/camera/image", "/camera/flow_preview", "/tf"
-ORIGIN_FRAME, CAMERA_FRAME, GT_FRAME = "shard_origin", "camera", "camera_gt"
+CALIBRATION = "/camera/calibration"
+WORLD_FRAME, CAMERA_FRAME, OPTICAL_FRAME, GT_FRAME = "world", "camera", "camera_optical", "camera_gt"
+# T_body_optical: optical axes (x right, y down, z forward) -> body axes (x forward, y left, z up)
+BODY_T_OPTICAL = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
 # What the mcap, zstandard and protobuf libraries raise on a truncated or corrupt file.
 LIBRARY_ERRORS = (McapError, ValueError, KeyError, IndexError, EOFError, struct.error, zstandard.ZstdError)
 
@@ -53,15 +65,17 @@ def write(stream: IO[bytes], records: Sequence[PairLabel], info: ShardInfo, imag
     """Write checked records as one MCAP file to an open binary stream (not closed here)."""
     writer = Writer(stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD, enable_data_crcs=True)
     writer.start(profile="", library=f"labelgen/{__version__} {LIBRARY_IDENTIFIER}")
-    writer.add_metadata(METADATA_NAME, info.to_strings())
+    metadata = info.to_strings() | {"labels_message": proto.MESSAGE_NAME, "labels_proto": proto.PROTO_RESOURCE}
+    writer.add_metadata(METADATA_NAME, metadata)
     channels = _register_channels(writer)
-    poses = chain_poses([r.T_prev_cur for r in records])
-    gt_poses = chain_poses([r.gt_T_prev_cur for r in records])
+    poses = world_poses(records, info.start_pose, ground_truth=False)
+    gt_poses = world_poses(records, info.start_pose, ground_truth=True)
     for seq, (r, T, T_gt) in enumerate(zip(records, poses, gt_poses, strict=True)):
         messages = {
             LABELS: proto.encode(r, image_codec),
             IMAGE: _raw_image(r.image_cur, r.t_cur_ns),
             FLOW_PREVIEW: _raw_image(flow_to_rgb(r.flow, r.valid), r.t_cur_ns),
+            CALIBRATION: _calibration(info.calibration, r.t_cur_ns),
             TF: _transforms(r.t_cur_ns, T, T_gt),
         }
         for topic, data in messages.items():
@@ -69,10 +83,24 @@ def write(stream: IO[bytes], records: Sequence[PairLabel], info: ShardInfo, imag
     writer.finish()
 
 
+def world_poses(records: Sequence[PairLabel], start_pose, ground_truth: bool) -> list[np.ndarray | None]:
+    """T_world_camera (4, 4) of each record's current frame, camera in body axes (x forward, z up).
+
+    The label (or ground-truth) steps chained from start_pose (4x4, the shard's first frame in the
+    optical frame of the sequence's frame 0; None: the identity), then both ends turned from
+    optical to body axes. A missing ground-truth step ends the ground-truth chain (None after it).
+    """
+    start = np.eye(4) if start_pose is None else np.asarray(start_pose, dtype=np.float64)
+    steps = [r.gt_T_prev_cur if ground_truth else r.T_prev_cur for r in records]
+    chained = chain_poses([start] + steps)[1:]  # [T_0_first-1, T_0_first, ...] -> drop the start itself
+    return [None if T is None else BODY_T_OPTICAL @ T @ BODY_T_OPTICAL.T for T in chained]
+
+
 def _register_channels(writer: Writer) -> dict[str, int]:
     labels = writer.register_schema(name=proto.MESSAGE_NAME, encoding="protobuf", data=proto.schema_bytes())
     image, tf = register_schema(writer, RawImage), register_schema(writer, FrameTransforms)
-    schemas = {LABELS: labels, IMAGE: image, FLOW_PREVIEW: image, TF: tf}
+    calibration = register_schema(writer, CameraCalibration)
+    schemas = {LABELS: labels, IMAGE: image, FLOW_PREVIEW: image, CALIBRATION: calibration, TF: tf}
     return {t: writer.register_channel(topic=t, message_encoding="protobuf", schema_id=s) for t, s in schemas.items()}
 
 
@@ -86,7 +114,7 @@ def _raw_image(image: np.ndarray, t_ns: int) -> bytes:
     channels = 1 if image.ndim == 2 else 3
     msg = RawImage(
         timestamp=_stamp(t_ns),
-        frame_id=CAMERA_FRAME,
+        frame_id=OPTICAL_FRAME,
         width=w,
         height=h,
         encoding="mono8" if channels == 1 else "rgb8",
@@ -96,14 +124,37 @@ def _raw_image(image: np.ndarray, t_ns: int) -> bytes:
     return msg.SerializeToString(deterministic=True)
 
 
+def _calibration(calibration: dict, t_ns: int) -> bytes:
+    """foxglove.CameraCalibration of the rectified left camera at the training resolution."""
+    K = np.asarray(calibration["K"], dtype=np.float64)
+    w, h = calibration["training_size"]
+    msg = CameraCalibration(
+        timestamp=_stamp(t_ns),
+        frame_id=OPTICAL_FRAME,
+        width=int(w),
+        height=int(h),
+        distortion_model="plumb_bob",
+        D=[0.0] * 5,
+        K=K.ravel().tolist(),
+        R=np.eye(3).ravel().tolist(),
+        P=np.hstack([K, np.zeros((3, 1))]).ravel().tolist(),
+    )
+    return msg.SerializeToString(deterministic=True)
+
+
 def _transforms(t_ns: int, T: np.ndarray, T_gt: np.ndarray | None) -> bytes:
     from scipy.spatial.transform import Rotation
 
     msg = FrameTransforms()
-    for child, pose in ((CAMERA_FRAME, T), (GT_FRAME, T_gt)):
+    links = (
+        (WORLD_FRAME, CAMERA_FRAME, T),
+        (CAMERA_FRAME, OPTICAL_FRAME, BODY_T_OPTICAL),
+        (WORLD_FRAME, GT_FRAME, T_gt),
+    )
+    for parent, child, pose in links:
         if pose is None:
             continue
-        tf = msg.transforms.add(parent_frame_id=ORIGIN_FRAME, child_frame_id=child)
+        tf = msg.transforms.add(parent_frame_id=parent, child_frame_id=child)
         tf.timestamp.CopyFrom(_stamp(t_ns))
         tf.translation.x, tf.translation.y, tf.translation.z = (float(x) for x in pose[:3, 3])
         x, y, z, w = Rotation.from_matrix(pose[:3, :3]).as_quat()

@@ -7,9 +7,15 @@ row-major repeated doubles; flow is little-endian float16 bytes (h, w, 2);
 masks are np.packbits bytes; images are raw, PNG or JPEG bytes (``image_codec``),
 ``image_channels`` 1 (grey) or 3 (RGB). Field numbers follow the order of
 _PAIR_FIELDS and _IMU_FIELDS (1, 2, ...): append new fields, never reorder.
+
+``pair_label.proto`` beside this module is the same schema as .proto text,
+with every byte layout in its comments (:func:`proto_text`); a test keeps the
+two equal.
 """
 
 from __future__ import annotations
+
+from importlib import resources
 
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
@@ -20,6 +26,8 @@ from labelgen.shards.record import PairLabel
 
 PACKAGE = "deepvio"
 MESSAGE_NAME = f"{PACKAGE}.PairLabel"
+PROTO_FILE = "pair_label.proto"  # beside this module, shipped as package data
+PROTO_RESOURCE = f"labelgen/shards/{PROTO_FILE}"  # how the shard metadata names it
 
 _F = descriptor_pb2.FieldDescriptorProto
 _IMU_FIELDS = (("t_ns", _F.TYPE_INT64, True), ("gyro", _F.TYPE_DOUBLE, True), ("accel", _F.TYPE_DOUBLE, True),
@@ -82,6 +90,11 @@ PairLabelMessage = message_factory.GetMessageClass(_POOL.FindMessageTypeByName(M
 def schema_bytes() -> bytes:
     """The serialized FileDescriptorSet that MCAP stores as the /labels schema."""
     return descriptor_pb2.FileDescriptorSet(file=[FILE]).SerializeToString(deterministic=True)
+
+
+def proto_text() -> str:
+    """The schema as commented .proto text (``labelgen/shards/pair_label.proto``)."""
+    return resources.files("labelgen.shards").joinpath(PROTO_FILE).read_text(encoding="utf-8")
 
 
 def encode(r: PairLabel, image_codec: str) -> bytes:

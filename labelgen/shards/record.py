@@ -17,7 +17,8 @@ import numpy as np
 
 from labelgen.errors import ShardFormatError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: plain-string MCAP metadata and start_pose; 1: JSON-quoted metadata, no start_pose
+READABLE_SCHEMA_VERSIONS = (1, 2)
 FORMATS = ("mcap", "npz")
 IMAGE_CODECS = ("raw", "png", "jpeg")
 CALIBRATION_KEYS = ("K", "baseline", "source_size", "training_size")
@@ -88,7 +89,12 @@ class ShardInfo:
     at the training resolution), baseline (m), source_size and training_size
     ([w, h] px). first, last: index_cur of the first and last record (a pair
     is named by its current frame); records: how many records; format:
-    'mcap' or 'npz'. Values read back are JSON types (lists, not tuples).
+    'mcap' or 'npz'. start_pose: the ground-truth pose (4x4 nested list,
+    translation in m) of the shard's first frame (index first - 1) in the
+    camera frame of the sequence's frame 0, so that a viewer can place every
+    shard of a sequence in one world frame; None when the dataset has no
+    ground truth for those frames (and in schema-1 shards). Values read back
+    are JSON types (lists, not tuples).
     """
 
     schema_version: int
@@ -101,10 +107,20 @@ class ShardInfo:
     last: int
     records: int
     format: str
+    start_pose: list | None = None
 
     def to_strings(self) -> dict[str, str]:
-        """Each field as a JSON string, keys in field order (MCAP metadata is str -> str)."""
-        return {k: _dumps(v) for k, v in asdict(self).items()}
+        """Each field as a string, keys in field order (MCAP metadata is str -> str): text as is, integers
+        in decimal, config, calibration and start_pose as JSON; a None start_pose is left out."""
+        out = {}
+        for k, v in asdict(self).items():
+            if k in _TEXT_FIELDS:
+                out[k] = str(v)
+            elif k in _INT_FIELDS:
+                out[k] = str(int(v))
+            elif v is not None:
+                out[k] = _dumps(v)
+        return out
 
     def to_json(self) -> str:
         """All fields as one JSON object, keys sorted (deterministic bytes)."""
@@ -112,11 +128,27 @@ class ShardInfo:
 
     @classmethod
     def from_strings(cls, data: Mapping[str, str], path: Path) -> ShardInfo:
-        """Parse :meth:`to_strings` output."""
-        try:
-            values = {k: json.loads(v) for k, v in data.items()}
-        except ValueError as exc:
-            raise ShardFormatError(f"shard metadata is not valid JSON: {exc}", path) from exc
+        """Parse :meth:`to_strings` output, or a schema-1 shard's metadata (every value JSON); keys that are
+        no field (such as the MCAP shard's labels_proto) are ignored."""
+        if "schema_version" not in data:
+            raise ShardFormatError("shard metadata has no schema_version (not a labelgen shard?)", path)
+        version = _parse_int("schema_version", data["schema_version"], path)
+        if version == 1:
+            try:
+                return cls.from_values({k: json.loads(v) for k, v in data.items()}, path)
+            except ValueError as exc:
+                raise ShardFormatError(f"shard metadata is not valid JSON: {exc}", path) from exc
+        values: dict = {"schema_version": version}
+        for k, v in data.items():
+            if k in _TEXT_FIELDS:
+                values[k] = v
+            elif k in _INT_FIELDS:
+                values[k] = _parse_int(k, v, path)
+            elif k in _JSON_FIELDS:
+                try:
+                    values[k] = json.loads(v)
+                except ValueError as exc:
+                    raise ShardFormatError(f"shard metadata {k} is not valid JSON: {exc}", path) from exc
         return cls.from_values(values, path)
 
     @classmethod
@@ -135,14 +167,15 @@ class ShardInfo:
         """Field values -> ShardInfo; the schema version is checked before anything else."""
         if "schema_version" not in values:
             raise ShardFormatError("shard metadata has no schema_version (not a labelgen shard?)", path)
-        if values["schema_version"] != SCHEMA_VERSION:
+        if values["schema_version"] not in READABLE_SCHEMA_VERSIONS:
+            readable = " or ".join(map(str, READABLE_SCHEMA_VERSIONS))
             raise ShardFormatError(
-                f"expected shard schema version {SCHEMA_VERSION}, found {values['schema_version']!r}", path
+                f"expected shard schema version {readable}, found {values['schema_version']!r}", path
             )
-        missing = [f.name for f in fields(cls) if f.name not in values]
+        missing = [f.name for f in fields(cls) if f.name not in values and f.name not in _OPTIONAL_FIELDS]
         if missing:
             raise ShardFormatError(f"shard metadata lacks {', '.join(missing)}", path)
-        info = cls(**{f.name: values[f.name] for f in fields(cls)})
+        info = cls(**{f.name: values[f.name] for f in fields(cls) if f.name in values})
         problems = info.problems()
         if problems:
             raise ShardFormatError(f"bad shard metadata: {'; '.join(problems)}", path)
@@ -159,6 +192,8 @@ class ShardInfo:
             out.append(f"config must be a dict, found {type(self.config).__name__}")
         if not _is_int(self.records) or self.records < 1:
             out.append(f"records must be a positive integer, found {self.records!r}")
+        if self.start_pose is not None and not _is_matrix4(self.start_pose):
+            out.append(f"start_pose must be None or a 4x4 nested list of numbers, found {self.start_pose!r}")
         try:
             self.to_json()
         except ValueError as exc:
@@ -279,11 +314,35 @@ def _array_problem(name: str, value, shape: tuple, kinds: str, dtype=None) -> li
     return [f"{name} must be a ({want}) {kind} array, found {value.shape} {value.dtype}"]
 
 
+_TEXT_FIELDS = ("code_version", "dataset", "sequence", "format")
+_INT_FIELDS = ("schema_version", "first", "last", "records")
+_JSON_FIELDS = ("config", "calibration", "start_pose")
+_OPTIONAL_FIELDS = ("start_pose",)
+
+
+def _parse_int(name: str, text: str, path: Path) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise ShardFormatError(f"shard metadata {name} must be a decimal integer, found {text!r}", path) from None
+
+
 def _dumps(value) -> str:
     try:
         return json.dumps(value, sort_keys=True)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"shard info is not JSON-serialisable: {exc}") from exc
+
+
+def _is_matrix4(value) -> bool:
+    rows = value if isinstance(value, (list, tuple)) else []
+    return len(rows) == 4 and all(
+        isinstance(row, (list, tuple)) and len(row) == 4 and all(_is_number(x) for x in row) for row in rows
+    )
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, Real) and not _is_bool(value)
 
 
 def _is_int(value) -> bool:

@@ -10,8 +10,11 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
 
 from labelgen.cli import main
 from labelgen.run import OutputFolder
@@ -144,3 +147,32 @@ def test_user_errors_are_one_line(data, tmp_path):
     assert unknown.exit_code == 1 and "no sequence 'zz'" in unknown.output
     bad = label(data, tmp_path / "o", "--registration", "nope")
     assert bad.exit_code == 1 and "o3d-gicp" in bad.output
+
+
+def test_foxglove_world_frame_runs_on_across_shards(reference):
+    """Every shard starts at the ground-truth pose of its first frame, so in Foxglove camera_gt is the
+    sequence's ground truth in one world frame across shards, and the label camera starts each shard on it."""
+    from labelgen.eval.kitti_devkit import chain
+    from labelgen.shards import mcap_format, read_info
+
+    names = sorted(shard_bytes(reference))
+    records = [r for name in names for r in iter_records(reference / name)]
+    truth = chain(np.array([r.gt_T_prev_cur for r in records]))  # (6, 4, 4), frame 0 at the origin
+    B = mcap_format.BODY_T_OPTICAL
+    gt, label_starts = [], []
+    for name in names:
+        info = read_info(reference / name)
+        assert np.allclose(info.start_pose, truth[info.first - 1], atol=1e-9)
+        with open(reference / name, "rb") as f:
+            tf = [
+                d for _, _, _, d in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(["/tf"])
+            ]
+        poses = [{t.child_frame_id: t for t in d.transforms} for d in tf]
+        gt += [
+            [p["camera_gt"].translation.x, p["camera_gt"].translation.y, p["camera_gt"].translation.z] for p in poses
+        ]
+        first = poses[0]["camera"].translation
+        label_starts.append(([first.x, first.y, first.z], (B @ truth[info.first])[:3, 3]))
+    assert np.allclose(gt, (B @ truth[1:])[:, :3, 3], atol=1e-9)
+    for label, true in label_starts:
+        assert np.linalg.norm(np.subtract(label, true)) < 0.05

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import re
 import subprocess
 import sys
 import zipfile
@@ -11,8 +13,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from google.protobuf import descriptor_pb2
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
+from scipy.spatial.transform import Rotation
 
 from labelgen.core import se3
 from labelgen.errors import ShardFormatError
@@ -23,6 +30,7 @@ from labelgen.shards import (
     codec,
     flow_to_rgb,
     iter_records,
+    mcap_format,
     proto,
     read_info,
     record,
@@ -204,12 +212,12 @@ def test_corrupt_npz_raises_and_is_reported(tmp_path):
 @pytest.mark.parametrize("fmt", FORMATS)
 def test_other_schema_version_is_refused(tmp_path, fmt, monkeypatch):
     records = make_records()
-    monkeypatch.setattr(record, "SCHEMA_VERSION", 2)
+    monkeypatch.setattr(record, "SCHEMA_VERSION", 3)
     path = tmp_path / f"future.{fmt}"
-    write_shard(path, records, dataclasses.replace(make_info(records, fmt), schema_version=2), fmt=fmt)
+    write_shard(path, records, dataclasses.replace(make_info(records, fmt), schema_version=3), fmt=fmt)
     monkeypatch.undo()
     for read in (read_info, lambda p: list(iter_records(p))):
-        with pytest.raises(ShardFormatError, match="expected shard schema version 1, found 2"):
+        with pytest.raises(ShardFormatError, match="expected shard schema version 1 or 2, found 3"):
             read(path)
     assert any("schema version" in p for p in verify_shard(path))
 
@@ -322,34 +330,173 @@ def test_verify_reports_a_count_other_than_expected(tmp_path):
     assert verify_shard(path, expected_records=4) == [f"{path}: expected 4 records, the shard has 3"]
 
 
-def test_mcap_topics_open_with_the_schemas_in_the_file(tmp_path):
-    """What Foxglove sees: every topic decodes from its own schema; poses chain from the identity."""
-    records = make_records()
-    path = write(tmp_path, "mcap", records, image_codec="png")
+def decoded_topics(path: Path) -> dict[str, list]:
+    """topic -> [(schema, message, decoded)], decoded by mcap-protobuf-support from the file's own schemas."""
     topics: dict[str, list] = {}
     with open(path, "rb") as f:
-        for _, channel, message, decoded in make_reader(
-            f, decoder_factories=[DecoderFactory()]
-        ).iter_decoded_messages():
-            topics.setdefault(channel.topic, []).append((message, decoded))
-    assert sorted(topics) == ["/camera/flow_preview", "/camera/image", "/labels", "/tf"]
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for schema, channel, message, decoded in reader.iter_decoded_messages():
+            topics.setdefault(channel.topic, []).append((schema, message, decoded))
+    return topics
+
+
+def descriptor(message_class) -> descriptor_pb2.DescriptorProto:
+    out = descriptor_pb2.DescriptorProto()
+    message_class.DESCRIPTOR.CopyToProto(out)
+    return out
+
+
+def test_mcap_topics_open_with_the_schemas_in_the_file(tmp_path):
+    """What Foxglove sees: every channel decodes with the official decoder, the Foxglove ones into the
+    official foxglove-schemas-protobuf messages; images, flow preview and calibration agree."""
+    records = make_records()
+    path = write(tmp_path, "mcap", records, image_codec="png")
+    topics = decoded_topics(path)
+    official = {"/camera/image": RawImage, "/camera/flow_preview": RawImage, "/camera/calibration": CameraCalibration,
+                "/tf": FrameTransforms}  # fmt: skip
+    assert sorted(topics) == sorted([*official, "/labels"])
     for topic, messages in topics.items():
-        assert [m.log_time for m, _ in messages] == [r.t_cur_ns for r in records], topic
-    labels = topics["/labels"][0][1]
-    assert [d.index_cur for _, d in topics["/labels"]] == [11, 12, 13]
+        assert [m.log_time for _, m, _ in messages] == [r.t_cur_ns for r in records], topic
+        for schema, message, decoded in messages:
+            kind = official.get(topic)
+            if kind is not None:  # the embedded schema is the official one, and so is what it decodes
+                assert schema.name == kind.DESCRIPTOR.full_name and descriptor(type(decoded)) == descriptor(kind)
+                again = kind.FromString(message.data).SerializeToString(deterministic=True)
+                assert decoded.SerializeToString(deterministic=True) == again, topic
+    labels = topics["/labels"][0][2]
+    assert [d.index_cur for _, _, d in topics["/labels"]] == [11, 12, 13]
     png_bgr = cv2.imdecode(np.frombuffer(labels.image_cur, np.uint8), cv2.IMREAD_COLOR)
     assert np.array_equal(png_bgr[..., ::-1], records[0].image_cur)  # a standard RGB PNG
-    image = topics["/camera/image"][0][1]
+    image = topics["/camera/image"][0][2]
     assert (image.encoding, image.width, image.height, image.step) == ("rgb8", W, H, 3 * W)
+    assert image.frame_id == "camera_optical"
     assert np.frombuffer(image.data, np.uint8).reshape(H, W, 3).tolist() == records[0].image_cur.tolist()
-    preview = topics["/camera/flow_preview"][2][1]
+    preview = topics["/camera/flow_preview"][2][2]
     expected = flow_to_rgb(records[2].flow, records[2].valid)
     assert np.array_equal(np.frombuffer(preview.data, np.uint8).reshape(H, W, 3), expected)
-    T = records[0].T_prev_cur @ records[1].T_prev_cur @ records[2].T_prev_cur
-    last = topics["/tf"][2][1].transforms
-    assert [t.child_frame_id for t in last] == ["camera"]  # the ground-truth chain ended at record 1
-    assert np.allclose([last[0].translation.x, last[0].translation.y, last[0].translation.z], T[:3, 3])
-    assert [t.child_frame_id for t in topics["/tf"][0][1].transforms] == ["camera", "camera_gt"]
+    calibration = topics["/camera/calibration"][1][2]
+    K = np.array(make_info(records, "mcap").calibration["K"])
+    assert (calibration.frame_id, calibration.width, calibration.height) == ("camera_optical", W, H)
+    assert np.array_equal(np.reshape(calibration.K, (3, 3)), K) and list(calibration.D) == [0.0] * 5
+    assert np.array_equal(np.reshape(calibration.P, (3, 4)), np.hstack([K, np.zeros((3, 1))]))
+    assert np.array_equal(np.reshape(calibration.R, (3, 3)), np.eye(3))
+
+
+def tf_poses(decoded) -> dict[str, tuple[str, np.ndarray]]:
+    """child frame -> (parent frame, (4, 4) pose) of one foxglove.FrameTransforms message."""
+    out = {}
+    for t in decoded.transforms:
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_quat([t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w]).as_matrix()
+        T[:3, 3] = t.translation.x, t.translation.y, t.translation.z
+        out[t.child_frame_id] = (t.parent_frame_id, T)
+    return out
+
+
+def test_transforms_hang_the_optical_camera_below_a_z_up_world(tmp_path):
+    """A camera 5 m along its optical axis from frame 0, moving 1 m per pair forward: in world it is on the
+    x axis at height 0, and camera_optical's z (the viewing direction) is world x."""
+    forward = np.eye(4)
+    forward[2, 3] = 1.0
+    records = [dataclasses.replace(r, T_prev_cur=forward, se3=se3.log(forward), gt_T_prev_cur=forward)
+               for r in make_records()]  # fmt: skip
+    start = np.eye(4)
+    start[2, 3] = 5.0
+    path = tmp_path / "shard.mcap"
+    write_shard(path, records, dataclasses.replace(make_info(records, "mcap"), start_pose=start.tolist()))
+    for k, (_, _, decoded) in enumerate(decoded_topics(path)["/tf"]):
+        poses = tf_poses(decoded)
+        assert sorted(poses) == ["camera", "camera_gt", "camera_optical"]
+        assert poses["camera"][0] == poses["camera_gt"][0] == "world" and poses["camera_optical"][0] == "camera"
+        for frame in ("camera", "camera_gt"):
+            assert np.allclose(poses[frame][1][:3, 3], [6 + k, 0, 0]) and np.allclose(
+                poses[frame][1][:3, :3], np.eye(3)
+            )
+        optical = poses["camera_optical"][1][:3, :3]
+        assert np.allclose(optical @ [0, 0, 1], [1, 0, 0]) and np.allclose(optical @ [0, 1, 0], [0, 0, -1])
+
+
+def test_shards_of_one_sequence_share_the_world_frame(tmp_path):
+    """Cut into two shards, the second starting at the ground-truth pose of its first frame, the sequence
+    gives the same camera_gt poses as one shard: the world frame does not restart."""
+    records = [dataclasses.replace(r, gt_T_prev_cur=se3.exp(np.full(6, 0.1 * k))) for k, r in enumerate(make_records())]
+    whole = tmp_path / "whole.mcap"
+    write_shard(whole, records, make_info(records, "mcap"))
+    first, second = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    write_shard(first, records[:1], make_info(records[:1], "mcap"))
+    start = records[0].gt_T_prev_cur.tolist()
+    write_shard(second, records[1:], dataclasses.replace(make_info(records[1:], "mcap"), start_pose=start))
+    assert read_info(second).start_pose == start
+    expected = [tf_poses(d)["camera_gt"][1] for _, _, d in decoded_topics(whole)["/tf"]]
+    cut = [tf_poses(d)["camera_gt"][1] for path in (first, second) for _, _, d in decoded_topics(path)["/tf"]]
+    assert np.allclose(cut, expected, atol=1e-12)
+    B = mcap_format.BODY_T_OPTICAL  # the label chain, too, starts at start_pose, not at the origin
+    label = tf_poses(decoded_topics(second)["/tf"][0][2])["camera"][1]
+    assert np.allclose(label, B @ records[0].gt_T_prev_cur @ records[1].T_prev_cur @ B.T, atol=1e-12)
+
+
+def test_mcap_metadata_values_are_plain_strings_naming_the_schema(tmp_path):
+    path = write(tmp_path, "mcap")
+    with open(path, "rb") as f:
+        (metadata,) = [m.metadata for m in make_reader(f).iter_metadata()]
+    assert metadata["dataset"] == "kitti" and metadata["sequence"] == "05" and metadata["format"] == "mcap"
+    assert (
+        metadata["schema_version"] == str(SCHEMA_VERSION) and metadata["first"] == "11" and metadata["records"] == "3"
+    )
+    assert metadata["labels_message"] == "deepvio.PairLabel"
+    assert metadata["labels_proto"] == "labelgen/shards/pair_label.proto"
+    assert json.loads(metadata["calibration"])["baseline"] == 0.54 and "start_pose" not in metadata
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_shards_written_with_schema_1_still_read(fmt):
+    """tests/labelgen/data/schema1_shard.*: make_records() and make_info() written by the schema-1 writer
+    (JSON-quoted MCAP metadata, no start_pose)."""
+    path = Path(__file__).parent / "data" / f"schema1_shard.{fmt}"
+    info = read_info(path)
+    assert info == dataclasses.replace(make_info(make_records(), fmt), schema_version=1)
+    for a, b in zip(make_records(), iter_records(path), strict=True):
+        assert_same_label(a, b)
+    assert verify_shard(path, expected_records=3) == []
+
+
+def proto_fields(text: str) -> list[tuple[str, str, str, str, int]]:
+    """(message, label, type, name, number) of every field of a .proto text, comments left out."""
+    text = re.sub(r"//[^\n]*", "", text)
+    out = []
+    for message, body in re.findall(r"message\s+(\w+)\s*\{([^}]*)\}", text):
+        for label, kind, name, number in re.findall(r"(optional|repeated)\s+(\w+)\s+(\w+)\s*=\s*(\d+)", body):
+            out.append((message, label, kind, name, int(number)))
+    return out
+
+
+def test_shipped_proto_text_is_the_embedded_schema():
+    """labelgen/shards/pair_label.proto declares exactly the fields of the descriptor the shards embed,
+    and its comments give the byte layouts."""
+    names = {v: k[len("TYPE_") :].lower() for k, v in descriptor_pb2.FieldDescriptorProto.Type.items()}
+    embedded = []
+    for message in proto.FILE.message_type:
+        for f in message.field:
+            kind = f.type_name.split(".")[-1] if f.type == f.TYPE_MESSAGE else names[f.type]
+            label = "repeated" if f.label == f.LABEL_REPEATED else "optional"
+            embedded.append((message.name, label, kind, f.name, f.number))
+    text = proto.proto_text()
+    assert proto_fields(text) == embedded
+    assert "package deepvio;" in text and 'syntax = "proto2";' in text
+    for layout in ("little-endian", "float16", "(height, width, 2)", "most", "significant bit first", "row-major",
+                   "[omega_x, omega_y, omega_z, rho_x, rho_y, rho_z]", "rad", "metres"):  # fmt: skip
+        assert layout in text, layout
+
+
+def test_raw_image_shards_read_without_opencv(tmp_path):
+    path = write(tmp_path, "mcap", image_codec="raw")
+    code = (
+        "import sys; sys.modules['cv2'] = None  # import cv2 now raises ImportError\n"
+        "from pathlib import Path; import labelgen.shards as s\n"
+        f"assert len(list(s.iter_records(Path({str(path)!r})))) == 3\n"
+        f"assert s.verify_shard(Path({str(path)!r})) == []\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_flow_to_rgb_follows_the_middlebury_wheel():
