@@ -19,6 +19,7 @@ from labelgen.eval.kitti_devkit import chain, kitti_segment_errors
 from labelgen.eval.trajectory_io import write_kitti, write_tum
 from labelgen.shards import find_shards, flow_to_rgb, iter_records, read_info, shard_files, verify_shard
 from labelgen.shards.manifest import file_digest, read_manifest
+from labelgen.shards.preview import flow_key
 
 
 def summarise(path: Path) -> dict:
@@ -139,6 +140,9 @@ def export_poses(path: Path, sequence: str | None, out: Path, tum: bool) -> int:
     return len(poses)
 
 
+VALID_COLOUR, DYNAMIC_COLOUR = (0, 200, 0), (230, 0, 0)  # mask overlays, RGB
+
+
 def _overlay(image: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int]) -> np.ndarray:
     rgb = cv2.cvtColor(image, cv2.COLOR_GRAY2RGB) if image.ndim == 2 else image.copy()
     rgb[mask] = (0.5 * rgb[mask] + 0.5 * np.array(colour)).astype(np.uint8)
@@ -146,32 +150,96 @@ def _overlay(image: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int]) 
 
 
 def pair_picture(record, depth: np.ndarray | None) -> np.ndarray:
-    """One RGB picture of a pair: image | depth (or a note) / flow | valid (green) and dynamic (red) masks."""
-    h, w = record.valid.shape
-    image = record.image_prev if record.image_prev.ndim == 3 else cv2.cvtColor(record.image_prev, cv2.COLOR_GRAY2RGB)
-    if depth is None:
-        depth_rgb = np.zeros((h, w, 3), np.uint8)
-        cv2.putText(
-            depth_rgb, "depth: dataset not available", (10, h // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1
-        )
-    else:
-        d = cv2.resize(np.where(np.isfinite(depth), depth, 0).astype(np.float32), (w, h), cv2.INTER_NEAREST)
-        scaled = np.clip(255 * (1 - d / max(float(np.percentile(d[d > 0], 95)) if (d > 0).any() else 1, 1e-3)), 0, 255)
-        depth_rgb = cv2.applyColorMap(scaled.astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1]
-        depth_rgb[d <= 0] = 0
-    flow_rgb = flow_to_rgb(record.flow.astype(np.float32), record.valid)
-    masks = _overlay(_overlay(record.image_prev, record.valid, (0, 200, 0)), record.dynamic, (230, 0, 0))
-    top, bottom = np.hstack([image, depth_rgb]), np.hstack([flow_rgb, masks])
-    picture = np.vstack([top, bottom])
-    title = f"{record.sequence} {record.index_prev}->{record.index_cur} " + (
-        "valid" if record.valid_pair else f"REJECTED: {record.reject_reason}"
-    )
-    cv2.putText(picture, title, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 0), 1)
+    """:func:`pair_figure` as one (h, w, 3) uint8 RGB picture."""
+    import matplotlib.pyplot as plt
+
+    fig = pair_figure(record, depth)
+    fig.canvas.draw()
+    picture = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    plt.close(fig)
     return picture
 
 
+def pair_figure(record, depth: np.ndarray | None):
+    """The matplotlib figure of a pair, each panel titled and followed by its key:
+
+    previous image | depth of the previous frame with a colour bar in metres (or a note when the dataset
+    cannot be opened) / flow in the Middlebury colours with the colour-wheel key and its largest
+    magnitude | the valid (green) and dynamic (red) masks on the image with their legend.
+    depth: (H, W) m at any resolution (resized here), non-finite or <= 0 where unknown.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h, w = record.valid.shape
+    fig = plt.figure(figsize=(2 * w / 100 * 1.25, 2 * h / 100 + 1.3), dpi=100, layout="constrained")
+    grid = fig.add_gridspec(2, 4, width_ratios=[1, 0.16, 1, 0.34])
+    axes = [[fig.add_subplot(grid[row, col]) for col in range(4)] for row in range(2)]
+    for ax in (a for row in axes for a in row):
+        ax.set_axis_off()
+    (image_ax, _, depth_ax, bar_ax), (flow_ax, key_ax, mask_ax, legend_ax) = axes
+    image_ax.imshow(record.image_prev, cmap="gray", vmin=0, vmax=255)
+    image_ax.set_title(f"previous image (frame {record.index_prev})", fontsize=9)
+    _depth_panel(fig, depth_ax, bar_ax, depth, record)
+    _flow_panel(flow_ax, key_ax, record)
+    _mask_panel(mask_ax, legend_ax, record)
+    verdict = "valid" if record.valid_pair else f"REJECTED: {record.reject_reason}"
+    fig.suptitle(f"{record.dataset} {record.sequence}, pair {record.index_prev} -> {record.index_cur}: {verdict}")
+    return fig
+
+
+def _depth_panel(fig, ax, bar_ax, depth: np.ndarray | None, record) -> None:
+    import matplotlib
+
+    h, w = record.valid.shape
+    if depth is None:
+        ax.imshow(np.zeros((h, w)), cmap="gray", vmin=0, vmax=1)
+        ax.text(0.5, 0.5, "depth: dataset not available", color="white", ha="center", va="center",
+                transform=ax.transAxes)  # fmt: skip
+        ax.set_title("depth (recomputed from the dataset)", fontsize=9)
+        return
+    d = cv2.resize(
+        np.nan_to_num(depth, nan=0.0, posinf=0.0).astype(np.float32), (w, h), interpolation=cv2.INTER_NEAREST
+    )
+    known = d > 0
+    far = float(np.percentile(d[known], 95)) if known.any() else 1.0
+    cmap = matplotlib.colormaps["turbo_r"].with_extremes(bad="black")
+    image = ax.imshow(np.ma.masked_where(~known, d), cmap=cmap, vmin=0.0, vmax=max(far, 1e-3))
+    ax.set_title(f"depth of frame {record.index_prev} (black: unknown)", fontsize=9)
+    cax = bar_ax.inset_axes([0.0, 0.0, 0.16, 1.0])
+    fig.colorbar(image, cax=cax, extend="max").set_label("depth (m)", fontsize=8)
+    cax.tick_params(labelsize=7)
+
+
+def _flow_panel(ax, key_ax, record) -> None:
+    flow = record.flow.astype(np.float32)
+    ok = record.valid & np.isfinite(flow).all(axis=-1)
+    largest = float(np.linalg.norm(flow[ok], axis=-1).max()) if ok.any() else 0.0
+    ax.imshow(flow_to_rgb(flow, record.valid))
+    ax.set_title(f"flow {record.index_prev} -> {record.index_cur} (black: no label)", fontsize=9)
+    key, inside = flow_key()
+    key_ax.imshow(np.dstack([key, np.where(inside, 255, 0).astype(np.uint8)]))
+    key_ax.set_title("direction\n(u right, v down)", fontsize=7)
+    rim = f"rim = largest |flow|\n{largest:.1f} px" if largest > 0 else "no valid flow"
+    key_ax.text(0.5, -0.08, rim, ha="center", va="top", fontsize=8, transform=key_ax.transAxes)
+
+
+def _mask_panel(ax, legend_ax, record) -> None:
+    from matplotlib.patches import Patch
+
+    ax.imshow(_overlay(_overlay(record.image_prev, record.valid, VALID_COLOUR), record.dynamic, DYNAMIC_COLOUR))
+    ax.set_title("masks", fontsize=9)
+    handles = [
+        Patch(color=np.array(VALID_COLOUR) / 255, label=f"valid flow\n{100 * record.valid.mean():.1f} %"),
+        Patch(color=np.array(DYNAMIC_COLOUR) / 255, label=f"dynamic\n{100 * record.dynamic.mean():.1f} %"),
+    ]
+    legend_ax.legend(handles=handles, loc="center left", fontsize=8, frameon=False)
+
+
 def plot_trajectory(path: Path, sequence: str | None, out: Path) -> None:
-    """Top view (x-z of the first camera) of the chained labels against ground truth."""
+    """Top view (x-z of the first camera) of the chained labels against ground truth, the start marked."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -183,6 +251,7 @@ def plot_trajectory(path: Path, sequence: str | None, out: Path) -> None:
     if gt is not None:
         ax.plot(gt[:, 0, 3], gt[:, 2, 3], "k-", label="ground truth")
     ax.plot(est[:, 0, 3], est[:, 2, 3], "r-", label="chained Stereo-se3 labels")
+    ax.plot(est[0, 0, 3], est[0, 2, 3], "o", color="tab:green", ms=8, label=f"start (frame {records[0].index_prev})")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("z (m)")
     ax.set_aspect("equal", adjustable="datalim")

@@ -40,7 +40,8 @@ def write_poses(folder: Path, result: SequenceResult) -> list[Path]:
 
 
 def plot_sequence(folder: Path, result: SequenceResult, title: str) -> tuple[Path, Path]:
-    """Top view (x right, z forward of the first camera) and t_rel / r_rel against segment length."""
+    """Top view (x right, z forward of the first camera; the start marked) and t_rel / r_rel against segment
+    length, titled with the sequence and the model (title)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -50,7 +51,9 @@ def plot_sequence(folder: Path, result: SequenceResult, title: str) -> tuple[Pat
     for method, poses in result.poses.items():
         colour, line = STYLE.get(method, (None, "-"))
         ax.plot(poses[:, 0, 3], poses[:, 2, 3], line, color=colour, label=method, lw=1.5 if method == "gt" else 1.2)
-    ax.set(xlabel="x (m)", ylabel="z (m)", title=f"{title}: {result.sequence}", aspect="equal")
+    start = result.poses["gt"][0, :3, 3]  # every method starts at the first camera
+    ax.plot(start[0], start[2], "o", color="tab:green", ms=8, label="start", zorder=5)
+    ax.set(xlabel="x (m)", ylabel="z (m)", title=f"sequence {result.sequence}, model {title}", aspect="equal")
     ax.legend(fontsize=8)
     top = folder / f"{result.sequence}_trajectory.png"
     fig.savefig(top, dpi=120, bbox_inches="tight")
@@ -63,9 +66,10 @@ def plot_sequence(folder: Path, result: SequenceResult, title: str) -> tuple[Pat
         colour, line = STYLE.get(method, (None, "-"))
         axes[0].plot(binned.centre, binned.t_rel, line, marker="o", color=colour, label=method)
         axes[1].plot(binned.centre, binned.r_rel, line, marker="o", color=colour, label=method)
-    axes[0].set(xlabel="segment length (m)", ylabel="t_rel (%)")
-    axes[1].set(xlabel="segment length (m)", ylabel="r_rel (deg/100 m)")
+    axes[0].set(xlabel="segment length (m)", ylabel="t_rel (%)", title="translation error")
+    axes[1].set(xlabel="segment length (m)", ylabel="r_rel (deg/100 m)", title="rotation error")
     axes[0].legend(fontsize=8)
+    fig.suptitle(f"sequence {result.sequence}, model {title}: KITTI devkit error against segment length")
     errors = folder / f"{result.sequence}_errors.png"
     fig.savefig(errors, dpi=120, bbox_inches="tight")
     plt.close(fig)

@@ -73,3 +73,14 @@ def chain_poses(steps: Sequence[np.ndarray | None]) -> list[np.ndarray | None]:
         T = None if T is None or step is None else T @ step
         out.append(T)
     return out
+
+
+def flow_key(size: int = 65) -> tuple[np.ndarray, np.ndarray]:
+    """The key of :func:`flow_to_rgb`: a (size, size, 3) uint8 RGB disc, each pixel coloured as the flow
+    from the centre to it with the rim at max_flow (u right, v down as in an image), and the (size, size)
+    bool mask of the disc."""
+    radius = (size - 1) / 2
+    v, u = np.mgrid[0:size, 0:size] - radius  # [size x size] each, px from the centre
+    inside = np.hypot(u, v) <= radius
+    rgb = flow_to_rgb(np.stack([u, v], axis=-1), inside, max_flow=radius)
+    return rgb, inside
