@@ -54,6 +54,7 @@ from trainer.report import (
     write_json,
     write_poses,
 )
+from trainer.train_log import log_evaluation, training_folder
 
 log = logging.getLogger(__name__)
 BASELINES = ("imu-branch", "lstm-imu", "gyro-const-speed", "strapdown", "stereo-se3", "constant-velocity")
@@ -249,7 +250,8 @@ def run_evaluation(
     seed: int = 0,
 ) -> Evaluation:
     """Evaluate each named checkpoint on the sequences and write every artifact (poses, plots,
-    out/metrics.json, out/table.md); returns their summary."""
+    out/metrics.json, out/table.md); returns their summary. A checkpoint in a training folder also gets
+    the metrics and plots in that run's TensorBoard (trainer.train_log.log_evaluation)."""
     out.mkdir(parents=True, exist_ok=True)
     records = {s: sequence_records(labels, s) for s in sequences}
     perturbations = parse_perturbations(perturb)
@@ -275,10 +277,17 @@ def run_evaluation(
             pair_seconds=seconds,
         )
         results = [run(records[s], perturbations=perturbations) for s in sequences]
+        figures = {}
         for result in results:
             write_poses(out / name, result)
-            plots += [str(p) for p in plot_sequence(out / name, result, name)]
+            top, errors = plot_sequence(out / name, result, name)
+            plots += [str(top), str(errors)]
+            figures |= {f"{result.sequence}/trajectory": top, f"{result.sequence}/errors": errors}
         tables[name] = metrics_table(results)
+        run_folder = training_folder(path)
+        if run_folder is not None:  # the run's TensorBoard shows its evaluation beside its curves
+            prefix = f"eval[{perturb}]" if perturb else "eval"
+            log_evaluation(run_folder, int(ckpt["step"]), tables[name], figures, prefix)
         latency[name] = latency_summary([ms for r in results for ms in r.latency_ms])
         if robustness:
             robust[name] = robustness_table(run, records, sequences)

@@ -253,6 +253,7 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
     ckpt_every = config.checkpoint_every or steps_per_epoch
     run_log = RunLog(out, config.to_dict(), enabled=ctx.main)
     last_terms: dict[str, float] = {}
+    last_val: dict[str, float] = {}
     model.train()
     started, batches = time.perf_counter(), iter(loader)
     stop = total if until is None else min(until, total)
@@ -270,11 +271,14 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
             val = validate(model, val_set, config, ctx)
             if val:
                 run_log.write(step, "val", val)
+                last_val = val
             if val and val["total"] < best:  # the same on every rank: validation is pooled
                 best = val["total"]
                 save(out / "best.pt", config, core, optimizer, scheduler, scaler, step, best, ctx, streams, **extra)
         if step % ckpt_every == 0 or step in (total, stop):
             save(out / "last.pt", config, core, optimizer, scheduler, scaler, step, best, ctx, streams, **extra)
+    final = {f"train_{k}": v for k, v in last_terms.items()} | {f"val_{k}": v for k, v in last_val.items()}
+    run_log.finish(config.to_dict(), step, final | {"best_val_total": best})
     run_log.close()
     if not math.isfinite(best) and ctx.main and step == total:
         log.warning(

@@ -1,7 +1,11 @@
 """Training logs: a CSV of every logged term and TensorBoard scalars, written by rank 0 only.
 
 Other ranks get the same object with ``enabled=False``: it writes nothing,
-so the training loop has no rank checks around logging.
+so the training loop has no rank checks around logging. TensorBoard also gets
+the resolved config (as text, and as hparams with the final metrics, so the
+HPARAMS tab sets ablation runs side by side), and, when ``trainer eval`` runs
+a checkpoint of a training folder, the evaluation metrics and trajectory plots
+(:func:`log_evaluation`).
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ class RunLog:
         if new:
             self._csv.writerow(["step", "split", "name", "value"])
         self._tb = SummaryWriter(str(out / "tb"))
+        self._tb.add_text("config", config_markdown(config), 0)
 
     def write(self, step: int, split: str, values: dict[str, float]) -> None:
         if not self.enabled:
@@ -44,10 +49,71 @@ class RunLog:
         shown = ", ".join(f"{k} {v:.4g}" for k, v in values.items() if k in SHOWN)
         log.info("step %d %s: %s", step, split, shown)
 
+    def finish(self, config: dict, step: int, final: dict[str, float]) -> None:
+        """The flattened config as hparams with the final metrics (``final/<name>``), also as scalars at step."""
+        if not self.enabled:
+            return
+        from torch.utils.tensorboard.summary import hparams
+
+        metrics = {f"final/{k}": float(v) for k, v in final.items() if math.isfinite(v)}
+        for summary in hparams(flatten_config(config), metrics):
+            self._tb.file_writer.add_summary(summary)
+        for tag, value in metrics.items():
+            self._tb.add_scalar(tag, value, step)
+
     def close(self) -> None:
         if self.enabled:
             self._tb.close()
             self._file.close()
+
+
+def config_markdown(config: dict) -> str:
+    """The config as a JSON code block in TensorBoard's markdown (indented lines)."""
+    return "\n".join("    " + line for line in json.dumps(config, indent=2, sort_keys=True).splitlines())
+
+
+def flatten_config(config: dict, prefix: str = "") -> dict[str, float | int | str]:
+    """Nested config -> {"model.use_imu": "true", "batch_size": 32, ...}: hparams take numbers and text;
+    booleans, lists and None become JSON text (torch would turn a bool into the number 1)."""
+    out: dict[str, float | int | str] = {}
+    for key, value in config.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out |= flatten_config(value, f"{name}.")
+        elif isinstance(value, int | float | str) and not isinstance(value, bool):
+            out[name] = value
+        else:
+            out[name] = json.dumps(value)
+    return out
+
+
+def training_folder(checkpoint: Path) -> Path | None:
+    """The training run a checkpoint lies in (its folder holds config.json and tb/), else None."""
+    folder = Path(checkpoint).parent
+    return folder if (folder / "config.json").is_file() and (folder / "tb").is_dir() else None
+
+
+def log_evaluation(folder: Path, step: int, table: dict, plots: dict[str, Path], prefix: str = "eval") -> None:
+    """Evaluation figures into the run's TensorBoard at the checkpoint's step.
+
+    table: :func:`trainer.metrics.metrics_table` of one model: scalars ``<prefix>/<method>/<figure>`` (mean
+    over sequences) and ``<prefix>/<sequence>/<method>/<figure>``; plots: name -> PNG, shown as images
+    ``<prefix>/<name>``. prefix: 'eval', or one that names the perturbation applied.
+    """
+    from matplotlib.image import imread
+    from torch.utils.tensorboard import SummaryWriter
+
+    with SummaryWriter(str(folder / "tb")) as tb:
+        for method, row in table.items():
+            scalars = {f"{prefix}/{method}/{k}": v for k, v in row["mean"].items()}
+            for sequence, figures in row["sequences"].items():
+                scalars |= {f"{prefix}/{sequence}/{method}/{k}": v for k, v in figures.items()}
+            for tag, value in scalars.items():
+                if isinstance(value, int | float) and math.isfinite(value):
+                    tb.add_scalar(tag, value, step)
+        for name, png in plots.items():
+            tb.add_image(f"{prefix}/{name}", imread(png)[..., :3], step, dataformats="HWC")
+    log.info("evaluation at step %d logged to %s", step, folder / "tb")
 
 
 SHOWN = ("total", "flow", "imu", "vio", "lr", "steps_per_s")

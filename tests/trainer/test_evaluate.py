@@ -43,6 +43,12 @@ def test_eval_writes_poses_table_plots_and_latency(trainer_labels, tiny_checkpoi
     assert summary["latency"]["VIO-U"]["median_ms"] > 0
     teacher = summary["tables"]["VIO-U"]["stereo-se3"]["sequences"]["s"]
     assert teacher["t_rel"] is None and teacher["segments"] == 0  # 8 pairs: too short for the devkit
+    events = tensorboard(tiny_checkpoint.parent)  # the checkpoint's training folder: evaluation logged there
+    ape = summary["tables"]["VIO-U"]["deepvio"]["sequences"]["s"]["ape_se3_m"]
+    assert any(e.step == 2 and e.value == pytest.approx(ape) for e in events.Scalars("eval/s/deepvio/ape_se3_m"))
+    assert "eval/deepvio/rpe_m" in events.Tags()["scalars"]
+    image = events.Images("eval/s/trajectory")[0]
+    assert image.step == 2 and image.width > 100 and image.height > 100
     assert 0 < teacher["ape_sim3_m"] <= teacher["ape_se3_m"] < 0.1 and 0 < teacher["rpe_m"] < 0.05, teacher
     assert "avg APE m" in (tmp_path / "table.md").read_text()
     assert (tmp_path / "table.md").read_text().startswith("| model | method |")
@@ -119,3 +125,28 @@ def test_run_evaluation_returns_the_summary_metrics_json_holds(trainer_labels, t
     assert (model, baseline, ours) == ("m", "constant-velocity", summary.tables["m"]["deepvio"]["mean"]["t_rel"])
     with pytest.raises(ValueError, match="no baseline 'oracle'"):
         summary.checks(["oracle"])
+
+
+def tensorboard(folder):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(folder / "tb"), size_guidance={"images": 0, "tensors": 0, "scalars": 0})
+    events.Reload()
+    return events
+
+
+def test_tensorboard_holds_the_config_as_text_and_hparams_with_the_final_metrics(tiny_checkpoint):
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    run = tiny_checkpoint.parent
+    events = tensorboard(run)
+    (text,) = [e.tensor_proto.string_val[0].decode() for e in events.Tensors("config/text_summary")]
+    assert '"use_imu": true' in text and text.startswith("    {")  # a code block of the resolved config
+    content = events.PluginTagToContent("hparams")
+    start = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/session_start_info"])
+    hparams = start.session_start_info.hparams
+    assert hparams["model.use_imu"].string_value == "true" and hparams["batch_size"].number_value == 2
+    experiment = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/experiment"]).experiment
+    metrics = {m.name.tag for m in experiment.metric_infos}
+    assert "final/train_total" in metrics and "final/best_val_total" not in metrics  # no validation: inf
+    assert events.Scalars("final/train_total")[0].step == 2
