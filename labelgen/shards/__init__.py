@@ -4,7 +4,7 @@ A shard holds the :class:`PairLabel` records of one contiguous range of
 frame pairs of one sequence, plus a :class:`ShardInfo` (schema version, code
 version, full config, calibration, ids, range). Two formats with the same
 content, chosen by suffix: ``.mcap`` (default; chunked zstd with CRCs,
-opens in Foxglove with image, flow-preview and pose topics, see
+opens in Foxglove with image, flow-preview, calibration and pose topics, see
 :mod:`labelgen.shards.mcap_format`) and ``.npz`` (stacked numpy arrays, see
 :mod:`labelgen.shards.npz_format`).
 

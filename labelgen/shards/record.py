@@ -135,7 +135,8 @@ class ShardInfo:
         version = _parse_int("schema_version", data["schema_version"], path)
         if version == 1:
             try:
-                return cls.from_values({k: json.loads(v) for k, v in data.items()}, path)
+                names = {f.name for f in fields(cls)}
+                return cls.from_values({k: json.loads(v) for k, v in data.items() if k in names}, path)
             except ValueError as exc:
                 raise ShardFormatError(f"shard metadata is not valid JSON: {exc}", path) from exc
         values: dict = {"schema_version": version}

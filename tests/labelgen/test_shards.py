@@ -309,6 +309,7 @@ def test_failure_midway_removes_the_temporary_file(tmp_path, fmt, monkeypatch):
         (lambda rs, i: ([dataclasses.replace(rs[1], imu_valid=True)], i), "must all be None or all be given"),
         (lambda rs, i: (rs, dataclasses.replace(i, calibration={"K": []})), "calibration must be a dict"),
         (lambda rs, i: (rs, dataclasses.replace(i, config={"x": object()})), "not JSON-serialisable"),
+        (lambda rs, i: (rs, dataclasses.replace(i, start_pose=[[1, 0, 0]])), "start_pose must be None or a 4x4"),
     ],
 )
 def test_inconsistent_input_is_refused(tmp_path, change, message):
@@ -446,6 +447,17 @@ def test_mcap_metadata_values_are_plain_strings_naming_the_schema(tmp_path):
     assert metadata["labels_message"] == "deepvio.PairLabel"
     assert metadata["labels_proto"] == "labelgen/shards/pair_label.proto"
     assert json.loads(metadata["calibration"])["baseline"] == 0.54 and "start_pose" not in metadata
+
+
+def test_malformed_metadata_value_names_the_field_and_the_file(tmp_path, monkeypatch):
+    to_strings = ShardInfo.to_strings
+    monkeypatch.setattr(ShardInfo, "to_strings", lambda self: to_strings(self) | {"first": "eleven"})
+    path = write(tmp_path, "mcap")
+    monkeypatch.undo()
+    with pytest.raises(
+        ShardFormatError, match="shard.mcap: shard metadata first must be a decimal integer, found 'eleven'"
+    ):
+        read_info(path)
 
 
 @pytest.mark.parametrize("fmt", FORMATS)

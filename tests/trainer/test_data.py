@@ -64,3 +64,33 @@ def test_channel_mismatch_and_missing_sequence_name_the_shards(trainer_labels):
         check_shards(shards, use_imu=True, in_channels=6)
     with pytest.raises(ShardNotFoundError, match="no shards for sequence"):
         find_shards([trainer_labels], ["07"])
+
+
+def test_shards_of_schema_1_stream_as_before(trainer_labels, tmp_path, monkeypatch):
+    """A shard rewritten as the schema-1 writer wrote it (every metadata value JSON, no start_pose) gives
+    the same windows as the current one."""
+    import dataclasses
+    import json
+
+    from labelgen.shards import read_info, record, write_shard
+
+    shard = find_shards([trainer_labels])[0]
+    records, info = list(iter_records(shard)), read_info(shard)
+    monkeypatch.setattr(record, "SCHEMA_VERSION", 1)
+    monkeypatch.setattr(
+        record.ShardInfo,
+        "to_strings",
+        lambda self: {
+            k: json.dumps(v, sort_keys=True) for k, v in dataclasses.asdict(self).items() if k != "start_pose"
+        },
+    )
+    old = tmp_path / shard.name
+    write_shard(old, records, dataclasses.replace(info, schema_version=1, start_pose=None))
+    monkeypatch.undo()
+    assert read_info(old).schema_version == 1 and read_info(old).start_pose is None
+    data = DataConfig(window=2, val_fraction=0.0)
+    new_items, old_items = (list(ShardWindows([p], data, (320, 128), split="all", shuffle=False)) for p in (shard, old))
+    assert len(old_items) == len(new_items) > 0
+    for a, b in zip(new_items, old_items, strict=True):
+        assert a.keys() == b.keys()
+        assert all(torch.equal(a[k], b[k]) if torch.is_tensor(a[k]) else a[k] == b[k] for k in a)
