@@ -12,17 +12,25 @@ from pathlib import Path
 import click
 
 from labelgen import __version__
-from labelgen.cli_options import ProgressBar, friendly, label_options, label_overrides, synth_options
+from labelgen.cli_options import (
+    DATA_ROOTS,
+    dataset_root,
+    friendly,
+    label_options,
+    label_overrides,
+    synth_options,
+)
+from labelgen.console import Progress, VerbosityGroup
 from labelgen.errors import LabelgenError
 
 
-@click.group()
+@click.group(cls=VerbosityGroup, base_level=logging.WARNING, log_format="%(levelname)s %(name)s: %(message)s")
 @click.version_option(__version__, prog_name="labelgen")
-@click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
-def main(verbose: int) -> None:
-    """DeepVIO label generation: stereo + IMU recordings -> supervision labels."""
-    level = logging.WARNING - 10 * min(verbose, 2)
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+def main() -> None:
+    """DeepVIO label generation: stereo + IMU recordings -> supervision labels.
+
+    Every command takes -v/-q (more or less log output) after its name.
+    """
 
 
 @main.command()
@@ -31,9 +39,10 @@ def main(verbose: int) -> None:
 def synth(out: Path, layout: str, frames: int, workers: int, force: bool, **options) -> None:
     """Render a synthetic stereo + IMU sequence with exact ground truth.
 
-    Writes the real KITTI (sequences/00, poses/00.txt, raw/ oxts) or EuRoC
-    (mav0/) layout, so `labelgen kitti`/`labelgen euroc` and the readers take
-    it unchanged, plus truth/ (per frame: depth, disparity, flow to the next
+    Writes the real KITTI (sequences/00, poses/00.txt, raw/ oxts), KITTI raw
+    drive (--layout kitti-raw: DATE/DRIVE_sync, DRIVE_extract) or EuRoC (mav0/)
+    layout, so `labelgen kitti`/`kitti-raw`/`euroc` and the readers take it
+    unchanged, plus truth/ (per frame: depth, disparity, flow to the next
     frame, dynamic mask, object ids; IMU states with true biases) and
     meta.json. Example: labelgen synth --out datasets/synthetic/kitti_like
     """
@@ -45,18 +54,33 @@ def synth(out: Path, layout: str, frames: int, workers: int, force: bool, **opti
     if not force and already_rendered(out, cfg):
         click.echo(f"{out} already holds this sequence (same config); nothing to do (--force renders it again)")
         return
-    with click.progressbar(
-        length=cfg.frames, label="rendering frames", show_pos=True, show_eta=True, file=sys.stderr
-    ) as bar:
+    with Progress("rendering frames", total=cfg.frames, unit="frames") as bar:
         summary = render_sequence(cfg, out, workers=workers, progress=bar.update)
     click.echo(format_summary(summary, out))
 
 
 @main.command()
-@click.argument("dataset", type=click.Choice(["kitti", "euroc", "synthetic"]))
-@click.option("--root", type=click.Path(path_type=Path), required=True, help="Dataset root folder.")
-@click.option("--seq", "selection", default=None, help="Sequences, e.g. '00-08' or '00,02,05-07'; default all.")
-@click.option("--raw-root", type=click.Path(path_type=Path), default=None, help="KITTI raw folder (IMU).")
+@click.argument("dataset", type=click.Choice(["kitti", "kitti-raw", "euroc", "synthetic"]))
+@click.option(
+    "--root",
+    type=click.Path(path_type=Path),
+    default=None,
+    show_default="datasets/DATASET, as datasets/README.md",
+    help="Dataset root folder.",
+)
+@click.option(
+    "--seq",
+    "selection",
+    default=None,
+    help="Sequences, e.g. '00-08' or '00,02,05-07' (KITTI), 'MH_01_easy,V1_01_easy' (EuRoC); default all.",
+)
+@click.option(
+    "--raw-root",
+    type=click.Path(path_type=Path),
+    default=None,
+    show_default="datasets/kitti_raw if it exists",
+    help="KITTI raw folder (IMU).",
+)
 @click.option(
     "--imu-mat-dir",
     type=click.Path(path_type=Path),
@@ -69,8 +93,9 @@ def info(dataset: str, root: Path, selection: str | None, raw_root: Path | None,
     from labelgen.core.selection import parse_selection
     from labelgen.readers import open_sequence, reader_class
 
+    root = dataset_root(dataset, root)
     names = parse_selection(selection) if selection else reader_class(dataset).sequences(root)
-    options = {"raw_root": raw_root, "imu_mat_dir": imu_mat_dir} if dataset == "kitti" else {}
+    options = {"raw_root": _raw_root(raw_root, imu_mat_dir), "imu_mat_dir": imu_mat_dir} if dataset == "kitti" else {}
     for name in names:
         reader = open_sequence(dataset, root, name, **options)
         first = reader[0]
@@ -94,14 +119,13 @@ def _label(dataset: str, root: Path, reader_options: dict, options: dict) -> Non
     from labelgen.run import RunProgress, label_dataset
 
     cfg = load_config(options["config_file"], label_overrides(options))
-    if options["workers"] < 1:
-        raise click.BadParameter("must be at least 1", param_hint="--workers")
+    root = dataset_root(dataset, root)
     selection = options["selection"]
-    with ProgressBar("labelling pairs") as bar:
+    with Progress("labelling pairs") as bar:
         summary = label_dataset(
             dataset,
             root,
-            options["out"],
+            options["out"] or Path("labels") / dataset,
             sequences=parse_selection(selection) if selection else None,
             reader_options=reader_options,
             config=cfg,
@@ -117,20 +141,62 @@ def _label(dataset: str, root: Path, reader_options: dict, options: dict) -> Non
     click.echo(f"shards and manifest in {summary.out}")
 
 
+def _raw_root(raw_root: Path | None, imu_mat_dir: Path | None) -> Path | None:
+    """--raw-root, or the KITTI raw root of datasets/README.md where that folder exists (and no --imu-mat-dir)."""
+    default = DATA_ROOTS["kitti_raw"][0]
+    return default if raw_root is None and imu_mat_dir is None and default.is_dir() else raw_root
+
+
 @main.command()
-@click.option("--root", type=click.Path(path_type=Path), required=True, help="KITTI odometry folder (sequences/).")
-@click.option("--raw-root", type=click.Path(path_type=Path), default=None, help="KITTI raw folder for the IMU.")
+@click.option(
+    "--root",
+    type=click.Path(path_type=Path),
+    default=DATA_ROOTS["kitti"][0],
+    show_default=True,
+    help="KITTI odometry folder (sequences/).",
+)
+@click.option(
+    "--raw-root",
+    type=click.Path(path_type=Path),
+    default=None,
+    show_default="datasets/kitti_raw if it exists",
+    help="KITTI raw folder for the IMU.",
+)
 @click.option("--imu-mat-dir", type=click.Path(path_type=Path), default=None, help="Folder of pre-resampled XX.mat.")
 @label_options
 @friendly
 def kitti(root: Path, raw_root: Path | None, imu_mat_dir: Path | None, **options) -> None:
-    """Label KITTI odometry sequences (IMU from KITTI raw when --raw-root is given)."""
-    _label("kitti", root, {"raw_root": raw_root, "imu_mat_dir": imu_mat_dir}, options)
+    """Label KITTI odometry sequences (IMU from KITTI raw: --raw-root, or datasets/kitti_raw where it exists)."""
+    _label("kitti", root, {"raw_root": _raw_root(raw_root, imu_mat_dir), "imu_mat_dir": imu_mat_dir}, options)
+
+
+@main.command("kitti-raw")
+@click.option(
+    "--root",
+    type=click.Path(path_type=Path),
+    default=DATA_ROOTS["kitti-raw"][0],
+    show_default=True,
+    help="KITTI raw folder (DATE/DATE_drive_NNNN_sync).",
+)
+@label_options(
+    selection=("--drive", "--seq"), what="Drives", seq_example="'2011_09_26_drive_0001,2011_09_26_drive_0002'"
+)
+@friendly
+def kitti_raw(root: Path, **options) -> None:
+    """Label KITTI raw drives (_sync); IMU from DRIVE_extract oxts (100 Hz) when present, else the 10 Hz sync
+    oxts; ground truth from the oxts GPS/INS interpolated to the image stamps."""
+    _label("kitti-raw", root, {}, options)
 
 
 @main.command()
-@click.option("--root", type=click.Path(path_type=Path), required=True, help="Folder of EuRoC sequences (mav0/).")
-@label_options
+@click.option(
+    "--root",
+    type=click.Path(path_type=Path),
+    default=DATA_ROOTS["euroc"][0],
+    show_default=True,
+    help="Folder of EuRoC sequences (mav0/).",
+)
+@label_options(seq_example="'MH_01_easy' or 'MH_01_easy,V1_01_easy'")
 @friendly
 def euroc(root: Path, **options) -> None:
     """Label EuRoC MAV sequences (ASL layout)."""
@@ -138,8 +204,14 @@ def euroc(root: Path, **options) -> None:
 
 
 @main.command("synthetic")
-@click.option("--root", type=click.Path(path_type=Path), required=True, help="Folder of `labelgen synth` outputs.")
-@label_options
+@click.option(
+    "--root",
+    type=click.Path(path_type=Path),
+    default=DATA_ROOTS["synthetic"][0],
+    show_default=True,
+    help="Folder of `labelgen synth` outputs.",
+)
+@label_options(seq_example="'street_a,heldout' (folder names)")
 @friendly
 def synthetic_cmd(root: Path, **options) -> None:
     """Label synthetic sequences; the summary adds flow EPE against the exact ground truth."""
@@ -232,12 +304,24 @@ def verify(path: Path) -> None:
 @click.argument("path", type=click.Path(path_type=Path))
 @click.option("--seq", "sequence", default=None, help="Sequence (needed when the folder has several).")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Output pose file.")
-@click.option("--tum", is_flag=True, help="TUM format (timestamp tx ty tz qx qy qz qw) instead of KITTI.")
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(["kitti", "tum"]),
+    default="kitti",
+    show_default=True,
+    help="KITTI (12 numbers per line, one pose per frame) or TUM (timestamp tx ty tz qx qy qz qw).",
+)
+@click.option("--tum", is_flag=True, hidden=True, help="Deprecated: --format tum.")
 @friendly
-def export_poses(path: Path, sequence: str | None, out: Path, tum: bool) -> None:
+def export_poses(path: Path, sequence: str | None, out: Path, fmt: str, tum: bool) -> None:
     """Write the chained label trajectory (KITTI or TUM format) for evo or the KITTI devkit."""
     from labelgen import look
 
+    if tum:
+        click.echo("warning: --tum is deprecated; use --format tum", err=True)
+        fmt = "tum"
+    tum = fmt == "tum"
     n = look.export_poses(path, sequence, out, tum)
     click.echo(f"wrote {n} poses to {out} ({'TUM' if tum else 'KITTI'} format)")
 

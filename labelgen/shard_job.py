@@ -28,7 +28,7 @@ from labelgen.pipeline import PairResult, accepted_motion, label_sequence
 from labelgen.readers import open_sequence
 from labelgen.readers.base import ImuSamples, StereoFrame
 from labelgen.readers.synthetic import SyntheticReader
-from labelgen.shards import PairLabel, ShardInfo, encode_shard
+from labelgen.shards import SCHEMA_VERSION, PairLabel, ShardInfo, encode_shard
 from labelgen.shards.api import write_atomically
 from labelgen.stages.flow import resize_labels
 
@@ -137,6 +137,13 @@ def _flow_epe(reader, prev: StereoFrame, res: PairResult) -> float | None:
     return float(np.linalg.norm(res.flow - g_flow, axis=-1)[both].mean()) if both.any() else None
 
 
+def start_pose(reader, index: int) -> list | None:
+    """Ground-truth pose of frame `index` in the camera frame of the sequence's frame 0 (ShardInfo.start_pose),
+    None when either frame has no ground truth."""
+    origin, frame = reader[0].T_world_cam, reader[index].T_world_cam
+    return None if origin is None or frame is None else relative_pose(origin, frame).tolist()
+
+
 @dataclass(frozen=True)
 class ShardJob:
     """One shard to make: pairs (k-1, k) for first <= k <= last of one sequence."""
@@ -241,7 +248,7 @@ def shard_info(reader, cfg: RunConfig, first: int, last: int, records: int) -> S
     size = reader.image_size
     train = (cfg.labels.flow.width, cfg.labels.flow.height)
     return ShardInfo(
-        schema_version=1,
+        schema_version=SCHEMA_VERSION,
         code_version=__version__,
         config=to_dict(cfg),
         calibration={
@@ -256,6 +263,7 @@ def shard_info(reader, cfg: RunConfig, first: int, last: int, records: int) -> S
         last=last,
         records=records,
         format=cfg.format,
+        start_pose=start_pose(reader, first - 1),
     )
 
 
