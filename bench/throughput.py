@@ -12,7 +12,8 @@ pairs, so each sequence here is one shard), one thread per worker:
   when ray is not installed.
 
 The runs of a round alternate and the figures are medians over --repeats rounds, so a load that other
-processes put on the machine weighs on the compared runs alike. Then shard streaming: records/s decoded
+processes put on the machine weighs on the compared runs alike; the CPU seconds of the local runs (this
+process and its workers) show the extra work of -j 2, which no load changes. Then shard streaming: records/s decoded
 on one core for both formats (target >= 300) and MB per pair on disk.
 """
 
@@ -20,6 +21,8 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
+import resource
 import statistics
 import tempfile
 import time
@@ -48,10 +51,17 @@ def render(pairs: int, three_pairs: int) -> None:
             render_sequence(cfg, folder, workers=2)
 
 
-def run_seconds(kind: str, out: Path, workers: int = 1, ray: str | None = None, **overrides) -> tuple[float, int]:
-    """(seconds, pairs) of one labelling run: kind 'one' (the KITTI-layout sequence) or 'three'."""
+def cpu_seconds() -> float:
+    """User + system CPU seconds of this process and its finished child processes (local workers)."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+def run_seconds(kind: str, out: Path, workers: int = 1, ray: str | None = None, **overrides) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of this process and its workers) of one labelling run: kind 'one' (the
+    KITTI-layout sequence) or 'three'. The CPU seconds leave out Ray's workers (not children of this one)."""
     cfg = load_config(None, overrides)
-    start = time.perf_counter()
+    cpu, start = cpu_seconds(), time.perf_counter()
     if kind == "one":
         data = DATA / "kitti"
         summary = label_dataset(
@@ -62,7 +72,7 @@ def run_seconds(kind: str, out: Path, workers: int = 1, ray: str | None = None, 
         summary = label_dataset("synthetic", DATA / "streets", out, sequences=list(THREE), config=cfg, workers=workers)
     seconds = time.perf_counter() - start
     assert not summary.skipped and (out / "config.json").is_file()
-    return seconds, sum(row["pairs"] for row in summary.rows)
+    return seconds, cpu_seconds() - cpu
 
 
 def stream_rate(folder: Path) -> tuple[float, float]:
@@ -85,10 +95,13 @@ def rounds(tmp: Path, repeats: int, ray: str | None) -> dict[str, list[float]]:
     seconds: dict[str, list[float]] = {name: [] for name in runs} | ({"one ray": []} if ray else {})
     for r in range(repeats):
         for name, (kind, workers) in runs.items():
-            seconds[name].append(run_seconds(kind, tmp / f"{name}-{r}".replace(" ", "-"), workers)[0])
+            wall, cpu = run_seconds(kind, tmp / f"{name}-{r}".replace(" ", "-"), workers)
+            seconds[name].append(wall)
+            seconds.setdefault(f"{name} cpu", []).append(cpu)
         if ray:
             seconds["one ray"].append(run_seconds("one", tmp / f"ray-{r}", ray=ray)[0])
         print(f"  round {r + 1}: " + ", ".join(f"{k} {v[-1]:.1f} s" for k, v in seconds.items()), flush=True)
+    print(f"  (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores: other processes compete for them)")
     return seconds
 
 
@@ -101,6 +114,13 @@ def report(seconds: dict[str, list[float]], pairs: int, three_pairs: int) -> Non
         print(
             f"  {label}: -j 1 {n[kind] / statistics.median(j1):.2f} pairs/s, -j 2 {n[kind] / statistics.median(j2):.2f}"
             f" pairs/s; parallel efficiency {efficiency:.2f} (target >= 0.85: {verdict})"
+        )
+        c1, c2 = seconds[f"{kind} j1 cpu"], seconds[f"{kind} j2 cpu"]
+        extra = statistics.median(b / a - 1 for a, b in zip(c1, c2, strict=True))
+        per_pair = [1000 * statistics.median(c) / n[kind] for c in (c1, c2)]
+        print(
+            f"    CPU: -j 1 {per_pair[0]:.0f} ms/pair, -j 2 {per_pair[1]:.0f} ms/pair ({100 * extra:+.0f} %: worker "
+            f"start-up, warm-up pairs); on 2 free cores the efficiency could reach at most {1 / (1 + extra):.2f}"
         )
     if "one ray" in seconds:
         ratio = statistics.median(a / b for a, b in zip(seconds["one j2"], seconds["one ray"], strict=True))
