@@ -41,6 +41,6 @@ def test_backward_range():
 
 def test_reader_class():
     assert reader_class("kitti") is KittiReader
-    with pytest.raises(SequenceSelectionError, match="'nope'; expected one of: euroc, kitti, synth"):
+    with pytest.raises(SequenceSelectionError, match="'nope'; expected one of: euroc, kitti, kitti-raw, synthetic"):
         reader_class("nope")
     assert sorted(READERS) == ["euroc", "kitti", "synthetic"]
