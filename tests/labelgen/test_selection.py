@@ -43,4 +43,4 @@ def test_reader_class():
     assert reader_class("kitti") is KittiReader
     with pytest.raises(SequenceSelectionError, match="'nope'; expected one of: euroc, kitti, kitti-raw, synthetic"):
         reader_class("nope")
-    assert sorted(READERS) == ["euroc", "kitti", "synthetic"]
+    assert sorted(READERS) == ["euroc", "kitti", "kitti-raw", "synthetic"]
