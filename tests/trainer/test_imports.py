@@ -1,4 +1,5 @@
-"""DESIGN's one-way arrows: the trainer uses labelgen's shards, core and eval only (no open3d, no reader)."""
+"""DESIGN's one-way arrows: the trainer uses labelgen's shards, core and eval only (no open3d, no reader),
+plus labelgen.console, the progress and verbosity conventions both programs share (stdlib, click, tqdm)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import json
 import subprocess
 import sys
 
-ALLOWED = ("labelgen", "labelgen.errors", "labelgen.core", "labelgen.eval", "labelgen.shards")
+ALLOWED = ("labelgen", "labelgen.errors", "labelgen.console", "labelgen.core", "labelgen.eval", "labelgen.shards")
 
 
 def loaded_after(*modules: str) -> list[str]:
