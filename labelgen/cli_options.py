@@ -230,6 +230,16 @@ def label_options(fn=None, *, seq_example: str = "'00-08' or '00,02,05-07'", sel
             help="'fallback': a PnP solution is the label, ICP runs only where PnP has none; "
             "'always': ICP refines every guess (paper Sec. III-A).",
         ),
+        click.option(
+            "--ray",
+            "ray_address",
+            default=None,
+            metavar="auto|HOST:PORT",
+            help="Label on a running Ray cluster instead of local workers: 'auto' (the cluster of this machine) "
+            "or its head's address; one task per CPU of the cluster (-j does not apply). Every node must see "
+            "--root (and --raw-root) at the same path; only this process writes --out. Needs pip install "
+            "'deepvio[ray]'.",
+        ),
     ]
     return _apply(options, fn)
 

@@ -1,0 +1,151 @@
+"""Where pieces are labelled: in this process, in local worker processes, or as Ray tasks
+(labelgen.ray_workers). Each pool takes pieces with submit() and hands results back as they finish
+with finished(); none of them writes a file (the run's driver does).
+
+Every labelling process runs open3d and OpenCV on one thread: the results are then bit-reproducible,
+whichever process labels a piece.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import queue
+import threading
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+
+from labelgen.config import RunConfig
+from labelgen.errors import LabelgenError
+from labelgen.shard_job import PieceJob, PieceResult, label_piece
+
+
+def set_threads(threads: int) -> None:
+    """Threads of open3d and OpenCV in this process."""
+    import cv2
+    import open3d as o3d
+
+    o3d.utility.set_max_threads(threads)
+    cv2.setNumThreads(threads)
+
+
+class InlinePool:
+    """Labels each piece in this process, one at a time, when finished() is called."""
+
+    def __init__(self, cfg: RunConfig, on_pairs: Callable[[int], None]):
+        self.workers = 1
+        self._cfg, self._on_pairs, self._todo = cfg, on_pairs, []
+
+    def __enter__(self) -> InlinePool:
+        set_threads(1)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._todo.clear()
+
+    def submit(self, piece: PieceJob) -> None:
+        self._todo.append(piece)
+
+    def finished(self) -> list[PieceResult]:
+        if not self._todo:
+            return []
+        piece = self._todo.pop(0)
+        return [label_piece(piece, self._cfg, tick=None if piece.redo else lambda: self._on_pairs(1))]
+
+
+_TICKS: mp.Queue | None = None
+
+
+def _init_worker(ticks: mp.Queue) -> None:
+    global _TICKS
+    _TICKS = ticks
+    set_threads(1)
+
+
+def _label_in_worker(piece: PieceJob, cfg: RunConfig) -> PieceResult:
+    return label_piece(piece, cfg, tick=None if piece.redo else lambda: _TICKS.put(1))
+
+
+class ProcessPool:
+    """workers labelling processes: this one, on a thread beside the dispatching one, and workers - 1
+    spawned ones (spawned, so nothing of this process's state leaks into them).
+
+    This process labels too, so that none of the N cores waits while a new process imports its
+    libraries (seconds). Pieces are handed out one per worker as workers come free.
+    """
+
+    def __init__(self, workers: int, cfg: RunConfig, on_pairs: Callable[[int], None]):
+        assert workers >= 2
+        self.workers = workers
+        self._cfg, self._on_pairs = cfg, on_pairs
+        self._todo: list[PieceJob] = []
+        self._remote: set[Future] = set()
+        self._local: Future | None = None
+
+    def __enter__(self) -> ProcessPool:
+        ctx = mp.get_context("spawn")
+        self._ticks = ctx.Queue()
+        self._local_ticks: queue.SimpleQueue = queue.SimpleQueue()
+        self._executor = ProcessPoolExecutor(
+            self.workers - 1, mp_context=ctx, initializer=_init_worker, initargs=(self._ticks,)
+        )
+        set_threads(1)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._todo.clear()
+        self._executor.shutdown(wait=True, cancel_futures=True)
+        self._drain()
+
+    def submit(self, piece: PieceJob) -> None:
+        self._todo.append(piece)
+        self._dispatch()
+
+    def finished(self, timeout: float = 0.2) -> list[PieceResult]:
+        running = self._remote | ({self._local} if self._local is not None else set())
+        done, _ = wait(running, timeout=timeout, return_when=FIRST_COMPLETED)
+        self._remote -= done
+        if self._local in done:
+            self._local = None
+        self._drain()
+        try:
+            results = [future.result() for future in done]
+        except BrokenProcessPool:
+            raise LabelgenError(
+                "a labelling worker process died (killed, or out of memory); the finished shards are kept, "
+                "a rerun makes the others"
+            ) from None
+        self._dispatch()
+        return results
+
+    def _dispatch(self) -> None:
+        while self._todo and len(self._remote) < self.workers - 1:
+            self._remote.add(self._executor.submit(_label_in_worker, self._todo.pop(0), self._cfg))
+        if self._todo and self._local is None:
+            self._local = self._label_here(self._todo.pop(0))
+
+    def _label_here(self, piece: PieceJob) -> Future:
+        """Label piece on a daemon thread of this process (an interrupted run need not wait for it)."""
+        future: Future = Future()
+        tick = None if piece.redo else lambda: self._local_ticks.put(1)
+
+        def run() -> None:
+            try:
+                set_threads(1)  # OpenMP's thread count is per thread: this one's too
+                future.set_result(label_piece(piece, self._cfg, tick=tick))
+            except BaseException as exc:  # handed to the dispatching thread, which raises it
+                future.set_exception(exc)
+
+        threading.Thread(target=run, name=f"labelgen {piece.shard.name}", daemon=True).start()
+        return future
+
+    def _drain(self) -> None:
+        n = 0
+        for ticks in (self._ticks, self._local_ticks):
+            while True:
+                try:
+                    n += ticks.get_nowait()
+                except queue.Empty:
+                    break
+        if n:
+            self._on_pairs(n)

@@ -1,0 +1,149 @@
+"""labelgen on a Ray cluster: a real 2-node cluster on this machine (``ray start --head`` plus a second
+``ray start --address``, one CPU each), output byte-identical to -j 1, resume, a node killed in the
+middle of a run, and the errors for a missing ray package and an address where nothing answers."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from labelgen import pieces
+from labelgen.cli import main
+from labelgen.synth.config import SynthConfig
+from labelgen.synth.sequence import render_sequence
+
+needs_ray = pytest.mark.skipif(
+    importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install 'deepvio[ray]'; make test does)"
+)
+ARGS = ["--shard-size", "3", "--width", "320", "--height", "96"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def label(root: Path, out: Path, *extra: str):
+    return CliRunner().invoke(main, ["synthetic", "--root", str(root), "--out", str(out), *ARGS, *extra])
+
+
+def output(folder: Path) -> tuple[dict[str, bytes], dict]:
+    shards = {p.name: p.read_bytes() for p in sorted(folder.glob("*.mcap"))}
+    return shards, json.loads((folder / "manifest.json").read_text())["shards"]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    """7 frames: shards of pairs 1-3 and 4-6."""
+    root = tmp_path_factory.mktemp("ray")
+    cfg = SynthConfig.preset(
+        "kitti", frames=7, width=496, height=150, fx=287.5, fy=287.5, cx=242.9, cy=74.1, moving=2, seed=9
+    )
+    render_sequence(cfg, root / "data" / "s")
+    return root
+
+
+@pytest.fixture(scope="module")
+def reference(data) -> Path:
+    out = data / "reference"
+    result = label(data / "data", out, "-j", "1")
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def children(pid: int) -> list[int]:
+    """PIDs of the processes whose parent is pid."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _read(path: str) -> str:
+    try:
+        return Path(path).read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+    except OSError:
+        return ""
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """(HOST:PORT of a 2-node local cluster, one CPU per node; the second node's ray start process)."""
+    from labelgen.ray_workers import LocalCluster
+
+    with LocalCluster(2) as local:
+        yield local.address, local.nodes[1]
+
+
+@needs_ray
+def test_ray_cluster_gives_the_j1_shards_and_a_rerun_skips_them(data, reference, cluster, monkeypatch):
+    address, _ = cluster
+    monkeypatch.setattr(pieces, "MIN_PIECE_PAIRS", 1)  # 2 CPUs, 6 pairs: each shard is cut into 2 ranges
+    out = data / "ray"
+    result = label(data / "data", out, "--ray", address)
+    assert result.exit_code == 0, result.output
+    assert output(out) == output(reference)
+    again = label(data / "data", out, "--ray", address)
+    assert again.exit_code == 0 and "skipped 2 finished shard(s)" in again.output, again.output
+    assert CliRunner().invoke(main, ["verify", str(out)]).exit_code == 0
+
+
+@needs_ray
+def test_a_node_killed_during_the_run_leaves_identical_shards(data, reference, cluster, monkeypatch):
+    """SIGKILL the second node's raylet as soon as it runs a labelling task: Ray runs the task again on
+    the head and the shards are those of -j 1."""
+    address, second = cluster
+    monkeypatch.setattr(pieces, "MIN_PIECE_PAIRS", 1)  # 4 tasks for the 2 CPUs
+    (raylet,) = [p for p in children(second.pid) if _read(f"/proc/{p}/comm") == "raylet"]
+    stop, killed = threading.Event(), []
+
+    def kill_when_busy() -> None:
+        while not stop.is_set():
+            if any("ray::_label_task" in _read(f"/proc/{p}/cmdline") for p in children(raylet)):
+                os.kill(raylet, signal.SIGKILL)
+                killed.append(raylet)
+                return
+            time.sleep(0.05)
+
+    killer = threading.Thread(target=kill_when_busy, daemon=True)
+    killer.start()
+    out = data / "ray-killed"
+    result = label(data / "data", out, "--ray", address)
+    stop.set()
+    killer.join(timeout=10)
+    assert result.exit_code == 0, result.output
+    assert killed, "no labelling task ran on the second node"
+    assert output(out) == output(reference)
+
+
+def test_without_ray_installed_the_error_says_how_to_install_it(data, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
+    result = label(data / "data", tmp_path / "out", "--ray", "auto")
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert "--ray needs the ray package" in result.output and "pip install 'deepvio[ray]'" in result.output
+
+
+@needs_ray
+def test_an_address_where_no_cluster_answers_fails_at_once(data, tmp_path):
+    started = time.monotonic()
+    port = free_port()
+    result = label(data / "data", tmp_path / "out", "--ray", f"127.0.0.1:{port}")
+    assert result.exit_code == 1 and "Traceback" not in result.output, result.output
+    assert f":{port}" in result.output and "no Ray cluster answers at" in result.output
+    assert time.monotonic() - started < 60
