@@ -17,6 +17,7 @@ from labelgen.core.geometry import inv_T, rotation_angle_deg
 from labelgen.errors import LabelgenError, ShardFormatError
 from labelgen.eval.kitti_devkit import chain, kitti_segment_errors
 from labelgen.eval.trajectory_io import write_kitti, write_tum
+from labelgen.flow_truth import FlowScore, format_figures
 from labelgen.shards import find_shards, flow_to_rgb, iter_records, read_info, shard_files, verify_shard
 from labelgen.shards.manifest import file_digest, read_manifest
 
@@ -241,6 +242,9 @@ def sequence_summary(sequence: str, stats: list) -> dict:
     epe_pairs = sum(s.epe_pairs for s in stats)
     if epe_pairs:
         out["flow_epe"] = sum(s.epe_sum for s in stats) / epe_pairs
+    scores = [FlowScore(**s.truth) for s in stats if s.truth]
+    if scores:
+        out["against_truth"] = sum(scores, FlowScore()).figures()
     gt = [g for s in stats for g in s.gt_se3]
     if pairs and all(g is not None for g in gt):
         out.update(_pose_figures(np.array([x for s in stats for x in s.se3]), np.array(gt)))
@@ -319,6 +323,8 @@ def format_table(rows: list[dict]) -> str:
                 f"(5-95 % {r['scale_p05']:.4f}-{r['scale_p95']:.4f}); per-pair error p95 "
                 f"{r['t_err_p95_cm']:.2f} cm, {r['r_err_p95_deg']:.4f} deg"
             )
+        if "against_truth" in r:
+            text.append(f"{r['sequence']} labels against the true flow: {format_figures(r['against_truth'])}")
         if "segments" not in r and "t_err_med_cm" in r:
             text.append(f"{r['sequence']}: t_rel/r_rel need a path of more than 100 m")
     return "\n".join(text)

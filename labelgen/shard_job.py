@@ -19,6 +19,7 @@ from labelgen.core import se3
 from labelgen.core.configtree import to_dict
 from labelgen.core.geometry import relative_pose
 from labelgen.errors import LabelgenError
+from labelgen.flow_truth import FlowScore, label_truth, score_labels
 from labelgen.pipeline import PairResult, label_sequence
 from labelgen.readers import open_sequence
 from labelgen.readers.base import ImuSamples, StereoFrame
@@ -96,6 +97,7 @@ class ShardStats:
     gt_se3: list[list[float] | None] = field(default_factory=list)  # per pair, ground truth
     epe_sum: float = 0.0
     epe_pairs: int = 0
+    truth: dict = field(default_factory=dict)  # labelgen.flow_truth.FlowScore counts, empty without truth
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -104,7 +106,7 @@ class ShardStats:
     def from_dict(cls, data: dict) -> ShardStats:
         return cls(**data)
 
-    def add(self, record: PairLabel, epe: float | None) -> None:
+    def add(self, record: PairLabel, epe: float | None, score: FlowScore | None = None) -> None:
         self.pairs += 1
         if not record.valid_pair:
             key = (record.reject_reason or "rejected").split(" ")[0:2]
@@ -118,13 +120,23 @@ class ShardStats:
         if epe is not None and np.isfinite(epe):
             self.epe_sum += epe
             self.epe_pairs += 1
+        if score is not None:
+            self.truth = FlowScore(**self.truth).add(score).to_dict()
 
 
-def _flow_epe(reader, prev: StereoFrame, res: PairResult) -> float | None:
-    """Static-pixel EPE against exact synthetic flow at the training resolution (None without truth)."""
+def _against_truth(reader, prev: StereoFrame, cur: StereoFrame, res: PairResult) -> tuple:
+    """(static-pixel EPE, FlowScore) of the labels against exact synthetic flow at the training
+    resolution; (None, None) without truth."""
     if not isinstance(reader, SyntheticReader):
-        return None
+        return None, None
     gt = reader.truth(prev.index)
+    T_gt = relative_pose(prev.T_world_cam, cur.T_world_cam)
+    truth = label_truth(gt.depth, gt.flow, gt.dynamic, prev.K, T_gt, (res.flow.shape[1], res.flow.shape[0]))
+    return _flow_epe(gt, res), score_labels(res.flow, res.valid, truth)
+
+
+def _flow_epe(gt, res: PairResult) -> float | None:
+    """Static-pixel EPE against exact synthetic flow at the training resolution."""
     static = np.isfinite(gt.depth) & ~gt.dynamic & np.isfinite(gt.flow).all(-1)
     g_flow, g_valid, _ = resize_labels(np.nan_to_num(gt.flow), static, gt.dynamic, res.flow.shape[1], res.flow.shape[0])
     both = g_valid & res.valid
@@ -138,7 +150,7 @@ def label_range(job, cfg: RunConfig, tick=None) -> ShardStats:
     for prev, cur, res in label_sequence(reader, cfg.labels, start=job.first - 1, stop=job.last + 1):
         record = to_record(prev, cur, res, cfg)
         records.append(record)
-        stats.add(record, _flow_epe(reader, prev, res))
+        stats.add(record, *_against_truth(reader, prev, cur, res))
         if tick is not None:
             tick()
     size = reader.image_size
