@@ -6,7 +6,9 @@ Synthetic (exact ground truth, rendered once into datasets/synthetic/):
   the chained labels' KITTI devkit t_rel / r_rel, static-pixel 2D flow EPE
   at the training resolution with coverage, dynamic-mask precision and
   recall, registration backends x initial guesses side by side, and the
-  per-stage time per pair on one core.
+  per-stage time per pair on one core; the labels against the true flow (labelgen.flow_truth:
+  contamination by harmful movers, outliers, Table III's EPE with and without movers), also on
+  both layouts rendered with the harder movers (--movers hard).
 Real (DEEPVIO_REALDATA): EuRoC V1_01 micro pairs against ground truth,
   Middlebury cones disparity, KITTI 00 frame 0 depth, and KITTI 06 frames 0-50 labelled
   through label_dataset (per-pair errors, p95, scale ratio against the official poses).
@@ -33,6 +35,7 @@ import open3d as o3d
 from labelgen.config import RunConfig
 from labelgen.core.geometry import inv_T, relative_pose, rotation_angle_deg
 from labelgen.eval.kitti_devkit import chain, kitti_segment_errors
+from labelgen.flow_truth import FlowScore, format_figures, label_truth, score_labels
 from labelgen.pipeline import LabelConfig, label_sequence
 from labelgen.readers import open_sequence
 from labelgen.readers.euroc import EurocReader
@@ -74,6 +77,7 @@ def evaluate(reader, cfg: LabelConfig, stop: int | None = None, truth: bool = Tr
     """Label pairs of a sequence and score them against ground truth."""
     rows = {k: [] for k in ("t_err", "r_err", "valid", "epe", "coverage", "image_cov", "tp", "fp", "fn", "fn_all")}
     gt_rel, est_rel, seconds, reasons = [], [], [], {}
+    movers = FlowScore()
     for prev, cur, res in label_sequence(reader, cfg, stop=stop):
         T_gt = relative_pose(prev.T_world_cam, cur.T_world_cam)
         t, r = pose_error(res.T_prev_cur, T_gt)
@@ -82,9 +86,14 @@ def evaluate(reader, cfg: LabelConfig, stop: int | None = None, truth: bool = Tr
             reasons[res.reject_reason] = reasons.get(res.reject_reason, 0) + 1
         gt_rel.append(T_gt), est_rel.append(res.T_prev_cur), seconds.append(res.seconds)
         if truth:
-            _score_flow(reader.truth(prev.index), res, prev.K, T_gt, cfg, rows)
+            gt = reader.truth(prev.index)
+            _score_flow(gt, res, prev.K, T_gt, cfg, rows)
+            size = (cfg.flow.width, cfg.flow.height)
+            truth_small = label_truth(gt.depth, gt.flow, gt.dynamic, prev.K, T_gt, size)
+            movers = movers.add(score_labels(res.flow, res.valid, truth_small))
     out = {k: np.array(v) for k, v in rows.items()}
     out.update(gt=chain(np.array(gt_rel)), est=chain(np.array(est_rel)), seconds=seconds, reasons=reasons)
+    out["movers"] = movers.figures()
     return out
 
 
@@ -131,6 +140,7 @@ def summary(name: str, ev: dict, kitti_metric: bool) -> dict:
             dyn_recall=float(tp / max(tp + fn, 1)),
             dyn_recall_all=float(tp / max(tp + ev["fn_all"].sum(), 1)),
             dyn_pixels=int(tp + ev["fn_all"].sum()),
+            movers=ev["movers"],
         )
     stages = {k: statistics.median(sec[k] for sec in ev["seconds"]) * 1000 for k in ev["seconds"][0]}
     s.update(stage_ms=stages, total_ms=sum(stages.values()))
@@ -156,6 +166,7 @@ def print_summary(name: str, s: dict) -> None:
             f"  dynamic mask precision {s['dyn_precision']:.3f} recall {s['dyn_recall']:.3f} on measured pixels "
             f"(recall {s['dyn_recall_all']:.3f} over all {s['dyn_pixels']} moving pixels)"
         )
+        print(f"  labels against the true flow: {format_figures(s['movers'])}")
     stages = "  ".join(f"{k} {v:.0f}" for k, v in s["stage_ms"].items())
     print(f"  time per pair (ms, median): {stages}  total {s['total_ms']:.0f}")
 
@@ -323,6 +334,12 @@ def main() -> None:
     euroc_cfg = LabelConfig(band=DEPTH_BANDS["euroc"])
     euroc = synthetic("bench_euroc", SynthConfig.preset("euroc", frames=frames, seed=2), args.workers)
     results["euroc_like"] = summary("synthetic EuRoC-like", evaluate(euroc, euroc_cfg), kitti_metric=False)
+    for layout, seed, cfg in (("kitti", 1, base), ("euroc", 2, euroc_cfg)):  # the harder movers (--movers hard)
+        moving = 4 if layout == "kitti" else 2
+        hard = SynthConfig.preset(layout, frames=frames, moving=moving, seed=seed, movers="hard")
+        reader = synthetic(f"bench_{layout}_hard", hard, args.workers)
+        name = f"synthetic {'KITTI' if layout == 'kitti' else 'EuRoC'}-like, hard movers"
+        results[f"{layout}_like_hard"] = summary(name, evaluate(reader, cfg), kitti_metric=layout == "kitti")
     results["registration"] = compare_registration(kitti, base, pairs)
     results["disparity_scale"] = compare_disparity_scale(kitti, base, pairs)
     realdata = os.environ.get("DEEPVIO_REALDATA")

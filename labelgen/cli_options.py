@@ -74,6 +74,14 @@ def synth_options(fn):
         click.option("--imu-rate", "imu_rate_hz", type=float, default=None, help="IMU rate, Hz."),
         click.option("--speed", type=float, default=None, help="Mean speed of the 'car' trajectory, m/s."),
         click.option("--moving", type=int, default=None, help="Number of independently moving objects."),
+        click.option(
+            "--movers",
+            type=click.Choice(["default", "hard"]),
+            default=None,
+            help="'hard' adds movers that challenge the dynamic mask: a truck beside and ahead filling about a "
+            "quarter of the image, a car crossing in front that stops and goes, a car ahead that drops back "
+            "towards the camera (room: a large box crossing close in front, a box coming towards the camera).",
+        ),
         click.option("--seed", type=int, default=0, show_default=True, help="Seed; equal seeds give equal output."),
         click.option(
             "--imu-noise/--no-imu-noise",

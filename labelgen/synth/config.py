@@ -9,6 +9,8 @@ import numpy as np
 from labelgen.core import configtree
 from labelgen.errors import ConfigError
 
+MOVERS = ("default", "hard")
+
 
 @dataclass(frozen=True)
 class SynthConfig:
@@ -28,6 +30,7 @@ class SynthConfig:
     trajectory: str = "car"  # 'car', 'handheld', or a KITTI pose file to follow
     speed: float = 10.0  # m/s for 'car'
     moving: int = 3  # independently moving objects
+    movers: str = "default"  # 'hard' adds movers that challenge the dynamic mask (labelgen.synth.street/room)
     seed: int = 0
     imu_noise: bool = True
     image_noise: float = 1.0  # grey levels, std
@@ -68,6 +71,7 @@ class SynthConfig:
             (self.moving >= 0, "moving must be >= 0"),
             (self.image_noise >= 0, "image_noise must be >= 0"),
             (self.layout in ("kitti", "euroc"), f"unknown layout '{self.layout}'"),
+            (self.movers in MOVERS, f"movers: expected one of {', '.join(MOVERS)}, found '{self.movers}'"),
         ]
         return [message for ok, message in checks if not ok]
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from labelgen.core.geometry import make_T
@@ -62,12 +64,35 @@ def _movers(n: int, rng: np.random.Generator, next_id: int) -> list[MovingObject
     return out
 
 
-def build_room(n_moving: int, seed: int) -> Scene:
+def _hard_movers(camera_pose: Callable[[float], np.ndarray], next_id: int) -> list[MovingObject]:
+    """Boxes placed relative to the camera (camera_pose(t): T_world_cam, z forward, y down), so any
+    trajectory shows them: a 1.6 m box sweeping across 2.2 m in front (about a quarter of the image when
+    centred) and a 0.6 m box coming towards the camera from 5.6 m to 1.6 m and back."""
+    out = []
+    for k, (size, paint) in enumerate((((1.6, 1.6, 0.5), "car"), ((0.6, 0.6, 0.6), "car_b"))):
+        local = MeshBuilder()
+        local.add(*box(size, np.eye(4)), paint, next_id + k)
+        v, f, m, _ = local.arrays()
+        out.append((next_id + k, v, f, m))
+
+    def sweep(t: float) -> np.ndarray:
+        return camera_pose(t) @ make_T(np.eye(3), [2.6 * np.sin(0.45 * t), 0.0, 2.2])
+
+    def towards(t: float) -> np.ndarray:
+        return camera_pose(t) @ make_T(np.eye(3), [0.9, 0.4, 3.6 + 2.0 * np.sin(0.6 * t + 1.0)])
+
+    return [MovingObject(*parts, pose) for parts, pose in zip(out, (sweep, towards), strict=True)]
+
+
+def build_room(n_moving: int, seed: int, camera_pose: Callable[[float], np.ndarray] | None = None) -> Scene:
+    """The room with n_moving swinging boxes; with camera_pose (T_world_cam(t)) also :func:`_hard_movers`."""
     rng = np.random.default_rng(seed)
     b = MeshBuilder()
     _shell(b)
     next_id, kinds = _clutter(b, rng, 10)
     kinds.update({1: "floor", 2: "ceiling", 3: "wall"})
     movers = _movers(n_moving, rng, next_id)
+    if camera_pose is not None:
+        movers += _hard_movers(camera_pose, next_id + n_moving)
     kinds.update({m.object_id: "box_moving" for m in movers})
     return Scene(b.arrays(), tuple(movers), kinds)

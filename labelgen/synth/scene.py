@@ -121,6 +121,17 @@ def car_mesh(builder: MeshBuilder, T: np.ndarray, paint: str, object_id: int) ->
         builder.add(v, f, material, object_id)
 
 
+def truck_mesh(builder: MeshBuilder, T: np.ndarray, paint: str, object_id: int) -> None:
+    """A truck (box body, cabin, dark chassis) about 11.6 x 2.5 x 3.4 m in frame T (x forward)."""
+    for size, at, material in (
+        ((11.0, 2.3, 0.5), (0.0, 0.0, 0.0), "glass"),
+        ((8.8, 2.5, 2.9), (-1.4, 0.0, 0.5), paint),
+        ((2.4, 2.5, 2.5), (4.6, 0.0, 0.5), "car_b"),
+    ):
+        v, f = box(size, T @ make_T(np.eye(3), at))
+        builder.add(v, f, material, object_id)
+
+
 @dataclass(frozen=True)
 class Path:
     """The camera path resampled every metre of arc length, on the ground."""

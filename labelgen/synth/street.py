@@ -7,7 +7,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from labelgen.core.geometry import make_T
-from labelgen.synth.scene import MeshBuilder, MovingObject, Path, Scene, box, car_mesh
+from labelgen.synth.scene import MeshBuilder, MovingObject, Path, Scene, box, car_mesh, truck_mesh
 
 ROAD_HALF = 6.0  # m, road from -6 to +6 around the camera path
 CURB = 0.15  # m, sidewalk height
@@ -125,8 +125,49 @@ def _moving_cars(path: Path, n: int, speed: float, rng: np.random.Generator, nex
     return movers
 
 
-def build_street(path: Path, n_moving: int, speed: float, seed: int) -> Scene:
-    """The street scene for a camera path (see module docstring)."""
+def _local_mesh(make, paint: str, object_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    local = MeshBuilder()
+    make(local, np.eye(4), paint, object_id)
+    vertices, triangles, material, _ = local.arrays()
+    return vertices, triangles, material
+
+
+def _hard_movers(path: Path, next_id: int) -> tuple[list[MovingObject], dict[int, str]]:
+    """Movers that a dynamic mask finds hard, placed relative to the camera so that any sequence shows them:
+    a truck in the right lane 8-24 m ahead (at its nearest its side fills about a quarter of the image;
+    its world speed is close to the camera's, so its true flow is small and its rigid flow is not), a
+    car that drives out of a side street, stops at the road's edge, then crosses in front of the camera
+    (again every 70 m, out of view when it jumps), and a car in the camera's lane that drops back from
+    25 m to 7 m towards the camera and pulls away again."""
+    truck = _local_mesh(truck_mesh, "facade_b", next_id)
+
+    def truck_pose(t: float) -> np.ndarray:
+        return path.frame(path.camera_arc(t) + 16.0 + 8.0 * np.sin(0.12 * t - np.pi / 2 - 0.06), -3.1)
+
+    crossing = _local_mesh(car_mesh, "car", next_id + 1)
+    turn = make_T(np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), np.zeros(3))  # faces left
+
+    def crossing_pose(t: float) -> np.ndarray:
+        arc = path.camera_arc(t)
+        at = 35.0 + 70.0 * (np.floor((arc - 40.0) / 70.0) + 1.0)  # the next crossing, 5 m behind to 65 m ahead
+        lateral = np.interp(at - arc, [6.0, 18.0, 30.0, 45.0], [16.0, -5.0, -5.0, -16.0])
+        return path.frame(at, float(lateral)) @ turn
+
+    ahead = _local_mesh(car_mesh, "car_b", next_id + 2)
+
+    def ahead_pose(t: float) -> np.ndarray:
+        return path.frame(path.camera_arc(t) + 16.0 + 9.0 * np.sin(0.25 * t + np.pi - 0.125), 0.0)
+
+    movers = [
+        MovingObject(next_id, *truck, truck_pose),
+        MovingObject(next_id + 1, *crossing, crossing_pose),
+        MovingObject(next_id + 2, *ahead, ahead_pose),
+    ]
+    return movers, {next_id: "truck_moving", next_id + 1: "car_crossing", next_id + 2: "car_moving"}
+
+
+def build_street(path: Path, n_moving: int, speed: float, seed: int, hard: bool = False) -> Scene:
+    """The street scene for a camera path (see module docstring); hard adds :func:`_hard_movers`."""
     rng = np.random.default_rng(seed)
     b = MeshBuilder()
     kinds = {1: "road", 2: "sidewalk", 3: "ground", 4: "marking"}
@@ -139,4 +180,8 @@ def build_street(path: Path, n_moving: int, speed: float, seed: int) -> Scene:
     kinds.update(more)
     movers = _moving_cars(path, n_moving, speed, rng, next_id)
     kinds.update({m.object_id: "car_moving" for m in movers})
+    if hard:
+        extra, extra_kinds = _hard_movers(path, next_id + n_moving)
+        movers += extra
+        kinds.update(extra_kinds)
     return Scene(b.arrays(), tuple(movers), kinds)

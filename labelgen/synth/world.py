@@ -40,6 +40,7 @@ def make_trajectory(cfg: SynthConfig) -> traj_mod.Trajectory:
 
 
 def make_scene(cfg: SynthConfig, traj: traj_mod.Trajectory) -> Scene:
+    hard = cfg.movers == "hard"
     if cfg.layout == "euroc":
-        return build_room(cfg.moving, cfg.seed)
-    return build_street(camera_path(traj, 1.65), cfg.moving, cfg.speed, cfg.seed)
+        return build_room(cfg.moving, cfg.seed, traj.pose if hard else None)
+    return build_street(camera_path(traj, 1.65), cfg.moving, cfg.speed, cfg.seed, hard=hard)
