@@ -21,7 +21,7 @@ from labelgen.errors import ConfigError
 from labelgen.readers.base import SequenceReader, StereoFrame
 from labelgen.stages.depth import DEPTH_BANDS, DepthBand, back_project, band_mask, band_problems, disparity_to_depth
 from labelgen.stages.disparity import DisparityConfig, compute_disparity
-from labelgen.stages.flow import FlowConfig, FlowLabels, camera_points, flow_labels, grid_K
+from labelgen.stages.flow import FlowConfig, FlowLabels, GridFrame, camera_points, flow_labels, grid_K
 from labelgen.stages.guess import PnpInputs, gyro_rotation, initial_guess
 from labelgen.stages.registration import (
     RegistrationConfig,
@@ -118,8 +118,11 @@ def label_pair(
     geo_cur: FrameGeometry,
     previous_T: np.ndarray | None,
     cfg: LabelConfig,
+    before: tuple[GridFrame, np.ndarray] | None = None,
 ) -> PairResult:
-    """Stereo-se3, 3D flow, dynamic mask and 2D flow of one pair (paper Sec. III-A)."""
+    """Stereo-se3, 3D flow, dynamic mask and 2D flow of one pair (paper Sec. III-A).
+
+    before: frame t-2 and the pose (4, 4) of camera t-1 in camera t-2, for the three-frame mask."""
     rc, timer = cfg.registration, StepTimer(dict(geo_cur.seconds))
     with timer("registration"):
         # initial guess of T_prev_cur: identity, constant velocity, integrated gyro or PnP
@@ -132,9 +135,8 @@ def label_pair(
     with timer("flow"):
         # 3D flow and dynamic mask (eq. 6), projected 2D flow at the training resolution (eq. 7)
         size = (geo_prev.depth.shape[1], geo_prev.depth.shape[0])
-        labels = flow_labels(
-            geo_prev.points, geo_prev.grid_depth, geo_cur.points, reg.T_prev_cur, cur.K, cur.baseline, size, cfg.flow
-        )
+        a, b = GridFrame(geo_prev.points, prev.left), GridFrame(geo_cur.points, cur.left)
+        labels = flow_labels(a, geo_prev.grid_depth, b, reg.T_prev_cur, cur.K, cur.baseline, size, cfg.flow, before)
     return PairResult(prev.index, cur.index, reg, se3.log(reg.T_prev_cur), valid_pair, reason, labels, timer.seconds)
 
 
@@ -155,22 +157,38 @@ def label_sequence(reader: SequenceReader, cfg: LabelConfig, start: int = 0, sto
     """Yield (prev frame, cur frame, PairResult) for pairs (k-1, k), start < k < stop.
 
     The previous frame's geometry is reused; the previous accepted motion
-    seeds the next pair's constant-velocity guess.
+    seeds the next pair's constant-velocity guess. The three-frame mask checks
+    frame k-1 against k-2 as well, with the pair (k-2, k-1)'s motion when the
+    quality gate accepted it; the first pair of a range registers (start-1,
+    start) for that, so a range labels as it would inside a longer one.
     """
     stop = len(reader) if stop is None else stop
     if not 0 <= start < stop <= len(reader):
         raise ConfigError(f"pair range {start}..{stop} is outside the sequence of {len(reader)} frames")
     prev = reader[start]
     geo_prev = frame_geometry(prev, cfg)
+    before = _earlier(reader, start, prev, geo_prev, cfg) if cfg.flow.three_frames else None
     previous_T = None
     for k in range(start + 1, stop):
         t0 = time.perf_counter()
         cur = reader[k]
         read = time.perf_counter() - t0
         geo_cur = frame_geometry(cur, cfg)
-        result = label_pair(prev, cur, geo_prev, geo_cur, previous_T, cfg)
+        result = label_pair(prev, cur, geo_prev, geo_cur, previous_T, cfg, before)
         result.seconds["read"] = read
         yield prev, cur, result
         if result.valid_pair:
             previous_T = result.T_prev_cur
+        before = (GridFrame(geo_prev.points, prev.left), result.T_prev_cur) if result.valid_pair else None
         prev, geo_prev = cur, geo_cur
+
+
+def _earlier(reader: SequenceReader, start: int, first: StereoFrame, geo_first: FrameGeometry, cfg: LabelConfig):
+    """Frame start-1 and the registered pose of camera `start` in it (None at the sequence's start or
+    when the quality gate rejects that pair)."""
+    if start == 0:
+        return None
+    frame = reader[start - 1]
+    geo = frame_geometry(frame, cfg)
+    res = label_pair(frame, first, geo, geo_first, None, cfg)
+    return (GridFrame(geo.points, frame.left), res.T_prev_cur) if res.valid_pair else None

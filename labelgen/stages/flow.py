@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from labelgen.core.geometry import inv_T, linear, transform_points
+from labelgen.stages import movers
 from labelgen.stages.depth import pixel_rays
 
 
@@ -23,7 +24,11 @@ class FlowConfig:
     A pixel is dynamic when its point, moved by the rigid motion, lies more
     than ``dynamic_sigmas`` standard deviations from frame t's surface at its
     projection (and is not merely occluded by a static point, see
-    :func:`dynamic_mask`). The stereo uncertainty is anisotropic: along the
+    :func:`dynamic_mask`), or when its neighbourhood, moved by the rigid flow,
+    does not match frame t's image (``photo_*``, labelgen.stages.movers); with
+    ``three_frames`` both checks also run against frame t-2. Masked pixels
+    then take their whole depth-continuous region along (``group_*``), holes
+    in the mask are filled and the mask is dilated by ``dilate_px``. The stereo uncertainty is anisotropic: along the
     viewing ray sigma = z^2 sigma_d / (f b) (disparity error
     ``disparity_sigma_px``), across it sigma = z sigma_px / f
     (``pixel_sigma_px``), each plus ``sigma_floor_m``. Defaults chosen by
@@ -39,6 +44,16 @@ class FlowConfig:
     sigma_floor_m: float = 0.01
     stride: int = 2  # the flow stage works on every stride-th pixel (labels are at ~half resolution)
     open_px: int = 2  # morphological opening radius that removes thin occlusion strips, px
+    three_frames: bool = True  # also check frame t-1 against t-2 (movers leaving the image towards t)
+    photo_min_zncc: float = 0.7  # photometric check: dynamic below this correlation (-1: no check)
+    photo_blur_px: float = 0.5  # Gaussian blur before it, grid px (about the label scale)
+    photo_window: int = 9  # its correlation window, grid px
+    photo_min_var: float = 4.0  # windows with less grey-level variance are not checked
+    photo_open_px: int = 1  # opening radius of the photometric mask, grid px
+    group_share: float = 0.3  # a depth-continuous region this much masked is masked whole (> 1: off)
+    group_depth_step: float = 0.05  # relative depth step that separates regions
+    fill_holes: bool = True  # mask what the mask encloses (the untextured inside of a mover)
+    dilate_px: int = 2  # final dilation of the dynamic mask, grid px
 
     def problems(self) -> list[str]:
         """What is wrong with this config (empty list: nothing)."""
@@ -51,8 +66,19 @@ class FlowConfig:
                 "flow needs max_depth > 0, dynamic_sigmas > 0 and non-negative sigmas; found "
                 f"{self.max_depth}, {self.dynamic_sigmas}, {sigmas}"
             )
-        if self.stride < 1 or self.open_px < 0:
-            out.append(f"flow needs stride >= 1 and open_px >= 0; found {self.stride}, {self.open_px}")
+        radii = (self.open_px, self.photo_open_px, self.dilate_px)
+        if self.stride < 1 or min(radii) < 0:
+            out.append(f"flow needs stride >= 1 and open/dilate radii >= 0; found {self.stride}, {radii}")
+        if not -1 <= self.photo_min_zncc <= 1 or self.photo_window < 3 or self.photo_window % 2 == 0:
+            out.append(
+                "flow needs -1 <= photo_min_zncc <= 1 and an odd photo_window >= 3; found "
+                f"{self.photo_min_zncc}, {self.photo_window}"
+            )
+        if self.photo_blur_px < 0 or self.photo_min_var < 0 or self.group_share <= 0 or self.group_depth_step <= 0:
+            out.append(
+                "flow needs photo_blur_px >= 0, photo_min_var >= 0, group_share > 0 and group_depth_step > 0; found "
+                f"{self.photo_blur_px}, {self.photo_min_var}, {self.group_share}, {self.group_depth_step}"
+            )
         return out
 
 
@@ -124,7 +150,9 @@ def rigid_consistency(
     flat_a = points_a.reshape(-1, 3)
     index = np.flatnonzero(np.isfinite(flat_a[:, 2]))
     if only is not None:
-        index = np.intersect1d(index, only)
+        chosen = np.zeros(h * w, bool)
+        chosen[only] = True
+        index = index[chosen[index]]
     moved = transform_points(T_b_a, flat_a[index]).astype(np.float32)  # (N, 3) in camera b
     z = moved[:, 2]
     index, moved, z = index[z > 1e-3], moved[z > 1e-3], z[z > 1e-3]
@@ -255,31 +283,72 @@ class FlowLabels:
     dense: DenseLabels
 
 
+@dataclass(frozen=True)
+class GridFrame:
+    """One frame as the flow stage sees it: points (h, w, 3) float64 in its camera on the grid of every
+    stride-th pixel (NaN invalid) and its left image (H, W) grey or (H, W, 3) RGB uint8."""
+
+    points: np.ndarray
+    image: np.ndarray
+
+
+def moving_mask(
+    a: GridFrame, others: list[tuple[GridFrame, np.ndarray]], depth_a: np.ndarray, K: np.ndarray, baseline: float, cfg
+) -> np.ndarray:
+    """(h, w) bool over frame a: pixels whose points do not move rigidly into any of the other frames.
+
+    others: (frame b, T_b_a (4, 4) mapping a's camera coordinates into b's); K: (3, 3) of the grid.
+    Per frame b: the geometric check (dynamic_mask) and the photometric check of the rigid flow
+    (labelgen.stages.movers.photometric_mask); then whole depth-continuous regions (depth_a: (h, w) m)
+    and the dilation (FlowConfig).
+    """
+    mask = np.zeros(depth_a.shape, bool)
+    image_a = movers.grid_image(a.image, cfg.stride, cfg.photo_blur_px)
+    for b, T_b_a in others:
+        forward = rigid_consistency(a.points, T_b_a, b.points, K, baseline, cfg)
+        T_a_b = inv_T(T_b_a)
+        backward = rigid_consistency(b.points, T_a_b, a.points, K, baseline, cfg, only=occluder_pixels(forward))
+        mask |= dynamic_mask(forward, backward, cfg)
+        if cfg.photo_min_zncc > -1:
+            flow_ab, _ = project_flow(a.points, rigid_flow_3d(a.points, T_a_b), K)  # grid px
+            image_b = movers.grid_image(b.image, cfg.stride, cfg.photo_blur_px)
+            photo = movers.photometric_mask(
+                image_a, image_b, flow_ab, cfg.photo_window, cfg.photo_min_zncc, cfg.photo_min_var, cfg.photo_open_px
+            )
+            mask |= photo & np.isfinite(a.points[..., 2])
+    mask = movers.grow_to_regions(mask, movers.depth_regions(depth_a, cfg.group_depth_step), cfg.group_share)
+    if cfg.fill_holes:
+        mask = movers.fill_holes(mask)
+    return movers.dilate(mask, cfg.dilate_px)
+
+
 def flow_labels(
-    points_prev: np.ndarray,
+    prev: GridFrame,
     depth_prev: np.ndarray,
-    points_cur: np.ndarray,
+    cur: GridFrame,
     T_prev_cur: np.ndarray,
     K: np.ndarray,
     baseline: float,
     source_size: tuple[int, int],
     cfg: FlowConfig,
+    before: tuple[GridFrame, np.ndarray] | None = None,
 ) -> FlowLabels:
     """3D flow (eq. 6), the dynamic mask and the projected 2D flow (eq. 7) of one registered pair.
 
-    points_prev, points_cur: (h, w, 3) float64 camera points of the grid of every cfg.stride-th pixel
-    of frames t-1 and t (NaN invalid); depth_prev: (h, w) m of frame t-1 on that grid (inf invalid);
-    T_prev_cur: (4, 4) pose of camera t in camera t-1; K: (3, 3) intrinsics at the input resolution;
-    baseline: m; source_size: (W, H) px of the input images.
+    prev, cur: frames t-1 and t on the grid of every cfg.stride-th pixel; depth_prev: (h, w) m of
+    frame t-1 on that grid (inf invalid); T_prev_cur: (4, 4) pose of camera t in camera t-1; K: (3, 3)
+    intrinsics at the input resolution; baseline: m; source_size: (W, H) px of the input images.
+    before: frame t-2 and T_before_prev (4, 4), the pose of camera t-1 in camera t-2, for the
+    three-frame check (used when cfg.three_frames).
     """
     stride = cfg.stride
     K = grid_K(K, stride)
-    flow_3d = rigid_flow_3d(points_prev, T_prev_cur)  # eq. 6 for the static scene
-    T_cur_prev = inv_T(T_prev_cur)
-    forward = rigid_consistency(points_prev, T_cur_prev, points_cur, K, baseline, cfg)
-    backward = rigid_consistency(points_cur, T_prev_cur, points_prev, K, baseline, cfg, only=occluder_pixels(forward))
-    dynamic = dynamic_mask(forward, backward, cfg)
-    flow, in_front = project_flow(points_prev, flow_3d, K)  # eq. 7, in grid pixels
+    flow_3d = rigid_flow_3d(prev.points, T_prev_cur)  # eq. 6 for the static scene
+    others = [(cur, inv_T(T_prev_cur))]
+    if before is not None and cfg.three_frames:
+        others.append(before)
+    dynamic = moving_mask(prev, others, depth_prev, K, baseline, cfg)
+    flow, in_front = project_flow(prev.points, flow_3d, K)  # eq. 7, in grid pixels
     flow *= stride  # in input pixels
     valid = in_front & (depth_prev < cfg.max_depth) & ~dynamic
     w, h = cfg.width, cfg.height

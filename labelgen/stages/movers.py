@@ -1,0 +1,121 @@
+"""Pieces of the dynamic mask beyond the geometric check: the photometric check of the rigid flow at the
+label scale, grouping masked pixels into depth-continuous regions, and dilation.
+
+The geometric check (labelgen.stages.flow.rigid_consistency) misses a car whose surface slides along
+itself (the side of an oncoming car: the rigidly moved point lands on the same plane) and far movers
+whose motion hides in the stereo noise; their texture still moves, so the image of the other frame,
+sampled where the rigid flow points, no longer matches. All functions work on the flow stage's grid
+(every stride-th input pixel, (h, w)); measured choices in bench/label_accuracy.py.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def grid_image(image: np.ndarray, stride: int, blur_px: float) -> np.ndarray:
+    """(h, w) float32 grey image on the grid of every stride-th pixel, blurred first by a Gaussian of
+    blur_px grid pixels (the label scale: texture finer than a label pixel does not decide).
+    image: (H, W) or (H, W, 3) RGB uint8."""
+    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+    out = grey.astype(np.float32)
+    if blur_px > 0:
+        out = cv2.GaussianBlur(out, (0, 0), blur_px * stride)
+    return np.ascontiguousarray(out[::stride, ::stride])
+
+
+def warp_zncc(image_a: np.ndarray, image_b: np.ndarray, flow: np.ndarray, window: int) -> tuple:
+    """Zero-mean normalised cross-correlation of each window x window neighbourhood of image_a with
+    image_b sampled at pixel + flow: ((h, w) float32 in [-1, 1], NaN where the warped window leaves b;
+    (h, w) float32 grey-level variance of a's window). image_a, image_b: (h, w) float32; flow: (h, w, 2)
+    grid px from a to b, NaN where undefined."""
+    h, w = image_a.shape
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    maps = [np.nan_to_num(flow[..., k], nan=-1e6).astype(np.float32) + g for k, g in enumerate((gx, gy))]
+    warped = cv2.remap(image_b, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+    inside = (cv2.remap(np.ones_like(image_b), maps[0], maps[1], cv2.INTER_LINEAR, borderValue=0.0) > 0.999).astype(
+        np.float32
+    )
+    warped *= inside
+
+    def mean(x: np.ndarray) -> np.ndarray:
+        return cv2.boxFilter(x, -1, (window, window), borderType=cv2.BORDER_REFLECT)
+
+    ma, mb = mean(image_a), mean(warped)
+    var_a, var_b = mean(image_a * image_a) - ma**2, mean(warped * warped) - mb**2
+    zncc = (mean(image_a * warped) - ma * mb) / np.sqrt(np.maximum(var_a * var_b, 1e-6))
+    return np.where(mean(inside) > 0.999, zncc, np.nan), var_a
+
+
+def photometric_mask(
+    image_a: np.ndarray,
+    image_b: np.ndarray,
+    flow: np.ndarray,
+    window: int,
+    min_zncc: float,
+    min_var: float,
+    open_px: int,
+) -> np.ndarray:
+    """(h, w) bool: textured pixels (window variance >= min_var) whose neighbourhood, moved by the rigid
+    flow (h, w, 2) grid px into image_b, correlates below min_zncc; specks removed by an opening of
+    radius open_px. Pixels that cannot be checked (the window leaves b, no flow) are False."""
+    zncc, var = warp_zncc(image_a, image_b, flow, window)
+    with np.errstate(invalid="ignore"):
+        mask = (zncc < min_zncc) & (var >= min_var)
+    return opening(mask, open_px)
+
+
+def opening(mask: np.ndarray, radius: int) -> np.ndarray:
+    """Morphological opening with a disc of the radius (px); 0 leaves the mask as it is."""
+    if radius <= 0:
+        return mask
+    return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, _disc(radius)).astype(bool)
+
+
+def dilate(mask: np.ndarray, radius: int) -> np.ndarray:
+    """Dilation with a disc of the radius (px); 0 leaves the mask as it is."""
+    if radius <= 0:
+        return mask
+    return cv2.dilate(mask.astype(np.uint8), _disc(radius)).astype(bool)
+
+
+def _disc(radius: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+
+
+def depth_regions(depth: np.ndarray, step: float) -> np.ndarray:
+    """(h, w) int32 labels of depth-continuous regions (0: no depth or on a depth step).
+
+    depth: (h, w) m, inf or NaN invalid. A pixel lies on a step when its right or lower neighbour differs
+    by more than step * depth + 2 cm; the remaining pixels are joined 4-connected.
+    """
+    z = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+    cut = np.zeros(z.shape, bool)
+    cut[:, 1:] |= np.abs(np.diff(z, axis=1)) > step * np.minimum(z[:, 1:], z[:, :-1]) + 0.02
+    cut[1:] |= np.abs(np.diff(z, axis=0)) > step * np.minimum(z[1:], z[:-1]) + 0.02
+    _, labels = cv2.connectedComponents(((z > 0) & ~cut).astype(np.uint8), connectivity=4)
+    return labels
+
+
+def grow_to_regions(mask: np.ndarray, labels: np.ndarray, share: float) -> np.ndarray:
+    """mask (h, w) bool plus every region of labels (from depth_regions) of which at least share is
+    masked, so that a partly detected object is masked whole; share > 1 leaves the mask as it is."""
+    if share > 1:
+        return mask
+    total = np.bincount(labels.ravel())
+    hit = np.bincount(labels.ravel(), weights=mask.ravel().astype(np.float64), minlength=len(total))
+    whole = hit >= share * np.maximum(total, 1)
+    whole[0] = False
+    return mask | whole[labels]
+
+
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """mask (h, w) bool plus every unmasked 4-connected patch that it encloses (one not touching the
+    image border): the untextured inside of a mover that no check could see."""
+    n, labels = cv2.connectedComponents((~mask).astype(np.uint8), connectivity=4)
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    enclosed = np.ones(n, bool)
+    enclosed[border] = False
+    enclosed[0] = False  # label 0 is the mask itself
+    return mask | enclosed[labels]
