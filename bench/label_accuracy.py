@@ -90,7 +90,7 @@ def evaluate(reader, cfg: LabelConfig, stop: int | None = None, truth: bool = Tr
             _score_flow(gt, res, prev.K, T_gt, cfg, rows)
             size = (cfg.flow.width, cfg.flow.height)
             truth_small = label_truth(gt.depth, gt.flow, gt.dynamic, prev.K, T_gt, size)
-            movers = movers.add(score_labels(res.flow, res.valid, truth_small))
+            movers = movers.add(score_labels(res.flow, res.valid & res.valid_pair, truth_small))
     out = {k: np.array(v) for k, v in rows.items()}
     out.update(gt=chain(np.array(gt_rel)), est=chain(np.array(est_rel)), seconds=seconds, reasons=reasons)
     out["movers"] = movers.figures()

@@ -3,7 +3,7 @@
 A **harmful mover** is a label pixel on a moving object whose rigid (ego-motion) flow, computed from the
 exact depth and the exact camera motion, is off from the true flow by more than ``HARMFUL_PX`` at the
 label resolution: a label there teaches wrong motion. **Contamination** is the share of the valid label
-pixels (those the loss uses) that are harmful movers. Beside it: the share of harmful movers left valid,
+pixels (those the loss uses: valid, in pairs the quality gate accepted) that are harmful movers. Beside it: the share of harmful movers left valid,
 the share of valid pixels off from the true flow by more than ``HARMFUL_PX`` (a KITTI Fl-style outlier
 rate), static EPE and coverage, and the paper's Table III analogue (mean EPE of the valid labels on pairs
 with and without moving objects). Counts add over pairs (:class:`FlowScore`), so shards and benchmarks
@@ -119,7 +119,8 @@ def _pct(num: float, den: float) -> float:
 
 
 def score_labels(flow: np.ndarray, valid: np.ndarray, truth: LabelTruth) -> FlowScore:
-    """Score one pair's labels, flow (h, w, 2) px and valid (h, w) bool, against its LabelTruth."""
+    """Score one pair's labels, flow (h, w, 2) px and valid (h, w) bool, against its LabelTruth; pass
+    valid all False for a pair the quality gate rejected (the loss leaves its pixels out)."""
     epe = np.linalg.norm(flow - truth.flow, axis=-1)
     sv = valid & truth.static
     static_epe = np.linalg.norm(flow - truth.static_flow, axis=-1)[sv]

@@ -132,7 +132,7 @@ def _against_truth(reader, prev: StereoFrame, cur: StereoFrame, res: PairResult)
     gt = reader.truth(prev.index)
     T_gt = relative_pose(prev.T_world_cam, cur.T_world_cam)
     truth = label_truth(gt.depth, gt.flow, gt.dynamic, prev.K, T_gt, (res.flow.shape[1], res.flow.shape[0]))
-    return _flow_epe(gt, res), score_labels(res.flow, res.valid, truth)
+    return _flow_epe(gt, res), score_labels(res.flow, res.valid & res.valid_pair, truth)
 
 
 def _flow_epe(gt, res: PairResult) -> float | None:

@@ -27,7 +27,8 @@ class FlowConfig:
     :func:`dynamic_mask`), or when its neighbourhood, moved by the rigid flow,
     does not match frame t's image (``photo_*``, labelgen.stages.movers); with
     ``three_frames`` both checks also run against frame t-2. Masked pixels
-    then take their whole depth-continuous region along (``group_*``), holes
+    then take along the depth-continuous region of weaker evidence around
+    them, so that a partly detected car is masked whole (``group_*``), holes
     in the mask are filled and the mask is dilated by ``dilate_px``. The stereo uncertainty is anisotropic: along the
     viewing ray sigma = z^2 sigma_d / (f b) (disparity error
     ``disparity_sigma_px``), across it sigma = z sigma_px / f
@@ -52,6 +53,8 @@ class FlowConfig:
     photo_open_px: int = 1  # opening radius of the photometric mask, grid px
     group_share: float = 0.3  # a depth-continuous region this much masked is masked whole (> 1: off)
     group_depth_step: float = 0.05  # relative depth step that separates regions
+    group_sigmas: float = 1.5  # regions grow only over pixels with this much geometric residual,
+    group_zncc: float = 0.9  # or correlating below this, or too untextured to check
     fill_holes: bool = True  # mask what the mask encloses (the untextured inside of a mover)
     dilate_px: int = 2  # final dilation of the dynamic mask, grid px
 
@@ -303,20 +306,24 @@ def moving_mask(
     and the dilation (FlowConfig).
     """
     mask = np.zeros(depth_a.shape, bool)
+    weak = np.zeros(depth_a.shape, bool)  # weaker evidence, or no texture to check: where a group may grow
     image_a = movers.grid_image(a.image, cfg.stride, cfg.photo_blur_px)
     for b, T_b_a in others:
         forward = rigid_consistency(a.points, T_b_a, b.points, K, baseline, cfg)
         T_a_b = inv_T(T_b_a)
         backward = rigid_consistency(b.points, T_a_b, a.points, K, baseline, cfg, only=occluder_pixels(forward))
         mask |= dynamic_mask(forward, backward, cfg)
+        weak |= np.isfinite(forward.score) & (forward.score > cfg.group_sigmas)
         if cfg.photo_min_zncc > -1:
             flow_ab, _ = project_flow(a.points, rigid_flow_3d(a.points, T_a_b), K)  # grid px
             image_b = movers.grid_image(b.image, cfg.stride, cfg.photo_blur_px)
-            photo = movers.photometric_mask(
-                image_a, image_b, flow_ab, cfg.photo_window, cfg.photo_min_zncc, cfg.photo_min_var, cfg.photo_open_px
-            )
+            zncc, var = movers.warp_zncc(image_a, image_b, flow_ab, cfg.photo_window)
+            photo = movers.photometric_mask(zncc, var, cfg.photo_min_zncc, cfg.photo_min_var, cfg.photo_open_px)
             mask |= photo & np.isfinite(a.points[..., 2])
-    mask = movers.grow_to_regions(mask, movers.depth_regions(depth_a, cfg.group_depth_step), cfg.group_share)
+            with np.errstate(invalid="ignore"):
+                weak |= (zncc < cfg.group_zncc) | (var < cfg.photo_min_var)
+    regions = movers.depth_regions(depth_a, cfg.group_depth_step, within=mask | weak)
+    mask = movers.grow_to_regions(mask, regions, cfg.group_share)
     if cfg.fill_holes:
         mask = movers.fill_holes(mask)
     return movers.dilate(mask, cfg.dilate_px)

@@ -48,19 +48,10 @@ def warp_zncc(image_a: np.ndarray, image_b: np.ndarray, flow: np.ndarray, window
     return np.where(mean(inside) > 0.999, zncc, np.nan), var_a
 
 
-def photometric_mask(
-    image_a: np.ndarray,
-    image_b: np.ndarray,
-    flow: np.ndarray,
-    window: int,
-    min_zncc: float,
-    min_var: float,
-    open_px: int,
-) -> np.ndarray:
-    """(h, w) bool: textured pixels (window variance >= min_var) whose neighbourhood, moved by the rigid
-    flow (h, w, 2) grid px into image_b, correlates below min_zncc; specks removed by an opening of
-    radius open_px. Pixels that cannot be checked (the window leaves b, no flow) are False."""
-    zncc, var = warp_zncc(image_a, image_b, flow, window)
+def photometric_mask(zncc: np.ndarray, var: np.ndarray, min_zncc: float, min_var: float, open_px: int) -> np.ndarray:
+    """(h, w) bool: textured pixels (window variance var >= min_var) whose neighbourhood, moved by the
+    rigid flow, correlates below min_zncc (zncc, var from warp_zncc); specks removed by an opening of
+    radius open_px. Pixels that cannot be checked (zncc NaN) are False."""
     with np.errstate(invalid="ignore"):
         mask = (zncc < min_zncc) & (var >= min_var)
     return opening(mask, open_px)
@@ -84,17 +75,18 @@ def _disc(radius: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
 
 
-def depth_regions(depth: np.ndarray, step: float) -> np.ndarray:
-    """(h, w) int32 labels of depth-continuous regions (0: no depth or on a depth step).
+def depth_regions(depth: np.ndarray, step: float, within: np.ndarray) -> np.ndarray:
+    """(h, w) int32 labels of depth-continuous regions inside `within` (0: outside, no depth or on a
+    depth step).
 
-    depth: (h, w) m, inf or NaN invalid. A pixel lies on a step when its right or lower neighbour differs
-    by more than step * depth + 2 cm; the remaining pixels are joined 4-connected.
+    depth: (h, w) m, inf or NaN invalid; within: (h, w) bool. A pixel lies on a step when its right or
+    lower neighbour differs by more than step * depth + 2 cm; the remaining pixels are joined 4-connected.
     """
     z = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
     cut = np.zeros(z.shape, bool)
     cut[:, 1:] |= np.abs(np.diff(z, axis=1)) > step * np.minimum(z[:, 1:], z[:, :-1]) + 0.02
     cut[1:] |= np.abs(np.diff(z, axis=0)) > step * np.minimum(z[1:], z[:-1]) + 0.02
-    _, labels = cv2.connectedComponents(((z > 0) & ~cut).astype(np.uint8), connectivity=4)
+    _, labels = cv2.connectedComponents(((z > 0) & ~cut & within).astype(np.uint8), connectivity=4)
     return labels
 
 

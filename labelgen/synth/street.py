@@ -134,7 +134,7 @@ def _local_mesh(make, paint: str, object_id: int) -> tuple[np.ndarray, np.ndarra
 
 def _hard_movers(path: Path, next_id: int) -> tuple[list[MovingObject], dict[int, str]]:
     """Movers that a dynamic mask finds hard, placed relative to the camera so that any sequence shows them:
-    a truck in the right lane 8-24 m ahead (at its nearest its side fills about a quarter of the image;
+    a truck in the right lane 12-28 m ahead (at its nearest its side fills about a quarter of the image;
     its world speed is close to the camera's, so its true flow is small and its rigid flow is not), a
     car that drives out of a side street, stops at the road's edge, then crosses in front of the camera
     (again every 70 m, out of view when it jumps), and a car in the camera's lane that drops back from
@@ -142,7 +142,7 @@ def _hard_movers(path: Path, next_id: int) -> tuple[list[MovingObject], dict[int
     truck = _local_mesh(truck_mesh, "facade_b", next_id)
 
     def truck_pose(t: float) -> np.ndarray:
-        return path.frame(path.camera_arc(t) + 16.0 + 8.0 * np.sin(0.12 * t - np.pi / 2 - 0.06), -3.1)
+        return path.frame(path.camera_arc(t) + 20.0 + 8.0 * np.sin(0.12 * t - np.pi / 2 - 0.06), -3.1)
 
     crossing = _local_mesh(car_mesh, "car", next_id + 1)
     turn = make_T(np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), np.zeros(3))  # faces left

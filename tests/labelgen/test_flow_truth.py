@@ -1,0 +1,117 @@
+"""Labels against exact synthetic flow (labelgen.flow_truth) and the pieces of the dynamic mask
+(labelgen.stages.movers): each check can fail."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from labelgen.core.geometry import inv_T, make_T
+from labelgen.flow_truth import FlowScore, exact_rigid_flow, label_truth, score_labels
+from labelgen.stages import movers
+from labelgen.stages.flow import FlowConfig, GridFrame, camera_points, moving_mask
+from labelgen.synth.config import SynthConfig
+from labelgen.synth.frame import FrameRenderer
+
+
+def _plane_with_mover():
+    """A wall 10 m ahead, the camera 1 m forward; a block of it moves 10 px to the right on top."""
+    K = np.array([[200.0, 0.0, 40.0], [0.0, 200.0, 30.0], [0.0, 0.0, 1.0]])
+    depth = np.full((60, 80), 10.0)
+    T = make_T(np.eye(3), [0.0, 0.0, 1.0])
+    flow = exact_rigid_flow(depth, K, T)
+    dynamic = np.zeros(depth.shape, bool)
+    dynamic[20:40, 20:40] = True
+    flow[dynamic] += [10.0, 0.0]
+    return depth, flow, dynamic, K, T
+
+
+def test_exact_rigid_flow_is_the_true_flow_off_the_movers(street):
+    gt = street.truth(0)
+    T = inv_T(street[0].T_world_cam) @ street[1].T_world_cam
+    rigid = exact_rigid_flow(gt.depth, street.K, T)
+    off = ~gt.dynamic & np.isfinite(rigid).all(-1)
+    assert off.mean() > 0.5 and np.abs(rigid[off] - gt.flow[off]).max() < 0.01
+
+
+def test_true_labels_are_clean_and_unmasked_movers_contaminate():
+    depth, flow, dynamic, K, T = _plane_with_mover()
+    truth = label_truth(depth, flow, dynamic, K, T, (40, 30))  # half size: the block is off by 5 px
+    assert truth.harmful[11:19, 11:19].all() and not (truth.harmful & truth.static).any()
+    assert not truth.harmful[:, 25:].any()
+    clean = score_labels(truth.flow, truth.static, truth).figures()
+    assert clean["contamination_pct"] == 0 and clean["outliers_pct"] == 0 and clean["static_coverage_pct"] == 100
+    everything = truth.static | truth.moving
+    rigid = label_truth(depth, exact_rigid_flow(depth, K, T), dynamic * 0, K, T, (40, 30)).flow
+    dirty = score_labels(rigid, everything, truth).figures()  # the rigid flow everywhere, nothing masked
+    assert dirty["harmful_left_valid_pct"] == 100 and 5 < dirty["contamination_pct"] < 15
+    assert dirty["epe_moving_pairs"] > 0.3 and np.isnan(dirty["epe_still_pairs"])
+    total = score_labels(truth.flow, truth.static, truth) + score_labels(rigid, everything, truth)
+    assert total.pairs == 2 and FlowScore(**total.to_dict()) == total
+
+
+def test_photometric_check_flags_a_wrong_rigid_flow_and_passes_a_right_one():
+    rng = np.random.default_rng(0)
+    a = movers.grid_image((rng.random((80, 120)) * 255).astype(np.uint8), 1, 0.5)
+    b = np.roll(a, 3, axis=1)  # the scene moved 3 px to the right
+    right, wrong = np.zeros((80, 120, 2)), np.zeros((80, 120, 2))
+    right[..., 0] = 3.0
+    for flow, expect in ((right, 0.0), (wrong, 1.0)):
+        zncc, var = movers.warp_zncc(a, b, flow, 9)
+        mask = movers.photometric_mask(zncc, var, 0.7, 4.0, 1)
+        assert abs(mask[10:-10, 10:-10].mean() - expect) < 0.02
+    assert np.isnan(movers.warp_zncc(a, b, right + 200, 9)[0]).all()  # no check where the window leaves b
+
+
+def test_groups_grow_over_weak_evidence_only_and_holes_fill():
+    depth = np.full((40, 60), 20.0)
+    depth[10:30, 10:30] = 8.0  # a car in front of a wall
+    mask = np.zeros(depth.shape, bool)
+    mask[12:20, 12:28] = True  # detected in part
+    car = movers.depth_regions(depth, 0.05, within=np.ones_like(mask))
+    grown = movers.grow_to_regions(mask, car, 0.3)
+    assert grown[11:30, 11:30].all() and not grown[:, 35:].any()  # whole car (its step pixels aside), no wall
+    few = movers.depth_regions(depth, 0.05, within=mask)
+    assert (movers.grow_to_regions(mask, few, 0.3) == mask).all()  # no weak evidence: nothing grows
+    ring = np.zeros(depth.shape, bool)
+    ring[5:25, 5:25], ring[8:22, 8:22] = True, False
+    assert movers.fill_holes(ring)[5:25, 5:25].all() and not movers.fill_holes(ring)[30:].any()
+
+
+def test_moving_mask_catches_a_sliding_textured_mover_the_geometry_cannot_see(street):
+    """A textured wall patch that slides within its own plane: the rigid points land on the same
+    surface (the geometric check passes), the texture does not match."""
+    gt = street.truth(0)
+    T = inv_T(street[0].T_world_cam) @ street[1].T_world_cam
+    s = FlowConfig().stride
+    depth = np.where(gt.dynamic, np.inf, gt.depth)[::s, ::s]
+    grid_K = street.K.copy()
+    grid_K[:2] /= s
+    points = camera_points(depth, grid_K)
+    cur_depth = np.where(street.truth(1).dynamic, np.inf, street.truth(1).depth)[::s, ::s]
+    image_a, image_b = street[0].left.copy(), street[1].left.copy()
+    patch = (slice(30, 70), slice(60, 140))
+    image_b[patch] = np.roll(image_b[patch], 8, axis=1)  # the texture there slid 8 px
+    a, b = GridFrame(points, image_a), GridFrame(camera_points(cur_depth, grid_K), image_b)
+    mask = moving_mask(a, [(b, inv_T(T))], depth, grid_K, street.baseline, FlowConfig())
+    inner = np.zeros(mask.shape, bool)
+    inner[18:32, 36:64] = True
+    inner &= np.isfinite(depth)
+    assert inner.sum() > 50 and mask[inner].mean() > 0.8
+    assert mask[np.isfinite(depth)].mean() < 0.35
+
+
+def test_hard_movers_are_added_only_when_asked_and_the_truck_fills_a_quarter():
+    small = dict(frames=3, width=310, height=94, fx=179.7, fy=179.7, cx=151.8, cy=46.3, moving=2, seed=1)
+    default = FrameRenderer.from_config(SynthConfig.preset("kitti", **small))
+    hard = FrameRenderer.from_config(SynthConfig.preset("kitti", movers="hard", **small))
+    kinds = hard.renderer.scene.kinds
+    assert len(hard.renderer.scene.movers) == len(default.renderer.scene.movers) + 3
+    assert {"truck_moving", "car_crossing"} <= set(
+        kinds.values()
+    ) and "truck_moving" not in default.renderer.scene.kinds.values()
+    frame = hard.render(0)
+    truck = [k for k, v in kinds.items() if v == "truck_moving"]
+    assert np.isin(frame.object_id, truck).mean() > 0.2
+    assert np.array_equal(
+        default.render(0).grey[0], FrameRenderer.from_config(SynthConfig.preset("kitti", **small)).render(0).grey[0]
+    )
