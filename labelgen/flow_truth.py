@@ -3,11 +3,11 @@
 A **harmful mover** is a label pixel on a moving object whose rigid (ego-motion) flow, computed from the
 exact depth and the exact camera motion, is off from the true flow by more than ``HARMFUL_PX`` at the
 label resolution: a label there teaches wrong motion. **Contamination** is the share of the valid label
-pixels (those the loss uses: valid, in pairs the quality gate accepted) that are harmful movers. Beside it: the share of harmful movers left valid,
-the share of valid pixels off from the true flow by more than ``HARMFUL_PX`` (a KITTI Fl-style outlier
-rate), static EPE and coverage, and the paper's Table III analogue (mean EPE of the valid labels on pairs
-with and without moving objects). Counts add over pairs (:class:`FlowScore`), so shards and benchmarks
-sum them and report shares at the end.
+pixels (those the loss uses: valid, in pairs the quality gate accepted) that are harmful movers. Beside
+it: the share of harmful movers left valid, the share of valid pixels off from the true flow by more than
+``HARMFUL_PX`` (a KITTI Fl-style outlier rate), static EPE and coverage, and the paper's Table III
+analogue (mean EPE of the valid labels on pairs with and without moving objects). Counts add over pairs
+(:class:`FlowScore`), so shards and benchmarks sum them and report shares at the end.
 """
 
 from __future__ import annotations
