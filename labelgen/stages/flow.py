@@ -51,12 +51,12 @@ class FlowConfig:
     photo_window: int = 9  # its correlation window, grid px
     photo_min_var: float = 4.0  # windows with less grey-level variance are not checked
     photo_open_px: int = 1  # opening radius of the photometric mask, grid px
-    group_share: float = 0.3  # a depth-continuous region this much masked is masked whole (> 1: off)
+    group_share: float = 0.5  # a depth-continuous region this much masked is masked whole (> 1: off)
     group_depth_step: float = 0.05  # relative depth step that separates regions
     group_sigmas: float = 1.5  # regions grow only over pixels with this much geometric residual,
     group_zncc: float = 0.9  # or correlating below this, or too untextured to check
     fill_holes: bool = True  # mask what the mask encloses (the untextured inside of a mover)
-    dilate_px: int = 2  # final dilation of the dynamic mask, grid px
+    dilate_px: int = 1  # final dilation of the dynamic mask, grid px
 
     def problems(self) -> list[str]:
         """What is wrong with this config (empty list: nothing)."""

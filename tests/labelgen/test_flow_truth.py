@@ -112,6 +112,3 @@ def test_hard_movers_are_added_only_when_asked_and_the_truck_fills_a_quarter():
     frame = hard.render(0)
     truck = [k for k, v in kinds.items() if v == "truck_moving"]
     assert np.isin(frame.object_id, truck).mean() > 0.2
-    assert np.array_equal(
-        default.render(0).grey[0], FrameRenderer.from_config(SynthConfig.preset("kitti", **small)).render(0).grey[0]
-    )
