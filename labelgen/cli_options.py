@@ -1,5 +1,5 @@
 """What the ``labelgen`` commands share: their option lists, the config overrides those options
-stand for, the one-line error handler and the progress bar.
+stand for, the one-line error handler and the data roots (progress and -v/-q: labelgen.console).
 
 Only :mod:`labelgen.cli` imports this module.
 """
@@ -7,12 +7,14 @@ Only :mod:`labelgen.cli` imports this module.
 from __future__ import annotations
 
 import functools
+import os
 import sys
 from pathlib import Path
 
 import click
 
-from labelgen.errors import LabelgenError, describe_os_error
+from labelgen.console import DEVICE_HELP
+from labelgen.errors import DatasetError, LabelgenError, describe_os_error
 
 
 def friendly(fn):
@@ -30,6 +32,42 @@ def friendly(fn):
             sys.exit(1)
 
     return wrapper
+
+
+def available_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask, e.g. a cluster job's share), at least 1."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
+
+
+# Where datasets/README.md puts each dataset (relative to the checkout, where the commands are typed),
+# what goes there, and the README section that shows its layout.
+DATA_ROOTS = {
+    "kitti": (Path("datasets/kitti"), "the KITTI odometry data (sequences/, poses/)", "KITTI odometry"),
+    "kitti_raw": (Path("datasets/kitti_raw"), "the KITTI raw drives (<date>/...)", "KITTI raw, for the IMU"),
+    "kitti-raw": (
+        Path("datasets/kitti_raw"),
+        "the KITTI raw drives (<date>/<date>_drive_NNNN_sync/)",
+        "KITTI raw drives as a dataset",
+    ),
+    "euroc": (Path("datasets/euroc"), "the EuRoC MAV sequences (<name>/mav0/)", "EuRoC MAV"),
+    "synthetic": (
+        Path("datasets/synthetic"),
+        "the outputs of `labelgen synth --out datasets/synthetic/NAME`",
+        "Synthetic",
+    ),
+}
+
+
+def dataset_root(dataset: str, root: Path | None) -> Path:
+    """The data root of a command (root, or the one datasets/README.md documents); a missing folder is one
+    line saying where the data goes."""
+    default, what, section = DATA_ROOTS[dataset]
+    root = default if root is None else root
+    if not root.is_dir():
+        raise DatasetError(f'no such folder: put {what} there as datasets/README.md shows under "{section}"', root)
+    return root
 
 
 def _apply(options: list, fn):
@@ -50,11 +88,19 @@ def synth_options(fn):
         ),
         click.option(
             "--layout",
-            type=click.Choice(["kitti", "euroc"]),
+            type=click.Choice(["kitti", "kitti-raw", "euroc"]),
             default="kitti",
             show_default=True,
             help="On-disk layout and defaults: 'kitti' = street, car, 1241x376 @ 10 Hz, 100 Hz oxts IMU; "
-            "'euroc' = room, hand-held/MAV motion, 752x480 @ 20 Hz, 200 Hz IMU.",
+            "'kitti-raw' = the same street as a KITTI raw drive (_sync with 10 Hz oxts, _extract with 100 Hz), "
+            "1242x375 @ 9.7 Hz; 'euroc' = room, hand-held/MAV motion, 752x480 @ 20 Hz, 200 Hz IMU.",
+        ),
+        click.option(
+            "--scene",
+            type=click.Choice(["street", "highway"]),
+            default=None,
+            help="KITTI layout: 'street' (town, 10 m/s; default) or 'highway' (open road, guard rails, sparse far "
+            "structure, few near features, 25 m/s).",
         ),
         click.option("--frames", type=int, default=200, show_default=True, help="Number of stereo frames."),
         click.option(
@@ -93,10 +139,10 @@ def synth_options(fn):
         click.option(
             "-j",
             "--workers",
-            type=int,
-            default=1,
+            type=click.IntRange(min=1),
+            default=available_cores(),
             show_default=True,
-            help="Worker processes; the output is identical for any number.",
+            help="Worker processes (default: the cores this process may use); the output is identical for any number.",
         ),
         click.option("--force", is_flag=True, help="Render even when OUT already holds a sequence with this config."),
         click.option(
@@ -109,12 +155,45 @@ def synth_options(fn):
     return _apply(options, fn)
 
 
-def label_options(fn):
-    """Options shared by the labelling commands (kitti, euroc, synthetic)."""
+# The names the labelling options accept and the config defaults they show, kept here so that --help
+# needs neither open3d nor OpenCV; tests/labelgen/test_cli_options.py holds them to the registries and RunConfig.
+DISPARITY_NAMES = ("sgbm", "psmnet")
+REGISTRATION_NAMES = ("o3d-point-to-plane", "o3d-gicp", "kiss-icp")
+GUESS_NAMES = ("identity", "constant-velocity", "gyro", "pnp")
+ICP_NAMES = ("fallback", "always")
+LABEL_DEFAULTS = {
+    "fmt": "mcap", "shard_size": "100", "image_codec": "raw", "width": "640", "height": "192", "colour": "grey",
+    "disparity": "sgbm", "disparity_scale": "0.5", "device": "auto", "registration": "o3d-gicp", "guess": "pnp",
+    "icp": "fallback",
+}  # fmt: skip
+
+
+def label_options(fn=None, *, seq_example: str = "'00-08' or '00,02,05-07'", selection=("--seq",), what="Sequences"):
+    """Options shared by the labelling commands (kitti, kitti-raw, euroc, synthetic).
+
+    Used bare (``@label_options``) or with the help example of the sequence choice, and for
+    kitti-raw its flags and name (``@label_options(selection=("--drive", "--seq"), what="Drives", ...)``).
+    """
+    if fn is None:
+        return functools.partial(label_options, seq_example=seq_example, selection=selection, what=what)
+    shown = LABEL_DEFAULTS
     options = [
-        click.option("--out", type=click.Path(path_type=Path), required=True, help="Output folder of the shards."),
-        click.option("--seq", "selection", default=None, help="Sequences, e.g. '00-08' or '00,02,05-07'; default all."),
-        click.option("-j", "--workers", type=int, default=1, show_default=True, help="Worker processes."),
+        click.option(
+            "--out",
+            type=click.Path(path_type=Path),
+            default=None,
+            show_default="labels/<command>",
+            help="Output folder of the shards (make train reads labels/kitti).",
+        ),
+        click.option(*selection, "selection", default=None, help=f"{what}, e.g. {seq_example}; default all."),
+        click.option(
+            "-j",
+            "--workers",
+            type=click.IntRange(min=1),
+            default=available_cores(),
+            show_default=True,
+            help="Worker processes (default: the cores this process may use).",
+        ),
         click.option(
             "--config",
             "config_file",
@@ -122,23 +201,43 @@ def label_options(fn):
             default=None,
             help="YAML or TOML config file; the options below override it.",
         ),
-        click.option("--format", "fmt", type=click.Choice(["mcap", "npz"]), default=None, help="Shard format [mcap]."),
-        click.option("--shard-size", type=int, default=None, help="Pairs per shard [100]."),
+        click.option(
+            "--format", "fmt", type=click.Choice(["mcap", "npz"]), show_default=shown["fmt"], help="Shard format."
+        ),
+        click.option("--shard-size", type=int, show_default=shown["shard_size"], help="Pairs per shard."),
         click.option(
             "--image-codec",
             type=click.Choice(["raw", "png", "jpeg"]),
-            default=None,
-            help="How images are stored in shards [raw].",
+            show_default=shown["image_codec"],
+            help="How images are stored in shards.",
         ),
-        click.option("--width", type=int, default=None, help="Training resolution width [640]."),
-        click.option("--height", type=int, default=None, help="Training resolution height [192]."),
-        click.option("--colour/--grey", default=None, help="Colour or grey images [grey]."),
-        click.option("--disparity", default=None, help="Disparity backend: sgbm or psmnet [sgbm]."),
-        click.option("--disparity-scale", type=float, default=None, help="SGBM scale: 1.0 full, 0.5 half."),
+        click.option("--width", type=int, show_default=shown["width"], help="Training resolution width."),
+        click.option("--height", type=int, show_default=shown["height"], help="Training resolution height."),
+        click.option("--colour/--grey", default=None, show_default=shown["colour"], help="Colour or grey images."),
+        click.option(
+            "--disparity", type=click.Choice(DISPARITY_NAMES), show_default=shown["disparity"], help="Stereo matcher."
+        ),
+        click.option(
+            "--disparity-scale",
+            type=float,
+            show_default=shown["disparity_scale"],
+            help="SGBM scale: 1.0 full, 0.5 half resolution.",
+        ),
         click.option("--psmnet-checkpoint", default=None, help="PSMNet weights file (official format)."),
-        click.option("--device", default=None, help="Torch device for PSMNet: cpu or cuda [cpu]."),
-        click.option("--registration", default=None, help="ICP backend: o3d-point-to-plane, o3d-gicp or kiss-icp."),
-        click.option("--guess", default=None, help="Initial guess: identity, constant-velocity, gyro or pnp."),
+        click.option("--device", show_default=shown["device"], help=f"{DEVICE_HELP} For PSMNet."),
+        click.option(
+            "--registration", type=click.Choice(REGISTRATION_NAMES), show_default=shown["registration"], help="ICP."
+        ),
+        click.option(
+            "--guess", type=click.Choice(GUESS_NAMES), show_default=shown["guess"], help="Initial guess of the ICP."
+        ),
+        click.option(
+            "--icp",
+            type=click.Choice(ICP_NAMES),
+            show_default=shown["icp"],
+            help="'fallback': a PnP solution is the label, ICP runs only where PnP has none; "
+            "'always': ICP refines every guess (paper Sec. III-A).",
+        ),
     ]
     return _apply(options, fn)
 
@@ -158,26 +257,5 @@ def label_overrides(options: dict) -> dict:
         "labels.disparity.device": options["device"],
         "labels.registration.backend": options["registration"],
         "labels.registration.guess": options["guess"],
+        "labels.registration.icp": options["icp"],
     }
-
-
-class ProgressBar:
-    """A click progress bar on stderr, opened once the run knows how many items it has."""
-
-    def __init__(self, label: str):
-        self.label = label
-        self._bar = None
-
-    def start(self, total: int) -> None:
-        self._bar = click.progressbar(length=total, label=self.label, show_eta=True, show_pos=True, file=sys.stderr)
-        self._bar.__enter__()
-
-    def update(self, n: int) -> None:
-        self._bar.update(n)
-
-    def __enter__(self) -> ProgressBar:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._bar is not None:
-            self._bar.__exit__(*exc)

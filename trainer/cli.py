@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import functools
 import json
+import logging
 import os
 import sys
 from pathlib import Path
 
 import click
 
+from labelgen.console import DEVICE_HELP, Progress, VerbosityGroup
 from trainer import __version__
 
 
@@ -33,10 +35,13 @@ def _friendly(fn):
     return wrapper
 
 
-@click.group()
+@click.group(cls=VerbosityGroup, base_level=logging.INFO)
 @click.version_option(__version__, prog_name="trainer")
 def main() -> None:
-    """DeepVIO training and evaluation (CNN-Flow, LSTM-IMU, FC-Fusion) from label shards."""
+    """DeepVIO training and evaluation (CNN-Flow, LSTM-IMU, FC-Fusion) from label shards.
+
+    Every command takes -v/-q (more or less log output) after its name.
+    """
 
 
 @main.command("metrics")
@@ -60,23 +65,30 @@ def main() -> None:
 @click.option("--rpe-delta", type=float, default=None, help="RPE over this delta only [default: 1 frame and 10 m].")
 @click.option("--rpe-unit", type=click.Choice(["frames", "m"]), default="frames", show_default=True)
 @click.option("--max-diff", type=float, default=0.01, show_default=True, help="TUM: largest time difference (s).")
+@click.option(
+    "--evo-2018-pairs",
+    "evo_2018",
+    is_flag=True,
+    help="RPE pairs in metres as evo's 2018 releases picked them (not from pose 0: one pair less).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @_friendly
 def metrics(
-    gt: Path, est: Path, fmt: str, align: str, rpe_delta: float | None, rpe_unit: str, max_diff: float, as_json: bool
-) -> None:
+    gt: Path, est: Path, fmt: str, align: str, rpe_delta: float | None, rpe_unit: str, max_diff: float, evo_2018: bool,
+    as_json: bool,
+) -> None:  # fmt: skip
     """KITTI devkit t_rel / r_rel (with the per-length table), APE and RPE of EST against GT, as evo computes them.
 
     The devkit starts segments every 10 poses and takes speeds at 10 Hz: for TUM files at
     other rates its t_rel / r_rel still hold but its speeds do not. RPE pairs in metres
-    follow evo (path of the aligned estimate, consecutive pairs).
+    follow evo 1.38 (path of the aligned estimate, consecutive pairs from pose 0).
     """
     from labelgen.eval import kitti_devkit as m
     from labelgen.eval.trajectory_io import read_trajectory
 
     deltas = m.DEFAULT_RPE if rpe_delta is None else ((rpe_delta, rpe_unit),)
     gt_traj, est_traj = read_trajectory(gt, fmt), read_trajectory(est, fmt)
-    result = m.evaluate(gt_traj, est_traj, align=align, rpe_deltas=deltas, max_diff_s=max_diff)
+    result = m.evaluate(gt_traj, est_traj, align=align, rpe_deltas=deltas, max_diff_s=max_diff, evo_2018=evo_2018)
     click.echo(json.dumps(result, indent=2) if as_json else m.format_evaluation(result))
 
 
@@ -95,35 +107,40 @@ def _setting(text: str) -> tuple[str, object]:
 
 
 @main.command("train")
-@click.option("--config", "config_file", type=click.Path(path_type=Path), help="YAML or TOML training config.")
-@click.option("--labels", multiple=True, help="Label folder or shard (repeatable) [labels/kitti].")
-@click.option("--seq", help="Sequence selection, e.g. 00-02,04-08 ('' for all).")
-@click.option("--out", help="Output folder for checkpoints and logs [runs/train].")
-@click.option("--epochs", type=int, help="Passes over the training windows [200].")
+@click.option(
+    "--config",
+    "config_file",
+    type=click.Path(path_type=Path),
+    help="YAML or TOML training config, or a shipped config by name: demo, synth-long (trainer/configs/).",
+)
+@click.option("--labels", multiple=True, show_default="labels/kitti", help="Label folder or shard (repeatable).")
+@click.option("--seq", show_default="00-02,04-08", help="Sequence selection, e.g. 00-02,04-08 ('' for all).")
+@click.option("--out", show_default="runs/train", help="Output folder for checkpoints and logs.")
+@click.option("--epochs", type=int, show_default="200", help="Passes over the training windows.")
 @click.option("--steps", type=int, help="Optimiser steps instead of epochs.")
-@click.option("--batch-size", type=int, help="Windows per step and process [32].")
-@click.option("--device", help="cpu, cuda, cuda:N or auto [auto].")
-@click.option("--precision", type=click.Choice(["fp32", "bf16", "fp16"]), help="Autocast precision [fp32].")
-@click.option("--workers", type=int, help="Loader worker processes per process [2].")
+@click.option("--batch-size", type=int, show_default="32", help="Windows per step and process.")
+@click.option("--device", show_default="auto", help=DEVICE_HELP)
+@click.option(
+    "--precision", type=click.Choice(["fp32", "bf16", "fp16"]), show_default="fp32", help="Autocast precision."
+)
+@click.option(
+    "-j", "--workers", type=click.IntRange(min=0), show_default="2", help="Loader worker processes per process."
+)
 @click.option("--set", "settings", multiple=True, help="Any setting as KEY=VALUE, e.g. model.use_imu=false.")
 @click.option("--resume", type=click.Path(path_type=Path), help="Continue the run of this checkpoint exactly.")
 @click.option("--until", type=int, help="Stop (with a checkpoint) at this step; resume later.")
-@click.option("-v", "--verbose", count=True, help="More log output (-v: debug).")
 @_friendly
 def train_command(config_file, labels, seq, out, epochs, steps, batch_size, device, precision, workers, settings,
-                  resume, until, verbose) -> None:  # fmt: skip
+                  resume, until) -> None:  # fmt: skip
     """Train DeepVIO on label shards (defaults: the paper's KITTI set-up: Adam, batch 32, 640x192, 200 epochs).
 
     With --resume and no --config the run's own config (from the checkpoint) is used. Under
     torchrun each process trains on its share of the shards (DistributedDataParallel).
-    Example: trainer train --config configs/demo.yaml --set data.flip=0.5
+    Example: trainer train --config demo --set data.flip=0.5
     """
-    import logging
-
     from trainer.config import load_train_config, overridden
     from trainer.train import config_of_checkpoint, train
 
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(message)s")
     overrides = dict(_setting(s) for s in settings)
     named = {"sequences": seq, "out": out, "epochs": epochs, "steps": steps, "batch_size": batch_size,
              "device": device, "precision": precision, "data.workers": workers}  # fmt: skip
@@ -172,7 +189,7 @@ def _checkpoint(text: str) -> tuple[str, Path]:
     "--perturb", default="", help="Perturb the data, e.g. imu-drop=0.9,miscalib=10 (also imu-offset, cam-drop)."
 )
 @click.option("--robustness", is_flag=True, help="Also run the paper's Table IV tests and print their table.")
-@click.option("--device", default="cpu", show_default=True, help="cpu or cuda[:N].")
+@click.option("--device", default="auto", show_default=True, help=DEVICE_HELP)
 @click.option(
     "--reset-every",
     type=int,
@@ -190,18 +207,19 @@ def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_eve
 
     Example: trainer eval --ckpt runs/train/best.pt --labels labels/kitti --seq 09,10 --out runs/eval
     """
-    import logging
-
     from labelgen.core.selection import parse_selection
     from trainer.evaluate import run_evaluation
+    from trainer.train import resolve_device
 
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    device = str(resolve_device(device))
+
     checkpoints = dict(_checkpoint(c) for c in ckpts)
     try:
-        summary = run_evaluation(
-            checkpoints, labels, parse_selection(seq), out, perturb=perturb, robustness=robustness,
-            device=device, reset_every=reset_every, seed=seed,
-        )  # fmt: skip
+        with Progress("evaluating pairs") as progress:
+            summary = run_evaluation(
+                checkpoints, labels, parse_selection(seq), out, perturb=perturb, robustness=robustness,
+                device=device, reset_every=reset_every, seed=seed, progress=progress,
+            )  # fmt: skip
     except ValueError as exc:  # a malformed --perturb
         raise click.ClickException(str(exc)) from None
     click.echo(summary.table_md)
