@@ -101,3 +101,11 @@ def test_highway_labels_keep_the_scale_and_the_single_pass_is_flagged(highway):
             assert abs(np.median(ratios) - 1.0) < 0.02 and np.median(errors) < 0.03 and flagged == 0
         else:
             assert flagged >= 3
+
+
+def test_a_range_starting_mid_sequence_masks_its_first_pair_as_a_full_run_does(street):
+    """The three-frame mask of pair (1, 2) needs frame 0: a range starting at 1 reads it."""
+    cfg = LabelConfig()
+    *_, (_, _, full) = label_sequence(street, cfg, stop=3)
+    ((_, _, part),) = label_sequence(street, cfg, start=1, stop=3)
+    assert np.array_equal(part.dynamic, full.dynamic) and np.array_equal(part.valid, full.valid)
