@@ -112,3 +112,20 @@ def test_hard_movers_are_added_only_when_asked_and_the_truck_fills_a_quarter():
     frame = hard.render(0)
     truck = [k for k, v in kinds.items() if v == "truck_moving"]
     assert np.isin(frame.object_id, truck).mean() > 0.2
+
+
+def test_the_run_table_sums_the_truth_figures_of_its_shards():
+    from labelgen.look import format_table, sequence_summary
+    from labelgen.shard_job import ShardStats
+
+    a = FlowScore(pairs=1, valid=1000, harmful=40, harmful_valid=10, static=900, static_valid=900, moving_pairs=1)
+    b = FlowScore(pairs=1, valid=1000, harmful=60, harmful_valid=0, static=950, static_valid=900)
+    shards = [
+        ShardStats(pairs=1, gt_se3=[None], truth=a.to_dict()),
+        ShardStats(pairs=1, gt_se3=[None], truth=b.to_dict()),
+    ]
+    row = sequence_summary("s", shards)
+    figures = row["against_truth"]
+    assert figures["contamination_pct"] == 0.5 and figures["harmful_left_valid_pct"] == 10.0
+    assert "s labels against the true flow: contamination 0.50 %" in format_table([row])
+    assert "against_truth" not in sequence_summary("s", [ShardStats(pairs=1, gt_se3=[None])])
