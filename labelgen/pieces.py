@@ -1,16 +1,17 @@
 """Work below the shard: cut shards into pair ranges (pieces) that keep every worker busy, and
 assemble a shard from its pieces in order, byte-identical to labelling it in one go.
 
-A shard's pairs depend on what came before them only through the accepted
-motion (labelgen.pipeline.accepted_motion), which seeds each pair's guess and
-jump check. A piece that starts inside a shard cannot know that state before
+A shard's pairs depend on what came before them through the accepted motion
+(labelgen.pipeline.accepted_motion), which seeds each pair's guess and jump
+check, and through the pair before them, whose registration the three-frame
+mask uses (the same state decides it). A piece that starts inside a shard cannot know that state before
 the pieces ahead of it are done, so it labels WARMUP_PAIRS pairs before its
 range from no state, and reports the state it reached. The driver, walking the
 shard's pieces in order, knows the true state: when the two are equal (bit for
 bit), every pair of the piece is what one pass over the shard would give, as
 the labelling is deterministic with one thread; when they differ (a warm-up
 pair rejected by the gate, or PnP failed on it), the piece is labelled again
-from the true state. Either way the shard's records are those of one pass.
+with one warm-up pair from that pair's true state. Either way the shard's records are those of one pass.
 """
 
 from __future__ import annotations
@@ -70,6 +71,7 @@ class ShardAssembly:
     _results: dict[int, PieceResult] = field(default_factory=dict)
     _accepted: list[PieceResult] = field(default_factory=list)
     _state: np.ndarray | None = None  # the shard's motion state after the accepted pieces
+    _state_before_last: np.ndarray | None = None  # ... and before their last pair
     redone: int = 0
 
     @property
@@ -89,8 +91,12 @@ class ShardAssembly:
                     "%s pairs %d-%d: the warm-up did not reach the shard's motion state; labelling them again from it",
                     self.shard.name, piece.first, piece.last,
                 )  # fmt: skip
-                return [PieceJob(self.shard, piece.first, piece.last, previous_T=self._state, redo=True)]
+                # one warm-up pair from its exact state: the three-frame mask of the first pair needs
+                # the pair before it as one pass registers it (labelgen.pipeline.label_sequence)
+                redo = PieceJob(self.shard, piece.first, piece.last, 1, self._state_before_last, redo=True)
+                return [redo]
             for record in result.records:
+                self._state_before_last = self._state
                 self._state = accepted_motion(self._state, record)
             self._accepted.append(result)
         return []
@@ -101,7 +107,7 @@ class ShardAssembly:
         if len(self._accepted) == 1 and self._accepted[0].payload is not None:
             return self._accepted[0]
         records = [r for piece in self._accepted for r in piece.records]
-        epes = [e for piece in self._accepted for e in piece.epes]
+        truth = [e for piece in self._accepted for e in piece.truth]
         info = replace(self._accepted[0].info, last=self.shard.last, records=len(records))
         whole = PieceJob(self.shard, self.shard.first, self.shard.last)
-        return PieceResult(whole, None, info, records, epes, stats=shard_stats(*self._accepted))
+        return PieceResult(whole, None, info, records, truth, stats=shard_stats(*self._accepted))

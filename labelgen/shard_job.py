@@ -24,6 +24,7 @@ from labelgen.core import se3
 from labelgen.core.configtree import to_dict
 from labelgen.core.geometry import relative_pose
 from labelgen.errors import LabelgenError
+from labelgen.flow_truth import FlowScore, label_truth, score_labels
 from labelgen.pipeline import PairResult, accepted_motion, label_sequence
 from labelgen.readers import open_sequence
 from labelgen.readers.base import ImuSamples, StereoFrame
@@ -102,6 +103,7 @@ class ShardStats:
     gt_se3: list[list[float] | None] = field(default_factory=list)  # per pair, ground truth
     epe_sum: float = 0.0
     epe_pairs: int = 0
+    truth: dict = field(default_factory=dict)  # labelgen.flow_truth.FlowScore counts, empty without truth
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -110,7 +112,7 @@ class ShardStats:
     def from_dict(cls, data: dict) -> ShardStats:
         return cls(**data)
 
-    def add(self, record: PairLabel, epe: float | None) -> None:
+    def add(self, record: PairLabel, epe: float | None, score: FlowScore | None = None) -> None:
         self.pairs += 1
         if not record.valid_pair:
             key = (record.reject_reason or "rejected").split(" ")[0:2]
@@ -124,13 +126,23 @@ class ShardStats:
         if epe is not None and np.isfinite(epe):
             self.epe_sum += epe
             self.epe_pairs += 1
+        if score is not None:
+            self.truth = FlowScore(**self.truth).add(score).to_dict()
 
 
-def _flow_epe(reader, prev: StereoFrame, res: PairResult) -> float | None:
-    """Static-pixel EPE against exact synthetic flow at the training resolution (None without truth)."""
+def _against_truth(reader, prev: StereoFrame, cur: StereoFrame, res: PairResult) -> tuple:
+    """(static-pixel EPE, FlowScore) of the labels against exact synthetic flow at the training
+    resolution; (None, None) without truth."""
     if not isinstance(reader, SyntheticReader):
-        return None
+        return None, None
     gt = reader.truth(prev.index)
+    T_gt = relative_pose(prev.T_world_cam, cur.T_world_cam)
+    truth = label_truth(gt.depth, gt.flow, gt.dynamic, prev.K, T_gt, (res.flow.shape[1], res.flow.shape[0]))
+    return _flow_epe(gt, res), score_labels(res.flow, res.valid & res.valid_pair, truth)
+
+
+def _flow_epe(gt, res: PairResult) -> float | None:
+    """Static-pixel EPE against exact synthetic flow at the training resolution."""
     static = np.isfinite(gt.depth) & ~gt.dynamic & np.isfinite(gt.flow).all(-1)
     g_flow, g_valid, _ = resize_labels(np.nan_to_num(gt.flow), static, gt.dynamic, res.flow.shape[1], res.flow.shape[0])
     both = g_valid & res.valid
@@ -196,15 +208,16 @@ class PieceResult:
 
     start_state: the accepted motion (4, 4) before pair first as this piece's own chain reached it
     (None: none). A whole shard comes back encoded: payload holds the shard's bytes and stats its
-    figures; any other piece brings its records, their flow EPE (None without truth) and the shard
-    metadata of its range. code_version: the labelgen version of the process that labelled it.
+    figures; any other piece brings its records, their (flow EPE, FlowScore) against synthetic truth
+    ((None, None) without it) and the shard metadata of its range. code_version: the labelgen
+    version of the process that labelled it.
     """
 
     piece: PieceJob
     start_state: np.ndarray | None
     info: ShardInfo
     records: list[PairLabel] = field(default_factory=list)
-    epes: list[float | None] = field(default_factory=list)
+    truth: list[tuple[float | None, FlowScore | None]] = field(default_factory=list)
     payload: bytes | None = None
     stats: ShardStats | None = None
     code_version: str = __version__
@@ -215,7 +228,7 @@ def label_piece(piece: PieceJob, cfg: RunConfig, tick=None) -> PieceResult:
     job = piece.shard
     reader = open_sequence(job.dataset, job.root, job.sequence, **job.reader_options, colour=cfg.colour)
     start = piece.first - 1 - piece.warmup
-    state, start_state, records, epes = piece.previous_T, None, [], []
+    state, start_state, records, truth = piece.previous_T, None, [], []
     for prev, cur, res in label_sequence(reader, cfg.labels, start=start, stop=piece.last + 1, previous_T=state):
         if cur.index == piece.first:
             start_state = state
@@ -223,14 +236,14 @@ def label_piece(piece: PieceJob, cfg: RunConfig, tick=None) -> PieceResult:
         if cur.index < piece.first:  # a warm-up pair
             continue
         records.append(to_record(prev, cur, res, cfg))
-        epes.append(_flow_epe(reader, prev, res))
+        truth.append(_against_truth(reader, prev, cur, res))
         if tick is not None:
             tick()
     info = shard_info(reader, cfg, piece.first, piece.last, len(records))
-    result = PieceResult(piece, start_state, info, records, epes)
+    result = PieceResult(piece, start_state, info, records, truth)
     if piece.whole_shard:
         result.payload, result.stats = encode_shard(records, info, cfg.format, cfg.image_codec), shard_stats(result)
-        result.records, result.epes = [], []
+        result.records, result.truth = [], []
     return result
 
 
@@ -238,8 +251,8 @@ def shard_stats(*pieces: PieceResult) -> ShardStats:
     """The figures of a shard from the records of its pieces, added in pair order."""
     stats = ShardStats()
     for piece in pieces:
-        for record, epe in zip(piece.records, piece.epes, strict=True):
-            stats.add(record, epe)
+        for record, truth in zip(piece.records, piece.truth, strict=True):
+            stats.add(record, *truth)
     return stats
 
 

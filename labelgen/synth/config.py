@@ -12,6 +12,7 @@ from labelgen.errors import ConfigError
 LAYOUTS = ("kitti", "kitti-raw", "euroc")
 RAW_RATE_HZ = 1.0 / 0.10315  # mean image step of the KITTI raw sync folders (2011_09_26_drive_0001: 103.15 ms)
 SCENES = ("street", "highway")
+MOVERS = ("default", "hard")
 
 
 @dataclass(frozen=True)
@@ -32,6 +33,7 @@ class SynthConfig:
     trajectory: str = "car"  # 'car', 'handheld', or a KITTI pose file to follow
     speed: float = 10.0  # m/s for 'car'
     moving: int = 3  # independently moving objects
+    movers: str = "default"  # 'hard' adds movers that challenge the dynamic mask (labelgen.synth.street/room)
     seed: int = 0
     imu_noise: bool = True
     image_noise: float = 1.0  # grey levels, std
@@ -92,6 +94,8 @@ class SynthConfig:
                 self.layout != "euroc" or self.scene == "street",
                 "the euroc layout renders a room; scene must be 'street'",
             ),
+            (self.movers in MOVERS, f"movers: expected one of {', '.join(MOVERS)}, found '{self.movers}'"),
+            (self.movers == "default" or self.scene == "street", "movers 'hard' needs the street (or the room)"),
         ]
         return [message for ok, message in checks if not ok]
 
