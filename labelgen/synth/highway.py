@@ -13,7 +13,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from labelgen.core.geometry import make_T
-from labelgen.synth.scene import MeshBuilder, MovingObject, Path, Scene, box, car_mesh
+from labelgen.synth.scene import MeshBuilder, MovingObject, Path, Scene, box, car_mesh, local_mesh
 from labelgen.synth.street import _ribbon
 
 # Lateral offsets in metres, left of the camera path positive. The camera drives in the rightmost lane.
@@ -101,9 +101,7 @@ def _traffic(path: Path, n: int, speed: float, rng: np.random.Generator, next_id
     movers = []
     for k in range(n):
         oncoming = k % 2 == 1
-        local = MeshBuilder()
-        car_mesh(local, np.eye(4), "car" if k % 3 else "car_b", next_id + k)
-        vertices, triangles, material, _ = local.arrays()
+        vertices, triangles, material = local_mesh(car_mesh, "car" if k % 3 else "car_b", next_id + k)
         if oncoming:
             rel, phase = 2.0 * speed, rng.uniform(0.0, 230.0)
             lateral = FAR_ROAD[0] + LANE * (0.5 + rng.integers(0, 3))

@@ -131,6 +131,14 @@ def car_mesh(builder: MeshBuilder, T: np.ndarray, paint: str, object_id: int) ->
         builder.add(v, f, material, object_id)
 
 
+def local_mesh(make, paint: str, object_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(vertices, triangles, material) of a moving object's mesh in its own frame; make: car_mesh or truck_mesh."""
+    local = MeshBuilder()
+    make(local, np.eye(4), paint, object_id)
+    vertices, triangles, material, _ = local.arrays()
+    return vertices, triangles, material
+
+
 def truck_mesh(builder: MeshBuilder, T: np.ndarray, paint: str, object_id: int) -> None:
     """A truck (box body, cabin, dark chassis) about 11.6 x 2.5 x 3.4 m in frame T (x forward)."""
     for size, at, material in (

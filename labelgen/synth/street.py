@@ -7,7 +7,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from labelgen.core.geometry import make_T
-from labelgen.synth.scene import MeshBuilder, MovingObject, Path, Scene, box, car_mesh, truck_mesh
+from labelgen.synth.scene import MeshBuilder, MovingObject, Path, Scene, box, car_mesh, local_mesh, truck_mesh
 
 ROAD_HALF = 6.0  # m, road from -6 to +6 around the camera path
 CURB = 0.15  # m, sidewalk height
@@ -103,9 +103,7 @@ def _moving_cars(path: Path, n: int, speed: float, rng: np.random.Generator, nex
     movers = []
     for k in range(n):
         oncoming = k % 2 == 1
-        local = MeshBuilder()
-        car_mesh(local, np.eye(4), "car" if k % 3 else "car_b", next_id + k)
-        vertices, triangles, material, _ = local.arrays()
+        vertices, triangles, material = local_mesh(car_mesh, "car" if k % 3 else "car_b", next_id + k)
         if oncoming:
             rel, phase = speed * rng.uniform(1.6, 2.0), rng.uniform(0.0, 125.0)
 
@@ -125,13 +123,6 @@ def _moving_cars(path: Path, n: int, speed: float, rng: np.random.Generator, nex
     return movers
 
 
-def _local_mesh(make, paint: str, object_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    local = MeshBuilder()
-    make(local, np.eye(4), paint, object_id)
-    vertices, triangles, material, _ = local.arrays()
-    return vertices, triangles, material
-
-
 def _hard_movers(path: Path, next_id: int) -> tuple[list[MovingObject], dict[int, str]]:
     """Movers that a dynamic mask finds hard, placed relative to the camera so that any sequence shows them:
     a truck in the right lane 12-28 m ahead (at its nearest its side fills about a quarter of the image;
@@ -139,12 +130,12 @@ def _hard_movers(path: Path, next_id: int) -> tuple[list[MovingObject], dict[int
     car that drives out of a side street, stops at the road's edge, then crosses in front of the camera
     (again every 70 m, out of view when it jumps), and a car in the camera's lane that drops back from
     25 m to 7 m towards the camera and pulls away again."""
-    truck = _local_mesh(truck_mesh, "facade_b", next_id)
+    truck = local_mesh(truck_mesh, "facade_b", next_id)
 
     def truck_pose(t: float) -> np.ndarray:
         return path.frame(path.camera_arc(t) + 20.0 + 8.0 * np.sin(0.12 * t - np.pi / 2 - 0.06), -3.1)
 
-    crossing = _local_mesh(car_mesh, "car", next_id + 1)
+    crossing = local_mesh(car_mesh, "car", next_id + 1)
     turn = make_T(np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), np.zeros(3))  # faces left
 
     def crossing_pose(t: float) -> np.ndarray:
@@ -153,7 +144,7 @@ def _hard_movers(path: Path, next_id: int) -> tuple[list[MovingObject], dict[int
         lateral = np.interp(at - arc, [6.0, 18.0, 30.0, 45.0], [16.0, -5.0, -5.0, -16.0])
         return path.frame(at, float(lateral)) @ turn
 
-    ahead = _local_mesh(car_mesh, "car_b", next_id + 2)
+    ahead = local_mesh(car_mesh, "car_b", next_id + 2)
 
     def ahead_pose(t: float) -> np.ndarray:
         return path.frame(path.camera_arc(t) + 16.0 + 9.0 * np.sin(0.25 * t + np.pi - 0.125), 0.0)
