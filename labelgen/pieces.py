@@ -72,7 +72,6 @@ class ShardAssembly:
     _accepted: list[PieceResult] = field(default_factory=list)
     _state: np.ndarray | None = None  # the shard's motion state after the accepted pieces
     _state_before_last: np.ndarray | None = None  # ... and before their last pair
-    redone: int = 0
 
     @property
     def done(self) -> bool:
@@ -86,7 +85,6 @@ class ShardAssembly:
             if result is None:
                 return []
             if not same_state(result.start_state, self._state):
-                self.redone += 1
                 log.debug(
                     "%s pairs %d-%d: the warm-up did not reach the shard's motion state; labelling them again from it",
                     self.shard.name, piece.first, piece.last,

@@ -18,6 +18,7 @@ unfinished ones, and return a :class:`RunSummary`.
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import json
 import logging
 import os
@@ -198,8 +199,8 @@ def run_jobs(
             "config_hash": digest,
             "code_version": __version__,
             "records": result.stats.pairs,
-            "bytes": job.path.stat().st_size,
-            "sha256": file_digest(job.path),
+            "bytes": len(payload),
+            "sha256": hashlib.sha256(payload).hexdigest(),
             "sequence": job.sequence,
             "first": job.first,
             "last": job.last,

@@ -130,14 +130,14 @@ class ShardStats:
             self.truth = FlowScore(**self.truth).add(score).to_dict()
 
 
-def _against_truth(reader, prev: StereoFrame, cur: StereoFrame, res: PairResult) -> tuple:
+def _against_truth(reader, record: PairLabel, res: PairResult) -> tuple:
     """(static-pixel EPE, FlowScore) of the labels against exact synthetic flow at the training
     resolution; (None, None) without truth."""
     if not isinstance(reader, SyntheticReader):
         return None, None
-    gt = reader.truth(prev.index)
-    T_gt = relative_pose(prev.T_world_cam, cur.T_world_cam)
-    truth = label_truth(gt.depth, gt.flow, gt.dynamic, prev.K, T_gt, (res.flow.shape[1], res.flow.shape[0]))
+    gt = reader.truth(record.index_prev)
+    size = (res.flow.shape[1], res.flow.shape[0])
+    truth = label_truth(gt.depth, gt.flow, gt.dynamic, reader.K, record.gt_T_prev_cur, size)
     return _flow_epe(gt, res), score_labels(res.flow, res.valid & res.valid_pair, truth)
 
 
@@ -149,11 +149,13 @@ def _flow_epe(gt, res: PairResult) -> float | None:
     return float(np.linalg.norm(res.flow - g_flow, axis=-1)[both].mean()) if both.any() else None
 
 
-def start_pose(reader, index: int) -> list | None:
-    """Ground-truth pose of frame `index` in the camera frame of the sequence's frame 0 (ShardInfo.start_pose),
+def start_pose(reader, frame: StereoFrame) -> list | None:
+    """Ground-truth pose of a loaded frame in the camera frame of the sequence's frame 0 (ShardInfo.start_pose),
     None when either frame has no ground truth."""
-    origin, frame = reader[0].T_world_cam, reader[index].T_world_cam
-    return None if origin is None or frame is None else relative_pose(origin, frame).tolist()
+    if frame.T_world_cam is None:
+        return None
+    origin = frame.T_world_cam if frame.index == 0 else reader[0].T_world_cam
+    return None if origin is None else relative_pose(origin, frame.T_world_cam).tolist()
 
 
 @dataclass(frozen=True)
@@ -228,18 +230,21 @@ def label_piece(piece: PieceJob, cfg: RunConfig, tick=None) -> PieceResult:
     job = piece.shard
     reader = open_sequence(job.dataset, job.root, job.sequence, **job.reader_options, colour=cfg.colour)
     start = piece.first - 1 - piece.warmup
-    state, start_state, records, truth = piece.previous_T, None, [], []
+    state, start_state, records, truth, pose = piece.previous_T, None, [], [], None
     for prev, cur, res in label_sequence(reader, cfg.labels, start=start, stop=piece.last + 1, previous_T=state):
         if cur.index == piece.first:
             start_state = state
+            if piece.first == job.first:  # only the shard's first piece gives the shard's metadata
+                pose = start_pose(reader, prev)
         state = accepted_motion(state, res)
         if cur.index < piece.first:  # a warm-up pair
             continue
-        records.append(to_record(prev, cur, res, cfg))
-        truth.append(_against_truth(reader, prev, cur, res))
-        if tick is not None:
+        record = to_record(prev, cur, res, cfg)
+        records.append(record)
+        truth.append(_against_truth(reader, record, res))
+        if tick is not None and not piece.redo:  # a redone piece's pairs were counted the first time
             tick()
-    info = shard_info(reader, cfg, piece.first, piece.last, len(records))
+    info = shard_info(reader, cfg, piece.first, piece.last, len(records), pose)
     result = PieceResult(piece, start_state, info, records, truth)
     if piece.whole_shard:
         result.payload, result.stats = encode_shard(records, info, cfg.format, cfg.image_codec), shard_stats(result)
@@ -256,8 +261,8 @@ def shard_stats(*pieces: PieceResult) -> ShardStats:
     return stats
 
 
-def shard_info(reader, cfg: RunConfig, first: int, last: int, records: int) -> ShardInfo:
-    """The metadata of a shard of pairs first..last of the reader's sequence."""
+def shard_info(reader, cfg: RunConfig, first: int, last: int, records: int, pose: list | None) -> ShardInfo:
+    """The metadata of a shard of pairs first..last of the reader's sequence; pose: its start_pose."""
     size = reader.image_size
     train = (cfg.labels.flow.width, cfg.labels.flow.height)
     return ShardInfo(
@@ -276,7 +281,7 @@ def shard_info(reader, cfg: RunConfig, first: int, last: int, records: int) -> S
         last=last,
         records=records,
         format=cfg.format,
-        start_pose=start_pose(reader, first - 1),
+        start_pose=pose,
     )
 
 

@@ -50,7 +50,7 @@ class InlinePool:
         if not self._todo:
             return []
         piece = self._todo.pop(0)
-        return [label_piece(piece, self._cfg, tick=None if piece.redo else lambda: self._on_pairs(1))]
+        return [label_piece(piece, self._cfg, tick=lambda: self._on_pairs(1))]
 
 
 _TICKS: mp.Queue | None = None
@@ -63,7 +63,7 @@ def _init_worker(ticks: mp.Queue) -> None:
 
 
 def _label_in_worker(piece: PieceJob, cfg: RunConfig) -> PieceResult:
-    return label_piece(piece, cfg, tick=None if piece.redo else lambda: _TICKS.put(1))
+    return label_piece(piece, cfg, tick=lambda: _TICKS.put(1))
 
 
 class ProcessPool:
@@ -127,7 +127,9 @@ class ProcessPool:
     def _label_here(self, piece: PieceJob) -> Future:
         """Label piece on a daemon thread of this process (an interrupted run need not wait for it)."""
         future: Future = Future()
-        tick = None if piece.redo else lambda: self._local_ticks.put(1)
+
+        def tick() -> None:
+            self._local_ticks.put(1)
 
         def run() -> None:
             try:

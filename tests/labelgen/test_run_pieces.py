@@ -93,7 +93,7 @@ class LastFirstPool(InlinePool):
         if not self._todo:
             return []
         piece = self._todo.pop()
-        return [label_piece(piece, self._cfg, tick=None if piece.redo else lambda: self._on_pairs(1))]
+        return [label_piece(piece, self._cfg, tick=lambda: self._on_pairs(1))]
 
 
 @pytest.mark.parametrize(("overrides", "redone"), [({}, None), (STUCK, 2)])
