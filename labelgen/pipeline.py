@@ -123,28 +123,39 @@ def label_pair(
     """Stereo-se3, 3D flow, dynamic mask and 2D flow of one pair (paper Sec. III-A).
 
     before: frame t-2 and the pose (4, 4) of camera t-1 in camera t-2, for the three-frame mask."""
-    rc, timer = cfg.registration, StepTimer(dict(geo_cur.seconds))
+    timer = StepTimer(dict(geo_cur.seconds))
     with timer("registration"):
-        # initial guess of T_prev_cur: identity, constant velocity, integrated gyro or PnP
-        near = cfg.depth_band(cur.dataset).d_max
-        pnp = (
-            PnpInputs(prev.left, cur.left, geo_prev.depth, cur.K, near, rc.guided_below) if rc.guess == "pnp" else None
-        )
-        guess = make_guess(rc.guess, previous_T, cur.imu, cur.T_cam_imu, pnp)
-        # ICP of the current in-band cloud onto the previous one (eqs. 3-4); by default only where
-        # PnP found no solution (registration.icp: ICP shrinks small steps on stereo clouds)
-        refine = rc.icp == "always" or guess.pnp is None
-        reg = register(geo_prev.cloud, geo_cur.cloud, guess.T, rc, refine=refine)
-        # quality gate: fitness, inlier RMSE and count, jump against the previous pair, gyro rotation,
-        # and whether the PnP guess had enough near inliers to fix the step's length
-        gyro = gyro_rotation(cur.imu, cur.T_cam_imu)
-        valid_pair, reason = quality_gate(reg, rc, previous_T, gyro, guess)
+        reg, valid_pair, reason = register_pair(prev, cur, geo_prev, geo_cur, previous_T, cfg)
     with timer("flow"):
         # 3D flow and dynamic mask (eq. 6), projected 2D flow at the training resolution (eq. 7)
         size = (geo_prev.depth.shape[1], geo_prev.depth.shape[0])
         a, b = GridFrame(geo_prev.points, prev.left), GridFrame(geo_cur.points, cur.left)
         labels = flow_labels(a, geo_prev.grid_depth, b, reg.T_prev_cur, cur.K, cur.baseline, size, cfg.flow, before)
     return PairResult(prev.index, cur.index, reg, se3.log(reg.T_prev_cur), valid_pair, reason, labels, timer.seconds)
+
+
+def register_pair(
+    prev: StereoFrame,
+    cur: StereoFrame,
+    geo_prev: FrameGeometry,
+    geo_cur: FrameGeometry,
+    previous_T: np.ndarray | None,
+    cfg: LabelConfig,
+) -> tuple[RegistrationResult, bool, str | None]:
+    """Stereo-se3 of one pair and the quality gate's verdict: (registration, valid, reason)."""
+    rc = cfg.registration
+    # initial guess of T_prev_cur: identity, constant velocity, integrated gyro or PnP
+    near = cfg.depth_band(cur.dataset).d_max
+    pnp = PnpInputs(prev.left, cur.left, geo_prev.depth, cur.K, near, rc.guided_below) if rc.guess == "pnp" else None
+    guess = make_guess(rc.guess, previous_T, cur.imu, cur.T_cam_imu, pnp)
+    # ICP of the current in-band cloud onto the previous one (eqs. 3-4); by default only where
+    # PnP found no solution (registration.icp: ICP shrinks small steps on stereo clouds)
+    refine = rc.icp == "always" or guess.pnp is None
+    reg = register(geo_prev.cloud, geo_cur.cloud, guess.T, rc, refine=refine)
+    # quality gate: fitness, inlier RMSE and count, jump against the previous pair, gyro rotation,
+    # and whether the PnP guess had enough near inliers to fix the step's length
+    valid_pair, reason = quality_gate(reg, rc, previous_T, gyro_rotation(cur.imu, cur.T_cam_imu), guess)
+    return reg, valid_pair, reason
 
 
 class StepTimer:
@@ -209,5 +220,5 @@ def _earlier(reader: SequenceReader, start: int, first: StereoFrame, geo_first: 
         return None
     frame = reader[start - 1]
     geo = frame_geometry(frame, cfg)
-    res = label_pair(frame, first, geo, geo_first, None, cfg)
-    return (GridFrame(geo.points, frame.left), res.T_prev_cur) if res.valid_pair else None
+    reg, valid_pair, _ = register_pair(frame, first, geo, geo_first, None, cfg)  # its flow labels are not needed
+    return (GridFrame(geo.points, frame.left), reg.T_prev_cur) if valid_pair else None

@@ -280,7 +280,7 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
         if step % ckpt_every == 0 or step in (total, stop):
             save(out / "last.pt", config, core, optimizer, scheduler, scaler, step, best, ctx, streams, **extra)
     final = {f"train_{k}": v for k, v in last_terms.items()} | {f"val_{k}": v for k, v in last_val.items()}
-    run_log.finish(config.to_dict(), step, final | {"best_val_total": best})
+    run_log.finish(step, final | {"best_val_total": best})
     run_log.close()
     if not math.isfinite(best) and ctx.main and step == total:
         log.warning(

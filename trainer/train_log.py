@@ -25,7 +25,7 @@ class RunLog:
     """out/config.json once; out/metrics.csv (step, split, name, value rows) and out/tb/ event files."""
 
     def __init__(self, out: Path, config: dict, enabled: bool = True) -> None:
-        self.enabled = enabled
+        self.enabled, self._config = enabled, config
         if not enabled:
             return
         from torch.utils.tensorboard import SummaryWriter
@@ -56,14 +56,14 @@ class RunLog:
             shown += f", ETA {format_eta(eta_s)}"
         log.info("step %s %s: %s", step if total is None else f"{step}/{total}", split, shown)
 
-    def finish(self, config: dict, step: int, final: dict[str, float]) -> None:
+    def finish(self, step: int, final: dict[str, float]) -> None:
         """The flattened config as hparams with the final metrics (``final/<name>``), also as scalars at step."""
         if not self.enabled:
             return
         from torch.utils.tensorboard.summary import hparams
 
         metrics = {f"final/{k}": float(v) for k, v in final.items() if math.isfinite(v)}
-        for summary in hparams(flatten_config(config), metrics):
+        for summary in hparams(flatten_config(self._config), metrics):
             self._tb.file_writer.add_summary(summary)
         for tag, value in metrics.items():
             self._tb.add_scalar(tag, value, step)

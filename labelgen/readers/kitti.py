@@ -148,27 +148,11 @@ class KittiReader:
 
     def __getitem__(self, index: int) -> StereoFrame:
         i = check_index(index, len(self), f"KITTI {self.sequence}")
-        name = f"{i:06d}.png"
-        left, right = load_stereo_pair(self.image_dirs[0] / name, self.image_dirs[1] / name, self.colour)
-        return StereoFrame(
-            dataset=self.dataset,
-            sequence=self.sequence,
-            index=i,
-            t_ns=int(self.times_ns[i]),
-            left=left,
-            right=right,
-            K=self.K,
-            baseline=self.baseline,
-            T_cam_imu=self.T_cam_imu,
-            imu=None if self._imu is None else self._imu.interval(i),
-            T_world_cam=None if self.poses is None else self.poses[i],
-        )
+        imu = None if self._imu is None else self._imu.interval(i)
+        return stereo_frame(self, i, f"{i:06d}.png", imu, None if self.poses is None else self.poses[i])
 
     def _check_image_dirs(self) -> None:
-        for d in self.image_dirs:
-            if not d.is_dir():
-                kind = "colour" if self.colour else "grey"
-                raise DatasetError(f"image folder for the {kind} pair is missing", d)
+        check_image_dirs(self.image_dirs, self.colour)
 
     def _check_frame_count(self) -> None:
         """times.txt must give one time per left image (a short one would silently drop frames)."""
@@ -215,3 +199,30 @@ class KittiReader:
             return None
         entry = load_mapping(Path(raw_root)).get(self.sequence)
         return None if entry is None else raw_T_cam_imu(Path(raw_root), entry[0][:10])
+
+
+def check_image_dirs(dirs, colour: bool) -> None:
+    """Each image folder of the pair exists; DatasetError naming the missing one."""
+    for d in dirs:
+        if not d.is_dir():
+            kind = "colour" if colour else "grey"
+            raise DatasetError(f"image folder for the {kind} pair is missing", d)
+
+
+def stereo_frame(reader, i: int, name: str, imu, T_world_cam) -> StereoFrame:
+    """Frame i of a KITTI-layout reader (image_dirs, colour, K, baseline, T_cam_imu, times_ns): the pair
+    of PNGs called name, with the given IMU interval and ground-truth pose."""
+    left, right = load_stereo_pair(reader.image_dirs[0] / name, reader.image_dirs[1] / name, reader.colour)
+    return StereoFrame(
+        dataset=reader.dataset,
+        sequence=reader.sequence,
+        index=i,
+        t_ns=int(reader.times_ns[i]),
+        left=left,
+        right=right,
+        K=reader.K,
+        baseline=reader.baseline,
+        T_cam_imu=reader.T_cam_imu,
+        imu=imu,
+        T_world_cam=T_world_cam,
+    )

@@ -26,8 +26,8 @@ from scipy.spatial.transform import Rotation
 
 from labelgen.core.geometry import interpolate_poses, inv_T, make_T
 from labelgen.errors import CalibrationError, DatasetError
-from labelgen.readers.base import StereoFrame, check_index, load_image, load_stereo_pair
-from labelgen.readers.kitti import CAMERAS, camera_offset
+from labelgen.readers.base import StereoFrame, check_index, load_image
+from labelgen.readers.kitti import CAMERAS, camera_offset, check_image_dirs, stereo_frame
 from labelgen.readers.kitti_calib import raw_T_cam_imu, rectified_projection, rectified_size
 from labelgen.readers.kitti_raw import OxtsImu, parse_kitti_timestamps, read_oxts, read_oxts_table, repair_oxts
 
@@ -161,10 +161,7 @@ class KittiDriveReader:
 
     def _init_frames(self) -> None:
         dirs = [self.folder / f"image_0{i}" for i in self.cameras]
-        for d in dirs:
-            if not d.is_dir():
-                kind = "colour" if self.colour else "grey"
-                raise DatasetError(f"image folder for the {kind} pair is missing", d)
+        check_image_dirs(dirs, self.colour)
         self.times_ns = read_frame_stamps(dirs[0])
         n_right = len(read_frame_stamps(dirs[1]))
         if n_right != len(self.times_ns):
@@ -243,18 +240,5 @@ class KittiDriveReader:
 
     def __getitem__(self, index: int) -> StereoFrame:
         i = check_index(index, len(self), f"KITTI raw {self.sequence}")
-        name = f"{i:010d}.png"
-        left, right = load_stereo_pair(self.image_dirs[0] / name, self.image_dirs[1] / name, self.colour)
-        return StereoFrame(
-            dataset=self.dataset,
-            sequence=self.sequence,
-            index=i,
-            t_ns=int(self.times_ns[i]),
-            left=left,
-            right=right,
-            K=self.K,
-            baseline=self.baseline,
-            T_cam_imu=self.T_cam_imu,
-            imu=self._imu.interval(i),
-            T_world_cam=self.T_world_cam[i].copy() if self._gt_valid[i] else None,
-        )
+        pose = self.T_world_cam[i].copy() if self._gt_valid[i] else None
+        return stereo_frame(self, i, f"{i:010d}.png", self._imu.interval(i), pose)

@@ -211,11 +211,7 @@ def dynamic_mask(forward: Consistency, backward: Consistency, cfg: FlowConfig) -
     target = forward.target.reshape(-1)
     occluded = forward.nearer.reshape(-1) & (target >= 0) & static_b[np.maximum(target, 0)]
     mask = (np.isfinite(forward.score) & (forward.score > cfg.dynamic_sigmas)).reshape(-1) & ~occluded
-    mask = mask.reshape(forward.score.shape).astype(np.uint8)
-    if cfg.open_px > 0:
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.open_px + 1, 2 * cfg.open_px + 1))
-        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel)
-    return mask.astype(bool)
+    return movers.opening(mask.reshape(forward.score.shape), cfg.open_px)
 
 
 def resize_labels(
