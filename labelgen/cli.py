@@ -20,7 +20,7 @@ from labelgen.cli_options import (
     label_overrides,
     synth_options,
 )
-from labelgen.console import Progress, VerbosityGroup
+from labelgen.console import Progress, VerbosityGroup, pose_format_option
 from labelgen.errors import LabelgenError
 
 
@@ -143,7 +143,7 @@ def _label(dataset: str, root: Path, reader_options: dict, options: dict) -> Non
 
 def _raw_root(raw_root: Path | None, imu_mat_dir: Path | None) -> Path | None:
     """--raw-root, or the KITTI raw root of datasets/README.md where that folder exists (and no --imu-mat-dir)."""
-    default = DATA_ROOTS["kitti_raw"][0]
+    default = DATA_ROOTS["kitti-raw"][0]
     return default if raw_root is None and imu_mat_dir is None and default.is_dir() else raw_root
 
 
@@ -304,14 +304,7 @@ def verify(path: Path) -> None:
 @click.argument("path", type=click.Path(path_type=Path))
 @click.option("--seq", "sequence", default=None, help="Sequence (needed when the folder has several).")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Output pose file.")
-@click.option(
-    "--format",
-    "fmt",
-    type=click.Choice(["kitti", "tum"]),
-    default="kitti",
-    show_default=True,
-    help="KITTI (12 numbers per line, one pose per frame) or TUM (timestamp tx ty tz qx qy qz qw).",
-)
+@pose_format_option("KITTI (12 numbers per line, one pose per frame) or TUM (timestamp tx ty tz qx qy qz qw).")
 @click.option("--tum", is_flag=True, hidden=True, help="Deprecated: --format tum.")
 @friendly
 def export_poses(path: Path, sequence: str | None, out: Path, fmt: str, tum: bool) -> None:
@@ -321,9 +314,8 @@ def export_poses(path: Path, sequence: str | None, out: Path, fmt: str, tum: boo
     if tum:
         click.echo("warning: --tum is deprecated; use --format tum", err=True)
         fmt = "tum"
-    tum = fmt == "tum"
-    n = look.export_poses(path, sequence, out, tum)
-    click.echo(f"wrote {n} poses to {out} ({'TUM' if tum else 'KITTI'} format)")
+    n = look.export_poses(path, sequence, out, fmt == "tum")
+    click.echo(f"wrote {n} poses to {out} ({fmt.upper()} format)")
 
 
 if __name__ == "__main__":

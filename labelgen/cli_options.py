@@ -45,7 +45,6 @@ def available_cores() -> int:
 # what goes there, and the README section that shows its layout.
 DATA_ROOTS = {
     "kitti": (Path("datasets/kitti"), "the KITTI odometry data (sequences/, poses/)", "KITTI odometry"),
-    "kitti_raw": (Path("datasets/kitti_raw"), "the KITTI raw drives (<date>/...)", "KITTI raw, for the IMU"),
     "kitti-raw": (
         Path("datasets/kitti_raw"),
         "the KITTI raw drives (<date>/<date>_drive_NNNN_sync/)",
@@ -75,6 +74,18 @@ def _apply(options: list, fn):
     for option in reversed(options):
         fn = option(fn)
     return fn
+
+
+def workers_option(more: str = ""):
+    """-j/--workers of labelgen, defaulting to the cores this process may use."""
+    return click.option(
+        "-j",
+        "--workers",
+        type=click.IntRange(min=1),
+        default=available_cores(),
+        show_default=True,
+        help="Worker processes (default: the cores this process may use)" + (f"; {more}." if more else "."),
+    )
 
 
 def synth_options(fn):
@@ -136,14 +147,7 @@ def synth_options(fn):
             help="White noise and bias random walk (EuRoC imu0 densities) or a perfect IMU.",
         ),
         click.option("--image-noise", type=float, default=None, help="Image noise std in grey levels (default 1)."),
-        click.option(
-            "-j",
-            "--workers",
-            type=click.IntRange(min=1),
-            default=available_cores(),
-            show_default=True,
-            help="Worker processes (default: the cores this process may use); the output is identical for any number.",
-        ),
+        workers_option("the output is identical for any number"),
         click.option("--force", is_flag=True, help="Render even when OUT already holds a sequence with this config."),
         click.option(
             "--colour/--grey",
@@ -176,7 +180,7 @@ def label_options(fn=None, *, seq_example: str = "'00-08' or '00,02,05-07'", sel
     """
     if fn is None:
         return functools.partial(label_options, seq_example=seq_example, selection=selection, what=what)
-    shown = LABEL_DEFAULTS
+    shown = LABEL_DEFAULTS  # (keeps the option lines short)
     options = [
         click.option(
             "--out",
@@ -186,14 +190,7 @@ def label_options(fn=None, *, seq_example: str = "'00-08' or '00,02,05-07'", sel
             help="Output folder of the shards (make train reads labels/kitti).",
         ),
         click.option(*selection, "selection", default=None, help=f"{what}, e.g. {seq_example}; default all."),
-        click.option(
-            "-j",
-            "--workers",
-            type=click.IntRange(min=1),
-            default=available_cores(),
-            show_default=True,
-            help="Worker processes (default: the cores this process may use).",
-        ),
+        workers_option(),
         click.option(
             "--config",
             "config_file",

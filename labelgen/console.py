@@ -20,6 +20,13 @@ QUIET_KEY = "deepvio.quiet"  # click context meta: -q given, so no progress eith
 DEVICE_HELP = "Torch device: auto (cuda where there is one, else cpu), cpu, cuda or cuda:N."
 
 
+def pose_format_option(help: str):
+    """--format kitti|tum (into fmt) of the commands that read or write pose files, in both programs."""
+    return click.option(
+        "--format", "fmt", type=click.Choice(["kitti", "tum"]), default="kitti", show_default=True, help=help
+    )
+
+
 def format_eta(seconds: float) -> str:
     """'56:13', '1:02:03' (tqdm's format); '?' before any rate is known."""
     from tqdm import tqdm

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import click
 
-from labelgen.console import DEVICE_HELP, Progress, VerbosityGroup
+from labelgen.console import DEVICE_HELP, Progress, VerbosityGroup, pose_format_option
 from trainer import __version__
 
 
@@ -47,14 +47,7 @@ def main() -> None:
 @main.command("metrics")
 @click.option("--gt", type=click.Path(path_type=Path), required=True, help="Ground-truth pose file.")
 @click.option("--est", type=click.Path(path_type=Path), required=True, help="Estimated pose file.")
-@click.option(
-    "--format",
-    "fmt",
-    type=click.Choice(["kitti", "tum"]),
-    default="kitti",
-    show_default=True,
-    help="Both files: KITTI (12 numbers per line, one pose per frame) or TUM (t x y z qx qy qz qw).",
-)
+@pose_format_option("Both files: KITTI (12 numbers per line, one pose per frame) or TUM (t x y z qx qy qz qw).")
 @click.option(
     "--align",
     type=click.Choice(["se3", "sim3", "none"]),
