@@ -123,20 +123,12 @@ def _score_flow(gt, res, K, T_gt, cfg: LabelConfig, rows: dict) -> None:
 
 def summary(name: str, ev: dict, kitti_metric: bool) -> dict:
     t, r = ev["t_err"] * 100, ev["r_err"]
-    s = {
-        "pairs": len(t),
-        "rejected": int((~ev["valid"]).sum()),
+    s = summary_quiet(ev) | {
         "t_med_cm": float(np.median(t)),
         "t_p95_cm": float(np.percentile(t, 95)),
         "r_med_deg": float(np.median(r)),
         "r_p95_deg": float(np.percentile(r, 95)),
         "step_m": float(np.median(ev["step"])),
-        "t_med_pct": float(np.median(t / (100 * ev["step"]))) * 100,
-        "t_p95_pct": float(np.percentile(t / (100 * ev["step"]), 95)) * 100,
-        "scale_med": float(np.median(ev["scale"])),
-        "scale_p05": float(np.percentile(ev["scale"], 5)),
-        "scale_p95": float(np.percentile(ev["scale"], 95)),
-        "reasons": ev["reasons"],
     }
     if kitti_metric:
         seg = kitti_segment_errors(ev["gt"], ev["est"])
@@ -220,6 +212,7 @@ def compare_scale_fixes(readers: dict, pairs: int) -> list[dict]:
 
 
 def summary_quiet(ev: dict) -> dict:
+    """Counts, the scale ratio and the error per step (% of it) of an evaluate() result."""
     step = ev["step"]
     return {
         "pairs": len(step),
