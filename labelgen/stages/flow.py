@@ -55,6 +55,9 @@ class FlowConfig:
     group_depth_step: float = 0.05  # relative depth step that separates regions
     group_sigmas: float = 1.5  # regions grow only over pixels with this much geometric residual,
     group_zncc: float = 0.9  # or correlating below this, or too untextured to check
+    confirm_hidden: bool = True  # a point a mover hides in one frame is dynamic only if no other frame sees it static
+    hidden_photo_px: int = 2  # nor does the photometric check count this close to where a mover hides it, grid px
+    group_unchecked: bool = True  # regions also grow over pixels that no other frame can check
     fill_holes: bool = True  # mask what the mask encloses (the untextured inside of a mover)
     dilate_px: int = 1  # final dilation of the dynamic mask, grid px
 
@@ -69,7 +72,7 @@ class FlowConfig:
                 "flow needs max_depth > 0, dynamic_sigmas > 0 and non-negative sigmas; found "
                 f"{self.max_depth}, {self.dynamic_sigmas}, {sigmas}"
             )
-        radii = (self.open_px, self.photo_open_px, self.dilate_px)
+        radii = (self.open_px, self.photo_open_px, self.hidden_photo_px, self.dilate_px)
         if self.stride < 1 or min(radii) < 0:
             out.append(f"flow needs stride >= 1 and open/dilate radii >= 0; found {self.stride}, {radii}")
         if not -1 <= self.photo_min_zncc <= 1 or self.photo_window < 3 or self.photo_window % 2 == 0:
@@ -214,6 +217,16 @@ def dynamic_mask(forward: Consistency, backward: Consistency, cfg: FlowConfig) -
     return movers.opening(mask.reshape(forward.score.shape), cfg.open_px)
 
 
+def hidden_by_mover(forward: Consistency, backward: Consistency, cfg: FlowConfig) -> np.ndarray:
+    """(h, w) bool over frame a: frame b measures something nearer than the moved point that is not
+    itself static (its backward score exceeds cfg.dynamic_sigmas): a mover hides the point in b, or the
+    point came closer; dynamic_mask counts these as dynamic. forward, backward as for dynamic_mask."""
+    static_b = (backward.score <= cfg.dynamic_sigmas).reshape(-1)
+    target = forward.target.reshape(-1)
+    hidden = forward.nearer.reshape(-1) & (target >= 0) & ~static_b[np.maximum(target, 0)]
+    return hidden.reshape(forward.score.shape)
+
+
 def resize_labels(
     flow: np.ndarray,
     valid: np.ndarray,
@@ -301,23 +314,40 @@ def moving_mask(
     (labelgen.stages.movers.photometric_mask); then whole depth-continuous regions (depth_a: (h, w) m)
     and the dilation (FlowConfig).
     """
-    mask = np.zeros(depth_a.shape, bool)
-    weak = np.zeros(depth_a.shape, bool)  # weaker evidence, or no texture to check: where a group may grow
+    shape = depth_a.shape
+    mask = np.zeros(shape, bool)  # seen moving in some frame
+    hidden = np.zeros(shape, bool)  # hidden by a mover in some frame
+    confirmed = np.zeros(shape, bool)  # seen static in some frame, by both checks
+    weak = np.zeros(shape, bool)  # weaker evidence, or no texture to check: where a group may grow
+    unchecked = np.ones(shape, bool)  # no frame could check it (its rigid motion leaves every other image)
     image_a = movers.grid_image(a.image, cfg.stride, cfg.photo_blur_px)
     for b, T_b_a in others:
         forward = rigid_consistency(a.points, T_b_a, b.points, K, baseline, cfg)
         T_a_b = inv_T(T_b_a)
         backward = rigid_consistency(b.points, T_a_b, a.points, K, baseline, cfg, only=occluder_pixels(forward))
-        mask |= dynamic_mask(forward, backward, cfg)
-        weak |= np.isfinite(forward.score) & (forward.score > cfg.group_sigmas)
+        geo = dynamic_mask(forward, backward, cfg)
+        hid = hidden_by_mover(forward, backward, cfg) if cfg.confirm_hidden else np.zeros(shape, bool)
+        hidden |= hid
+        mask |= geo & ~hid
+        seen_static = np.isfinite(forward.score) & (forward.score <= cfg.dynamic_sigmas)
+        unchecked &= ~np.isfinite(forward.score)
+        near_hid = movers.dilate(hid, cfg.hidden_photo_px)  # evidence there says only that a mover hides it
+        weak |= np.isfinite(forward.score) & (forward.score > cfg.group_sigmas) & ~hid
         if cfg.photo_min_zncc > -1:
             flow_ab, _ = project_flow(a.points, rigid_flow_3d(a.points, T_a_b), K)  # grid px
             image_b = movers.grid_image(b.image, cfg.stride, cfg.photo_blur_px)
             zncc, var = movers.warp_zncc(image_a, image_b, flow_ab, cfg.photo_window)
             photo = movers.photometric_mask(zncc, var, cfg.photo_min_zncc, cfg.photo_min_var, cfg.photo_open_px)
-            mask |= photo & np.isfinite(a.points[..., 2])
+            photo &= np.isfinite(a.points[..., 2])
+            mask |= photo & ~near_hid
+            seen_static &= ~photo
+            unchecked &= np.isnan(zncc)
             with np.errstate(invalid="ignore"):
-                weak |= (zncc < cfg.group_zncc) | (var < cfg.photo_min_var)
+                weak |= ((zncc < cfg.group_zncc) & ~near_hid) | (var < cfg.photo_min_var)
+        confirmed |= seen_static
+    mask |= hidden & ~confirmed  # hidden wherever it was not seen static: no frame vouches for it
+    if cfg.group_unchecked:
+        weak |= unchecked
     regions = movers.depth_regions(depth_a, cfg.group_depth_step, within=mask | weak)
     mask = movers.grow_to_regions(mask, regions, cfg.group_share)
     if cfg.fill_holes:

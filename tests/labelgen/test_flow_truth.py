@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from labelgen.core.geometry import inv_T, make_T
@@ -129,3 +131,54 @@ def test_the_run_table_sums_the_truth_figures_of_its_shards():
     assert figures["contamination_pct"] == 0.5 and figures["harmful_left_valid_pct"] == 10.0
     assert "s labels against the true flow: contamination 0.50 %" in format_table([row])
     assert "against_truth" not in sequence_summary("s", [ShardStats(pairs=1, gt_se3=[None])])
+
+
+def _wall_scene(rng):
+    """A textured wall 10 m ahead of a still camera (80 x 60 grid, K, stride 1): (K, depth, image)."""
+    K = np.array([[100.0, 0.0, 40.0], [0.0, 100.0, 30.0], [0.0, 0.0, 1.0]])
+    return K, np.full((60, 80), 10.0), (rng.random((60, 80)) * 255).astype(np.uint8)
+
+
+def test_a_point_hidden_by_a_mover_is_static_when_another_frame_sees_it():
+    """Frame t shows a box 5 m ahead where frame t-1 sees the wall: the wall points there are hidden by
+    a mover in t, and frame t-2, which sees the wall, vouches for them; with t alone they stay masked."""
+    rng = np.random.default_rng(3)
+    K, wall, image = _wall_scene(rng)
+    block = (slice(15, 45), slice(20, 50))
+    depth_t, image_t = wall.copy(), image.copy()
+    depth_t[block] = 5.0
+    image_t[block] = (rng.random((30, 30)) * 255).astype(np.uint8)
+    a = GridFrame(camera_points(wall, K), image)
+    t = GridFrame(camera_points(depth_t, K), image_t)
+    t2 = GridFrame(camera_points(wall, K), image)
+    cfg = FlowConfig(stride=1)
+    still = np.eye(4)
+    inner = np.zeros(wall.shape, bool)
+    inner[22:38, 27:43] = True
+    both = moving_mask(a, [(t, still), (t2, still)], wall, K, 0.5, cfg)
+    alone = moving_mask(a, [(t, still)], wall, K, 0.5, cfg)
+    old_rule = moving_mask(a, [(t, still), (t2, still)], wall, K, 0.5, replace(cfg, confirm_hidden=False))
+    assert not both[inner].any() and both.mean() < 0.1
+    assert alone[inner].all() and old_rule[inner].all()
+
+
+def test_regions_grow_over_pixels_no_frame_can_check():
+    """A box 5 m ahead at the left border drives off; the camera moves 1 m to the right, so the box's
+    left 20 px leave frame t: unchecked, they are masked with the rest of the box only when
+    group_unchecked is on."""
+    rng = np.random.default_rng(4)
+    K, wall, image = _wall_scene(rng)
+    depth_a, image_a = wall.copy(), image.copy()
+    depth_a[10:50, :50] = 5.0
+    image_a[10:50, :50] = (rng.random((40, 50)) * 255).astype(np.uint8)
+    T_t_a = make_T(np.eye(3), [-1.0, 0.0, 0.0])  # a's points in t's camera: the wall moves 10 px, the box 20 px left
+    a = GridFrame(camera_points(depth_a, K), image_a)
+    cur = GridFrame(camera_points(wall, K), np.roll(image, -10, axis=1))  # the box is gone in t
+    cfg = FlowConfig(stride=1)
+    grown = moving_mask(a, [(cur, T_t_a)], depth_a, K, 0.5, cfg)
+    plain = moving_mask(a, [(cur, T_t_a)], depth_a, K, 0.5, replace(cfg, group_unchecked=False))
+    left = np.zeros(wall.shape, bool)
+    left[12:48, 2:18] = True
+    assert grown[left].mean() > 0.95 and plain[left].mean() < 0.5
+    assert plain[12:48, 24:48].mean() > 0.95  # the part that stays in view is caught either way
+    assert not grown[:, 60:].any() and not plain[:, 60:].any()
