@@ -60,6 +60,7 @@ class FlowConfig:
     group_unchecked: bool = True  # regions also grow over pixels that no other frame can check
     fill_holes: bool = True  # mask what the mask encloses (the untextured inside of a mover)
     dilate_px: int = 1  # final dilation of the dynamic mask, grid px
+    behind_px: int = 0  # before it, the mask grows this far over what lies behind it (a mover's outline), grid px
 
     def problems(self) -> list[str]:
         """What is wrong with this config (empty list: nothing)."""
@@ -72,7 +73,7 @@ class FlowConfig:
                 "flow needs max_depth > 0, dynamic_sigmas > 0 and non-negative sigmas; found "
                 f"{self.max_depth}, {self.dynamic_sigmas}, {sigmas}"
             )
-        radii = (self.open_px, self.photo_open_px, self.hidden_photo_px, self.dilate_px)
+        radii = (self.open_px, self.photo_open_px, self.hidden_photo_px, self.dilate_px, self.behind_px)
         if self.stride < 1 or min(radii) < 0:
             out.append(f"flow needs stride >= 1 and open/dilate radii >= 0; found {self.stride}, {radii}")
         if not -1 <= self.photo_min_zncc <= 1 or self.photo_window < 3 or self.photo_window % 2 == 0:
@@ -352,6 +353,7 @@ def moving_mask(
     mask = movers.grow_to_regions(mask, regions, cfg.group_share)
     if cfg.fill_holes:
         mask = movers.fill_holes(mask)
+    mask = movers.dilate_behind(mask, depth_a, cfg.behind_px, cfg.group_depth_step)
     return movers.dilate(mask, cfg.dilate_px)
 
 

@@ -71,6 +71,18 @@ def dilate(mask: np.ndarray, radius: int) -> np.ndarray:
     return cv2.dilate(mask.astype(np.uint8), _disc(radius)).astype(bool)
 
 
+def dilate_behind(mask: np.ndarray, depth: np.ndarray, radius: int, step: float) -> np.ndarray:
+    """mask plus the pixels within radius (px) of it that lie behind it: farther than the nearest masked
+    depth around them by more than step * depth, or without depth (the background along a mover's
+    outline, where label pixels straddle both); 0 leaves the mask as it is. depth: (h, w) m, inf or NaN
+    invalid."""
+    if radius <= 0 or not mask.any():
+        return mask
+    z = np.where(np.isfinite(depth), depth, np.inf).astype(np.float32)
+    near = cv2.erode(np.where(mask, z, np.float32(np.inf)), _disc(radius), borderType=cv2.BORDER_REPLICATE)
+    return mask | (np.isfinite(near) & (z > near * (1 + step)))
+
+
 def _disc(radius: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
 

@@ -182,3 +182,15 @@ def test_regions_grow_over_pixels_no_frame_can_check():
     assert grown[left].mean() > 0.95 and plain[left].mean() < 0.5
     assert plain[12:48, 24:48].mean() > 0.95  # the part that stays in view is caught either way
     assert not grown[:, 60:].any() and not plain[:, 60:].any()
+
+
+def test_the_mask_grows_over_what_lies_behind_its_outline_only():
+    depth = np.full((60, 80), 10.0)
+    depth[:, 30:] = 5.0  # a car at 5 m in front of a wall; the car's surface goes on to the right
+    depth[50:, :30] = np.inf  # no depth there
+    mask = np.zeros(depth.shape, bool)
+    mask[20:55, 30:40] = True
+    out = movers.dilate_behind(mask, depth, 3, 0.05)
+    assert out[20:55, 27:30].all() and not out[:, :26].any()  # 3 px into the wall and the pixels without depth
+    assert not (out & ~mask)[:, 30:].any()  # not along the car's own surface
+    assert (movers.dilate_behind(mask, depth, 0, 0.05) == mask).all()
