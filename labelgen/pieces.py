@@ -108,4 +108,5 @@ class ShardAssembly:
         truth = [e for piece in self._accepted for e in piece.truth]
         info = replace(self._accepted[0].info, last=self.shard.last, records=len(records))
         whole = PieceJob(self.shard, self.shard.first, self.shard.last)
-        return PieceResult(whole, None, info, records, truth, stats=shard_stats(*self._accepted))
+        steps = [T for piece in self._accepted for T in piece.steps]
+        return PieceResult(whole, None, info, records, truth, stats=shard_stats(*self._accepted), steps=steps)

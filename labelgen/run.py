@@ -23,7 +23,7 @@ import json
 import logging
 import os
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from labelgen import __version__
@@ -34,9 +34,10 @@ from labelgen.look import sequence_summary
 from labelgen.pieces import ShardAssembly, plan_pieces
 from labelgen.readers import open_sequence, reader_class
 from labelgen.shard_job import PieceResult, ShardJob, ShardStats, write_payload
-from labelgen.shards import SUFFIXES, encode_shard, verify_shard
-from labelgen.shards.api import write_atomically
+from labelgen.shards import SUFFIXES, encode_shard, read_info, verify_shard
+from labelgen.shards.api import label_steps, restart_shard, write_atomically
 from labelgen.shards.manifest import MANIFEST, file_digest, read_manifest
+from labelgen.shards.mcap_format import chained_poses
 from labelgen.workers import InlinePool, ProcessPool
 
 log = logging.getLogger(__name__)
@@ -180,39 +181,143 @@ def run_jobs(
     folder.remove_temporary_files()
     results: dict[str, ShardStats] = {}
     todo = []
+    starts = StartPoses(jobs)
     for job in jobs:
         if is_finished(shards.get(job.name), job, digest):
             results[job.name] = ShardStats.from_dict(shards[job.name]["stats"])
             progress.skipped.append(job.name)
             progress.on_pairs(job.last - job.first + 1)
+            starts.finished_before(job, pending=shards[job.name].get("start_pose") == PENDING)
         else:
             shards.pop(job.name, None)
             todo.append(job)
     folder.save_manifest(manifest)
 
-    def finished(job: ShardJob, result: PieceResult) -> None:
-        payload = result.payload
-        if payload is None:
-            payload = encode_shard(result.records, result.info, cfg.format, cfg.image_codec)
+    def write(job: ShardJob, payload: bytes, stats: ShardStats, pending: bool) -> None:
         write_payload(job.path, payload)
         shards[job.name] = {
             "config_hash": digest,
             "code_version": __version__,
-            "records": result.stats.pairs,
+            "records": stats.pairs,
             "bytes": len(payload),
             "sha256": hashlib.sha256(payload).hexdigest(),
             "sequence": job.sequence,
             "first": job.first,
             "last": job.last,
-            "stats": result.stats.to_dict(),
-        }
+            "stats": stats.to_dict(),
+        } | ({"start_pose": PENDING} if pending else {})
         folder.save_manifest(manifest)
-        results[job.name] = result.stats
+        results[job.name] = stats
 
+    def give_starts(job: ShardJob) -> None:
+        """job's end pose is known: restart the pending shards after it, in order."""
+        for after in starts.pending_after(job):
+            start = starts.start(after)
+            payload, steps = _restarted(after.path, cfg.format, start)
+            write(after, payload, ShardStats.from_dict(shards[after.name]["stats"]), pending=False)
+            starts.written(after, start, steps)
+
+    def finished(job: ShardJob, result: PieceResult) -> None:
+        info, payload = result.info, result.payload
+        start = info.start_pose if info.start_pose is not None else starts.start(job)
+        if info.start_pose is None and start is not None:
+            if payload is None:
+                info = replace(info, start_pose=start, start_pose_source="labels")
+            else:
+                payload, _ = _restarted(payload, cfg.format, start)
+        if payload is None:
+            payload = encode_shard(result.records, info, cfg.format, cfg.image_codec)
+        write(job, payload, result.stats, pending=start is None)
+        starts.written(job, start, result.steps)
+        if start is not None:
+            give_starts(job)
+
+    for job in starts.restartable():  # pending shards of an earlier run whose predecessor is on disk
+        give_starts(starts.before(job))
     if todo:
         with _pool(todo, cfg, workers, ray, progress) as pool:
             make_shards(todo, pool, finished)
     return results
+
+
+PENDING = "pending"  # a manifest entry's start_pose: written from the origin, its start pose yet to come
+
+
+class StartPoses:
+    """The start poses (ShardInfo.start_pose) of the shards of each sequence, in the driver.
+
+    A worker knows a shard's start pose only from ground truth or at the sequence's first frame; for the
+    other shards it is the label chain over every earlier pair, which is the end pose of the shard before
+    (labelgen.shards.mcap_format.chained_poses from its own start pose over its T_prev_cur). This class
+    keeps those end poses: of shards written in this run, and read back (start_pose and records) from
+    shards an earlier run finished. A shard finished before its predecessor is written at once from the
+    origin and listed as pending (manifest start_pose PENDING), so an interrupted run loses nothing; once
+    its predecessor's end is known the driver restarts it (labelgen.shards.restart_shard: metadata and
+    /tf only, the labels, images and previews are copied), in this run or the next.
+    """
+
+    def __init__(self, jobs: list[ShardJob]):
+        self._before: dict[str, ShardJob] = {}
+        self._after: dict[str, ShardJob] = {}
+        for a, b in zip(jobs, jobs[1:], strict=False):
+            if (a.dataset, a.root, a.sequence) == (b.dataset, b.root, b.sequence) and b.first == a.last + 1:
+                self._before[b.name], self._after[a.name] = a, b
+        self._ends: dict[str, list] = {}  # shard name -> pose of its last frame (the next shard's start)
+        self._on_disk: dict[str, ShardJob] = {}  # finished earlier, end not read yet
+        self._pending: dict[str, ShardJob] = {}  # written from the origin, start pose to come
+
+    def before(self, job: ShardJob) -> ShardJob | None:
+        return self._before.get(job.name)
+
+    def finished_before(self, job: ShardJob, pending: bool) -> None:
+        """job was finished by an earlier run (pending: without its start pose)."""
+        (self._pending if pending else self._on_disk)[job.name] = job
+
+    def start(self, job: ShardJob) -> list | None:
+        """job's start pose from the shard before it, None while that is unknown (unfinished or pending)."""
+        prev = self._before.get(job.name)
+        if prev is None:
+            return None
+        if prev.name in self._on_disk:  # read once, then kept
+            info = read_info(prev.path)
+            if info.start_pose is not None:
+                self.written(prev, info.start_pose, label_steps(prev.path))
+            del self._on_disk[prev.name]
+        return self._ends.get(prev.name)
+
+    def written(self, job: ShardJob, start: list | None, steps: list) -> None:
+        """job's shard is written from start (None: from the origin, pending) over its T_prev_cur steps."""
+        if start is None:
+            self._pending[job.name] = job
+        else:
+            self._pending.pop(job.name, None)
+            self._ends[job.name] = chained_poses(start, steps)[-1].tolist()
+
+    def pending_after(self, job: ShardJob):
+        """The pending shards right after job, in order, as long as each one's predecessor has an end pose."""
+        after = self._after.get(job.name)
+        while after is not None and after.name in self._pending and self.start(after) is not None:
+            yield after
+            after = self._after.get(after.name)
+
+    def restartable(self) -> list[ShardJob]:
+        """Pending shards whose predecessor is finished and not pending itself: the first of each run of them."""
+        return [
+            job
+            for job in list(self._pending.values())
+            if self.before(job) is not None
+            and self.before(job).name not in self._pending
+            and self.start(job) is not None
+        ]
+
+
+def _restarted(shard: bytes | Path, fmt: str, start: list) -> tuple[bytes, list]:
+    try:
+        return restart_shard(shard, fmt, start, "labels")
+    except ValueError as exc:
+        raise LabelgenError(
+            f"cannot give the shard its start pose: {exc}", shard if isinstance(shard, Path) else None
+        ) from None
 
 
 def _pool(todo: list[ShardJob], cfg: RunConfig, workers: int, ray: str | None, progress: RunProgress):

@@ -7,7 +7,9 @@ relative pose when the dataset has one.
 
 A worker labels a :class:`PieceJob` and hands a :class:`PieceResult` back: the encoded shard when the
 piece is the whole shard, its records otherwise. It never writes files; the run's driver does
-(labelgen.run).
+(labelgen.run). A shard's start_pose (ShardInfo) is the ground truth of its first frame where the
+dataset has it, the identity for the sequence's first shard; otherwise the worker leaves it None and
+the driver, which sees the shards of a sequence in order, sets it from the label poses before it.
 """
 
 from __future__ import annotations
@@ -149,13 +151,15 @@ def _flow_epe(gt, res: PairResult) -> float | None:
     return float(np.linalg.norm(res.flow - g_flow, axis=-1)[both].mean()) if both.any() else None
 
 
-def start_pose(reader, frame: StereoFrame) -> list | None:
-    """Ground-truth pose of a loaded frame in the camera frame of the sequence's frame 0 (ShardInfo.start_pose),
-    None when either frame has no ground truth."""
-    if frame.T_world_cam is None:
-        return None
+def start_pose(reader, frame: StereoFrame) -> tuple[list | None, str | None]:
+    """(ShardInfo.start_pose, start_pose_source) of a shard whose first frame is this loaded one: its
+    ground-truth pose in the camera frame of the sequence's frame 0; without ground truth of either frame
+    the identity for frame 0 itself (its pose by definition, chained from no label) and (None, None) for
+    any other frame (the driver chains the labels before it, labelgen.run)."""
     origin = frame.T_world_cam if frame.index == 0 else reader[0].T_world_cam
-    return None if origin is None else relative_pose(origin, frame.T_world_cam).tolist()
+    if frame.T_world_cam is not None and origin is not None:
+        return relative_pose(origin, frame.T_world_cam).tolist(), "ground_truth"
+    return (np.eye(4).tolist(), "labels") if frame.index == 0 else (None, None)
 
 
 @dataclass(frozen=True)
@@ -209,10 +213,11 @@ class PieceResult:
     """What a labelled piece hands back to the driver (which alone writes files).
 
     start_state: the accepted motion (4, 4) before pair first as this piece's own chain reached it
-    (None: none). A whole shard comes back encoded: payload holds the shard's bytes and stats its
-    figures; any other piece brings its records, their (flow EPE, FlowScore) against synthetic truth
-    ((None, None) without it) and the shard metadata of its range. code_version: the labelgen
-    version of the process that labelled it.
+    (None: none). A whole shard comes back encoded: payload holds the shard's bytes (from info.start_pose,
+    the origin where that is None) and stats its figures; any other piece brings its records, their
+    (flow EPE, FlowScore) against synthetic truth ((None, None) without it) and the shard metadata of its
+    range. steps: T_prev_cur (4, 4) of its records, for the driver's chain of start poses. code_version:
+    the labelgen version of the process that labelled it.
     """
 
     piece: PieceJob
@@ -222,6 +227,7 @@ class PieceResult:
     truth: list[tuple[float | None, FlowScore | None]] = field(default_factory=list)
     payload: bytes | None = None
     stats: ShardStats | None = None
+    steps: list[np.ndarray] = field(default_factory=list)
     code_version: str = __version__
 
 
@@ -230,12 +236,12 @@ def label_piece(piece: PieceJob, cfg: RunConfig, tick=None) -> PieceResult:
     job = piece.shard
     reader = open_sequence(job.dataset, job.root, job.sequence, **job.reader_options, colour=cfg.colour)
     start = piece.first - 1 - piece.warmup
-    state, start_state, records, truth, pose = piece.previous_T, None, [], [], None
+    state, start_state, records, truth, (pose, source) = piece.previous_T, None, [], [], (None, None)
     for prev, cur, res in label_sequence(reader, cfg.labels, start=start, stop=piece.last + 1, previous_T=state):
         if cur.index == piece.first:
             start_state = state
             if piece.first == job.first:  # only the shard's first piece gives the shard's metadata
-                pose = start_pose(reader, prev)
+                pose, source = start_pose(reader, prev)
         state = accepted_motion(state, res)
         if cur.index < piece.first:  # a warm-up pair
             continue
@@ -244,8 +250,8 @@ def label_piece(piece: PieceJob, cfg: RunConfig, tick=None) -> PieceResult:
         truth.append(_against_truth(reader, record, res))
         if tick is not None and not piece.redo:  # a redone piece's pairs were counted the first time
             tick()
-    info = shard_info(reader, cfg, piece.first, piece.last, len(records), pose)
-    result = PieceResult(piece, start_state, info, records, truth)
+    info = shard_info(reader, cfg, piece.first, piece.last, len(records), pose, source)
+    result = PieceResult(piece, start_state, info, records, truth, steps=[r.T_prev_cur for r in records])
     if piece.whole_shard:
         result.payload, result.stats = encode_shard(records, info, cfg.format, cfg.image_codec), shard_stats(result)
         result.records, result.truth = [], []
@@ -261,8 +267,11 @@ def shard_stats(*pieces: PieceResult) -> ShardStats:
     return stats
 
 
-def shard_info(reader, cfg: RunConfig, first: int, last: int, records: int, pose: list | None) -> ShardInfo:
-    """The metadata of a shard of pairs first..last of the reader's sequence; pose: its start_pose."""
+def shard_info(
+    reader, cfg: RunConfig, first: int, last: int, records: int, pose: list | None, source: str | None = None
+) -> ShardInfo:
+    """The metadata of a shard of pairs first..last of the reader's sequence; pose: its start_pose, from
+    source (ShardInfo.start_pose_source)."""
     size = reader.image_size
     train = (cfg.labels.flow.width, cfg.labels.flow.height)
     return ShardInfo(
@@ -282,6 +291,7 @@ def shard_info(reader, cfg: RunConfig, first: int, last: int, records: int, pose
         records=records,
         format=cfg.format,
         start_pose=pose,
+        start_pose_source=source,
     )
 
 

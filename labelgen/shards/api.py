@@ -95,6 +95,23 @@ def encode_shard(records: Sequence[PairLabel], info: ShardInfo, fmt: str = "mcap
     return stream.getvalue()
 
 
+def restart_shard(shard: bytes | Path, fmt: str, start_pose: list, start_pose_source: str) -> tuple[bytes, list]:
+    """The bytes of a shard (its bytes, or its file) with another start_pose (ShardInfo), and its records'
+    T_prev_cur: records, images and previews are copied, not encoded again; only what the start pose
+    decides (metadata, MCAP /tf) is new. ValueError saying what is wrong when the shard cannot be read or
+    the pose is malformed."""
+    module = _module(fmt, f".{fmt}")
+    stream = io.BytesIO()
+    with open(shard, "rb") if isinstance(shard, Path) else io.BytesIO(shard) as source:
+        steps = module.restart(source, stream, start_pose, start_pose_source)
+    return stream.getvalue(), steps
+
+
+def label_steps(path: Path) -> list:
+    """T_prev_cur (4, 4) of every record of the shard at path, in order."""
+    return [r.T_prev_cur for r in iter_records(path)]
+
+
 def _writer(records: Sequence[PairLabel], info: ShardInfo, fmt: str, image_codec: str, suffix: str, name: str):
     """The format module that writes these records; ValueError naming the shard when they do not fit info."""
     module = _module(fmt, suffix)

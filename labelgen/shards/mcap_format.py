@@ -28,6 +28,7 @@ from __future__ import annotations
 import struct
 import zlib
 from collections.abc import Iterator, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import IO
 
@@ -39,7 +40,7 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap.records import Chunk, Footer
+from mcap.records import Channel, Chunk, Footer, Message, Metadata
 from mcap.stream_reader import CRCValidationError, StreamReader, get_chunk_data_stream
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 from mcap_protobuf.schema import register_schema
@@ -63,37 +64,88 @@ LIBRARY_ERRORS = (McapError, ValueError, KeyError, IndexError, EOFError, struct.
 
 def write(stream: IO[bytes], records: Sequence[PairLabel], info: ShardInfo, image_codec: str) -> None:
     """Write checked records as one MCAP file to an open binary stream (not closed here)."""
+    messages = [
+        {
+            LABELS: proto.encode(r, image_codec),
+            IMAGE: _raw_image(r.image_cur, r.t_cur_ns),
+            FLOW_PREVIEW: _raw_image(flow_to_rgb(r.flow, r.valid), r.t_cur_ns),
+            CALIBRATION: _calibration(info.calibration, r.t_cur_ns),
+        }
+        for r in records
+    ]
+    steps = [(r.T_prev_cur, r.gt_T_prev_cur) for r in records]
+    _write_messages(stream, info, [r.t_cur_ns for r in records], messages, steps)
+
+
+def restart(source: IO[bytes], stream: IO[bytes], start_pose: list, start_pose_source: str) -> list[np.ndarray]:
+    """Write the MCAP shard read from source again with another start_pose: the metadata and /tf change,
+    every other message is copied as it is (nothing is decoded but the poses), so the bytes are those
+    :func:`write` gives the shard's records with that start pose. Returns the records' T_prev_cur."""
+    info, channels, times, messages, steps = None, {}, [], [], []
+    try:
+        for record in StreamReader(source, validate_crcs=True).records:
+            if isinstance(record, Metadata) and record.name == METADATA_NAME:
+                info = ShardInfo.from_strings(record.metadata, Path(getattr(source, "name", "<shard bytes>")))
+            elif isinstance(record, Channel):
+                channels[record.id] = record.topic
+            elif isinstance(record, Message) and channels[record.channel_id] not in (TF, None):
+                if channels[record.channel_id] == LABELS:
+                    times.append(record.log_time)
+                    messages.append({})
+                    steps.append(proto.decode_poses(record.data))
+                messages[-1][channels[record.channel_id]] = record.data
+    except LIBRARY_ERRORS as exc:
+        raise ValueError(f"cannot read the shard to restart it ({type(exc).__name__}: {exc})") from exc
+    if info is None:
+        raise ValueError(f"no {METADATA_NAME!r} metadata record: not a labelgen shard")
+    info = replace(info, start_pose=start_pose, start_pose_source=start_pose_source)
+    if info.problems():
+        raise ValueError(f"cannot restart the shard: {'; '.join(info.problems())}")
+    _write_messages(stream, info, times, messages, steps)
+    return [T for T, _ in steps]
+
+
+def _write_messages(stream: IO[bytes], info: ShardInfo, times: list[int], messages: list[dict], steps: list) -> None:
+    """The file of a shard: metadata, then per record its messages (topic -> bytes, all but /tf) and the /tf
+    chained from info.start_pose over steps ((T_prev_cur, gt_T_prev_cur or None) per record)."""
     writer = Writer(stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD, enable_data_crcs=True)
     writer.start(profile="", library=f"labelgen/{__version__} {LIBRARY_IDENTIFIER}")
     metadata = info.to_strings() | {"labels_message": proto.MESSAGE_NAME, "labels_proto": proto.PROTO_RESOURCE}
     writer.add_metadata(METADATA_NAME, metadata)
     channels = _register_channels(writer)
-    poses = world_poses(records, info.start_pose, ground_truth=False)
-    gt_poses = world_poses(records, info.start_pose, ground_truth=True)
-    for seq, (r, T, T_gt) in enumerate(zip(records, poses, gt_poses, strict=True)):
-        messages = {
-            LABELS: proto.encode(r, image_codec),
-            IMAGE: _raw_image(r.image_cur, r.t_cur_ns),
-            FLOW_PREVIEW: _raw_image(flow_to_rgb(r.flow, r.valid), r.t_cur_ns),
-            CALIBRATION: _calibration(info.calibration, r.t_cur_ns),
-            TF: _transforms(r.t_cur_ns, T, T_gt),
-        }
-        for topic, data in messages.items():
-            writer.add_message(channels[topic], log_time=r.t_cur_ns, data=data, publish_time=r.t_cur_ns, sequence=seq)
+    poses = [None if T is None else _body(T) for T in chained_poses(info.start_pose, [s[0] for s in steps])]
+    gt_poses = [None if T is None else _body(T) for T in chained_poses(info.start_pose, [s[1] for s in steps])]
+    for seq, (t_ns, data, T, T_gt) in enumerate(zip(times, messages, poses, gt_poses, strict=True)):
+        for topic, message in (*data.items(), (TF, _transforms(t_ns, T, T_gt))):
+            writer.add_message(channels[topic], log_time=t_ns, data=message, publish_time=t_ns, sequence=seq)
     writer.finish()
+
+
+def chained_poses(start_pose, steps: Sequence[np.ndarray | None]) -> list[np.ndarray | None]:
+    """T_0_k (4, 4), optical axes, of the frame after each step: steps (T_prev_cur, or ground truth) chained
+    left to right from start_pose (4x4 nested list, the pose of the frame before the first step in the
+    optical frame of the sequence's frame 0; None: the identity). A None step ends the chain (None after it).
+
+    The last pose is the start_pose of the shard that follows (labelgen.run): chained this one way, a
+    sequence cut into shards lies in the world frame exactly as it would in one shard.
+    """
+    start = np.eye(4) if start_pose is None else np.asarray(start_pose, dtype=np.float64)
+    return chain_poses([start, *steps])[1:]  # [T_0_first-1, T_0_first, ...] -> drop the start itself
 
 
 def world_poses(records: Sequence[PairLabel], start_pose, ground_truth: bool) -> list[np.ndarray | None]:
     """T_world_camera (4, 4) of each record's current frame, camera in body axes (x forward, z up).
 
-    The label (or ground-truth) steps chained from start_pose (4x4, the shard's first frame in the
-    optical frame of the sequence's frame 0; None: the identity), then both ends turned from
-    optical to body axes. A missing ground-truth step ends the ground-truth chain (None after it).
+    The label (or ground-truth) steps chained from start_pose (:func:`chained_poses`), then both ends
+    turned from optical to body axes. A missing ground-truth step ends the ground-truth chain (None after it).
     """
-    start = np.eye(4) if start_pose is None else np.asarray(start_pose, dtype=np.float64)
     steps = [r.gt_T_prev_cur if ground_truth else r.T_prev_cur for r in records]
-    chained = chain_poses([start] + steps)[1:]  # [T_0_first-1, T_0_first, ...] -> drop the start itself
-    return [None if T is None else BODY_T_OPTICAL @ T @ BODY_T_OPTICAL.T for T in chained]
+    return [None if T is None else _body(T) for T in chained_poses(start_pose, steps)]
+
+
+def _body(T: np.ndarray) -> np.ndarray:
+    """A pose between optical frames -> the same pose between body frames."""
+    return BODY_T_OPTICAL @ T @ BODY_T_OPTICAL.T
 
 
 def _register_channels(writer: Writer) -> dict[str, int]:

@@ -24,6 +24,7 @@ import tokenize
 import zipfile
 import zlib
 from collections.abc import Iterator, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import IO
 
@@ -59,13 +60,41 @@ def write(stream: IO[bytes], records: Sequence[PairLabel], info: ShardInfo, imag
         arrays[name] = np.stack(
             [getattr(r, name) if p else np.zeros((4, 4)) for r, p in zip(records, present, strict=True)]
         )
+    _write_entries(stream, {f"{name}.npy": _npy(array) for name, array in arrays.items()})
+
+
+def restart(source: IO[bytes], stream: IO[bytes], start_pose: list, start_pose_source: str) -> list[np.ndarray]:
+    """Write the npz shard read from source again with another start_pose in its info; every other
+    array is copied as it is, so the bytes are those :func:`write` gives the shard's records with it.
+    Returns the records' T_prev_cur."""
+    try:
+        with zipfile.ZipFile(source) as zf:
+            entries = {e.filename: zf.read(e) for e in zf.infolist()}
+        text = str(np.lib.format.read_array(io.BytesIO(entries["info.npy"]), allow_pickle=False))
+        steps = np.lib.format.read_array(io.BytesIO(entries["T_prev_cur.npy"]), allow_pickle=False)
+    except _ERRORS as exc:
+        raise ValueError(f"cannot read the shard to restart it ({type(exc).__name__}: {exc})") from exc
+    info = ShardInfo.from_json(text, Path(getattr(source, "name", "<shard bytes>")))
+    info = replace(info, start_pose=start_pose, start_pose_source=start_pose_source)
+    if info.problems():
+        raise ValueError(f"cannot restart the shard: {'; '.join(info.problems())}")
+    _write_entries(stream, entries | {"info.npy": _npy(np.array(info.to_json()))})
+    return list(steps.astype(np.float64))
+
+
+def _npy(array: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    np.lib.format.write_array(buffer, array, allow_pickle=False)
+    return buffer.getvalue()
+
+
+def _write_entries(stream: IO[bytes], entries: dict[str, bytes]) -> None:
+    """The zip of name -> bytes, in order, with fixed dates and modes."""
     with zipfile.ZipFile(stream, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        for name, array in arrays.items():
-            entry = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_DATE)
+        for name, data in entries.items():
+            entry = zipfile.ZipInfo(name, date_time=_ZIP_DATE)
             entry.compress_type, entry.external_attr = zipfile.ZIP_DEFLATED, 0o644 << 16
-            buffer = io.BytesIO()
-            np.lib.format.write_array(buffer, array, allow_pickle=False)
-            zf.writestr(entry, buffer.getvalue())
+            zf.writestr(entry, data)
 
 
 def _images(records: Sequence[PairLabel], image_codec: str) -> dict[str, np.ndarray]:

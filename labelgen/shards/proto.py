@@ -177,6 +177,16 @@ def decode(data: bytes) -> PairLabel:
     )
 
 
+def decode_poses(data: bytes) -> tuple[np.ndarray, np.ndarray | None]:
+    """(T_prev_cur, gt_T_prev_cur or None) of a serialized ``deepvio.PairLabel``, the rest left undecoded."""
+    try:
+        m = PairLabelMessage.FromString(data)
+    except DecodeError as exc:
+        raise ValueError(f"not a {MESSAGE_NAME} message: {exc}") from exc
+    gt = _matrix("gt_T_prev_cur", m.gt_T_prev_cur, (4, 4)) if len(m.gt_T_prev_cur) else None
+    return _matrix("T_prev_cur", m.T_prev_cur, (4, 4)), gt
+
+
 def _imu(m) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
     if not m.HasField("valid"):
         raise ValueError(f"{MESSAGE_NAME}.imu lacks valid")

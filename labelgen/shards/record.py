@@ -18,6 +18,8 @@ import numpy as np
 from labelgen.errors import ShardFormatError
 
 SCHEMA_VERSION = 2  # 2: plain-string MCAP metadata and start_pose; 1: JSON-quoted metadata, no start_pose
+# Where a start_pose comes from (ShardInfo.start_pose_source); an optional schema-2 field that older readers skip.
+START_POSE_SOURCES = ("ground_truth", "labels")
 READABLE_SCHEMA_VERSIONS = (1, 2)
 FORMATS = ("mcap", "npz")
 IMAGE_CODECS = ("raw", "png", "jpeg")
@@ -89,11 +91,17 @@ class ShardInfo:
     at the training resolution), baseline (m), source_size and training_size
     ([w, h] px). first, last: index_cur of the first and last record (a pair
     is named by its current frame); records: how many records; format:
-    'mcap' or 'npz'. start_pose: the ground-truth pose (4x4 nested list,
-    translation in m) of the shard's first frame (index first - 1) in the
-    camera frame of the sequence's frame 0, so that a viewer can place every
-    shard of a sequence in one world frame; None when the dataset has no
-    ground truth for those frames (and in schema-1 shards). Values read back
+    'mcap' or 'npz'. start_pose: the pose (4x4 nested list, translation in m)
+    of the shard's first frame (index first - 1) in the camera frame of the
+    sequence's frame 0, so that a viewer can place every shard of a sequence
+    in one world frame. start_pose_source says where it comes from:
+    'ground_truth' (the dataset's pose of that frame) or 'labels' (the label
+    poses T_prev_cur of every earlier pair of the sequence chained from frame
+    0, rejected pairs included, as the shard chains its own). start_pose None:
+    not known when the shard was written (schema-1 shards, and a shard whose
+    predecessor was unfinished when its run stopped: labelgen.run gives it
+    its start on the next run); start_pose_source None with a start_pose:
+    ground truth (shards written before the field existed). Values read back
     are JSON types (lists, not tuples).
     """
 
@@ -108,12 +116,16 @@ class ShardInfo:
     records: int
     format: str
     start_pose: list | None = None
+    start_pose_source: str | None = None
 
     def to_strings(self) -> dict[str, str]:
         """Each field as a string, keys in field order (MCAP metadata is str -> str): text as is, integers
-        in decimal, config, calibration and start_pose as JSON; a None start_pose is left out."""
+        in decimal, config, calibration and start_pose as JSON; a None start_pose or start_pose_source is left
+        out."""
         out = {}
         for k, v in asdict(self).items():
+            if k in _OPTIONAL_FIELDS and v is None:
+                continue
             if k in _TEXT_FIELDS:
                 out[k] = str(v)
             elif k in _INT_FIELDS:
@@ -195,6 +207,13 @@ class ShardInfo:
             out.append(f"records must be a positive integer, found {self.records!r}")
         if self.start_pose is not None and not _is_matrix4(self.start_pose):
             out.append(f"start_pose must be None or a 4x4 nested list of numbers, found {self.start_pose!r}")
+        if self.start_pose_source is not None and (
+            self.start_pose_source not in START_POSE_SOURCES or self.start_pose is None
+        ):
+            sources = " or ".join(START_POSE_SOURCES)
+            out.append(
+                f"start_pose_source must be None or, with a start_pose, {sources}; found {self.start_pose_source!r}"
+            )
         try:
             self.to_json()
         except ValueError as exc:
@@ -315,10 +334,10 @@ def _array_problem(name: str, value, shape: tuple, kinds: str, dtype=None) -> li
     return [f"{name} must be a ({want}) {kind} array, found {value.shape} {value.dtype}"]
 
 
-_TEXT_FIELDS = ("code_version", "dataset", "sequence", "format")
+_TEXT_FIELDS = ("code_version", "dataset", "sequence", "format", "start_pose_source")
 _INT_FIELDS = ("schema_version", "first", "last", "records")
 _JSON_FIELDS = ("config", "calibration", "start_pose")
-_OPTIONAL_FIELDS = ("start_pose",)
+_OPTIONAL_FIELDS = ("start_pose", "start_pose_source")
 
 
 def _parse_int(name: str, text: str, path: Path) -> int:
