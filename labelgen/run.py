@@ -34,8 +34,8 @@ from labelgen.look import sequence_summary
 from labelgen.pieces import ShardAssembly, plan_pieces
 from labelgen.readers import open_sequence, reader_class
 from labelgen.shard_job import PieceResult, ShardJob, ShardStats, write_payload
-from labelgen.shards import SUFFIXES, encode_shard, read_info, verify_shard
-from labelgen.shards.api import label_steps, restart_shard, write_atomically
+from labelgen.shards import SUFFIXES, encode_shard, read_info, restart_shard, verify_shard
+from labelgen.shards.api import label_steps, write_atomically
 from labelgen.shards.manifest import MANIFEST, file_digest, read_manifest
 from labelgen.shards.mcap_format import chained_poses
 from labelgen.workers import InlinePool, ProcessPool

@@ -35,6 +35,7 @@ from labelgen.shards import (
     proto,
     read_info,
     record,
+    restart_shard,
     verify_shard,
     write_shard,
 )
@@ -444,6 +445,52 @@ def test_shards_of_one_sequence_share_the_world_frame(tmp_path):
     B = mcap_format.BODY_T_OPTICAL  # the label chain, too, starts at start_pose, not at the origin
     label = tf_poses(decoded_topics(second)["/tf"][0][2])["camera"][1]
     assert np.allclose(label, B @ records[0].gt_T_prev_cur @ records[1].T_prev_cur @ B.T, atol=1e-12)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+@pytest.mark.parametrize("image_codec", ["raw", "jpeg"])
+def test_restart_gives_the_bytes_of_writing_with_that_start_pose(tmp_path, fmt, image_codec):
+    """A shard written from the origin and restarted with a start pose is byte for byte the shard written
+    with it: the labels, images (JPEG too: copied, not coded again) and previews are kept, the metadata and
+    /tf follow the new start, and the records' T_prev_cur come back for the next shard's start."""
+    records = make_records()
+    start = se3.exp(np.arange(6) * 0.1).tolist()
+    origin = write(tmp_path, fmt, records, name="origin", image_codec=image_codec)
+    direct = tmp_path / f"direct.{fmt}"
+    info = dataclasses.replace(make_info(records, fmt), start_pose=start, start_pose_source="labels")
+    write_shard(direct, records, info, fmt=fmt, image_codec=image_codec)
+    for source in (origin, origin.read_bytes()):
+        restarted, steps = restart_shard(source, fmt, start, "labels")
+        assert restarted == direct.read_bytes()
+        assert all(np.array_equal(T, r.T_prev_cur) for T, r in zip(steps, records, strict=True))
+    assert read_info(direct).start_pose == start and read_info(direct).start_pose_source == "labels"
+    with pytest.raises(ValueError, match="start_pose must be None or a 4x4"):
+        restart_shard(origin, fmt, [[1, 0, 0]], "labels")
+    with pytest.raises(ValueError, match="cannot read the shard to restart it"):
+        restart_shard(origin.read_bytes()[:200], fmt, start, "labels")
+
+
+def test_chained_poses_carry_the_world_frame_from_shard_to_shard():
+    """The last pose of a shard's chain, the next shard's start, gives that shard the poses one shard would."""
+    steps = [se3.exp(np.full(6, 0.05 * k)) for k in range(1, 7)]
+    whole = mcap_format.chained_poses(None, steps)
+    first = mcap_format.chained_poses(None, steps[:4])
+    rest = mcap_format.chained_poses(first[-1].tolist(), steps[4:])
+    assert all(np.array_equal(a, b) for a, b in zip(first + rest, whole, strict=True))
+
+
+def test_start_pose_source_is_checked_and_left_out_without_a_start_pose(tmp_path):
+    records = make_records()
+    info = make_info(records, "mcap")
+    assert "start_pose_source" not in info.to_strings()
+    assert any("start_pose_source" in p for p in dataclasses.replace(info, start_pose_source="labels").problems())
+    bad = dataclasses.replace(info, start_pose=np.eye(4).tolist(), start_pose_source="guess")
+    assert any("start_pose_source must be None or" in p for p in bad.problems())
+    path = tmp_path / "shard.mcap"
+    write_shard(path, records, dataclasses.replace(info, start_pose=np.eye(4).tolist(), start_pose_source="labels"))
+    with open(path, "rb") as f:
+        (metadata,) = [m.metadata for m in make_reader(f).iter_metadata()]
+    assert metadata["start_pose_source"] == "labels" and read_info(path).start_pose_source == "labels"
 
 
 def test_mcap_metadata_values_are_plain_strings_naming_the_schema(tmp_path):
