@@ -10,6 +10,12 @@ results back: this process alone writes the shards, atomically, and
 version, so a rerun skips them and a changed config recomputes them. A lock
 file keeps a second run out of the folder.
 
+The shards of a sequence share one world frame (ShardInfo.start_pose, the Foxglove /tf): from
+ground truth, which a worker reads itself, or without it from the label chain of the shards
+before, which only this process sees in order (:class:`StartPoses`); a shard whose predecessor
+is unfinished is written at once and given its start pose later, so no labelled shard waits in
+memory.
+
 ``label_dataset(...)`` is the library entry point of a labelling run (the CLI
 and the benchmarks call it): open the sequences, plan their shards, make the
 unfinished ones, and return a :class:`RunSummary`.

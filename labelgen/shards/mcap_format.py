@@ -10,17 +10,21 @@ Topics, one message per pair on each, all at log_time = publish_time = t_cur_ns:
   resolution, no distortion (the images are rectified), P = [K | 0], frame ``camera_optical``.
 - ``/tf``: ``foxglove.FrameTransforms``. The root ``world`` is z-up: x forward, y left, z up
   of the sequence's first camera (frame 0). ``world`` -> ``camera`` (same axes, moving with
-  the camera) is the label poses T_prev_cur chained from the shard's start_pose (the
-  ground-truth pose of its first frame, :class:`ShardInfo`), so every shard of a sequence
-  lies in the same world frame; ``camera`` -> ``camera_optical`` (x right, y down, z forward)
-  is the fixed axis change the images and calibration use; ``world`` -> ``camera_gt`` is
-  the ground truth chained likewise, for as long as every pair so far has one. A shard
-  without a start_pose (no ground truth) starts its chain at the world origin.
+  the camera) is the label poses T_prev_cur, rejected pairs' included, chained from the
+  shard's start_pose (:class:`ShardInfo`: the ground-truth pose of its first frame, or
+  without ground truth the same label chain over every earlier pair of the sequence, which
+  labelgen.run carries from shard to shard), so every shard of a sequence lies in the same
+  world frame; ``camera`` -> ``camera_optical`` (x right, y down, z forward) is the fixed
+  axis change the images and calibration use; ``world`` -> ``camera_gt`` is the ground
+  truth chained likewise, for as long as every pair so far has one. A shard without a
+  start_pose (schema 1, or written before its predecessor was finished) starts at the origin.
 
 The shard metadata is one metadata record ``deepvio``: the ShardInfo fields as plain strings
 (text as is, integers in decimal, config / calibration / start_pose as JSON), and
 ``labels_message`` / ``labels_proto`` naming the /labels schema and its .proto file.
-Bytes are deterministic: fixed chunk size, no wall-clock times anywhere.
+Bytes are deterministic: fixed chunk size, no wall-clock times anywhere. Only the metadata
+and /tf depend on the start pose: :func:`restart` gives a written shard another one by
+copying every other message.
 """
 
 from __future__ import annotations

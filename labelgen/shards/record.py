@@ -95,13 +95,15 @@ class ShardInfo:
     of the shard's first frame (index first - 1) in the camera frame of the
     sequence's frame 0, so that a viewer can place every shard of a sequence
     in one world frame. start_pose_source says where it comes from:
-    'ground_truth' (the dataset's pose of that frame) or 'labels' (the label
-    poses T_prev_cur of every earlier pair of the sequence chained from frame
-    0, rejected pairs included, as the shard chains its own). start_pose None:
-    not known when the shard was written (schema-1 shards, and a shard whose
-    predecessor was unfinished when its run stopped: labelgen.run gives it
-    its start on the next run); start_pose_source None with a start_pose:
-    ground truth (shards written before the field existed). Values read back
+    'ground_truth' (the dataset's pose of that frame) or 'labels' (the start
+    pose of the shard before with that shard's label poses T_prev_cur chained
+    on, rejected pairs included, as a shard chains its own; without any ground
+    truth, the label chain over every earlier pair from frame 0, the identity
+    for the first shard). start_pose None: not known when the shard was
+    written (schema-1 shards, and a shard written before its predecessor was
+    finished, which labelgen.run gives its start once that is, in the same
+    run or the next). start_pose_source None with a start_pose: ground truth
+    (shards written before the field existed). Values read back
     are JSON types (lists, not tuples).
     """
 

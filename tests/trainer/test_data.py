@@ -81,11 +81,13 @@ def test_shards_of_schema_1_stream_as_before(trainer_labels, tmp_path, monkeypat
         record.ShardInfo,
         "to_strings",
         lambda self: {
-            k: json.dumps(v, sort_keys=True) for k, v in dataclasses.asdict(self).items() if k != "start_pose"
+            k: json.dumps(v, sort_keys=True)
+            for k, v in dataclasses.asdict(self).items()
+            if k not in ("start_pose", "start_pose_source")
         },
     )
     old = tmp_path / shard.name
-    write_shard(old, records, dataclasses.replace(info, schema_version=1, start_pose=None))
+    write_shard(old, records, dataclasses.replace(info, schema_version=1, start_pose=None, start_pose_source=None))
     monkeypatch.undo()
     assert read_info(old).schema_version == 1 and read_info(old).start_pose is None
     data = DataConfig(window=2, val_fraction=0.0)
