@@ -163,6 +163,7 @@ def test_foxglove_world_frame_runs_on_across_shards(reference):
     for name in names:
         info = read_info(reference / name)
         assert np.allclose(info.start_pose, truth[info.first - 1], atol=1e-9)
+        assert info.start_pose_source == "ground_truth"
         with open(reference / name, "rb") as f:
             tf = [
                 d for _, _, _, d in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(["/tf"])
