@@ -8,6 +8,7 @@ is the pose of the camera in the world. Quaternions are scalar-last
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -38,12 +39,18 @@ def relative_pose(T_world_a: np.ndarray, T_world_b: np.ndarray) -> np.ndarray:
 
 
 def linear(M: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """M @ x for every (..., 3) vector x, i.e. ``x @ M.T`` (M: (3, 3)).
+    """M @ x for every (..., 3) vector x, i.e. ``x @ M.T`` (M: (3, 3)), in the dtype numpy would give.
 
-    Written with einsum: numpy's matmul with a 3-wide inner dimension is
-    several times slower on large point arrays.
+    Written with cv2.transform: on (N, 3) point arrays it is about 5x faster than matmul and 20x
+    faster than einsum (bench/profile_labelling.py; the label stages transform ~10 grids of 10^5
+    points per pair).
     """
-    return np.einsum("ij,...j->...i", M, x)
+    dtype = np.result_type(M, x)
+    x = np.asarray(x)
+    if x.shape[-1:] != (3,) or np.shape(M) != (3, 3) or dtype not in (np.float32, np.float64) or x.size == 0:
+        return np.asarray(x, dtype) @ np.asarray(M, dtype).T
+    flat = np.ascontiguousarray(x, dtype).reshape(-1, 1, 3)
+    return cv2.transform(flat, np.asarray(M, np.float64)).reshape(x.shape)
 
 
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -108,10 +108,13 @@ def project_flow(points_prev: np.ndarray, flow_3d: np.ndarray, K: np.ndarray) ->
     moved = points_prev + flow_3d
     z = moved[..., 2]
     front = np.isfinite(z) & (z > 1e-3)
+    flow = linear(K, moved)[..., :2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        uv = linear(K, moved)[..., :2] / z[..., None]
-    grid = np.stack(np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)), axis=-1)
-    return np.where(front[..., None], uv - grid, np.nan), front
+        flow /= z[..., None]
+    flow[..., 0] -= np.arange(w, dtype=flow.dtype)
+    flow[..., 1] -= np.arange(h, dtype=flow.dtype)[:, None]
+    flow[~front] = np.nan
+    return flow, front
 
 
 @dataclass(frozen=True)
@@ -147,50 +150,57 @@ def rigid_consistency(
     """
     h, w = points_a.shape[:2]
     f = float(K[0, 0])
+    flat_a = points_a.reshape(-1, 3)
+    chosen = flat_a if only is None else flat_a[only]
+    moved = transform_points(T_b_a, chosen).astype(np.float32)  # (N, 3) in camera b, NaN where a has none
+    z = moved[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = linear(K.astype(np.float32), moved)[:, :2] / z[:, None]
+        seen = (z > 1e-3) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
+    uv[~seen] = -1.0  # sampled as nothing (the border), marked unseen below
+    sample, nearest = _sample_points(points_b.astype(np.float32), uv)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        (mx, my, mz), (dx, dy, dz) = moved.T, (sample - moved).T  # components: sums over axis 1 are slow
+        along = (dx * mx + dy * my + dz * mz) / np.sqrt(mx * mx + my * my + mz * mz)
+        across = np.sqrt(np.maximum(dx * dx + dy * dy + dz * dz - along**2, 0.0))
+        sigma_par = cfg.sigma_floor_m + z**2 * np.float32(cfg.disparity_sigma_px / (f * baseline))
+        sigma_perp = cfg.sigma_floor_m + z * np.float32(cfg.pixel_sigma_px / f)
+        s = np.hypot(along / sigma_par, across / sigma_perp)
+        measured = seen & np.isfinite(s)
+        nearer_here = measured & (along < -cfg.dynamic_sigmas * sigma_par)
+    index = np.arange(h * w) if only is None else np.asarray(only, np.int64)
     score = np.full(h * w, np.inf, np.float32)
     nearer = np.zeros(h * w, bool)
     target = np.full(h * w, -1, np.int64)
-    flat_a = points_a.reshape(-1, 3)
-    index = np.flatnonzero(np.isfinite(flat_a[:, 2]))
-    if only is not None:
-        chosen = np.zeros(h * w, bool)
-        chosen[only] = True
-        index = index[chosen[index]]
-    moved = transform_points(T_b_a, flat_a[index]).astype(np.float32)  # (N, 3) in camera b
-    z = moved[:, 2]
-    index, moved, z = index[z > 1e-3], moved[z > 1e-3], z[z > 1e-3]
-    uv = linear(K.astype(np.float32), moved)[:, :2] / z[:, None]
-    inside = (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
-    index, moved, z, uv = index[inside], moved[inside], z[inside], uv[inside]
-    sample, nearest = _sample_points(points_b.astype(np.float32), uv)
-    ray = moved / np.linalg.norm(moved, axis=1, keepdims=True)
-    diff = sample - moved
-    along = np.einsum("nk,nk->n", diff, ray)
-    across = np.sqrt(np.maximum(np.einsum("nk,nk->n", diff, diff) - along**2, 0.0))
-    sigma_par = cfg.sigma_floor_m + z**2 * np.float32(cfg.disparity_sigma_px / (f * baseline))
-    sigma_perp = cfg.sigma_floor_m + z * np.float32(cfg.pixel_sigma_px / f)
-    s = np.hypot(along / sigma_par, across / sigma_perp)
-    measured = np.isfinite(s)
     score[index[measured]] = s[measured]
-    nearer[index[measured]] = along[measured] < -cfg.dynamic_sigmas * sigma_par[measured]
-    target[index] = nearest
+    nearer[index] = nearer_here
+    target[index[seen]] = nearest[seen]
     return Consistency(score.reshape(h, w), nearer.reshape(h, w), target.reshape(h, w))
 
 
+_REMAP_COLS = 1024
+
+
 def _sample_points(points: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bilinear samples (N, 3) of a (h, w, 3) point grid at (N, 2) positions inside it, and the
-    flat index (N,) of the nearest pixel; where a neighbour is unmeasured the nearest pixel's point is used."""
+    """Bilinear samples (N, 3) of a (h, w, 3) float32 point grid at (N, 2) positions, and the flat
+    index (N,) of the nearest pixel (-1 outside the grid); where a neighbour is unmeasured the nearest
+    pixel's point is used, NaN outside. Bilinear weights are OpenCV's (cv2.remap, steps of 1/32 px)."""
     h, w = points.shape[:2]
-    flat = points.reshape(-1, 3)
-    u0 = np.minimum(np.floor(uv[:, 0]).astype(np.int64), w - 2)
-    v0 = np.minimum(np.floor(uv[:, 1]).astype(np.int64), h - 2)
-    fu, fv = (uv[:, 0] - u0)[:, None], (uv[:, 1] - v0)[:, None]
-    i00 = v0 * w + u0
-    p00, p01, p10, p11 = flat[i00], flat[i00 + 1], flat[i00 + w], flat[i00 + w + 1]
-    bilinear = (p00 * (1 - fu) + p01 * fu) * (1 - fv) + (p10 * (1 - fu) + p11 * fu) * fv
-    nearest = np.round(uv[:, 1]).astype(np.int64) * w + np.round(uv[:, 0]).astype(np.int64)
-    ok = np.isfinite(bilinear).all(axis=1)
-    bilinear[~ok] = flat[nearest[~ok]]
+    n = len(uv)
+    if n == 0:
+        return np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
+    rows = -(-n // _REMAP_COLS)  # cv2.remap wants fewer than 2^15 rows and columns: sample in a block
+    maps = np.full((rows * _REMAP_COLS, 2), -1.0, np.float32)
+    maps[:n] = uv
+    nan = (float("nan"),) * 3
+    block = maps.reshape(rows, _REMAP_COLS, 2)
+    bilinear = cv2.remap(points, block, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=nan)
+    bilinear = bilinear.reshape(-1, 3)[:n]
+    u, v = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    nearest = np.where(inside, v * w + u, -1)
+    fix = np.flatnonzero(~np.isfinite(bilinear).all(axis=1) & inside)
+    bilinear[fix] = points.reshape(-1, 3)[nearest[fix]]
     return bilinear, nearest
 
 
