@@ -26,6 +26,7 @@ from labelgen.stages.guess import PnpInputs, gyro_rotation, make_guess
 from labelgen.stages.registration import (
     RegistrationConfig,
     RegistrationResult,
+    cloud_pixels,
     prepare_cloud,
     quality_gate,
     register,
@@ -103,7 +104,8 @@ def frame_geometry(frame: StereoFrame, cfg: LabelConfig) -> FrameGeometry:
         disparity = compute_disparity(frame.left, frame.right, cfg.disparity)
     with timer("depth"):
         depth = disparity_to_depth(disparity, float(frame.K[0, 0]), frame.baseline)
-        points_in_band, _ = back_project(depth, frame.K, band_mask(depth, cfg.depth_band(frame.dataset)))
+        in_band = band_mask(depth, cfg.depth_band(frame.dataset))
+        points_in_band, _ = back_project(depth, frame.K, cloud_pixels(in_band, cfg.registration))
         cloud = prepare_cloud(points_in_band, cfg.registration)
         s = cfg.flow.stride
         grid_depth = depth[::s, ::s]

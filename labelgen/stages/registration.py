@@ -253,6 +253,18 @@ def _cloud(points: np.ndarray, cfg: RegistrationConfig, name: str):
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(cfg.voxel_size)
 
 
+def cloud_pixels(mask: np.ndarray, cfg: RegistrationConfig) -> np.ndarray:
+    """The pixels of mask (bool, any shape) whose points the cloud keeps: with 'stride' sampling every
+    k-th masked pixel in raster order, as _cloud would keep their points (so only those need
+    back-projecting); with 'voxel' all of them."""
+    if cfg.sampling != "stride":
+        return mask
+    index = np.flatnonzero(mask)
+    kept = np.zeros(mask.size, bool)
+    kept[index[:: max(1, math.ceil(len(index) / cfg.max_points))]] = True
+    return kept.reshape(mask.shape)
+
+
 def prepare_cloud(points: np.ndarray, cfg: RegistrationConfig, name: str = "cloud") -> o3d.geometry.PointCloud:
     """(N, 3) points -> the down-sampled open3d cloud with normals that register() works on.
 
