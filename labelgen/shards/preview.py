@@ -45,19 +45,22 @@ def flow_to_rgb(flow: np.ndarray, valid: np.ndarray | None = None, max_flow: flo
     ok = np.isfinite(u) & np.isfinite(v)
     if valid is not None:
         ok &= valid
-    u, v = np.where(ok, u, 0.0), np.where(ok, v, 0.0)
+    u[~ok], v[~ok] = 0.0, 0.0
     rad = np.hypot(u, v)
     scale = float(max_flow) if max_flow is not None else max(float(rad.max(initial=0.0)), 1e-9)
-    rad = rad / scale
+    rad /= scale
     n = len(_WHEEL)
     fk = (np.arctan2(-v, -u) / np.pi + 1) / 2 * (n - 1)  # in [0, n - 1]
-    k0 = np.clip(np.floor(fk).astype(int), 0, n - 1)
+    k0 = np.clip(np.floor(fk).astype(np.intp), 0, n - 1)
     k1 = (k0 + 1) % n
-    f = (fk - k0)[..., None]
-    col = ((1 - f) * _WHEEL[k0] + f * _WHEEL[k1]) / 255  # (h, w, 3) in [0, 1]
-    r = rad[..., None]
-    col = np.where(r <= 1, 1 - r * (1 - col), col * 0.75)
-    out = np.floor(255 * col).astype(np.uint8)
+    f = fk - k0
+    inside = rad <= 1
+    out = np.empty((*u.shape, 3), np.uint8)
+    for c in range(3):  # channel by channel: the (h, w, 3) float arrays cost more than the arithmetic
+        wheel = _WHEEL[:, c]
+        col = ((1 - f) * wheel[k0] + f * wheel[k1]) / 255  # in [0, 1]
+        col = np.where(inside, 1 - rad * (1 - col), col * 0.75)
+        out[..., c] = np.floor(255 * col)
     out[~ok] = 0
     return out
 
