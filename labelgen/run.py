@@ -17,6 +17,7 @@ unfinished ones, and return a :class:`RunSummary`.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import hashlib
 import json
@@ -69,6 +70,21 @@ def plan_shards(
     return jobs
 
 
+_HELD_LOCKS: set[int] = set()  # descriptors of the output-folder locks this process holds
+
+
+def _close_locks_in_child() -> None:
+    """A forked labelling worker closes its copies of the lock descriptors: the lock then ends with
+    the run that took it, even if a worker outlives it (the parent's own descriptors stay locked)."""
+    for fd in list(_HELD_LOCKS):
+        with contextlib.suppress(OSError):
+            os.close(fd)
+    _HELD_LOCKS.clear()
+
+
+os.register_at_fork(after_in_child=_close_locks_in_child)
+
+
 class OutputFolder:
     """The output folder under an exclusive lock, with its manifest."""
 
@@ -97,9 +113,11 @@ class OutputFolder:
         self._lock.truncate(0)
         self._lock.write(f"{os.getpid()}\n")
         self._lock.flush()
+        _HELD_LOCKS.add(self._lock.fileno())
         return self
 
     def __exit__(self, *exc) -> None:
+        _HELD_LOCKS.discard(self._lock.fileno())
         fcntl.flock(self._lock, fcntl.LOCK_UN)
         self._lock.close()
 

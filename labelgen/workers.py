@@ -9,7 +9,9 @@ whichever process labels a piece.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import queue
+import sys
 import threading
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -55,6 +57,23 @@ class InlinePool:
 
 _TICKS: mp.Queue | None = None
 
+START_METHODS = ("fork", "spawn", "forkserver")
+
+
+def start_method() -> str:
+    """How local labelling processes start: LABELGEN_START_METHOD when set, else 'fork' on Linux
+    (a new process begins labelling at once, where a spawned one first spends 2-3 s importing
+    open3d, OpenCV and scipy: bench/throughput.py) and 'spawn' elsewhere (fork is unsafe on macOS).
+
+    Forking is safe here because the pool starts its processes before this process labels anything
+    (ProcessPoolExecutor launches every forked worker on the first submit) and every labelling
+    process runs OpenCV and open3d on one thread."""
+    method = os.environ.get("LABELGEN_START_METHOD") or ("fork" if sys.platform == "linux" else "spawn")
+    if method not in START_METHODS or method not in mp.get_all_start_methods():
+        valid = [m for m in START_METHODS if m in mp.get_all_start_methods()]
+        raise LabelgenError(f"LABELGEN_START_METHOD={method!r}: expected one of {', '.join(valid)}")
+    return method
+
 
 def _init_worker(ticks: mp.Queue) -> None:
     global _TICKS
@@ -68,7 +87,7 @@ def _label_in_worker(piece: PieceJob, cfg: RunConfig) -> PieceResult:
 
 class ProcessPool:
     """workers labelling processes: this one, on a thread beside the dispatching one, and workers - 1
-    spawned ones (spawned, so nothing of this process's state leaks into them).
+    local ones (forked on Linux, see start_method).
 
     This process labels too, so that none of the N cores waits while a new process imports its
     libraries (seconds). Pieces are handed out one per worker as workers come free.
@@ -83,7 +102,7 @@ class ProcessPool:
         self._local: Future | None = None
 
     def __enter__(self) -> ProcessPool:
-        ctx = mp.get_context("spawn")
+        ctx = mp.get_context(start_method())
         self._ticks = ctx.Queue()
         self._local_ticks: queue.SimpleQueue = queue.SimpleQueue()
         self._executor = ProcessPoolExecutor(

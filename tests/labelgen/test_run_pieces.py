@@ -6,17 +6,20 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import sys
 from pathlib import Path
 
 import pytest
 
 from labelgen import pieces, run
 from labelgen.config import load_config
+from labelgen.errors import LabelgenError
 from labelgen.run import RunProgress, label_dataset
 from labelgen.shard_job import ShardJob, label_piece
 from labelgen.synth.config import SynthConfig
 from labelgen.synth.sequence import render_sequence
-from labelgen.workers import InlinePool
+from labelgen.workers import InlinePool, start_method
 
 SIZE = {"labels.flow.width": 320, "labels.flow.height": 96}
 # Pair 1 accepted, every later one rejected by the jump check against it: the shard's motion state stays
@@ -113,7 +116,11 @@ def test_pieces_finishing_in_any_order_give_the_one_pass_shards(
         assert caplog.text.count(MISSED) == redone
 
 
-def test_j2_on_one_shard_uses_both_workers_and_relabels_a_missed_state(data, tmp_path, monkeypatch, one_pass, caplog):
+@pytest.mark.parametrize("method", ["fork", "spawn"])  # Linux's default, and the one elsewhere
+def test_j2_on_one_shard_uses_both_workers_and_relabels_a_missed_state(
+    data, tmp_path, monkeypatch, one_pass, caplog, method
+):
+    monkeypatch.setenv("LABELGEN_START_METHOD", method)
     monkeypatch.setattr(pieces, "MIN_PIECE_PAIRS", 3)  # two pieces of 3 pairs in worker processes
     counted = []
     with caplog.at_level(logging.DEBUG, logger="labelgen.pieces"):
@@ -124,3 +131,33 @@ def test_j2_on_one_shard_uses_both_workers_and_relabels_a_missed_state(data, tmp
     assert output(tmp_path) == one_pass(**STUCK)
     assert f"s_000001-000006.mcap pairs 4-6: {MISSED}" in caplog.text
     assert sum(counted) == 6
+
+
+def test_start_method_is_fork_on_linux_and_a_bad_choice_is_one_line(monkeypatch):
+    monkeypatch.delenv("LABELGEN_START_METHOD", raising=False)
+    assert start_method() == ("fork" if sys.platform == "linux" else "spawn")
+    monkeypatch.setenv("LABELGEN_START_METHOD", "spawn")
+    assert start_method() == "spawn"
+    monkeypatch.setenv("LABELGEN_START_METHOD", "thread")
+    with pytest.raises(LabelgenError, match="LABELGEN_START_METHOD='thread': expected one of .*spawn"):
+        start_method()
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_a_forked_worker_holds_no_copy_of_the_output_lock(tmp_path):
+    """A worker that outlived its run (its parent killed) must not keep the folder locked."""
+    with run.OutputFolder(tmp_path) as folder:
+        fd = folder._lock.fileno()
+        pid = os.fork()
+        if pid == 0:  # the child: its copy of the lock descriptor is closed
+            try:
+                os.fstat(fd)
+                os._exit(1)
+            except OSError:
+                os._exit(0)
+        _, status = os.waitpid(pid, 0)
+        assert os.waitstatus_to_exitcode(status) == 0
+        with pytest.raises(LabelgenError, match="another labelgen run"):  # the parent still holds it
+            run.OutputFolder(tmp_path).__enter__()
+    with run.OutputFolder(tmp_path):
+        pass
