@@ -69,7 +69,11 @@ def gyro_rotation(imu: ImuSamples | None, T_cam_imu: np.ndarray | None) -> np.nd
 
 # Tracking settings measured with bench/label_accuracy.py on the KITTI-like sequence (30 pairs, one core):
 # 3000 corners, 21 px window, 4 levels: 0.55 cm / 0.0142 deg, 272 ms; 1500 / 15 px / 3: 0.50 cm / 0.0138 deg, 198 ms.
-TRACK_CORNERS, TRACK_WINDOW, TRACK_LEVELS = 1500, 15, 3
+# Then the window, on 40 pairs each of a KITTI-size street, the highway, EuRoC-like and real KITTI 06 (median
+# error % of the step; registration CPU ms per pair): 15 px 0.45 / 0.73 / 0.79 / 1.06, 79 / 192 / 47 / 60 ms;
+# 11 px 0.41 / 0.67 / 0.83 / 0.98, 45 / 91 / 32 / 35 ms; 9 px 0.57 / 0.55 / 0.86 / 1.01; 1000 corners with 11 px
+# 0.48 / 0.75 / 0.95 / 1.01.
+TRACK_CORNERS, TRACK_WINDOW, TRACK_LEVELS = 1500, 11, 3
 
 
 def track_features(
