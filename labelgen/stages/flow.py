@@ -124,12 +124,15 @@ class Consistency:
     score: (h, w) float32 normalised distance (see FlowConfig), inf where a has no point or
     b measures nothing at the projection; nearer: (h, w) bool, b measures a point clearly in
     front of the prediction (an occluder, or something that came closer); target: (h, w)
-    int64 flat index of the b pixel nearest the projection (-1 where none).
+    int64 flat index of the b pixel nearest the projection (-1 where none); flow: (h, w, 2)
+    float32 rigid flow from a to b in grid px (eq. 7 for the static scene), NaN where a has no
+    point, the moved point is behind b's camera or the pixel was not evaluated.
     """
 
     score: np.ndarray
     nearer: np.ndarray
     target: np.ndarray
+    flow: np.ndarray
 
 
 def rigid_consistency(
@@ -156,7 +159,9 @@ def rigid_consistency(
     z = moved[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = linear(K.astype(np.float32), moved)[:, :2] / z[:, None]
-        seen = (z > 1e-3) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
+        front = z > 1e-3
+        seen = front & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
+    flow = _rigid_flow(uv, front, h, w, only)
     uv[~seen] = -1.0  # sampled as nothing (the border), marked unseen below
     sample, nearest = _sample_points(points_b.astype(np.float32), uv)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -175,7 +180,25 @@ def rigid_consistency(
     score[index[measured]] = s[measured]
     nearer[index] = nearer_here
     target[index[seen]] = nearest[seen]
-    return Consistency(score.reshape(h, w), nearer.reshape(h, w), target.reshape(h, w))
+    return Consistency(score.reshape(h, w), nearer.reshape(h, w), target.reshape(h, w), flow)
+
+
+def _rigid_flow(uv: np.ndarray, front: np.ndarray, h: int, w: int, only: np.ndarray | None) -> np.ndarray:
+    """(h, w, 2) float32 flow uv - pixel of the evaluated pixels (all, or the flat indices only) whose
+    moved point is in front of the camera (front), NaN elsewhere. uv: (N, 2) float32 projections."""
+    flow = np.full((h * w, 2), np.nan, np.float32)
+    if only is None:
+        flow[:] = uv
+        grid = flow.reshape(h, w, 2)
+        grid[..., 0] -= np.arange(w, dtype=np.float32)
+        grid[..., 1] -= np.arange(h, dtype=np.float32)[:, None]
+        flow[~front] = np.nan
+    else:
+        index = np.asarray(only, np.int64)
+        v, u = np.divmod(index, w)
+        flow[index] = uv - np.stack([u, v], axis=1).astype(np.float32)
+        flow[index[~front]] = np.nan
+    return flow.reshape(h, w, 2)
 
 
 _REMAP_COLS = 1024
@@ -302,28 +325,34 @@ class GridFrame:
 
 
 def moving_mask(
-    a: GridFrame, others: list[tuple[GridFrame, np.ndarray]], depth_a: np.ndarray, K: np.ndarray, baseline: float, cfg
+    a: GridFrame,
+    others: list[tuple[GridFrame, np.ndarray]],
+    depth_a: np.ndarray,
+    K: np.ndarray,
+    baseline: float,
+    cfg,
+    forwards: list[Consistency] | None = None,
 ) -> np.ndarray:
     """(h, w) bool over frame a: pixels whose points do not move rigidly into any of the other frames.
 
     others: (frame b, T_b_a (4, 4) mapping a's camera coordinates into b's); K: (3, 3) of the grid.
     Per frame b: the geometric check (dynamic_mask) and the photometric check of the rigid flow
     (labelgen.stages.movers.photometric_mask); then whole depth-continuous regions (depth_a: (h, w) m)
-    and the dilation (FlowConfig).
+    and the dilation (FlowConfig). forwards: rigid_consistency of a against each of the others, when
+    the caller has them already (default: computed here).
     """
     mask = np.zeros(depth_a.shape, bool)
     weak = np.zeros(depth_a.shape, bool)  # weaker evidence, or no texture to check: where a group may grow
     image_a = movers.grid_image(a.image, cfg.stride, cfg.photo_blur_px)
-    for b, T_b_a in others:
-        forward = rigid_consistency(a.points, T_b_a, b.points, K, baseline, cfg)
+    for k, (b, T_b_a) in enumerate(others):
+        forward = forwards[k] if forwards else rigid_consistency(a.points, T_b_a, b.points, K, baseline, cfg)
         T_a_b = inv_T(T_b_a)
         backward = rigid_consistency(b.points, T_a_b, a.points, K, baseline, cfg, only=occluder_pixels(forward))
         mask |= dynamic_mask(forward, backward, cfg)
         weak |= np.isfinite(forward.score) & (forward.score > cfg.group_sigmas)
         if cfg.photo_min_zncc > -1:
-            flow_ab, _ = project_flow(a.points, rigid_flow_3d(a.points, T_a_b), K)  # grid px
             image_b = movers.grid_image(b.image, cfg.stride, cfg.photo_blur_px)
-            zncc, var = movers.warp_zncc(image_a, image_b, flow_ab, cfg.photo_window)
+            zncc, var = movers.warp_zncc(image_a, image_b, forward.flow, cfg.photo_window)
             photo = movers.photometric_mask(zncc, var, cfg.photo_min_zncc, cfg.photo_min_var, cfg.photo_open_px)
             mask |= photo & np.isfinite(a.points[..., 2])
             with np.errstate(invalid="ignore"):
@@ -356,13 +385,15 @@ def flow_labels(
     """
     stride = cfg.stride
     K = grid_K(K, stride)
-    flow_3d = rigid_flow_3d(prev.points, T_prev_cur)  # eq. 6 for the static scene
     others = [(cur, inv_T(T_prev_cur))]
     if before is not None and cfg.three_frames:
         others.append(before)
-    dynamic = moving_mask(prev, others, depth_prev, K, baseline, cfg)
-    flow, in_front = project_flow(prev.points, flow_3d, K)  # eq. 7, in grid pixels
-    flow *= stride  # in input pixels
+    # eqs. 6-7 for the static scene: each point moved rigidly into frame t and projected, which the
+    # consistency check against frame t computes anyway
+    forwards = [rigid_consistency(prev.points, T_b_a, b.points, K, baseline, cfg) for b, T_b_a in others]
+    dynamic = moving_mask(prev, others, depth_prev, K, baseline, cfg, forwards)
+    flow = forwards[0].flow * np.float32(stride)  # in input pixels
+    in_front = np.isfinite(flow[..., 0])
     valid = in_front & (depth_prev < cfg.max_depth) & ~dynamic
     w, h = cfg.width, cfg.height
     ratio = (w / source_size[0], h / source_size[1])
