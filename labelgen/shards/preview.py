@@ -41,26 +41,26 @@ def flow_to_rgb(flow: np.ndarray, valid: np.ndarray | None = None, max_flow: flo
         raise ValueError(f"flow must be (h, w, 2), found {flow.shape}")
     if max_flow is not None and not max_flow > 0:
         raise ValueError(f"max_flow must be positive, found {max_flow}")
-    u, v = flow[..., 0].astype(np.float64), flow[..., 1].astype(np.float64)
+    u, v = flow[..., 0].astype(np.float32), flow[..., 1].astype(np.float32)  # float32: a preview
     ok = np.isfinite(u) & np.isfinite(v)
     if valid is not None:
         ok &= valid
     u[~ok], v[~ok] = 0.0, 0.0
     rad = np.hypot(u, v)
     scale = float(max_flow) if max_flow is not None else max(float(rad.max(initial=0.0)), 1e-9)
-    rad /= scale
+    rad /= np.float32(scale)
     n = len(_WHEEL)
-    fk = (np.arctan2(-v, -u) / np.pi + 1) / 2 * (n - 1)  # in [0, n - 1]
+    fk = np.arctan2(-v, -u) * np.float32((n - 1) / (2 * np.pi)) + np.float32((n - 1) / 2)  # in [0, n - 1]
     k0 = np.clip(np.floor(fk).astype(np.intp), 0, n - 1)
     k1 = (k0 + 1) % n
-    f = fk - k0
+    f = fk - k0.astype(np.float32)
     inside = rad <= 1
     out = np.empty((*u.shape, 3), np.uint8)
     for c in range(3):  # channel by channel: the (h, w, 3) float arrays cost more than the arithmetic
-        wheel = _WHEEL[:, c]
-        col = ((1 - f) * wheel[k0] + f * wheel[k1]) / 255  # in [0, 1]
-        col = np.where(inside, 1 - rad * (1 - col), col * 0.75)
-        out[..., c] = np.floor(255 * col)
+        wheel = _WHEEL[:, c].astype(np.float32)
+        col = ((1 - f) * wheel[k0] + f * wheel[k1]) * np.float32(1 / 255)  # in [0, 1]
+        col = np.where(inside, 1 - rad * (1 - col), col * np.float32(0.75))
+        out[..., c] = np.clip(np.floor(np.float32(255) * col), 0, 255)  # float32 rounding can dip below 0
     out[~ok] = 0
     return out
 
