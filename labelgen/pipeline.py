@@ -75,8 +75,9 @@ class PairResult:
 
     registration: the ICP result, whose T_prev_cur (4, 4) is the pose of camera t in camera t-1;
     se3 (6,) its log [omega, rho]. valid_pair False with a reason when the quality gate rejects the
-    registration. labels: the flow stage's output; its flow (h, w, 2) float32 px at the training
-    resolution, valid and dynamic (h, w) bool are also reachable as result.flow, .valid, .dynamic.
+    registration. labels: the flow stage's output (None for a pair registered only); its flow (h, w, 2)
+    float32 px at the training resolution, valid and dynamic (h, w) bool are also reachable as
+    result.flow, .valid, .dynamic.
     seconds: time per step.
     """
 
@@ -86,7 +87,7 @@ class PairResult:
     se3: np.ndarray
     valid_pair: bool
     reject_reason: str | None
-    labels: FlowLabels
+    labels: FlowLabels | None
     seconds: dict[str, float]
 
     # shorthands for the nested results
@@ -121,13 +122,17 @@ def label_pair(
     previous_T: np.ndarray | None,
     cfg: LabelConfig,
     before: tuple[GridFrame, np.ndarray] | None = None,
+    flow: bool = True,
 ) -> PairResult:
     """Stereo-se3, 3D flow, dynamic mask and 2D flow of one pair (paper Sec. III-A).
 
-    before: frame t-2 and the pose (4, 4) of camera t-1 in camera t-2, for the three-frame mask."""
+    before: frame t-2 and the pose (4, 4) of camera t-1 in camera t-2, for the three-frame mask;
+    flow False: the registration only (labels None)."""
     timer = StepTimer(dict(geo_cur.seconds))
     with timer("registration"):
         reg, valid_pair, reason = register_pair(prev, cur, geo_prev, geo_cur, previous_T, cfg)
+    if not flow:
+        return PairResult(prev.index, cur.index, reg, se3.log(reg.T_prev_cur), valid_pair, reason, None, timer.seconds)
     with timer("flow"):
         # 3D flow and dynamic mask (eq. 6), projected 2D flow at the training resolution (eq. 7)
         size = (geo_prev.depth.shape[1], geo_prev.depth.shape[0])
@@ -179,6 +184,7 @@ def label_sequence(
     start: int = 0,
     stop: int | None = None,
     previous_T: np.ndarray | None = None,
+    labels_from: int = 0,
 ) -> Iterator:
     """Yield (prev frame, cur frame, PairResult) for pairs (k-1, k), start < k < stop.
 
@@ -188,20 +194,22 @@ def label_sequence(
     sequence or shard). The pairs depend on what came before only through it.
     The three-frame mask checks frame k-1 against k-2 as well, with the pair (k-2, k-1)'s motion when
     the quality gate accepted it; the first pair of a range registers (start-1, start) for that, so a
-    range labels as it would inside a longer one.
+    range labels as it would inside a longer one. Pairs with k < labels_from (warm-up pairs, which
+    only carry the motion state forward) are registered only: their labels are None.
     """
     stop = len(reader) if stop is None else stop
     if not 0 <= start < stop <= len(reader):
         raise ConfigError(f"pair range {start}..{stop} is outside the sequence of {len(reader)} frames")
     prev = reader[start]
     geo_prev = frame_geometry(prev, cfg)
-    before = _earlier(reader, start, prev, geo_prev, cfg) if cfg.flow.three_frames else None
+    labelled = cfg.flow.three_frames and start + 1 >= labels_from  # else a warm-up pair comes first
+    before = _earlier(reader, start, prev, geo_prev, cfg) if labelled else None
     for k in range(start + 1, stop):
         t0 = time.perf_counter()
         cur = reader[k]
         read = time.perf_counter() - t0
         geo_cur = frame_geometry(cur, cfg)
-        result = label_pair(prev, cur, geo_prev, geo_cur, previous_T, cfg, before)
+        result = label_pair(prev, cur, geo_prev, geo_cur, previous_T, cfg, before, flow=k >= labels_from)
         result.seconds["read"] = read
         yield prev, cur, result
         previous_T = accepted_motion(previous_T, result)

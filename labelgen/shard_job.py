@@ -231,7 +231,8 @@ def label_piece(piece: PieceJob, cfg: RunConfig, tick=None) -> PieceResult:
     reader = open_sequence(job.dataset, job.root, job.sequence, **job.reader_options, colour=cfg.colour)
     start = piece.first - 1 - piece.warmup
     state, start_state, records, truth, pose = piece.previous_T, None, [], [], None
-    for prev, cur, res in label_sequence(reader, cfg.labels, start=start, stop=piece.last + 1, previous_T=state):
+    pairs = label_sequence(reader, cfg.labels, start, piece.last + 1, previous_T=state, labels_from=piece.first)
+    for prev, cur, res in pairs:
         if cur.index == piece.first:
             start_state = state
             if piece.first == job.first:  # only the shard's first piece gives the shard's metadata

@@ -109,3 +109,15 @@ def test_a_range_starting_mid_sequence_masks_its_first_pair_as_a_full_run_does(s
     *_, (_, _, full) = label_sequence(street, cfg, stop=3)
     ((_, _, part),) = label_sequence(street, cfg, start=1, stop=3)
     assert np.array_equal(part.dynamic, full.dynamic) and np.array_equal(part.valid, full.valid)
+
+
+def test_warm_up_pairs_are_registered_only_and_the_next_pair_labels_as_in_a_full_run(street):
+    """labels_from: a piece's warm-up pair (0, 1) only carries the motion state and frame 0 to pair (1, 2)."""
+    cfg = LabelConfig()
+    full = [res for _, _, res in label_sequence(street, cfg, stop=3)]
+    warm, labelled = (res for _, _, res in label_sequence(street, cfg, stop=3, labels_from=2))
+    assert warm.labels is None and np.array_equal(warm.T_prev_cur, full[0].T_prev_cur)
+    assert warm.valid_pair == full[0].valid_pair and "flow" not in warm.seconds
+    assert np.array_equal(labelled.T_prev_cur, full[1].T_prev_cur)
+    for name in ("flow", "valid", "dynamic"):
+        assert np.array_equal(getattr(labelled, name), getattr(full[1], name))
