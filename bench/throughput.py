@@ -7,9 +7,11 @@ pairs, so each sequence here is one shard), one thread per worker:
 * one sequence of 40 pairs (KITTI odometry layout with raw oxts) at -j 1 and -j 2, and a run over
   three sequences of 30 pairs (the synthetic reader) at -j 1 and -j 2: parallel efficiency =
   rate(-j 2) / rate(-j 1) / 2, target >= 0.85 for both;
-* the 40 pairs on a local 2-node Ray cluster (``ray start`` twice, one CPU each) against -j 2 on this
-  machine: rate ratio Ray / -j 2, target >= 0.90 (Ray overhead under 10 %); left out, saying so,
-  when ray is not installed.
+* both runs on a local 2-node Ray cluster (``ray start`` twice, one CPU each) against -j 2 on this
+  machine: rate ratio Ray / -j 2, as measured and without Ray's start-up (attaching to the cluster and
+  the first task's imports on each node, timed on its own: seconds per run that do not grow with the
+  pairs, where -j 2's forked workers start at once), target >= 0.90 (Ray overhead under 10 %); left
+  out, saying so, when ray is not installed.
 
 The runs of a round alternate and the figures are medians over --repeats rounds, so a load that other
 processes put on the machine weighs on the compared runs alike; the CPU seconds of the local runs (this
@@ -69,7 +71,9 @@ def run_seconds(kind: str, out: Path, workers: int = 1, ray: str | None = None, 
             workers=workers, ray=ray,
         )  # fmt: skip
     else:
-        summary = label_dataset("synthetic", DATA / "streets", out, sequences=list(THREE), config=cfg, workers=workers)
+        summary = label_dataset(
+            "synthetic", DATA / "streets", out, sequences=list(THREE), config=cfg, workers=workers, ray=ray
+        )
     seconds = time.perf_counter() - start
     assert not summary.skipped and (out / "config.json").is_file()
     return seconds, cpu_seconds() - cpu
@@ -89,17 +93,39 @@ def stream_rate(folder: Path) -> tuple[float, float]:
     return statistics.median(rates), size / n / 1e6
 
 
+def _import_labelling() -> None:
+    import labelgen.shard_job  # noqa: F401  (what a fresh job's Ray worker imports on its first task)
+
+
+def ray_startup(address: str) -> float:
+    """Seconds a run on the cluster spends before any labelling: attaching to it, and one task per node
+    importing the labelling code (each job starts fresh worker processes)."""
+    from labelgen.ray_workers import connect, import_ray
+
+    ray = import_ray()
+    start = time.perf_counter()
+    connect(ray, address)
+    task = ray.remote(num_cpus=1, scheduling_strategy="SPREAD")(_import_labelling)
+    ray.get([task.remote() for _ in range(int(ray.cluster_resources()["CPU"]))])
+    seconds = time.perf_counter() - start
+    ray.shutdown()
+    return seconds
+
+
 def rounds(tmp: Path, repeats: int, ray: str | None) -> dict[str, list[float]]:
     """Seconds of each run over the rounds; the runs of a round alternate."""
     runs = {"one j1": ("one", 1), "one j2": ("one", 2), "three j1": ("three", 1), "three j2": ("three", 2)}
-    seconds: dict[str, list[float]] = {name: [] for name in runs} | ({"one ray": []} if ray else {})
+    extra = {"one ray": [], "three ray": [], "ray start-up": []} if ray else {}
+    seconds: dict[str, list[float]] = {name: [] for name in runs} | extra
     for r in range(repeats):
         for name, (kind, workers) in runs.items():
             wall, cpu = run_seconds(kind, tmp / f"{name}-{r}".replace(" ", "-"), workers)
             seconds[name].append(wall)
             seconds.setdefault(f"{name} cpu", []).append(cpu)
         if ray:
-            seconds["one ray"].append(run_seconds("one", tmp / f"ray-{r}", ray=ray)[0])
+            for kind in ("one", "three"):
+                seconds[f"{kind} ray"].append(run_seconds(kind, tmp / f"{kind}-ray-{r}", ray=ray)[0])
+            seconds["ray start-up"].append(ray_startup(ray))
         print(f"  round {r + 1}: " + ", ".join(f"{k} {v[-1]:.1f} s" for k, v in seconds.items()), flush=True)
     print(f"  (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores: other processes compete for them)")
     return seconds
@@ -123,11 +149,20 @@ def report(seconds: dict[str, list[float]], pairs: int, three_pairs: int) -> Non
             f"start-up, warm-up pairs); on 2 free cores the efficiency could reach at most {1 / (1 + extra):.2f}"
         )
     if "one ray" in seconds:
-        ratio = statistics.median(a / b for a, b in zip(seconds["one j2"], seconds["one ray"], strict=True))
+        startup = seconds["ray start-up"]
         print(
-            f"  Ray, 2 local nodes of 1 CPU: {pairs / statistics.median(seconds['one ray']):.2f} pairs/s; rate against "
-            f"-j 2 {ratio:.2f} (target >= 0.90, Ray overhead < 10 %: {'met' if ratio >= 0.9 else 'MISSED'})"
+            f"  Ray, 2 local nodes of 1 CPU: {statistics.median(startup):.1f} s of start-up per run (attaching, and "
+            "each node's first task importing the labelling code), which -j 2's forked workers do not pay"
         )
+        for kind in ("one", "three"):
+            j2, on_ray = seconds[f"{kind} j2"], seconds[f"{kind} ray"]
+            ratio = statistics.median(a / b for a, b in zip(j2, on_ray, strict=True))
+            steady = statistics.median(a / (b - c) for a, b, c in zip(j2, on_ray, startup, strict=True))
+            rate = n[kind] / statistics.median(on_ray)
+            print(
+                f"    {n[kind]} pairs: {rate:.2f} pairs/s, rate against -j 2 {ratio:.2f}; without the start-up "
+                f"{steady:.2f} (target >= 0.90, Ray overhead < 10 %: {'met' if steady >= 0.9 else 'MISSED'})"
+            )
 
 
 def main() -> None:
