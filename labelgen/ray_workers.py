@@ -146,8 +146,9 @@ class LocalCluster:
     --ray (tests and bench/throughput.py use it): ``with LocalCluster(2) as cluster: ... cluster.address``.
 
     The nodes run this Python's ray command, import the labelgen this process imports, share a fresh
-    token (RAY_AUTH_TOKEN_PATH, also set in this process while the cluster runs) and keep their files
-    in a temporary folder. Leaving the block stops every node (SIGTERM, then SIGKILL after 60 s).
+    token (RAY_AUTH_TOKEN_PATH, also set in this process while the cluster runs), run their task
+    workers at niceness 0 (Ray's default is 15) and keep their files in a temporary folder. Leaving
+    the block stops every node (SIGTERM, then SIGKILL after 60 s).
     """
 
     def __init__(self, nodes: int = 2, timeout_s: float = 120.0):
@@ -167,6 +168,9 @@ class LocalCluster:
         checkout = str(Path(__file__).resolve().parents[1])  # the nodes' workers import this labelgen
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (checkout, os.environ.get("PYTHONPATH")) if p)}
         env |= {"OMP_NUM_THREADS": "1", "RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S": "2"}
+        # Ray runs task workers at niceness 15; on a machine shared with other work (and against -j N,
+        # whose workers run at 0) that starves them, so the local cluster's workers run at 0
+        env["RAY_worker_niceness"] = "0"
         common = ["--num-cpus", "1", "--node-ip-address", "127.0.0.1", "--object-store-memory", str(200 << 20)]
         port = _free_port()
         self.address = f"127.0.0.1:{port}"
