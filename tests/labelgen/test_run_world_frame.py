@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 from scipy.spatial.transform import Rotation
 
-from labelgen import run
+from labelgen import pieces, run
 from labelgen.config import load_config
 from labelgen.errors import LabelgenError
 from labelgen.run import PENDING, RunProgress, label_dataset
@@ -105,11 +105,12 @@ def test_j2_gives_the_bytes_of_j1(data, one_pass, tmp_path):
 
 class LastFirstPool(InlinePool):
     """Labels in this process, the most recently submitted shard first: each shard finishes before the
-    one before it. fail_on: a shard whose labelling fails, as a corrupt image would make it."""
+    one before it. fail_on: a shard whose labelling fails, as a corrupt image would make it; workers: the
+    count the plan cuts pieces for."""
 
-    def __init__(self, cfg, on_pairs, fail_on: str | None = None):
+    def __init__(self, cfg, on_pairs, fail_on: str | None = None, workers: int = 1):
         super().__init__(cfg, on_pairs)
-        self.fail_on = fail_on
+        self.fail_on, self.workers = fail_on, workers
 
     def finished(self):
         if not self._todo:
@@ -122,6 +123,18 @@ class LastFirstPool(InlinePool):
 
 def test_shards_finished_before_their_predecessor_get_its_end_pose(data, one_pass, tmp_path, monkeypatch):
     monkeypatch.setattr(run, "_pool", lambda todo, cfg, workers, ray, progress: LastFirstPool(cfg, progress.on_pairs))
+    label(data, tmp_path)
+    assert shard_bytes(tmp_path) == shard_bytes(one_pass)
+    assert manifest(tmp_path) == manifest(one_pass)
+
+
+def test_pieces_below_the_shard_finishing_last_first_give_the_one_pass_shards(data, one_pass, tmp_path, monkeypatch):
+    """Shards cut into pieces of one or two pairs and assembled by the driver, the last shard first: those
+    assembled before their predecessor are written pending and restarted from their files."""
+    monkeypatch.setattr(pieces, "MIN_PIECE_PAIRS", 1)
+    monkeypatch.setattr(
+        run, "_pool", lambda todo, cfg, workers, ray, progress: LastFirstPool(cfg, progress.on_pairs, workers=4)
+    )
     label(data, tmp_path)
     assert shard_bytes(tmp_path) == shard_bytes(one_pass)
     assert manifest(tmp_path) == manifest(one_pass)
