@@ -109,4 +109,7 @@ class ShardAssembly:
         info = replace(self._accepted[0].info, last=self.shard.last, records=len(records))
         whole = PieceJob(self.shard, self.shard.first, self.shard.last)
         steps = [T for piece in self._accepted for T in piece.steps]
-        return PieceResult(whole, None, info, records, truth, stats=shard_stats(*self._accepted), steps=steps)
+        parts = [piece.messages for piece in self._accepted]
+        messages = None if any(m is None for m in parts) else [m for part in parts for m in part]
+        stats = shard_stats(*self._accepted)
+        return PieceResult(whole, None, info, records, truth, stats=stats, steps=steps, messages=messages)

@@ -250,7 +250,7 @@ def run_jobs(
             else:
                 payload, _ = _restarted(payload, cfg.format, start)
         if payload is None:
-            payload = encode_shard(result.records, info, cfg.format, cfg.image_codec)
+            payload = encode_shard(result.records, info, cfg.format, cfg.image_codec, result.messages)
         write(job, payload, result.stats, pending=start is None)
         starts.written(job, start, result.steps)
         if start is not None:

@@ -31,7 +31,7 @@ from labelgen.pipeline import PairResult, accepted_motion, label_sequence
 from labelgen.readers import open_sequence
 from labelgen.readers.base import ImuSamples, StereoFrame
 from labelgen.readers.synthetic import SyntheticReader
-from labelgen.shards import SCHEMA_VERSION, PairLabel, ShardInfo, encode_shard
+from labelgen.shards import SCHEMA_VERSION, PairLabel, ShardInfo, encode_shard, pre_encode
 from labelgen.shards.api import write_atomically
 from labelgen.stages.flow import resize_labels
 
@@ -216,8 +216,9 @@ class PieceResult:
     (None: none). A whole shard comes back encoded: payload holds the shard's bytes (from info.start_pose,
     the origin where that is None) and stats its figures; any other piece brings its records, their
     (flow EPE, FlowScore) against synthetic truth ((None, None) without it) and the shard metadata of its
-    range. steps: T_prev_cur (4, 4) of its records, for the driver's chain of start poses. code_version:
-    the labelgen version of the process that labelled it.
+    range, and with MCAP their messages encoded already (shards.pre_encode), so that the driver only frames
+    and compresses them. steps: T_prev_cur (4, 4) of its records, for the driver's chain of start poses.
+    code_version: the labelgen version of the process that labelled it.
     """
 
     piece: PieceJob
@@ -228,6 +229,7 @@ class PieceResult:
     payload: bytes | None = None
     stats: ShardStats | None = None
     steps: list[np.ndarray] = field(default_factory=list)
+    messages: list[dict[str, bytes]] | None = None
     code_version: str = __version__
 
 
@@ -256,6 +258,8 @@ def label_piece(piece: PieceJob, cfg: RunConfig, tick=None) -> PieceResult:
     if piece.whole_shard:
         result.payload, result.stats = encode_shard(records, info, cfg.format, cfg.image_codec), shard_stats(result)
         result.records, result.truth = [], []
+    else:
+        result.messages = pre_encode(records, info, cfg.format, cfg.image_codec)
     return result
 
 

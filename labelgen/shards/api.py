@@ -86,13 +86,34 @@ def write_shard(
     write_atomically(path, lambda f: module.write(f, records, info, image_codec))
 
 
-def encode_shard(records: Sequence[PairLabel], info: ShardInfo, fmt: str = "mcap", image_codec: str = "raw") -> bytes:
+def encode_shard(
+    records: Sequence[PairLabel],
+    info: ShardInfo,
+    fmt: str = "mcap",
+    image_codec: str = "raw",
+    messages: Sequence[dict[str, bytes]] | None = None,
+) -> bytes:
     """The bytes of the shard write_shard would write, for a process that leaves the writing to another
-    (a labelling worker hands them to the run's driver). Invalid input raises ValueError as there."""
+    (a labelling worker hands them to the run's driver). Invalid input raises ValueError as there.
+    messages: pre_encode's output for these records (MCAP only; None: encoded here)."""
     module = _writer(records, info, fmt, image_codec, f".{fmt}", f"{info.sequence} {info.first}-{info.last}")
     stream = io.BytesIO()
-    module.write(stream, records, info, image_codec)
+    if messages is not None and fmt == "mcap":
+        mcap_format.write(stream, records, info, image_codec, messages)
+    else:
+        module.write(stream, records, info, image_codec)
     return stream.getvalue()
+
+
+def pre_encode(
+    records: Sequence[PairLabel], info: ShardInfo, fmt: str, image_codec: str
+) -> list[dict[str, bytes]] | None:
+    """What a worker can encode of a piece of a shard before the shard is put together: the records'
+    MCAP messages but /tf (mcap_format.record_messages), for encode_shard; None for npz, which has
+    nothing to gain (its arrays are stacked over the whole shard)."""
+    if fmt != "mcap":
+        return None
+    return [mcap_format.record_messages(r, info, image_codec) for r in records]
 
 
 def restart_shard(shard: bytes | Path, fmt: str, start_pose: list, start_pose_source: str) -> tuple[bytes, list]:

@@ -66,19 +66,32 @@ BODY_T_OPTICAL = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0,
 LIBRARY_ERRORS = (McapError, ValueError, KeyError, IndexError, EOFError, struct.error, zstandard.ZstdError)
 
 
-def write(stream: IO[bytes], records: Sequence[PairLabel], info: ShardInfo, image_codec: str) -> None:
-    """Write checked records as one MCAP file to an open binary stream (not closed here)."""
-    messages = [
-        {
-            LABELS: proto.encode(r, image_codec),
-            IMAGE: _raw_image(r.image_cur, r.t_cur_ns),
-            FLOW_PREVIEW: _raw_image(flow_to_rgb(r.flow, r.valid), r.t_cur_ns),
-            CALIBRATION: _calibration(info.calibration, r.t_cur_ns),
-        }
-        for r in records
-    ]
+def write(
+    stream: IO[bytes],
+    records: Sequence[PairLabel],
+    info: ShardInfo,
+    image_codec: str,
+    messages: Sequence[dict[str, bytes]] | None = None,
+) -> None:
+    """Write checked records as one MCAP file to an open binary stream (not closed here).
+
+    messages: the records' record_messages when they were made already (by the workers that labelled
+    them, so that the process writing the shard only frames and compresses)."""
+    if messages is None:
+        messages = [record_messages(r, info, image_codec) for r in records]
     steps = [(r.T_prev_cur, r.gt_T_prev_cur) for r in records]
     _write_messages(stream, info, [r.t_cur_ns for r in records], messages, steps)
+
+
+def record_messages(r: PairLabel, info: ShardInfo, image_codec: str) -> dict[str, bytes]:
+    """A checked record's messages on every topic but /tf (which depends on the shard's start pose):
+    topic -> serialized bytes. info: the metadata of its shard (or of a piece of it: the calibration)."""
+    return {
+        LABELS: proto.encode(r, image_codec),
+        IMAGE: _raw_image(r.image_cur, r.t_cur_ns),
+        FLOW_PREVIEW: _raw_image(flow_to_rgb(r.flow, r.valid), r.t_cur_ns),
+        CALIBRATION: _calibration(info.calibration, r.t_cur_ns),
+    }
 
 
 def restart(source: IO[bytes], stream: IO[bytes], start_pose: list, start_pose_source: str) -> list[np.ndarray]:

@@ -32,6 +32,7 @@ from labelgen.shards import (
     flow_to_rgb,
     iter_records,
     mcap_format,
+    pre_encode,
     proto,
     read_info,
     record,
@@ -178,6 +179,19 @@ def test_encoded_shard_is_the_written_file_and_checked_alike(tmp_path, fmt):
     assert encode_shard(records, make_info(records, fmt), fmt=fmt) == write(tmp_path, fmt, records).read_bytes()
     with pytest.raises(ValueError, match="info.records is 2"):
         encode_shard(records, dataclasses.replace(make_info(records, fmt), records=2), fmt=fmt)
+
+
+@pytest.mark.parametrize("codec", ["raw", "png"])
+def test_messages_pre_encoded_in_pieces_give_the_same_shard(tmp_path, codec):
+    """Workers encode their pieces' messages; the driver frames them into the bytes of encoding it whole."""
+    records = make_records()
+    info = make_info(records, "mcap")
+    parts = pre_encode(records[:1], info, "mcap", codec) + pre_encode(records[1:], info, "mcap", codec)
+    assert len(parts) == len(records) and "/tf" not in parts[0]
+    whole = encode_shard(records, info, "mcap", codec)
+    assert encode_shard(records, info, "mcap", codec, parts) == whole
+    assert encode_shard(records, info, "mcap", codec, parts[::-1]) != whole  # the messages are what is written
+    assert pre_encode(records, make_info(records, "npz"), "npz", codec) is None
 
 
 @pytest.mark.parametrize("keep", [0.999, 0.5, 0.02])
