@@ -86,13 +86,51 @@ def write_shard(
     write_atomically(path, lambda f: module.write(f, records, info, image_codec))
 
 
-def encode_shard(records: Sequence[PairLabel], info: ShardInfo, fmt: str = "mcap", image_codec: str = "raw") -> bytes:
+def encode_shard(
+    records: Sequence[PairLabel],
+    info: ShardInfo,
+    fmt: str = "mcap",
+    image_codec: str = "raw",
+    messages: Sequence[dict[str, bytes]] | None = None,
+) -> bytes:
     """The bytes of the shard write_shard would write, for a process that leaves the writing to another
-    (a labelling worker hands them to the run's driver). Invalid input raises ValueError as there."""
+    (a labelling worker hands them to the run's driver). Invalid input raises ValueError as there.
+    messages: pre_encode's output for these records (MCAP only; None: encoded here)."""
     module = _writer(records, info, fmt, image_codec, f".{fmt}", f"{info.sequence} {info.first}-{info.last}")
     stream = io.BytesIO()
-    module.write(stream, records, info, image_codec)
+    if messages is not None and fmt == "mcap":
+        mcap_format.write(stream, records, info, image_codec, messages)
+    else:
+        module.write(stream, records, info, image_codec)
     return stream.getvalue()
+
+
+def pre_encode(
+    records: Sequence[PairLabel], info: ShardInfo, fmt: str, image_codec: str
+) -> list[dict[str, bytes]] | None:
+    """What a worker can encode of a piece of a shard before the shard is put together: the records'
+    MCAP messages but /tf (mcap_format.record_messages), for encode_shard; None for npz, which has
+    nothing to gain (its arrays are stacked over the whole shard)."""
+    if fmt != "mcap":
+        return None
+    return [mcap_format.record_messages(r, info, image_codec) for r in records]
+
+
+def restart_shard(shard: bytes | Path, fmt: str, start_pose: list, start_pose_source: str) -> tuple[bytes, list]:
+    """The bytes of a shard (its bytes, or its file) with another start_pose (ShardInfo), and its records'
+    T_prev_cur: records, images and previews are copied, not encoded again; only what the start pose
+    decides (metadata, MCAP /tf) is new. ValueError saying what is wrong when the shard cannot be read or
+    the pose is malformed."""
+    module = _module(fmt, f".{fmt}")
+    stream = io.BytesIO()
+    with open(shard, "rb") if isinstance(shard, Path) else io.BytesIO(shard) as source:
+        steps = module.restart(source, stream, start_pose, start_pose_source)
+    return stream.getvalue(), steps
+
+
+def label_steps(path: Path) -> list:
+    """T_prev_cur (4, 4) of every record of the shard at path, in order."""
+    return [r.T_prev_cur for r in iter_records(path)]
 
 
 def _writer(records: Sequence[PairLabel], info: ShardInfo, fmt: str, image_codec: str, suffix: str, name: str):
