@@ -26,10 +26,21 @@ class FlowConfig:
     projection (and is not merely occluded by a static point, see
     :func:`dynamic_mask`), or when its neighbourhood, moved by the rigid flow,
     does not match frame t's image (``photo_*``, labelgen.stages.movers); with
-    ``three_frames`` both checks also run against frame t-2. Masked pixels
-    then take along the depth-continuous region of weaker evidence around
-    them, so that a partly detected car is masked whole (``group_*``), holes
-    in the mask are filled and the mask is dilated by ``dilate_px``. The stereo uncertainty is anisotropic: along the
+    ``three_frames`` both checks also run against frame t-2. A point that a
+    mover hides in one frame (:func:`hidden_by_mover`) is dynamic only when no
+    other frame sees it static (``confirm_hidden``; the photometric check does
+    not count within ``hidden_photo_px`` of it): the scene a large mover
+    uncovers stays labelled. Masked pixels then take along the depth-continuous
+    region of weaker evidence (or of pixels no frame can check,
+    ``group_unchecked``) around them, so that a partly detected car is masked
+    whole (``group_*``), holes in the mask are filled, the mask grows
+    ``behind_px`` over what lies behind its outline (label pixels there
+    straddle the mover) and is dilated by ``dilate_px``. Measured on the
+    benchmark's 60-frame sequences (README, moving objects): contamination
+    0.04 / 0.18 % of valid label pixels on the KITTI-like / EuRoC-like ones,
+    0.41 / 0.33 % with the hard movers; static coverage at least 95 % of the
+    geometric check's alone, except with the hard movers (81 % on the street,
+    94.8 % in the room). The stereo uncertainty is anisotropic: along the
     viewing ray sigma = z^2 sigma_d / (f b) (disparity error
     ``disparity_sigma_px``), across it sigma = z sigma_px / f
     (``pixel_sigma_px``), each plus ``sigma_floor_m``. Defaults chosen by
@@ -60,7 +71,7 @@ class FlowConfig:
     group_unchecked: bool = True  # regions also grow over pixels that no other frame can check
     fill_holes: bool = True  # mask what the mask encloses (the untextured inside of a mover)
     dilate_px: int = 1  # final dilation of the dynamic mask, grid px
-    behind_px: int = 0  # before it, the mask grows this far over what lies behind it (a mover's outline), grid px
+    behind_px: int = 3  # before it, the mask grows this far over what lies behind it (a mover's outline), grid px
 
     def problems(self) -> list[str]:
         """What is wrong with this config (empty list: nothing)."""
