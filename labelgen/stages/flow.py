@@ -37,10 +37,10 @@ class FlowConfig:
     ``behind_px`` over what lies behind its outline (label pixels there
     straddle the mover) and is dilated by ``dilate_px``. Measured on the
     benchmark's 60-frame sequences (README, moving objects): contamination
-    0.04 / 0.18 % of valid label pixels on the KITTI-like / EuRoC-like ones,
-    0.41 / 0.33 % with the hard movers; static coverage at least 95 % of the
-    geometric check's alone, except with the hard movers (81 % on the street,
-    94.8 % in the room). The stereo uncertainty is anisotropic: along the
+    0.04 / 0.15 % of valid label pixels on the KITTI-like / EuRoC-like ones,
+    0.30 / 0.32 % with the hard movers (street / room); static coverage at
+    least 95 % of the geometric check's alone except on the hard street
+    (82 %). The stereo uncertainty is anisotropic: along the
     viewing ray sigma = z^2 sigma_d / (f b) (disparity error
     ``disparity_sigma_px``), across it sigma = z sigma_px / f
     (``pixel_sigma_px``), each plus ``sigma_floor_m``. Defaults chosen by
@@ -67,11 +67,11 @@ class FlowConfig:
     group_sigmas: float = 1.5  # regions grow only over pixels with this much geometric residual,
     group_zncc: float = 0.9  # or correlating below this, or too untextured to check
     confirm_hidden: bool = True  # a point a mover hides in one frame is dynamic only if no other frame sees it static
-    hidden_photo_px: int = 2  # nor does the photometric check count this close to where a mover hides it, grid px
+    hidden_photo_px: int = 6  # nor does the photometric check count this close to where a mover hides it, grid px
     group_unchecked: bool = True  # regions also grow over pixels that no other frame can check
     fill_holes: bool = True  # mask what the mask encloses (the untextured inside of a mover)
     dilate_px: int = 1  # final dilation of the dynamic mask, grid px
-    behind_px: int = 3  # before it, the mask grows this far over what lies behind it (a mover's outline), grid px
+    behind_px: int = 4  # before it, the mask grows this far over what lies behind it (a mover's outline), grid px
 
     def problems(self) -> list[str]:
         """What is wrong with this config (empty list: nothing)."""

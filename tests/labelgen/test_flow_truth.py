@@ -113,7 +113,7 @@ def test_hard_movers_are_added_only_when_asked_and_the_truck_fills_a_quarter():
     ) and "truck_moving" not in default.renderer.scene.kinds.values()
     frame = hard.render(0)
     truck = [k for k, v in kinds.items() if v == "truck_moving"]
-    assert np.isin(frame.object_id, truck).mean() > 0.2
+    assert np.isin(frame.object_id, truck).mean() > 0.25  # a quarter of the image (31 % at 1226x370)
 
 
 def test_the_run_table_sums_the_truth_figures_of_its_shards():
