@@ -38,9 +38,9 @@ class FlowConfig:
     straddle the mover) and is dilated by ``dilate_px``. Measured on the
     benchmark's 60-frame sequences (README, moving objects): contamination
     0.04 / 0.15 % of valid label pixels on the KITTI-like / EuRoC-like ones,
-    0.30 / 0.32 % with the hard movers (street / room); static coverage at
+    0.29 / 0.32 % with the hard movers (street / room); static coverage at
     least 95 % of the geometric check's alone except on the hard street
-    (82 %). The stereo uncertainty is anisotropic: along the
+    (83 %). The stereo uncertainty is anisotropic: along the
     viewing ray sigma = z^2 sigma_d / (f b) (disparity error
     ``disparity_sigma_px``), across it sigma = z sigma_px / f
     (``pixel_sigma_px``), each plus ``sigma_floor_m``. Defaults chosen by
