@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import cProfile
 import io
+import os
 import pstats
 import statistics
 import tempfile
@@ -66,11 +67,12 @@ def sequence(frames: int) -> Path:
     return folder
 
 
-def label_once(data: Path, out: Path) -> float:
-    """Seconds of one -j 1 run through the library entry point (default config, KITTI reader + oxts)."""
-    start = time.perf_counter()
+def label_once(data: Path, out: Path) -> tuple[float, float]:
+    """(wall, CPU) seconds of one -j 1 run through the library entry point (default config, KITTI reader
+    + oxts). The CPU seconds of this one-thread process are what other processes' load changes least."""
+    start, cpu = time.perf_counter(), time.process_time()
     label_dataset("kitti", data, out, sequences=["00"], reader_options={"raw_root": data / "raw"}, workers=1)
-    return time.perf_counter() - start
+    return time.perf_counter() - start, time.process_time() - cpu
 
 
 def stage_seconds(stats: pstats.Stats) -> dict[str, float]:
@@ -95,15 +97,18 @@ def main() -> None:
     args = parser.parse_args()
     data = sequence(args.pairs + 1)
     with tempfile.TemporaryDirectory() as tmp:
-        plain = [label_once(data, Path(tmp) / f"plain{i}") for i in range(args.repeats)]
+        runs = [label_once(data, Path(tmp) / f"plain{i}") for i in range(args.repeats)]
         profiler = cProfile.Profile()
         profiler.enable()
-        profiled = label_once(data, Path(tmp) / "profiled")
+        profiled, _ = label_once(data, Path(tmp) / "profiled")
         profiler.disable()
+    plain, cpu = [wall for wall, _ in runs], [c for _, c in runs]
     n, best, median = args.pairs, min(plain), statistics.median(plain)
+    verdict = "met" if 1000 * median / n <= 150 else "MISSED"
     print(
         f"{n} pairs at 1226x370, default settings, -j 1 (one thread), {args.repeats} runs: median {median:.2f} s = "
-        f"{1000 * median / n:.0f} ms/pair, fastest {best:.2f} s = {1000 * best / n:.0f} ms/pair"
+        f"{1000 * median / n:.0f} ms/pair (target <= 150: {verdict}), fastest {best:.2f} s = {1000 * best / n:.0f} "
+        f"ms/pair; CPU median {1000 * statistics.median(cpu) / n:.0f} ms/pair (load average {os.getloadavg()[0]:.1f})"
     )
     print(f"under cProfile: {profiled:.2f} s = {1000 * profiled / n:.0f} ms/pair")
     if args.save is not None:

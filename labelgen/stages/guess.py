@@ -69,11 +69,12 @@ def gyro_rotation(imu: ImuSamples | None, T_cam_imu: np.ndarray | None) -> np.nd
 
 # Tracking settings measured with bench/label_accuracy.py on the KITTI-like sequence (30 pairs, one core):
 # 3000 corners, 21 px window, 4 levels: 0.55 cm / 0.0142 deg, 272 ms; 1500 / 15 px / 3: 0.50 cm / 0.0138 deg, 198 ms.
-# Then the window, on 40 pairs each of a KITTI-size street, the highway, EuRoC-like and real KITTI 06 (median
-# error % of the step; registration CPU ms per pair): 15 px 0.45 / 0.73 / 0.79 / 1.06, 79 / 192 / 47 / 60 ms;
-# 11 px 0.41 / 0.67 / 0.83 / 0.98, 45 / 91 / 32 / 35 ms; 9 px 0.57 / 0.55 / 0.86 / 1.01; 1000 corners with 11 px
-# 0.48 / 0.75 / 0.95 / 1.01.
-TRACK_CORNERS, TRACK_WINDOW, TRACK_LEVELS = 1500, 11, 3
+# A smaller window (11 px: tracking 57 % cheaper) lowered the per-pair errors on 40 pairs each of a street,
+# the highway and real KITTI 06, but raised the chained drift of the 300-frame benchmark streets (t_rel
+# 0.259 -> 0.316 %, highway 1.10 -> 1.30 %) and the EuRoC-like error by 8 %; 13 px raised the street's to
+# 0.321 %, and 15 px with 20 iterations to 0.03 px (tracking 17 % cheaper) the highway's to 1.17 %. So the
+# tracking stays as it was (bench/label_accuracy.py; the rule: no figure more than 5 % worse).
+TRACK_CORNERS, TRACK_WINDOW, TRACK_LEVELS = 1500, 15, 3
 
 
 def track_features(
