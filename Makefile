@@ -116,6 +116,7 @@ train: train-labels setup
 
 bench: setup
 	$(PY) bench/render.py
+	$(PY) bench/profile_labelling.py --top 15
 	$(PY) bench/throughput.py
 	DEEPVIO_REALDATA="$${DEEPVIO_REALDATA:-$(abspath $(REALDATA))}" $(PY) bench/label_accuracy.py
 	$(PY) bench/train.py

@@ -17,7 +17,6 @@ with one warm-up pair from that pair's true state. Either way the shard's record
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -28,7 +27,7 @@ from labelgen.shard_job import PieceJob, PieceResult, ShardJob, shard_stats
 log = logging.getLogger(__name__)
 
 WARMUP_PAIRS = 1  # pairs a piece labels before its range to reach the shard's motion state
-PIECES_PER_WORKER = 2  # pieces planned per worker when shards alone would leave workers idle
+PIECES_PER_WORKER = 2  # shards at most 1 / (this x workers) of the pairs keep the workers busy whole
 MIN_PIECE_PAIRS = 10  # no piece shorter (a piece costs a warm-up pair and one frame's geometry more)
 
 
@@ -36,18 +35,28 @@ def plan_pieces(shards: list[ShardJob], workers: int) -> list[PieceJob]:
     """The pieces of the shards to make, longest first (the order to hand them out in).
 
     With one worker, or shards enough that each is at most 1 / (PIECES_PER_WORKER x workers) of the
-    pairs, every shard is one piece; a longer shard is cut into near-equal pieces of at least
-    MIN_PIECE_PAIRS pairs.
+    pairs, every shard is one piece. Otherwise the run's pairs, laid end to end in shard order, are cut
+    at every multiple of 1 / workers of them, so that the workers can take equal shares with the fewest
+    cuts (each costs a warm-up pair): one shard of 40 pairs for 2 workers gives 2 pieces of 20, three of
+    30 give 30, 15, 15 and 30. No piece is shorter than MIN_PIECE_PAIRS: fewer shares are cut where
+    workers ones would be (bench/throughput.py: on 40 pairs at -j 2, 4 pieces of 10 gave a parallel
+    efficiency of 0.71 where 2 of 20 gave 0.90).
     """
-    total = sum(job.last - job.first + 1 for job in shards)
-    longest = max(MIN_PIECE_PAIRS, math.ceil(total / (PIECES_PER_WORKER * max(workers, 1))))
-    pieces = []
-    for job in shards:
-        n = job.last - job.first + 1
-        count = 1 if workers <= 1 else math.ceil(n / longest)
-        starts = [job.first + round(i * n / count) for i in range(count)] + [job.last + 1]
-        for first, end in zip(starts, starts[1:], strict=False):
-            pieces.append(PieceJob(job, first, end - 1, warmup=min(WARMUP_PAIRS, first - job.first)))
+    sizes = [job.last - job.first + 1 for job in shards]
+    total = sum(sizes)
+    whole = workers <= 1 or max(sizes, default=0) * PIECES_PER_WORKER * workers <= total
+    shares = max(1, min(workers, total // MIN_PIECE_PAIRS))  # fewer, equal shares where pieces would be short
+    cuts = [] if whole else [round(k * total / shares) for k in range(1, shares)]
+    pieces, offset = [], 0
+    for job, n in zip(shards, sizes, strict=True):
+        starts = [0]
+        for cut in (c - offset for c in cuts if offset < c < offset + n):
+            if cut - starts[-1] >= MIN_PIECE_PAIRS and n - cut >= MIN_PIECE_PAIRS:
+                starts.append(cut)
+        for first, end in zip(starts, [*starts[1:], n], strict=True):
+            begin = job.first + first
+            pieces.append(PieceJob(job, begin, job.first + end - 1, warmup=min(WARMUP_PAIRS, begin - job.first)))
+        offset += n
     return sorted(pieces, key=lambda p: -p.pairs)
 
 

@@ -68,20 +68,21 @@ def test_plan_keeps_shards_whole_with_one_worker_and_cuts_them_for_more():
     jobs = [shard_job(1, 100), shard_job(101, 140)]
     assert [(p.first, p.last, p.warmup) for p in pieces.plan_pieces(jobs, 1)] == [(1, 100, 0), (101, 140, 0)]
     assert all(p.whole_shard for p in pieces.plan_pieces(jobs, 1))
-    # 140 pairs, 2 workers: pieces of at most 35 pairs, near-equal within each shard, longest first
+    # 140 pairs, 2 workers: one cut, at 70 pairs, so that the workers take 70 each; longest first
     planned = pieces.plan_pieces(jobs, 2)
-    assert [p.pairs for p in planned] == sorted((p.pairs for p in planned), reverse=True)
-    by_shard = {job.name: sorted((p for p in planned if p.shard is job), key=lambda p: p.first) for job in jobs}
-    for job, cut in zip(jobs, by_shard.values(), strict=True):
-        assert cut[0].first == job.first and cut[-1].last == job.last
-        assert all(a.last + 1 == b.first for a, b in zip(cut, cut[1:], strict=False))
-        assert max(p.pairs for p in cut) <= 35 and max(p.pairs for p in cut) - min(p.pairs for p in cut) <= 1
-        assert [p.warmup for p in cut] == [0] + [pieces.WARMUP_PAIRS] * (len(cut) - 1)
-    assert len(by_shard[jobs[0].name]) == 3 and len(by_shard[jobs[1].name]) == 2
-    # many shards already keep the workers busy: none is cut; no piece is cut below MIN_PIECE_PAIRS
+    assert [(p.first, p.last, p.warmup) for p in planned] == [(1, 70, 0), (101, 140, 0), (71, 100, pieces.WARMUP_PAIRS)]
+    shares = [0, 0]
+    for p in planned:  # handed out longest first to whichever worker is free (the one with less work)
+        shares[shares.index(min(shares))] += p.pairs
+    assert shares == [70, 70]
+    # one shard: equal pieces, as many as workers unless that makes them shorter than MIN_PIECE_PAIRS
+    assert [(p.first, p.last) for p in pieces.plan_pieces([shard_job(1, 40)], 2)] == [(1, 20), (21, 40)]
+    assert [p.pairs for p in pieces.plan_pieces([shard_job(1, 30)], 8)] == [10, 10, 10]
+    three = [shard_job(1, 30), shard_job(31, 60), shard_job(61, 90)]
+    assert sorted((p.first, p.last) for p in pieces.plan_pieces(three, 2)) == [(1, 30), (31, 45), (46, 60), (61, 90)]
+    # many shards already keep the workers busy: none is cut
     many = [shard_job(1 + 100 * i, 100 * (i + 1)) for i in range(8)]
     assert len(pieces.plan_pieces(many, 2)) == 8
-    assert min(p.pairs for p in pieces.plan_pieces([shard_job(1, 30)], 8)) >= pieces.MIN_PIECE_PAIRS
 
 
 class LastFirstPool(InlinePool):
@@ -105,7 +106,7 @@ def test_pieces_finishing_in_any_order_give_the_one_pass_shards(
 ):
     """6 pairs in one shard cut into 3 pieces, handed back last first."""
     monkeypatch.setattr(pieces, "MIN_PIECE_PAIRS", 1)
-    monkeypatch.setattr(run, "_pool", lambda todo, cfg, workers, ray, run: LastFirstPool(cfg, run.on_pairs, 2))
+    monkeypatch.setattr(run, "_pool", lambda todo, cfg, workers, ray, run: LastFirstPool(cfg, run.on_pairs, 3))
     cfg = load_config(None, {**SIZE, **overrides})
     counted = []
     with caplog.at_level(logging.DEBUG, logger="labelgen.pieces"):
