@@ -94,13 +94,15 @@ def cluster():
 @needs_ray
 def test_ray_cluster_gives_the_j1_shards_and_a_rerun_skips_them(data, reference, cluster, monkeypatch):
     address, _ = cluster
-    monkeypatch.setattr(pieces, "MIN_PIECE_PAIRS", 1)  # 2 CPUs, 6 pairs: each shard is cut into 2 ranges
+    monkeypatch.setattr(pieces, "MIN_PIECE_PAIRS", 1)  # 2 CPUs, one shard of 6 pairs: cut into 2 ranges
+    one_shard = ("--shard-size", "6")
+    assert label(data / "data", data / "reference6", "-j", "1", *one_shard).exit_code == 0
     out = data / "ray"
-    result = label(data / "data", out, "--ray", address)
+    result = label(data / "data", out, "--ray", address, *one_shard)
     assert result.exit_code == 0, result.output
-    assert output(out) == output(reference)
-    again = label(data / "data", out, "--ray", address)
-    assert again.exit_code == 0 and "skipped 2 finished shard(s)" in again.output, again.output
+    assert output(out) == output(data / "reference6")
+    again = label(data / "data", out, "--ray", address, *one_shard)
+    assert again.exit_code == 0 and "skipped 1 finished shard(s)" in again.output, again.output
     assert CliRunner().invoke(main, ["verify", str(out)]).exit_code == 0
 
 
@@ -109,7 +111,7 @@ def test_a_node_killed_during_the_run_leaves_identical_shards(data, reference, c
     """SIGKILL the second node's raylet as soon as it runs a labelling task: Ray runs the task again on
     the head and the shards are those of -j 1."""
     address, second = cluster
-    monkeypatch.setattr(pieces, "MIN_PIECE_PAIRS", 1)  # 4 tasks for the 2 CPUs
+    monkeypatch.setattr(pieces, "MIN_PIECE_PAIRS", 1)  # shards of 3 pairs for 2 CPUs: one task per shard
     (raylet,) = [p for p in children(second.pid) if _read(f"/proc/{p}/comm") == "raylet"]
     stop, killed = threading.Event(), []
 
