@@ -19,6 +19,9 @@ from click.testing import CliRunner
 
 from labelgen import pieces
 from labelgen.cli import main
+from labelgen.config import load_config
+from labelgen.run import label_dataset
+from labelgen.shards import read_info
 from labelgen.synth.config import SynthConfig
 from labelgen.synth.sequence import render_sequence
 
@@ -149,3 +152,22 @@ def test_an_address_where_no_cluster_answers_fails_at_once(data, tmp_path):
     assert result.exit_code == 1 and "Traceback" not in result.output, result.output
     assert f":{port}" in result.output and "no Ray cluster answers at" in result.output
     assert time.monotonic() - started < 60
+
+
+@needs_ray
+def test_a_sequence_without_ground_truth_keeps_its_world_frame_on_the_cluster(tmp_path, cluster, monkeypatch):
+    """The driver gives each shard the label chain's end pose of the one before, as with -j 1."""
+    address, _ = cluster
+    root = tmp_path / "kitti"
+    cfg = SynthConfig.preset(
+        "kitti", frames=7, width=496, height=150, fx=287.5, fy=287.5, cx=242.9, cy=74.1, moving=2, seed=9
+    )
+    render_sequence(cfg, root)
+    (root / "poses" / "00.txt").unlink()  # no ground truth
+    config = load_config(None, {"labels.flow.width": 320, "labels.flow.height": 96, "shard_size": 3})
+    options = {"raw_root": root / "raw"}
+    for out, ray in ((tmp_path / "j1", None), (tmp_path / "ray", address)):
+        label_dataset("kitti", root, out, sequences=["00"], reader_options=options, config=config, ray=ray)
+    assert output(tmp_path / "ray") == output(tmp_path / "j1")
+    second = read_info(tmp_path / "ray" / "00_000004-000006.mcap")
+    assert second.start_pose_source == "labels" and second.start_pose is not None
