@@ -131,13 +131,13 @@ def label_pair(
     timer = StepTimer(dict(geo_cur.seconds))
     with timer("registration"):
         reg, valid_pair, reason = register_pair(prev, cur, geo_prev, geo_cur, previous_T, cfg)
-    if not flow:
-        return PairResult(prev.index, cur.index, reg, se3.log(reg.T_prev_cur), valid_pair, reason, None, timer.seconds)
-    with timer("flow"):
-        # 3D flow and dynamic mask (eq. 6), projected 2D flow at the training resolution (eq. 7)
-        size = (geo_prev.depth.shape[1], geo_prev.depth.shape[0])
-        a, b = GridFrame(geo_prev.points, prev.left), GridFrame(geo_cur.points, cur.left)
-        labels = flow_labels(a, geo_prev.grid_depth, b, reg.T_prev_cur, cur.K, cur.baseline, size, cfg.flow, before)
+    labels = None
+    if flow:
+        with timer("flow"):
+            # 3D flow and dynamic mask (eq. 6), projected 2D flow at the training resolution (eq. 7)
+            size = (geo_prev.depth.shape[1], geo_prev.depth.shape[0])
+            a, b = GridFrame(geo_prev.points, prev.left), GridFrame(geo_cur.points, cur.left)
+            labels = flow_labels(a, geo_prev.grid_depth, b, reg.T_prev_cur, cur.K, cur.baseline, size, cfg.flow, before)
     return PairResult(prev.index, cur.index, reg, se3.log(reg.T_prev_cur), valid_pair, reason, labels, timer.seconds)
 
 

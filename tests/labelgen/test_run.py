@@ -19,19 +19,14 @@ from mcap_protobuf.decoder import DecoderFactory
 from labelgen.cli import main
 from labelgen.run import OutputFolder
 from labelgen.shards import iter_records
-from labelgen.synth.config import SynthConfig
-from labelgen.synth.sequence import render_sequence
 
 ARGS = ["--shard-size", "2", "--width", "320", "--height", "96", "-j", "1"]
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory) -> Path:
+def data(tmp_path_factory, render_street) -> Path:
     root = tmp_path_factory.mktemp("lg")
-    cfg = SynthConfig.preset(
-        "kitti", frames=6, width=496, height=150, fx=287.5, fy=287.5, cx=242.9, cy=74.1, moving=2, seed=9
-    )
-    render_sequence(cfg, root / "data" / "s")
+    render_street(root / "data" / "s", frames=6)
     return root
 
 

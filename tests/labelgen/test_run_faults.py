@@ -20,21 +20,17 @@ from click.testing import CliRunner
 from labelgen.cli import main
 from labelgen.errors import LabelgenError
 from labelgen.run import LOCK, OutputFolder
-from labelgen.synth.sequence import SynthConfig, render_sequence
 
 ARGS = ["--shard-size", "2", "--width", "320", "--height", "96", "-j", "1"]
 SHARDS = ["s_000001-000002.mcap", "s_000003-000004.mcap", "s_000005-000005.mcap"]
 
 
 @pytest.fixture(scope="module")
-def data() -> Path:
+def data(render_street) -> Path:
     """A rendered 6-frame KITTI-like sequence (5 pairs, 3 shards) in a folder other users may read."""
     root = Path(tempfile.mkdtemp(prefix="labelgen-faults-"))
     root.chmod(0o755)  # the non-root test reads it as another user
-    cfg = SynthConfig.preset(
-        "kitti", frames=6, width=496, height=150, fx=287.5, fy=287.5, cx=242.9, cy=74.1, moving=2, seed=9
-    )
-    render_sequence(cfg, root / "data" / "s")
+    render_street(root / "data" / "s", frames=6)
     yield root
     shutil.rmtree(root, ignore_errors=True)
 

@@ -17,8 +17,6 @@ from labelgen.config import load_config
 from labelgen.errors import LabelgenError
 from labelgen.run import RunProgress, label_dataset
 from labelgen.shard_job import ShardJob, label_piece
-from labelgen.synth.config import SynthConfig
-from labelgen.synth.sequence import render_sequence
 from labelgen.workers import InlinePool, start_method
 
 SIZE = {"labels.flow.width": 320, "labels.flow.height": 96}
@@ -29,12 +27,9 @@ MISSED = "the warm-up did not reach the shard's motion state"
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory) -> Path:
+def data(tmp_path_factory, render_street) -> Path:
     root = tmp_path_factory.mktemp("pieces")
-    cfg = SynthConfig.preset(
-        "kitti", frames=7, width=496, height=150, fx=287.5, fy=287.5, cx=242.9, cy=74.1, moving=2, seed=9
-    )
-    render_sequence(cfg, root / "s")
+    render_street(root / "s", frames=7)
     return root
 
 

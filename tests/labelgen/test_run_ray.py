@@ -22,8 +22,6 @@ from labelgen.cli import main
 from labelgen.config import load_config
 from labelgen.run import label_dataset
 from labelgen.shards import read_info
-from labelgen.synth.config import SynthConfig
-from labelgen.synth.sequence import render_sequence
 
 needs_ray = pytest.mark.skipif(
     importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install 'deepvio[ray]'; make test does)"
@@ -47,13 +45,10 @@ def output(folder: Path) -> tuple[dict[str, bytes], dict]:
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory) -> Path:
+def data(tmp_path_factory, render_street) -> Path:
     """7 frames: shards of pairs 1-3 and 4-6."""
     root = tmp_path_factory.mktemp("ray")
-    cfg = SynthConfig.preset(
-        "kitti", frames=7, width=496, height=150, fx=287.5, fy=287.5, cx=242.9, cy=74.1, moving=2, seed=9
-    )
-    render_sequence(cfg, root / "data" / "s")
+    render_street(root / "data" / "s", frames=7)
     return root
 
 
@@ -155,14 +150,11 @@ def test_an_address_where_no_cluster_answers_fails_at_once(data, tmp_path):
 
 
 @needs_ray
-def test_a_sequence_without_ground_truth_keeps_its_world_frame_on_the_cluster(tmp_path, cluster, monkeypatch):
+def test_a_sequence_without_ground_truth_keeps_its_world_frame_on_the_cluster(tmp_path, cluster, render_street):
     """The driver gives each shard the label chain's end pose of the one before, as with -j 1."""
     address, _ = cluster
     root = tmp_path / "kitti"
-    cfg = SynthConfig.preset(
-        "kitti", frames=7, width=496, height=150, fx=287.5, fy=287.5, cx=242.9, cy=74.1, moving=2, seed=9
-    )
-    render_sequence(cfg, root)
+    render_street(root, frames=7)
     (root / "poses" / "00.txt").unlink()  # no ground truth
     config = load_config(None, {"labels.flow.width": 320, "labels.flow.height": 96, "shard_size": 3})
     options = {"raw_root": root / "raw"}

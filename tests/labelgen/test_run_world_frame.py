@@ -20,8 +20,6 @@ from labelgen.errors import LabelgenError
 from labelgen.run import PENDING, RunProgress, label_dataset
 from labelgen.shard_job import label_piece
 from labelgen.shards import iter_records, mcap_format, read_info
-from labelgen.synth.config import SynthConfig
-from labelgen.synth.sequence import render_sequence
 from labelgen.workers import InlinePool
 
 # 8 pairs in shards of 3: 1-3, 4-6, 7-8
@@ -30,13 +28,10 @@ NAMES = ["00_000001-000003.mcap", "00_000004-000006.mcap", "00_000007-000008.mca
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory) -> Path:
+def data(tmp_path_factory, render_street) -> Path:
     """A synthetic sequence in the KITTI odometry layout with its poses file removed: no ground truth."""
     root = tmp_path_factory.mktemp("world") / "kitti"
-    cfg = SynthConfig.preset(
-        "kitti", frames=9, width=496, height=150, fx=287.5, fy=287.5, cx=242.9, cy=74.1, moving=2, seed=9
-    )
-    render_sequence(cfg, root)
+    render_street(root, frames=9)
     (root / "poses" / "00.txt").unlink()
     return root
 
