@@ -32,13 +32,15 @@ class FlowConfig:
     not count within ``hidden_photo_px`` of it): the scene a large mover
     uncovers stays labelled. Masked pixels then take along the depth-continuous
     region of weaker evidence (or of pixels no frame can check,
-    ``group_unchecked``) around them, so that a partly detected car is masked
-    whole (``group_*``), holes in the mask are filled, the mask grows
-    ``behind_px`` over what lies behind its outline (label pixels there
+    ``group_unchecked``) around them, within ``group_reach_px`` of them, so
+    that a partly detected car is masked whole (``group_*``), holes in the
+    mask are filled, the mask's large parts grow ``along_px`` over what is not
+    behind them (a mover's own edge strips, which pass the checks), the mask
+    grows ``behind_px`` over what lies behind its outline (label pixels there
     straddle the mover) and is dilated by ``dilate_px``. Measured on the
     benchmark's 60-frame sequences (README, moving objects): contamination
-    0.04 / 0.15 % of valid label pixels on the KITTI-like / EuRoC-like ones,
-    0.29 / 0.32 % with the hard movers (street / room); static coverage at
+    0.02 / 0.07 % of valid label pixels on the KITTI-like / EuRoC-like ones,
+    0.19 / 0.11 % with the hard movers (street / room); static coverage at
     least 95 % of the geometric check's alone except on the hard street
     (83 %). The stereo uncertainty is anisotropic: along the
     viewing ray sigma = z^2 sigma_d / (f b) (disparity error
@@ -66,12 +68,15 @@ class FlowConfig:
     group_depth_step: float = 0.05  # relative depth step that separates regions
     group_sigmas: float = 1.5  # regions grow only over pixels with this much geometric residual,
     group_zncc: float = 0.9  # or correlating below this, or too untextured to check
+    group_reach_px: int = 15  # a region is taken only this near the masked pixels (0: whole, as before), grid px
     confirm_hidden: bool = True  # a point a mover hides in one frame is dynamic only if no other frame sees it static
     hidden_photo_px: int = 6  # nor does the photometric check count this close to where a mover hides it, grid px
     group_unchecked: bool = True  # regions also grow over pixels that no other frame can check
     fill_holes: bool = True  # mask what the mask encloses (the untextured inside of a mover)
     dilate_px: int = 1  # final dilation of the dynamic mask, grid px
-    behind_px: int = 4  # before it, the mask grows this far over what lies behind it (a mover's outline), grid px
+    along_px: int = 2  # before it, the mask grows this far over what is not behind it (a mover's edges; was 0)
+    along_min_px: int = 1000  # from the parts of the mask at least this large only (0: all), grid px
+    behind_px: int = 2  # then this far over what lies behind it (a mover's outline; was 4), grid px
 
     def problems(self) -> list[str]:
         """What is wrong with this config (empty list: nothing)."""
@@ -84,13 +89,18 @@ class FlowConfig:
                 "flow needs max_depth > 0, dynamic_sigmas > 0 and non-negative sigmas; found "
                 f"{self.max_depth}, {self.dynamic_sigmas}, {sigmas}"
             )
-        radii = (self.open_px, self.photo_open_px, self.hidden_photo_px, self.dilate_px, self.behind_px)
+        radii = (self.open_px, self.photo_open_px, self.hidden_photo_px, self.dilate_px, self.along_px, self.behind_px)
         if self.stride < 1 or min(radii) < 0:
             out.append(f"flow needs stride >= 1 and open/dilate radii >= 0; found {self.stride}, {radii}")
         if not -1 <= self.photo_min_zncc <= 1 or self.photo_window < 3 or self.photo_window % 2 == 0:
             out.append(
                 "flow needs -1 <= photo_min_zncc <= 1 and an odd photo_window >= 3; found "
                 f"{self.photo_min_zncc}, {self.photo_window}"
+            )
+        if self.along_min_px < 0 or self.group_reach_px < 0:
+            out.append(
+                "flow needs along_min_px >= 0 and group_reach_px >= 0; found "
+                f"{self.along_min_px}, {self.group_reach_px}"
             )
         if self.photo_blur_px < 0 or self.photo_min_var < 0 or self.group_share <= 0 or self.group_depth_step <= 0:
             out.append(
@@ -401,9 +411,10 @@ def moving_mask(
     if cfg.group_unchecked:
         weak |= unchecked
     regions = movers.depth_regions(depth_a, cfg.group_depth_step, within=mask | weak)
-    mask = movers.grow_to_regions(mask, regions, cfg.group_share)
+    mask = movers.grow_to_regions(mask, regions, cfg.group_share, cfg.group_reach_px)
     if cfg.fill_holes:
         mask = movers.fill_holes(mask)
+    mask = movers.dilate_along(mask, depth_a, cfg.along_px, cfg.group_depth_step, cfg.along_min_px)
     mask = movers.dilate_behind(mask, depth_a, cfg.behind_px, cfg.group_depth_step)
     return movers.dilate(mask, cfg.dilate_px)
 

@@ -83,6 +83,25 @@ def dilate_behind(mask: np.ndarray, depth: np.ndarray, radius: int, step: float)
     return mask | (np.isfinite(near) & (z > near * (1 + step)))
 
 
+def dilate_along(mask: np.ndarray, depth: np.ndarray, radius: int, step: float, min_px: int = 0) -> np.ndarray:
+    """mask plus the pixels within radius (px) of its parts of at least min_px pixels (8-connected; 0:
+    of every part) that are not behind it: no farther than the farthest masked depth around them by more
+    than step * depth. Those are a mover's own edge strips and side faces, which the checks pass and
+    the depth steps cut from its regions; specks of the mask on the static scene do not grow. 0 leaves
+    the mask as it is. depth: (h, w) m, inf or NaN invalid (such pixels are not taken)."""
+    if radius <= 0 or not mask.any():
+        return mask
+    z = np.where(np.isfinite(depth), depth, np.inf).astype(np.float32)
+    seed = mask
+    if min_px > 1:
+        _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+        big = np.bincount(labels.ravel()) >= min_px  # (WithStats costs three times as much)
+        big[0] = False
+        seed = big[labels]
+    far = cv2.dilate(np.where(seed & np.isfinite(z), z, np.float32(0)), _disc(radius), borderType=cv2.BORDER_REPLICATE)
+    return mask | ((far > 0) & np.isfinite(z) & (z <= far * (1 + step)))
+
+
 def _disc(radius: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
 
@@ -102,16 +121,23 @@ def depth_regions(depth: np.ndarray, step: float, within: np.ndarray) -> np.ndar
     return labels
 
 
-def grow_to_regions(mask: np.ndarray, labels: np.ndarray, share: float) -> np.ndarray:
+def grow_to_regions(mask: np.ndarray, labels: np.ndarray, share: float, reach_px: int = 0) -> np.ndarray:
     """mask (h, w) bool plus every region of labels (from depth_regions) of which at least share is
-    masked, so that a partly detected object is masked whole; share > 1 leaves the mask as it is."""
+    masked, so that a partly detected object is masked whole; share > 1 leaves the mask as it is.
+    reach_px > 0: only the region's pixels within reach_px of the mask (in x and in y) are taken (a
+    mover's region runs on into the road it stands on; the part of the mover the checks missed lies
+    near the part they caught)."""
     if share > 1:
         return mask
     total = np.bincount(labels.ravel())
     hit = np.bincount(labels.ravel(), weights=mask.ravel().astype(np.float64), minlength=len(total))
     whole = hit >= share * np.maximum(total, 1)
     whole[0] = False
-    return mask | whole[labels]
+    grown = whole[labels]
+    if reach_px > 0 and grown.any():
+        square = np.ones((2 * reach_px + 1, 2 * reach_px + 1), np.uint8)  # separable: cheaper than a disc
+        grown &= cv2.dilate(mask.astype(np.uint8), square).astype(bool)
+    return mask | grown
 
 
 def fill_holes(mask: np.ndarray) -> np.ndarray:

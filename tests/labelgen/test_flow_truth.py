@@ -194,3 +194,37 @@ def test_the_mask_grows_over_what_lies_behind_its_outline_only():
     assert out[20:55, 27:30].all() and not out[:, :26].any()  # 3 px into the wall and the pixels without depth
     assert not (out & ~mask)[:, 30:].any()  # not along the car's own surface
     assert (movers.dilate_behind(mask, depth, 0, 0.05) == mask).all()
+
+
+def test_the_mask_grows_along_a_movers_own_surface_from_its_large_parts_only():
+    depth = np.full((60, 80), 10.0)
+    depth[10:50, 30:60] = 5.0  # a box 5 m ahead of a wall; its edge strip 30:34 passed every check
+    depth[40:50, 60:70] = 4.0  # something nearer beside it
+    mask = np.zeros(depth.shape, bool)
+    mask[10:50, 34:60] = True
+    mask[2:4, 2:4] = True  # a speck on the wall
+    out = movers.dilate_along(mask, depth, 4, 0.05, min_px=100)
+    assert out[10:50, 30:34].all()  # the box's own edge
+    assert not (out & ~mask)[:, :30].any()  # not over the wall behind it, nor around the speck
+    assert out[40:50, 60:64].all() and not out[40:50, 64:].any()  # what is nearer, within the radius
+    assert (movers.dilate_along(mask, depth, 4, 0.05, min_px=2000) == mask).all()  # no part that large
+    assert movers.dilate_along(mask, depth, 2, 0.05)[0:6, 0:6].sum() > mask[0:6, 0:6].sum()  # every part
+    assert (movers.dilate_along(mask, depth, 0, 0.05) == mask).all()
+
+
+def test_a_region_taken_whole_is_taken_near_the_mask_only():
+    depth = np.full((20, 100), 8.0)  # one depth-continuous region, 100 px wide
+    mask = np.zeros(depth.shape, bool)
+    mask[:, :60] = True  # 60 % of it masked
+    regions = movers.depth_regions(depth, 0.05, within=np.ones(depth.shape, bool))
+    whole = movers.grow_to_regions(mask, regions, 0.5)
+    near = movers.grow_to_regions(mask, regions, 0.5, reach_px=10)
+    assert whole.all()
+    assert near[:, :70].all() and not near[:, 71:].any()
+
+
+def test_the_mask_settings_reject_negative_sizes():
+    assert FlowConfig().problems() == []
+    assert "along_min_px" in " ".join(FlowConfig(along_min_px=-1).problems())
+    assert "group_reach_px" in " ".join(FlowConfig(group_reach_px=-1).problems())
+    assert FlowConfig(along_px=-1).problems()
