@@ -96,12 +96,16 @@ def track_features(
     start = corners.reshape(-1, 1, 2).astype(np.float32)
     lk = {"winSize": (TRACK_WINDOW, TRACK_WINDOW), "maxLevel": TRACK_LEVELS}
     forward, ok_f, _ = cv2.calcOpticalFlowPyrLK(grey_prev, grey_cur, start, None, **lk)
-    backward, ok_b, _ = cv2.calcOpticalFlowPyrLK(grey_cur, grey_prev, forward, None, **lk)
-    uv_prev, uv_cur = start[:, 0].astype(np.float64), forward[:, 0].astype(np.float64)  # (n, 1, 2) -> (n, 2)
     h, w = grey_prev.shape
+    uv_cur = forward[:, 0]  # (n, 1, 2) -> (n, 2)
     inside = (uv_cur >= 0).all(axis=1) & (uv_cur[:, 0] <= w - 1) & (uv_cur[:, 1] <= h - 1)
-    keep = (ok_f[:, 0] == 1) & (ok_b[:, 0] == 1) & (np.linalg.norm(backward[:, 0] - start[:, 0], axis=1) < 0.5)
-    return uv_prev[keep & inside], uv_cur[keep & inside]
+    tracked = np.flatnonzero((ok_f[:, 0] == 1) & inside)  # Lucas-Kanade tracks each point on its own: the
+    if len(tracked) == 0:  # backward pass of the forward failures could only drop them again
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    backward, ok_b, _ = cv2.calcOpticalFlowPyrLK(grey_cur, grey_prev, forward[tracked], None, **lk)
+    back = (ok_b[:, 0] == 1) & (np.linalg.norm(backward[:, 0] - start[tracked, 0], axis=1) < 0.5)
+    keep = tracked[back]
+    return start[keep, 0].astype(np.float64), uv_cur[keep].astype(np.float64)
 
 
 def detect_corners(grey: np.ndarray, max_features: int = TRACK_CORNERS) -> np.ndarray:

@@ -14,14 +14,18 @@ from labelgen.errors import ConfigError
 from labelgen.readers.base import ImuSamples
 from labelgen.stages.guess import (
     GUESSES,
+    TRACK_LEVELS,
+    TRACK_WINDOW,
     Guess,
     PnpInputs,
     PnpSolution,
+    detect_corners,
     gyro_rotation,
     initial_guess,
     make_guess,
     pnp_guess,
     pnp_solve,
+    track_features,
 )
 from labelgen.stages.registration import REGISTRATION, RegistrationConfig, quality_gate, register
 
@@ -173,6 +177,25 @@ def test_pnp_guess_recovers_motion_from_a_textured_plane():
     assert T is not None
     dt, dr = pose_error(T, T_PLANE)
     assert dt < 0.01 and dr < 0.1, f"{dt * 100:.2f} cm, {dr:.3f} deg"
+
+
+def test_tracks_keep_what_both_full_lucas_kanade_passes_keep():
+    """The backward pass runs only on the forward successes inside the image: the kept tracks are
+    those of a backward pass over every corner (Lucas-Kanade tracks each point on its own)."""
+    prev, cur = textured_plane_pair(T=make_T(np.eye(3), [0.3, 0.0, 0.1]))  # corners leave the image
+    cur[200:260, 300:380] = 0  # and some cannot be tracked
+    corners = detect_corners(prev)
+    lk = {"winSize": (TRACK_WINDOW, TRACK_WINDOW), "maxLevel": TRACK_LEVELS}
+    start = corners.reshape(-1, 1, 2)
+    forward, ok_f, _ = cv2.calcOpticalFlowPyrLK(prev, cur, start, None, **lk)
+    backward, ok_b, _ = cv2.calcOpticalFlowPyrLK(cur, prev, forward, None, **lk)
+    inside = (forward[:, 0] >= 0).all(axis=1) & (forward[:, 0, 0] <= 639) & (forward[:, 0, 1] <= 479)
+    keep = (ok_f[:, 0] == 1) & (ok_b[:, 0] == 1) & inside
+    keep &= np.linalg.norm(backward[:, 0] - start[:, 0], axis=1) < 0.5
+    uv_prev, uv_cur = track_features(prev, cur, corners=corners)
+    assert 100 < keep.sum() < (ok_f[:, 0] == 1).sum() < len(corners)
+    assert np.array_equal(uv_prev, start[keep, 0].astype(np.float64))
+    assert np.array_equal(uv_cur, forward[keep, 0].astype(np.float64))
 
 
 def test_pnp_guess_without_texture_or_depth_falls_back():
