@@ -21,7 +21,7 @@ from labelgen.errors import ConfigError
 from labelgen.readers.base import SequenceReader, StereoFrame
 from labelgen.stages.depth import DEPTH_BANDS, DepthBand, back_project, band_mask, band_problems, disparity_to_depth
 from labelgen.stages.disparity import DisparityConfig, compute_disparity
-from labelgen.stages.flow import FlowConfig, FlowLabels, GridFrame, camera_points, flow_labels, grid_K
+from labelgen.stages.flow import FlowConfig, FlowLabels, GridFrame, camera_points, flow_labels, grid_grey, grid_K
 from labelgen.stages.guess import PnpInputs, gyro_rotation, make_guess
 from labelgen.stages.registration import (
     RegistrationConfig,
@@ -60,13 +60,16 @@ class LabelConfig:
 class FrameGeometry:
     """Stereo geometry of one frame: depth (H, W) float32 m (inf invalid), the ICP cloud (N, 3)
     of the pixels inside the depth band, and the dense grid of the flow stage: every
-    FlowConfig.stride-th pixel, its depth (h, w) and points (h, w, 3) in the camera (NaN invalid)."""
+    FlowConfig.stride-th pixel, its depth (h, w) and the frame on it (points (h, w, 3) in the camera,
+    NaN invalid, and the image; made once, as the frame takes part in up to three pairs' flow stages)."""
 
     depth: np.ndarray
     grid_depth: np.ndarray
-    points: np.ndarray
+    grid: GridFrame
     cloud: o3d.geometry.PointCloud  # prepared for registration (down-sampled, normals)
     seconds: dict[str, float]
+
+    points = property(attrgetter("grid.points"))
 
 
 @dataclass(frozen=True)
@@ -110,8 +113,8 @@ def frame_geometry(frame: StereoFrame, cfg: LabelConfig) -> FrameGeometry:
         cloud = prepare_cloud(points_in_band, cfg.registration)
         s = cfg.flow.stride
         grid_depth = depth[::s, ::s]
-        points = camera_points(grid_depth, grid_K(frame.K, s))
-    return FrameGeometry(depth, grid_depth, points, cloud, timer.seconds)
+        grid = GridFrame(camera_points(grid_depth, grid_K(frame.K, s)), frame.left, grid_grey(frame.left, cfg.flow))
+    return FrameGeometry(depth, grid_depth, grid, cloud, timer.seconds)
 
 
 def label_pair(
@@ -136,7 +139,7 @@ def label_pair(
         with timer("flow"):
             # 3D flow and dynamic mask (eq. 6), projected 2D flow at the training resolution (eq. 7)
             size = (geo_prev.depth.shape[1], geo_prev.depth.shape[0])
-            a, b = GridFrame(geo_prev.points, prev.left), GridFrame(geo_cur.points, cur.left)
+            a, b = geo_prev.grid, geo_cur.grid
             labels = flow_labels(a, geo_prev.grid_depth, b, reg.T_prev_cur, cur.K, cur.baseline, size, cfg.flow, before)
     return PairResult(prev.index, cur.index, reg, se3.log(reg.T_prev_cur), valid_pair, reason, labels, timer.seconds)
 
@@ -213,7 +216,7 @@ def label_sequence(
         result.seconds["read"] = read
         yield prev, cur, result
         previous_T = accepted_motion(previous_T, result)
-        before = (GridFrame(geo_prev.points, prev.left), result.T_prev_cur) if result.valid_pair else None
+        before = (geo_prev.grid, result.T_prev_cur) if result.valid_pair else None
         prev, geo_prev = cur, geo_cur
 
 
@@ -231,4 +234,4 @@ def _earlier(reader: SequenceReader, start: int, first: StereoFrame, geo_first: 
     frame = reader[start - 1]
     geo = frame_geometry(frame, cfg)
     reg, valid_pair, _ = register_pair(frame, first, geo, geo_first, None, cfg)  # its flow labels are not needed
-    return (GridFrame(geo.points, frame.left), reg.T_prev_cur) if valid_pair else None
+    return (geo.grid, reg.T_prev_cur) if valid_pair else None

@@ -45,7 +45,8 @@ def flow_to_rgb(flow: np.ndarray, valid: np.ndarray | None = None, max_flow: flo
     ok = np.isfinite(u) & np.isfinite(v)
     if valid is not None:
         ok &= valid
-    u[~ok], v[~ok] = 0.0, 0.0
+    zero = np.float32(0.0)
+    u, v = np.where(ok, u, zero), np.where(ok, v, zero)
     rad = np.hypot(u, v)
     scale = float(max_flow) if max_flow is not None else max(float(rad.max(initial=0.0)), 1e-9)
     rad /= np.float32(scale)
@@ -60,8 +61,8 @@ def flow_to_rgb(flow: np.ndarray, valid: np.ndarray | None = None, max_flow: flo
         wheel = _WHEEL[:, c].astype(np.float32)
         col = ((1 - f) * wheel[k0] + f * wheel[k1]) * np.float32(1 / 255)  # in [0, 1]
         col = np.where(inside, 1 - rad * (1 - col), col * np.float32(0.75))
-        out[..., c] = np.clip(np.floor(np.float32(255) * col), 0, 255)  # float32 rounding can dip below 0
-    out[~ok] = 0
+        col = np.clip(np.floor(np.float32(255) * col), 0, 255)  # float32 rounding can dip below 0
+        out[..., c] = np.where(ok, col, zero)
     return out
 
 

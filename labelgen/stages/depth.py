@@ -5,6 +5,7 @@ d = f b / q (eq. 1); only d1 < d < d2 is kept; c = d K^-1 [x, y, 1]^T (eq. 2).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,8 +47,7 @@ def disparity_to_depth(disparity: np.ndarray, f: float, baseline: float) -> np.n
     disparity = np.asarray(disparity, dtype=np.float32)
     valid = np.isfinite(disparity) & (disparity > 0)
     depth = np.full(disparity.shape, np.inf, np.float32)
-    depth[valid] = np.float32(f * baseline) / disparity[valid]
-    return depth
+    return np.divide(np.float32(f * baseline), disparity, out=depth, where=valid)
 
 
 def band_mask(depth: np.ndarray, band: DepthBand) -> np.ndarray:
@@ -56,9 +56,21 @@ def band_mask(depth: np.ndarray, band: DepthBand) -> np.ndarray:
 
 
 def pixel_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
-    """(H, W, 3) float64 rays K^-1 [u, v, 1] with pixel centres at integer coordinates (z = 1)."""
+    """(H, W, 3) float64 rays K^-1 [u, v, 1] with pixel centres at integer coordinates (z = 1); read-only,
+    shared by the calls with the same K and size (every frame of a sequence)."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"K must be a (3, 3) intrinsics matrix, found shape {K.shape}")
+    return _rays(K.tobytes(), width, height)
+
+
+@functools.lru_cache(maxsize=8)
+def _rays(K_bytes: bytes, width: int, height: int) -> np.ndarray:
+    K = np.frombuffer(K_bytes, np.float64).reshape(3, 3)
     u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    return linear(np.linalg.inv(K), np.stack([u, v, np.ones_like(u)], axis=-1))
+    rays = linear(np.linalg.inv(K), np.stack([u, v, np.ones_like(u)], axis=-1))
+    rays.flags.writeable = False
+    return rays
 
 
 def back_project(depth: np.ndarray, K: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

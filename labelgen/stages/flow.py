@@ -188,13 +188,17 @@ def rigid_consistency(
         s = np.hypot(along / sigma_par, across / sigma_perp)
         measured = seen & np.isfinite(s)
         nearer_here = measured & (along < -cfg.dynamic_sigmas * sigma_par)
-    index = np.arange(h * w) if only is None else np.asarray(only, np.int64)
-    score = np.full(h * w, np.inf, np.float32)
-    nearer = np.zeros(h * w, bool)
-    target = np.full(h * w, -1, np.int64)
-    score[index[measured]] = s[measured]
-    nearer[index] = nearer_here
-    target[index[seen]] = nearest[seen]
+    if only is None:  # every pixel evaluated: no scatter
+        score = np.where(measured, s, np.float32(np.inf))
+        nearer, target = nearer_here, np.where(seen, nearest, -1)
+    else:
+        index = np.asarray(only, np.int64)
+        score = np.full(h * w, np.inf, np.float32)
+        nearer = np.zeros(h * w, bool)
+        target = np.full(h * w, -1, np.int64)
+        score[index[measured]] = s[measured]
+        nearer[index] = nearer_here
+        target[index[seen]] = nearest[seen]
     return Consistency(score.reshape(h, w), nearer.reshape(h, w), target.reshape(h, w), flow)
 
 
@@ -237,7 +241,7 @@ def _sample_points(points: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.n
     u, v = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
     nearest = np.where(inside, v * w + u, -1)
-    fix = np.flatnonzero(~np.isfinite(bilinear).all(axis=1) & inside)
+    fix = np.flatnonzero(~np.isfinite(bilinear[:, 0] + bilinear[:, 1] + bilinear[:, 2]) & inside)  # any not finite
     bilinear[fix] = points.reshape(-1, 3)[nearest[fix]]
     return bilinear, nearest
 
@@ -290,20 +294,18 @@ def resize_labels(
     at least a quarter of its area is dynamic. Returns flow (height, width, 2) float32, valid and dynamic bool.
     """
     h, w = valid.shape
-    sx, sy = (width / w, height / h) if scale is None else scale
-    weight = valid.astype(np.float32)
-    safe = np.where(valid[..., None], flow, 0.0).astype(np.float32)
-    area = cv2.INTER_AREA
-    num = cv2.resize(safe * weight[..., None], (width, height), interpolation=area)
-    den = cv2.resize(weight, (width, height), interpolation=area)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        small = num / den[..., None]
-    small *= np.array([sx, sy], np.float32)
+    size, area = (width, height), cv2.INTER_AREA
+    den = cv2.resize(valid.astype(np.float32), size, interpolation=area)
     valid_small = den >= 0.5
-    dynamic_small = cv2.resize(dynamic.astype(np.float32), (width, height), interpolation=area) >= 0.25
+    dynamic_small = cv2.resize(dynamic.astype(np.float32), size, interpolation=area) >= 0.25
     valid_small &= ~dynamic_small  # a label pixel touching a mover carries no flow
-    small[~valid_small] = 0.0
-    return small.astype(np.float32), valid_small, dynamic_small
+    small = np.empty((height, width, 2), np.float32)
+    zero = np.float32(0.0)
+    for c, ratio in enumerate((width / w, height / h) if scale is None else scale):  # channel by channel:
+        num = cv2.resize(np.where(valid, flow[..., c], zero).astype(np.float32), size, interpolation=area)
+        with np.errstate(divide="ignore", invalid="ignore"):  # numpy is slow on a last axis of 2
+            small[..., c] = np.where(valid_small, num / den * np.float32(ratio), zero)
+    return small, valid_small, dynamic_small
 
 
 # --- the flow stage of one pair -----------------------------------------------------------------
@@ -343,10 +345,22 @@ class FlowLabels:
 @dataclass(frozen=True)
 class GridFrame:
     """One frame as the flow stage sees it: points (h, w, 3) float64 in its camera on the grid of every
-    stride-th pixel (NaN invalid) and its left image (H, W) grey or (H, W, 3) RGB uint8."""
+    stride-th pixel (NaN invalid) and its left image (H, W) grey or (H, W, 3) RGB uint8; grey: the
+    image on the grid as the photometric check compares it (grid_grey), None to make it when needed."""
 
     points: np.ndarray
     image: np.ndarray
+    grey: np.ndarray | None = None
+
+
+def grid_grey(image: np.ndarray, cfg: FlowConfig) -> np.ndarray | None:
+    """(h, w) float32: the image on the flow grid as the photometric check compares it (None when the
+    check is off, photo_min_zncc <= -1)."""
+    return movers.grid_image(image, cfg.stride, cfg.photo_blur_px) if cfg.photo_min_zncc > -1 else None
+
+
+def _grey_of(frame: GridFrame, cfg: FlowConfig) -> np.ndarray:
+    return frame.grey if frame.grey is not None else movers.grid_image(frame.image, cfg.stride, cfg.photo_blur_px)
 
 
 def moving_mask(
@@ -373,7 +387,7 @@ def moving_mask(
     confirmed = np.zeros(shape, bool)  # seen static in some frame, by both checks
     weak = np.zeros(shape, bool)  # weaker evidence, or no texture to check: where a group may grow
     unchecked = np.ones(shape, bool)  # no frame could check it (its rigid motion leaves every other image)
-    image_a = movers.grid_image(a.image, cfg.stride, cfg.photo_blur_px)
+    image_a = _grey_of(a, cfg) if cfg.photo_min_zncc > -1 else None
     for k, (b, T_b_a) in enumerate(others):
         forward = forwards[k] if forwards else rigid_consistency(a.points, T_b_a, b.points, K, baseline, cfg)
         T_a_b = inv_T(T_b_a)
@@ -387,7 +401,7 @@ def moving_mask(
         near_hid = movers.dilate(hid, cfg.hidden_photo_px)  # evidence there says only that a mover hides it
         weak |= np.isfinite(forward.score) & (forward.score > cfg.group_sigmas) & ~hid
         if cfg.photo_min_zncc > -1:
-            image_b = movers.grid_image(b.image, cfg.stride, cfg.photo_blur_px)
+            image_b = _grey_of(b, cfg)
             zncc, var = movers.warp_zncc(image_a, image_b, forward.flow, cfg.photo_window)
             photo = movers.photometric_mask(zncc, var, cfg.photo_min_zncc, cfg.photo_min_var, cfg.photo_open_px)
             photo &= np.isfinite(a.points[..., 2])

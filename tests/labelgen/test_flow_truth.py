@@ -10,7 +10,7 @@ import numpy as np
 from labelgen.core.geometry import inv_T, make_T
 from labelgen.flow_truth import FlowScore, exact_rigid_flow, label_truth, score_labels
 from labelgen.stages import movers
-from labelgen.stages.flow import FlowConfig, GridFrame, camera_points, moving_mask
+from labelgen.stages.flow import FlowConfig, GridFrame, camera_points, grid_grey, moving_mask
 from labelgen.synth.config import SynthConfig
 from labelgen.synth.frame import FrameRenderer
 
@@ -100,6 +100,13 @@ def test_moving_mask_catches_a_sliding_textured_mover_the_geometry_cannot_see(st
     inner &= np.isfinite(depth)
     assert inner.sum() > 50 and mask[inner].mean() > 0.8
     assert mask[np.isfinite(depth)].mean() < 0.35
+    # the grid images a frame carries (made once per frame by the pipeline) are the ones compared
+    cfg = FlowConfig()
+    carried = [GridFrame(f.points, f.image, grid_grey(f.image, cfg)) for f in (a, b)]
+    assert np.array_equal(moving_mask(carried[0], [(carried[1], inv_T(T))], depth, grid_K, street.baseline, cfg), mask)
+    unslid = GridFrame(b.points, b.image, grid_grey(street[1].left, cfg))
+    assert not moving_mask(carried[0], [(unslid, inv_T(T))], depth, grid_K, street.baseline, cfg)[inner].any()
+    assert grid_grey(image_a, replace(cfg, photo_min_zncc=-1.0)) is None  # no photometric check, no grid image
 
 
 def test_hard_movers_are_added_only_when_asked_and_the_truck_fills_a_quarter():
