@@ -59,8 +59,9 @@ class RegistrationConfig:
     keeps the image-space density: most points where stereo depth is
     precise); 'voxel' averages the points of each voxel_size (m) voxel, which
     biases ICP on noisy stereo clouds. voxel_size is also kiss-icp's map
-    resolution. normal_radius: m, neighbourhood of normals and covariances (at
-    most 30 points).
+    resolution. normal_radius: m, neighbourhood of normals and covariances, of at
+    most normal_neighbours points (15: the normals score the gate's point-to-plane RMSE,
+    1 % above that of 30 neighbours, a third cheaper; 30 as before).
     max_correspondence_distance and kernel_scale: m, one ICP stage of up to
     max_iterations iterations per entry, coarse to fine, with the robust
     kernel ('tukey', 'huber' or 'none') at that stage's scale; fitness and
@@ -92,6 +93,7 @@ class RegistrationConfig:
     max_points: int = 10000
     voxel_size: float = 0.2
     normal_radius: float = 0.5
+    normal_neighbours: int = 15
     max_correspondence_distance: tuple[float, ...] = (0.2,)
     kernel: str = "tukey"
     kernel_scale: tuple[float, ...] = (0.02,)
@@ -131,7 +133,8 @@ class RegistrationConfig:
                 "max_correspondence_distance and kernel_scale need the same number of positive values (m), "
                 f"found {stages} and {scales}"
             )
-        positive = ("max_points", "voxel_size", "normal_radius", "max_iterations", "max_inlier_rmse")
+        positive = ("max_points", "voxel_size", "normal_radius", "normal_neighbours", "max_iterations")
+        positive += ("max_inlier_rmse",)
         for name in (*positive, "max_translation_jump", "max_rotation_vs_gyro"):
             if not getattr(self, name) > 0:
                 out.append(f"registration.{name} must be positive, found {getattr(self, name)}")
@@ -238,7 +241,7 @@ REGISTRATION: dict[str, Callable[..., np.ndarray]] = {
 
 
 def _normal_search(cfg: RegistrationConfig) -> o3d.geometry.KDTreeSearchParamHybrid:
-    return o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.normal_radius, max_nn=30)
+    return o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.normal_radius, max_nn=cfg.normal_neighbours)
 
 
 def _cloud(points: np.ndarray, cfg: RegistrationConfig, name: str):
