@@ -10,8 +10,13 @@ OpenCV and open3d are not), and prints
 * the seconds per stage, read from the profile's cumulative times of the stage functions,
 * the top functions by cumulative time and by own (internal) time.
 
+* with --baseline REV, the CPU ms per pair of this tree and of the labelling code of git revision
+  REV on the same pairs, in alternating runs (each in a fresh process), and the speed-up: on a
+  shared machine the ratio holds better than either figure.
+
     .venv/bin/python bench/profile_labelling.py                 # 40 pairs
     .venv/bin/python bench/profile_labelling.py --pairs 20 --top 30 --save /tmp/label.prof
+    .venv/bin/python bench/profile_labelling.py --baseline 5d8e4ae --rounds 3
 """
 
 from __future__ import annotations
@@ -19,9 +24,13 @@ from __future__ import annotations
 import argparse
 import cProfile
 import io
+import json
 import os
 import pstats
 import statistics
+import subprocess
+import sys
+import tarfile
 import tempfile
 import time
 from pathlib import Path
@@ -75,6 +84,60 @@ def label_once(data: Path, out: Path) -> tuple[float, float]:
     return time.perf_counter() - start, time.process_time() - cpu
 
 
+# one -j 1 run in a fresh process, with whichever labelgen PYTHONPATH puts first: prints {"wall", "cpu"}
+_RUN = """
+import json, sys, time
+from pathlib import Path
+from labelgen.run import label_dataset
+data, out = Path(sys.argv[1]), Path(sys.argv[2])
+start, cpu = time.perf_counter(), time.process_time()
+label_dataset("kitti", data, out, sequences=["00"], reader_options={"raw_root": data / "raw"}, workers=1)
+import labelgen
+print(json.dumps({"wall": time.perf_counter() - start, "cpu": time.process_time() - cpu, "code": labelgen.__file__}))
+"""
+
+
+def revision_tree(rev: str, into: Path) -> Path:
+    """The labelgen package of git revision rev, unpacked under into (git archive)."""
+    done = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "labelgen"], capture_output=True)
+    if done.returncode != 0:
+        raise SystemExit(f"--baseline {rev}: git archive failed: {done.stderr.decode().strip()}")
+    with tarfile.open(fileobj=io.BytesIO(done.stdout)) as tar:
+        tar.extractall(into, filter="data")
+    return into
+
+
+def timed_process(code_root: Path, data: Path, out: Path) -> float:
+    """CPU seconds of one -j 1 run of the labelgen under code_root, in a fresh one-thread process."""
+    env = dict(os.environ, PYTHONPATH=str(code_root), OMP_NUM_THREADS="1")
+    command = [sys.executable, "-c", _RUN, str(data), str(out)]  # run from out's folder: "-c" puts the
+    done = subprocess.run(command, env=env, cwd=out.parent, capture_output=True, text=True)  # cwd first on sys.path
+    if done.returncode != 0:
+        raise SystemExit(f"labelling with the code under {code_root} failed:\n{done.stderr[-2000:]}")
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    if not Path(result["code"]).resolve().is_relative_to(code_root.resolve()):
+        raise SystemExit(f"the run imported {result['code']}, not the labelgen under {code_root}")
+    return result["cpu"]
+
+
+def compare(rev: str, data: Path, pairs: int, rounds: int) -> None:
+    """Print the CPU ms per pair of rev and of this tree, alternating, and the speed-up."""
+    with tempfile.TemporaryDirectory() as tmp:
+        old_root = revision_tree(rev, Path(tmp) / "rev")
+        old, new = [], []
+        for i in range(rounds):
+            old.append(timed_process(old_root, data, Path(tmp) / f"old{i}"))
+            new.append(timed_process(ROOT, data, Path(tmp) / f"new{i}"))
+    a, b = 1000 * statistics.median(old) / pairs, 1000 * statistics.median(new) / pairs
+    verdict = "met" if a / b >= 2 else "MISSED"
+    print(
+        f"\nagainst {rev}, {rounds} alternating rounds (CPU, one thread): {rev} {a:.0f} ms/pair, this tree "
+        f"{b:.0f} ms/pair: {a / b:.2f}x faster (target 2x: {verdict}; per round "
+        + ", ".join(f"{x / y:.2f}" for x, y in zip(old, new, strict=True))
+        + f"; load average {os.getloadavg()[0]:.1f})"
+    )
+
+
 def stage_seconds(stats: pstats.Stats) -> dict[str, float]:
     """Cumulative seconds of each stage's functions in the profile, less the stages inside them."""
     table = stats.stats  # (file, line, name) -> (calls, primitive calls, tottime, cumtime, callers)
@@ -94,6 +157,8 @@ def main() -> None:
     parser.add_argument("--top", type=int, default=25, help="rows of each function table")
     parser.add_argument("--repeats", type=int, default=3, help="runs without the profiler (median and fastest)")
     parser.add_argument("--save", type=Path, default=None, help="also write the raw profile here (pstats format)")
+    parser.add_argument("--baseline", metavar="REV", help="also time git revision REV's labelgen against this tree")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds of --baseline")
     args = parser.parse_args()
     data = sequence(args.pairs + 1)
     with tempfile.TemporaryDirectory() as tmp:
@@ -123,6 +188,8 @@ def main() -> None:
         body = text.getvalue()
         print(f"\ntop {args.top} functions by {title}:")
         print(body[body.index("ncalls") :].rstrip())
+    if args.baseline:
+        compare(args.baseline, data, n, args.rounds)
 
 
 if __name__ == "__main__":
