@@ -60,8 +60,10 @@ class RegistrationConfig:
     precise); 'voxel' averages the points of each voxel_size (m) voxel, which
     biases ICP on noisy stereo clouds. voxel_size is also kiss-icp's map
     resolution. normal_radius: m, neighbourhood of normals and covariances, of at
-    most normal_neighbours points (15: the normals score the gate's point-to-plane RMSE,
-    1 % above that of 30 neighbours, a third cheaper; 30 as before).
+    most normal_neighbours points; None: 15 where ICP is only PnP's fallback (guess 'pnp',
+    icp 'fallback'), so that the normals mostly score the gate's point-to-plane RMSE (1 %
+    above that of 30 neighbours, at two thirds of the time), and 30 where ICP runs on every
+    pair (GICP takes its covariances from them).
     max_correspondence_distance and kernel_scale: m, one ICP stage of up to
     max_iterations iterations per entry, coarse to fine, with the robust
     kernel ('tukey', 'huber' or 'none') at that stage's scale; fitness and
@@ -93,7 +95,7 @@ class RegistrationConfig:
     max_points: int = 10000
     voxel_size: float = 0.2
     normal_radius: float = 0.5
-    normal_neighbours: int = 15
+    normal_neighbours: int | None = None
     max_correspondence_distance: tuple[float, ...] = (0.2,)
     kernel: str = "tukey"
     kernel_scale: tuple[float, ...] = (0.02,)
@@ -133,11 +135,12 @@ class RegistrationConfig:
                 "max_correspondence_distance and kernel_scale need the same number of positive values (m), "
                 f"found {stages} and {scales}"
             )
-        positive = ("max_points", "voxel_size", "normal_radius", "normal_neighbours", "max_iterations")
-        positive += ("max_inlier_rmse",)
+        positive = ("max_points", "voxel_size", "normal_radius", "max_iterations", "max_inlier_rmse")
         for name in (*positive, "max_translation_jump", "max_rotation_vs_gyro"):
             if not getattr(self, name) > 0:
                 out.append(f"registration.{name} must be positive, found {getattr(self, name)}")
+        if self.normal_neighbours is not None and not self.normal_neighbours > 0:
+            out.append(f"registration.normal_neighbours must be positive or None, found {self.normal_neighbours}")
         for name in ("min_scale_inliers", "guided_below"):
             if getattr(self, name) < 0:
                 out.append(f"registration.{name} must be >= 0, found {getattr(self, name)}")
@@ -241,7 +244,14 @@ REGISTRATION: dict[str, Callable[..., np.ndarray]] = {
 
 
 def _normal_search(cfg: RegistrationConfig) -> o3d.geometry.KDTreeSearchParamHybrid:
-    return o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.normal_radius, max_nn=cfg.normal_neighbours)
+    return o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.normal_radius, max_nn=normal_neighbours(cfg))
+
+
+def normal_neighbours(cfg: RegistrationConfig) -> int:
+    """At most how many neighbours a normal is fitted to (RegistrationConfig.normal_neighbours)."""
+    if cfg.normal_neighbours is not None:
+        return cfg.normal_neighbours
+    return 15 if cfg.guess == "pnp" and cfg.icp == "fallback" else 30
 
 
 def _cloud(points: np.ndarray, cfg: RegistrationConfig, name: str):

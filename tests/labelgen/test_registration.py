@@ -27,7 +27,14 @@ from labelgen.stages.guess import (
     pnp_solve,
     track_features,
 )
-from labelgen.stages.registration import REGISTRATION, RegistrationConfig, quality_gate, register
+from labelgen.stages.registration import (
+    REGISTRATION,
+    RegistrationConfig,
+    normal_neighbours,
+    prepare_cloud,
+    quality_gate,
+    register,
+)
 
 # 1 m forward and 2 deg yaw (about the camera's y axis, which points down).
 T_TRUE = make_T(Rotation.from_euler("y", 2.0, degrees=True).as_matrix(), [0.05, 0.0, 1.0])
@@ -255,6 +262,18 @@ def test_make_guess_carries_the_pnp_solution_and_falls_back_without_one():
     assert fallback.pnp is None and np.array_equal(fallback.T, np.eye(4))
 
 
+def test_normals_take_30_neighbours_only_where_icp_runs_on_every_pair():
+    assert normal_neighbours(RegistrationConfig()) == 15  # ICP only as PnP's fallback: the normals score the gate
+    assert normal_neighbours(RegistrationConfig(icp="always")) == 30
+    assert normal_neighbours(RegistrationConfig(guess="gyro")) == 30  # no PnP: ICP on every pair
+    assert normal_neighbours(RegistrationConfig(icp="always", normal_neighbours=12)) == 12
+    rng = np.random.default_rng(0)
+    points = np.column_stack([rng.uniform(-5, 5, (2000, 2)), 10 + 0.01 * rng.standard_normal(2000)])
+    for cfg in (RegistrationConfig(), RegistrationConfig(icp="always")):
+        cloud = prepare_cloud(points, cfg)
+        assert np.abs(np.asarray(cloud.normals)[:, 2]).min() > 0.99  # a plane's normals either way
+
+
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
@@ -266,6 +285,7 @@ def test_make_guess_carries_the_pnp_solution_and_falls_back_without_one():
         ({"max_correspondence_distance": (1.0, 0.2), "kernel_scale": (0.1,)}, "same number"),
         ({"max_points": 0}, "max_points"),
         ({"min_fitness": 1.5}, "min_fitness"),
+        ({"normal_neighbours": 0}, "normal_neighbours must be positive or None, found 0"),
     ],
 )
 def test_bad_config_raises(kwargs, message):
