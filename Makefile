@@ -114,9 +114,12 @@ train: train-labels setup
 	$(VENV)/bin/trainer train --labels $(LABELS) --seq "$(SEQ)" --epochs $(EPOCHS) --device $(DEVICE) \
 		--out $(TRAIN_OUT) $(TRAIN_ARGS)
 
+# the labelling code before the per-core speed work: make bench prints the speed-up against it
+SPEED_BASELINE ?= 5d8e4ae
+
 bench: setup
 	$(PY) bench/render.py
-	$(PY) bench/profile_labelling.py --top 15
+	$(PY) bench/profile_labelling.py --top 15 --baseline $(SPEED_BASELINE)
 	$(PY) bench/throughput.py
 	DEEPVIO_REALDATA="$${DEEPVIO_REALDATA:-$(abspath $(REALDATA))}" $(PY) bench/label_accuracy.py
 	$(PY) bench/train.py

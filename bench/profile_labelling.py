@@ -97,11 +97,17 @@ print(json.dumps({"wall": time.perf_counter() - start, "cpu": time.process_time(
 """
 
 
-def revision_tree(rev: str, into: Path) -> Path:
-    """The labelgen package of git revision rev, unpacked under into (git archive)."""
-    done = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "labelgen"], capture_output=True)
+def revision_tree(rev: str, into: Path) -> Path | None:
+    """The labelgen package of git revision rev, unpacked under into (git archive); None, saying why,
+    where there is no such revision (a checkout without its history)."""
+    try:
+        done = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "labelgen"], capture_output=True)
+    except FileNotFoundError:
+        print(f"\n--baseline {rev} skipped: git is not installed")
+        return None
     if done.returncode != 0:
-        raise SystemExit(f"--baseline {rev}: git archive failed: {done.stderr.decode().strip()}")
+        print(f"\n--baseline {rev} skipped: git archive failed: {done.stderr.decode().strip()}")
+        return None
     with tarfile.open(fileobj=io.BytesIO(done.stdout)) as tar:
         tar.extractall(into, filter="data")
     return into
@@ -124,6 +130,8 @@ def compare(rev: str, data: Path, pairs: int, rounds: int) -> None:
     """Print the CPU ms per pair of rev and of this tree, alternating, and the speed-up."""
     with tempfile.TemporaryDirectory() as tmp:
         old_root = revision_tree(rev, Path(tmp) / "rev")
+        if old_root is None:
+            return
         old, new = [], []
         for i in range(rounds):
             old.append(timed_process(old_root, data, Path(tmp) / f"old{i}"))
