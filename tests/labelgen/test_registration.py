@@ -14,16 +14,27 @@ from labelgen.errors import ConfigError
 from labelgen.readers.base import ImuSamples
 from labelgen.stages.guess import (
     GUESSES,
+    TRACK_LEVELS,
+    TRACK_WINDOW,
     Guess,
     PnpInputs,
     PnpSolution,
+    detect_corners,
     gyro_rotation,
     initial_guess,
     make_guess,
     pnp_guess,
     pnp_solve,
+    track_features,
 )
-from labelgen.stages.registration import REGISTRATION, RegistrationConfig, quality_gate, register
+from labelgen.stages.registration import (
+    REGISTRATION,
+    RegistrationConfig,
+    normal_neighbours,
+    prepare_cloud,
+    quality_gate,
+    register,
+)
 
 # 1 m forward and 2 deg yaw (about the camera's y axis, which points down).
 T_TRUE = make_T(Rotation.from_euler("y", 2.0, degrees=True).as_matrix(), [0.05, 0.0, 1.0])
@@ -175,6 +186,25 @@ def test_pnp_guess_recovers_motion_from_a_textured_plane():
     assert dt < 0.01 and dr < 0.1, f"{dt * 100:.2f} cm, {dr:.3f} deg"
 
 
+def test_tracks_keep_what_both_full_lucas_kanade_passes_keep():
+    """The backward pass runs only on the forward successes inside the image: the kept tracks are
+    those of a backward pass over every corner (Lucas-Kanade tracks each point on its own)."""
+    prev, cur = textured_plane_pair(T=make_T(np.eye(3), [0.3, 0.0, 0.1]))  # corners leave the image
+    cur[200:260, 300:380] = 0  # and some cannot be tracked
+    corners = detect_corners(prev)
+    lk = {"winSize": (TRACK_WINDOW, TRACK_WINDOW), "maxLevel": TRACK_LEVELS}
+    start = corners.reshape(-1, 1, 2)
+    forward, ok_f, _ = cv2.calcOpticalFlowPyrLK(prev, cur, start, None, **lk)
+    backward, ok_b, _ = cv2.calcOpticalFlowPyrLK(cur, prev, forward, None, **lk)
+    inside = (forward[:, 0] >= 0).all(axis=1) & (forward[:, 0, 0] <= 639) & (forward[:, 0, 1] <= 479)
+    keep = (ok_f[:, 0] == 1) & (ok_b[:, 0] == 1) & inside
+    keep &= np.linalg.norm(backward[:, 0] - start[:, 0], axis=1) < 0.5
+    uv_prev, uv_cur = track_features(prev, cur, corners=corners)
+    assert 100 < keep.sum() < (ok_f[:, 0] == 1).sum() < len(corners)
+    assert np.array_equal(uv_prev, start[keep, 0].astype(np.float64))
+    assert np.array_equal(uv_cur, forward[keep, 0].astype(np.float64))
+
+
 def test_pnp_guess_without_texture_or_depth_falls_back():
     prev, cur = textured_plane_pair()
     blank = np.full(prev.shape, 128, np.uint8)
@@ -232,6 +262,18 @@ def test_make_guess_carries_the_pnp_solution_and_falls_back_without_one():
     assert fallback.pnp is None and np.array_equal(fallback.T, np.eye(4))
 
 
+def test_normals_take_30_neighbours_only_where_icp_runs_on_every_pair():
+    assert normal_neighbours(RegistrationConfig()) == 15  # ICP only as PnP's fallback: the normals score the gate
+    assert normal_neighbours(RegistrationConfig(icp="always")) == 30
+    assert normal_neighbours(RegistrationConfig(guess="gyro")) == 30  # no PnP: ICP on every pair
+    assert normal_neighbours(RegistrationConfig(icp="always", normal_neighbours=12)) == 12
+    rng = np.random.default_rng(0)
+    points = np.column_stack([rng.uniform(-5, 5, (2000, 2)), 10 + 0.01 * rng.standard_normal(2000)])
+    for cfg in (RegistrationConfig(), RegistrationConfig(icp="always")):
+        cloud = prepare_cloud(points, cfg)
+        assert np.abs(np.asarray(cloud.normals)[:, 2]).min() > 0.99  # a plane's normals either way
+
+
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
@@ -243,6 +285,7 @@ def test_make_guess_carries_the_pnp_solution_and_falls_back_without_one():
         ({"max_correspondence_distance": (1.0, 0.2), "kernel_scale": (0.1,)}, "same number"),
         ({"max_points": 0}, "max_points"),
         ({"min_fitness": 1.5}, "min_fitness"),
+        ({"normal_neighbours": 0}, "normal_neighbours must be positive or None, found 0"),
     ],
 )
 def test_bad_config_raises(kwargs, message):
