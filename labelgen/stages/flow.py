@@ -387,8 +387,9 @@ def moving_mask(
     others: (frame b, T_b_a (4, 4) mapping a's camera coordinates into b's); K: (3, 3) of the grid.
     Per frame b: the geometric check (dynamic_mask) and the photometric check of the rigid flow
     (labelgen.stages.movers.photometric_mask), where a point hidden by a mover in b (hidden_by_mover)
-    counts only if no other frame sees it static; then whole depth-continuous regions (depth_a: (h, w)
-    m), what lies behind the outline and the dilation (FlowConfig). forwards: rigid_consistency of a
+    counts only if no other frame sees it static; then depth-continuous regions near the mask (depth_a:
+    (h, w) m), the movers' own edges, what lies behind the outline and the dilation (FlowConfig).
+    forwards: rigid_consistency of a
     against each of the others, when the caller has them already (default: computed here).
     """
     shape = depth_a.shape
