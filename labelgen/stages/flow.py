@@ -370,7 +370,14 @@ def grid_grey(image: np.ndarray, cfg: FlowConfig) -> np.ndarray | None:
 
 
 def _grey_of(frame: GridFrame, cfg: FlowConfig) -> np.ndarray:
-    return frame.grey if frame.grey is not None else movers.grid_image(frame.image, cfg.stride, cfg.photo_blur_px)
+    if frame.grey is None:
+        return movers.grid_image(frame.image, cfg.stride, cfg.photo_blur_px)
+    if frame.grey.shape != frame.points.shape[:2]:
+        raise ValueError(
+            f"the frame's grid image is {frame.grey.shape}, its points {frame.points.shape[:2]}: "
+            "made with another stride"
+        )
+    return frame.grey
 
 
 def moving_mask(

@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from labelgen.core.geometry import inv_T, make_T
 from labelgen.flow_truth import FlowScore, exact_rigid_flow, label_truth, score_labels
@@ -107,6 +108,9 @@ def test_moving_mask_catches_a_sliding_textured_mover_the_geometry_cannot_see(st
     unslid = GridFrame(b.points, b.image, grid_grey(street[1].left, cfg))
     assert not moving_mask(carried[0], [(unslid, inv_T(T))], depth, grid_K, street.baseline, cfg)[inner].any()
     assert grid_grey(image_a, replace(cfg, photo_min_zncc=-1.0)) is None  # no photometric check, no grid image
+    coarse = GridFrame(a.points, a.image, grid_grey(a.image, replace(cfg, stride=2 * cfg.stride)))
+    with pytest.raises(ValueError, match="made with another stride"):
+        moving_mask(coarse, [(carried[1], inv_T(T))], depth, grid_K, street.baseline, cfg)
 
 
 def test_hard_movers_are_added_only_when_asked_and_the_truck_fills_a_quarter():
