@@ -8,16 +8,18 @@ import json
 import logging
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
 
-from labelgen import pieces, run
+from labelgen import pieces, run, workers
 from labelgen.config import load_config
 from labelgen.errors import LabelgenError
 from labelgen.run import RunProgress, label_dataset
-from labelgen.shard_job import ShardJob, label_piece
+from labelgen.shard_job import PieceJob, ShardJob, label_piece
 from labelgen.workers import InlinePool, start_method
+from labelgen.workers import _taken_over as take_over
 
 SIZE = {"labels.flow.width": 320, "labels.flow.height": 96}
 # Pair 1 accepted, every later one rejected by the jump check against it: the shard's motion state stays
@@ -118,6 +120,11 @@ def test_j2_on_one_shard_uses_both_workers_and_relabels_a_missed_state(
 ):
     monkeypatch.setenv("LABELGEN_START_METHOD", method)
     monkeypatch.setattr(pieces, "MIN_PIECE_PAIRS", 3)  # two pieces of 3 pairs in worker processes
+    handed = tmp_path / "tmp"
+    handed.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(handed))
+    taken = []
+    monkeypatch.setattr(workers, "_taken_over", lambda path: taken.append(path) or take_over(path))
     counted = []
     with caplog.at_level(logging.DEBUG, logger="labelgen.pieces"):
         label_dataset(
@@ -127,6 +134,20 @@ def test_j2_on_one_shard_uses_both_workers_and_relabels_a_missed_state(
     assert output(tmp_path) == one_pass(**STUCK)
     assert f"s_000001-000006.mcap pairs 4-6: {MISSED}" in caplog.text
     assert sum(counted) == 6
+    # the worker's pieces came back through files of a folder of the run's own, gone after it
+    assert taken and all(Path(p).parent.parent == handed for p in taken) and not any(handed.iterdir())
+
+
+def test_a_worker_that_cannot_hand_its_labels_over_says_where(monkeypatch, tmp_path):
+    piece = PieceJob(shard_job(1, 3), 1, 3)
+    monkeypatch.setattr(workers, "label_piece", lambda piece, cfg, tick: "the labels")
+    monkeypatch.setattr(workers, "_TICKS", None)
+    monkeypatch.setattr(workers, "_HANDOVER", str(tmp_path / "gone"))
+    with pytest.raises(LabelgenError, match=r"cannot hand the labels of s_1-3.mcap over through .*gone"):
+        workers._label_in_worker(piece, None)
+    monkeypatch.setattr(workers, "_HANDOVER", str(tmp_path))
+    path = workers._label_in_worker(piece, None)
+    assert workers._taken_over(path) == "the labels" and not Path(path).exists()
 
 
 def test_start_method_is_fork_on_linux_and_a_bad_choice_is_one_line(monkeypatch):
