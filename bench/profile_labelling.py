@@ -35,6 +35,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import labelgen
 from labelgen.run import label_dataset
 from labelgen.synth.config import SynthConfig
 from labelgen.synth.sequence import already_rendered, render_sequence
@@ -84,19 +85,6 @@ def label_once(data: Path, out: Path) -> tuple[float, float]:
     return time.perf_counter() - start, time.process_time() - cpu
 
 
-# one -j 1 run in a fresh process, with whichever labelgen PYTHONPATH puts first: prints {"wall", "cpu"}
-_RUN = """
-import json, sys, time
-from pathlib import Path
-from labelgen.run import label_dataset
-data, out = Path(sys.argv[1]), Path(sys.argv[2])
-start, cpu = time.perf_counter(), time.process_time()
-label_dataset("kitti", data, out, sequences=["00"], reader_options={"raw_root": data / "raw"}, workers=1)
-import labelgen
-print(json.dumps({"wall": time.perf_counter() - start, "cpu": time.process_time() - cpu, "code": labelgen.__file__}))
-"""
-
-
 def revision_tree(rev: str, into: Path) -> Path | None:
     """The labelgen package of git revision rev, unpacked under into (git archive); None, saying why,
     where there is no such revision (a checkout without its history)."""
@@ -114,10 +102,11 @@ def revision_tree(rev: str, into: Path) -> Path | None:
 
 
 def timed_process(code_root: Path, data: Path, out: Path) -> float:
-    """CPU seconds of one -j 1 run of the labelgen under code_root, in a fresh one-thread process."""
+    """CPU seconds of one -j 1 run (label_once) of the labelgen under code_root, in a fresh one-thread
+    process of this script (--one-run)."""
     env = dict(os.environ, PYTHONPATH=str(code_root), OMP_NUM_THREADS="1")
-    command = [sys.executable, "-c", _RUN, str(data), str(out)]  # run from out's folder: "-c" puts the
-    done = subprocess.run(command, env=env, cwd=out.parent, capture_output=True, text=True)  # cwd first on sys.path
+    command = [sys.executable, __file__, "--one-run", str(data), str(out)]
+    done = subprocess.run(command, env=env, capture_output=True, text=True)
     if done.returncode != 0:
         raise SystemExit(f"labelling with the code under {code_root} failed:\n{done.stderr[-2000:]}")
     result = json.loads(done.stdout.strip().splitlines()[-1])
@@ -167,7 +156,12 @@ def main() -> None:
     parser.add_argument("--save", type=Path, default=None, help="also write the raw profile here (pstats format)")
     parser.add_argument("--baseline", metavar="REV", help="also time git revision REV's labelgen against this tree")
     parser.add_argument("--rounds", type=int, default=3, help="alternating rounds of --baseline")
+    parser.add_argument("--one-run", nargs=2, type=Path, metavar=("DATA", "OUT"), help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.one_run:  # one timed run for --baseline: its figures and which labelgen it imported, as JSON
+        wall, cpu = label_once(*args.one_run)
+        print(json.dumps({"wall": wall, "cpu": cpu, "code": labelgen.__file__}))
+        return
     data = sequence(args.pairs + 1)
     with tempfile.TemporaryDirectory() as tmp:
         runs = [label_once(data, Path(tmp) / f"plain{i}") for i in range(args.repeats)]

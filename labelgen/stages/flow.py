@@ -369,9 +369,10 @@ def grid_grey(image: np.ndarray, cfg: FlowConfig) -> np.ndarray | None:
     return movers.grid_image(image, cfg.stride, cfg.photo_blur_px) if cfg.photo_min_zncc > -1 else None
 
 
-def _grey_of(frame: GridFrame, cfg: FlowConfig) -> np.ndarray:
+def _grey_of(frame: GridFrame, cfg: FlowConfig) -> np.ndarray | None:
+    """The frame's grid image: the one it carries, else made here (grid_grey)."""
     if frame.grey is None:
-        return movers.grid_image(frame.image, cfg.stride, cfg.photo_blur_px)
+        return grid_grey(frame.image, cfg)
     if frame.grey.shape != frame.points.shape[:2]:
         raise ValueError(
             f"the frame's grid image is {frame.grey.shape}, its points {frame.points.shape[:2]}: "
@@ -396,8 +397,8 @@ def moving_mask(
     (labelgen.stages.movers.photometric_mask), where a point hidden by a mover in b (hidden_by_mover)
     counts only if no other frame sees it static; then depth-continuous regions near the mask (depth_a:
     (h, w) m), the movers' own edges, what lies behind the outline and the dilation (FlowConfig).
-    forwards: rigid_consistency of a
-    against each of the others, when the caller has them already (default: computed here).
+    forwards: rigid_consistency of a against each of the others, when the caller has them already
+    (default: computed here).
     """
     shape = depth_a.shape
     mask = np.zeros(shape, bool)  # seen moving in some frame
@@ -405,7 +406,7 @@ def moving_mask(
     confirmed = np.zeros(shape, bool)  # seen static in some frame, by both checks
     weak = np.zeros(shape, bool)  # weaker evidence, or no texture to check: where a group may grow
     unchecked = np.ones(shape, bool)  # no frame could check it (its rigid motion leaves every other image)
-    image_a = _grey_of(a, cfg) if cfg.photo_min_zncc > -1 else None
+    image_a = _grey_of(a, cfg)
     for k, (b, T_b_a) in enumerate(others):
         forward = forwards[k] if forwards else rigid_consistency(a.points, T_b_a, b.points, K, baseline, cfg)
         T_a_b = inv_T(T_b_a)

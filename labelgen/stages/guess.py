@@ -99,8 +99,10 @@ def track_features(
     h, w = grey_prev.shape
     uv_cur = forward[:, 0]  # (n, 1, 2) -> (n, 2)
     inside = (uv_cur >= 0).all(axis=1) & (uv_cur[:, 0] <= w - 1) & (uv_cur[:, 1] <= h - 1)
-    tracked = np.flatnonzero((ok_f[:, 0] == 1) & inside)  # Lucas-Kanade tracks each point on its own: the
-    if len(tracked) == 0:  # backward pass of the forward failures could only drop them again
+    # Lucas-Kanade tracks each point on its own: the backward pass of the forward failures could only
+    # drop them again
+    tracked = np.flatnonzero((ok_f[:, 0] == 1) & inside)
+    if len(tracked) == 0:
         return np.zeros((0, 2)), np.zeros((0, 2))
     backward, ok_b, _ = cv2.calcOpticalFlowPyrLK(grey_cur, grey_prev, forward[tracked], None, **lk)
     back = (ok_b[:, 0] == 1) & (np.linalg.norm(backward[:, 0] - start[tracked, 0], axis=1) < 0.5)
