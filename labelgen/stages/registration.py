@@ -72,7 +72,8 @@ class RegistrationConfig:
     residual component (unitless), and kiss-icp always uses its own
     Geman-McClure kernel with it. kiss_threads: 0 = all cores.
     Gate: min_fitness (inlier fraction of the current cloud), max_inlier_rmse
-    (m), min_inliers, max_translation_jump (m, translation against the
+    (m, the point-to-plane RMS over the best-fitting rmse_share of those inliers), min_inliers,
+    max_translation_jump (m, translation against the
     previous pair's T_prev_cur), max_rotation_vs_gyro (deg, rotation against
     the integrated gyro), min_scale_inliers (with the 'pnp' guess: PnP inliers inside the depth band,
     which fix the length of the step; fewer, or no PnP solution at all, and the scale rests on far
@@ -84,6 +85,12 @@ class RegistrationConfig:
     on 100 EuRoC-like pairs a scale ratio of 0.967 with ICP against 0.990 without and a per-pair
     error of 8.7 % against 2.1 % of the step; on the KITTI-like street 0.50 % against 0.45 %. The clouds score
     the label for the gate either way.
+    rmse_share: the RMS is taken over the half of the inliers that fit best (0.5), so that a mover
+    covering a third of the image, whose points lie off the static scene's planes, does not fail a
+    pose that is right; 1 with max_inlier_rmse 0.08 is the former gate over every inlier, which on the
+    KITTI-like street with a truck rejected 6 of 59 pairs whose poses were within 0.3-1.0 % of the
+    step, and which the best-fitting half tells from a wrong pose better everywhere (README, quality
+    gate).
     guided_below: the 'pnp' guess tracks a second time, through its first solution's warp, when the
     first pass has fewer near inliers than this (labelgen.stages.guess.pnp_solve); 0 keeps the
     single pass, which loses near features at highway speeds (bench/label_accuracy.py, highway).
@@ -102,7 +109,8 @@ class RegistrationConfig:
     max_iterations: int = 10
     kiss_threads: int = 0
     min_fitness: float = 0.3
-    max_inlier_rmse: float = 0.08
+    max_inlier_rmse: float = 0.035
+    rmse_share: float = 0.5
     min_inliers: int = 1000
     max_translation_jump: float = 0.3
     max_rotation_vs_gyro: float = 0.5
@@ -144,6 +152,8 @@ class RegistrationConfig:
         for name in ("min_scale_inliers", "guided_below"):
             if getattr(self, name) < 0:
                 out.append(f"registration.{name} must be >= 0, found {getattr(self, name)}")
+        if not 0 < self.rmse_share <= 1:
+            out.append(f"registration.rmse_share must be in (0, 1] (a share of the inliers), found {self.rmse_share}")
         if not 0 <= self.min_fitness <= 1 or self.min_inliers < 0 or self.kiss_threads < 0:
             out.append(
                 "registration needs 0 <= min_fitness <= 1, min_inliers >= 0 and kiss_threads >= 0, found "
@@ -156,9 +166,10 @@ class RegistrationConfig:
 class RegistrationResult:
     """T_prev_cur: (4, 4) float64. fitness: inlier fraction of the down-sampled current
     cloud within the last correspondence distance; inlier_rmse: m, point-to-plane RMS
-    over those inliers; inliers: their number. iterations: None where the backend does
-    not report it (none of the current ones does). seconds: down-sampling, normals, ICP
-    and scoring. backend: the REGISTRATION key used, 'none' where ICP was skipped (RegistrationConfig.icp)."""
+    over the best-fitting RegistrationConfig.rmse_share of those inliers; inliers: their number.
+    iterations: None where the backend does not report it (none of the current ones does).
+    seconds: down-sampling, normals, ICP and scoring. backend: the REGISTRATION key used, 'none' where
+    ICP was skipped (RegistrationConfig.icp)."""
 
     T_prev_cur: np.ndarray
     fitness: float
@@ -315,13 +326,14 @@ def register(
     if min(len(target.points), len(source.points)) < MIN_POINTS:
         return RegistrationResult(init, 0.0, 0.0, 0, None, time.perf_counter() - start, cfg.backend)
     T = backend(source, target, init, cfg) if refine else init
-    fitness, rmse, inliers = _score(source, target, T, cfg.max_correspondence_distance[-1])
+    fitness, rmse, inliers = _score(source, target, T, cfg.max_correspondence_distance[-1], cfg.rmse_share)
     name = cfg.backend if refine else "none"
     return RegistrationResult(T, fitness, rmse, inliers, None, time.perf_counter() - start, name)
 
 
-def _score(source, target, T: np.ndarray, distance: float) -> tuple[float, float, int]:
-    """Fitness (inlier fraction of source), point-to-plane RMS (m) and count of the pairs closer than distance.
+def _score(source, target, T: np.ndarray, distance: float, share: float = 1.0) -> tuple[float, float, int]:
+    """Fitness (inlier fraction of source), point-to-plane RMS (m) over the best-fitting share of the pairs
+    closer than distance, and their count.
 
     Point-to-plane rather than point-to-point: on sub-sampled clouds the
     nearest neighbour lies a sampling step away even when aligned.
@@ -331,8 +343,11 @@ def _score(source, target, T: np.ndarray, distance: float) -> tuple[float, float
         return 0.0, 0.0, 0
     moved = np.asarray(source.points)[pairs[:, 0]] @ T[:3, :3].T + T[:3, 3]
     offset = moved - np.asarray(target.points)[pairs[:, 1]]
-    residual = np.einsum("ij,ij->i", offset, np.asarray(target.normals)[pairs[:, 1]])
-    return len(pairs) / len(source.points), float(np.sqrt(np.mean(residual**2))), len(pairs)
+    squares = np.einsum("ij,ij->i", offset, np.asarray(target.normals)[pairs[:, 1]]) ** 2
+    keep = max(1, round(share * len(squares)))
+    if keep < len(squares):
+        squares = np.partition(squares, keep - 1)[:keep]
+    return len(pairs) / len(source.points), float(np.sqrt(np.mean(squares))), len(pairs)
 
 
 # --- quality gate ------------------------------------------------------------------------------------

@@ -124,6 +124,28 @@ def test_gate_flags_jump_and_gyro_disagreement():
     assert not valid and reason == "rotation disagrees with gyro by 4.0 deg"
 
 
+def test_gate_rmse_passes_a_right_pose_beside_a_mover_and_fails_a_wrong_one():
+    # A truck of a third of the points moves 15 cm along z between the frames: its faces across z lie
+    # off the static planes, so the RMS over every inlier is the truck's; the best-fitting half is the
+    # static scene's 2 cm noise. A pose 8 cm off along every axis fails either way.
+    rng = np.random.default_rng(0)
+
+    def scene(truck_z: float) -> np.ndarray:
+        truck = _box(rng, (-1.5, -2.0, 9.0), (1.5, 1.65, 17.0), 16000) + [0.0, 0.0, truck_z]
+        points = np.concatenate([street_canyon(rng), truck])
+        return points + rng.normal(0, 0.02, points.shape)
+
+    prev, cur = scene(0.0), transform_points(inv_T(T_TRUE), scene(0.15))
+    cfg = RegistrationConfig()
+    right = register(prev, cur, T_TRUE, cfg, refine=False)
+    every = register(prev, cur, T_TRUE, replace(cfg, rmse_share=1.0), refine=False)
+    assert right.inlier_rmse < 0.02 and every.inlier_rmse > 3 * right.inlier_rmse
+    assert quality_gate(right, cfg) == (True, None)
+    wrong = register(prev, cur, T_TRUE @ make_T(np.eye(3), [0.08, 0.08, 0.08]), cfg, refine=False)
+    valid, reason = quality_gate(wrong, cfg)
+    assert not valid and reason.startswith("rmse 0.0") and reason.endswith("> 0.035 m")
+
+
 def test_too_few_points_skip_icp_and_fail_the_gate():
     cfg = RegistrationConfig()
     result = register(np.zeros((3, 3)), np.ones((3, 3)), T_GUESS, cfg)
@@ -286,6 +308,8 @@ def test_normals_take_30_neighbours_only_where_icp_runs_on_every_pair():
         ({"max_points": 0}, "max_points"),
         ({"min_fitness": 1.5}, "min_fitness"),
         ({"normal_neighbours": 0}, "normal_neighbours must be positive or None, found 0"),
+        ({"rmse_share": 0.0}, r"rmse_share must be in \(0, 1\]"),
+        ({"rmse_share": 1.5}, "rmse_share"),
     ],
 )
 def test_bad_config_raises(kwargs, message):
