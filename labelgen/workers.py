@@ -13,12 +13,14 @@ import os
 import pickle
 import queue
 import shutil
+import socket
 import sys
 import tempfile
 import threading
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
 
 from labelgen.config import RunConfig
 from labelgen.errors import LabelgenError
@@ -79,6 +81,31 @@ def start_method() -> str:
     return method
 
 
+HANDOVER_PREFIX = "labelgen-pieces-"
+
+
+def handover_folder() -> str:
+    """A new folder in the temporary folder for the workers' results, named after this machine and
+    process: labelgen-pieces-HOST-PID-*. Folders of this user that runs on this machine left when they
+    were killed (their process is gone) are removed first, with whatever pieces they held."""
+    host = socket.gethostname().replace("-", "_")
+    for old in Path(tempfile.gettempdir()).glob(f"{HANDOVER_PREFIX}{host}-*-*"):
+        pid = old.name[len(HANDOVER_PREFIX) + len(host) + 1 :].split("-")[0]
+        if pid.isdigit() and old.is_dir() and old.stat().st_uid == os.getuid() and not _alive(int(pid)):
+            shutil.rmtree(old, ignore_errors=True)
+    return tempfile.mkdtemp(prefix=f"{HANDOVER_PREFIX}{host}-{os.getpid()}-")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's
+        return True
+    return True
+
+
 def _init_worker(ticks: mp.Queue, handover: str) -> None:
     global _TICKS, _HANDOVER
     _TICKS, _HANDOVER = ticks, handover
@@ -91,7 +118,8 @@ def _label_in_worker(piece: PieceJob, cfg: RunConfig) -> str:
     A piece's records and encoded messages are tens of MB (45 MB for 20 KITTI-size pairs): through
     the executor's pipe they reached the driver 0.24 s after the piece was done; 47 MB took 0.39-0.56 s
     through the pipe and 0.05-0.11 s through a file (pickle protocol 5, the page cache) in a test on its
-    own. A run killed outright leaves the folder behind (labelgen-pieces-* in the temporary folder)."""
+    own. A run killed outright leaves the folder behind, and the next run on the machine removes it
+    (handover_folder)."""
     result = label_piece(piece, cfg, tick=lambda: _TICKS.put(1))
     path = None
     try:
@@ -137,7 +165,7 @@ class ProcessPool:
         ctx = mp.get_context(start_method())
         self._ticks = ctx.Queue()
         self._local_ticks: queue.SimpleQueue = queue.SimpleQueue()
-        self._handover = tempfile.mkdtemp(prefix="labelgen-pieces-")  # TMPDIR, this machine's only
+        self._handover = handover_folder()  # TMPDIR, this machine's only
         self._executor = ProcessPoolExecutor(
             self.workers - 1, mp_context=ctx, initializer=_init_worker, initargs=(self._ticks, self._handover)
         )

@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 import logging
 import os
+import socket
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -148,6 +150,22 @@ def test_a_worker_that_cannot_hand_its_labels_over_says_where(monkeypatch, tmp_p
     monkeypatch.setattr(workers, "_HANDOVER", str(tmp_path))
     path = workers._label_in_worker(piece, None)
     assert workers._taken_over(path) == "the labels" and not Path(path).exists()
+
+
+def test_a_new_run_removes_the_handover_folders_that_killed_runs_left(monkeypatch, tmp_path):
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    monkeypatch.setattr(socket, "gethostname", lambda: "node-7")
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead, alive = int(gone.stdout), os.getpid()
+    names = (f"node_7-{dead}", f"node_7-{alive}", f"other-{dead}")
+    left = {name: tmp_path / f"labelgen-pieces-{name}-x" for name in names}
+    for folder in left.values():
+        folder.mkdir()
+        (folder / "piece.pickle").write_bytes(b"labels")
+    new = Path(workers.handover_folder())
+    assert not left[f"node_7-{dead}"].exists()  # its run is gone
+    assert left[f"node_7-{alive}"].exists() and left[f"other-{dead}"].exists()  # running, or another machine's
+    assert new.parent == tmp_path and new.name.startswith(f"labelgen-pieces-node_7-{alive}-")
 
 
 def test_start_method_is_fork_on_linux_and_a_bad_choice_is_one_line(monkeypatch):
