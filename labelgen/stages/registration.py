@@ -71,7 +71,9 @@ class RegistrationConfig:
     point-to-plane; open3d's GICP applies it to each covariance-whitened
     residual component (unitless), and kiss-icp always uses its own
     Geman-McClure kernel with it. kiss_threads: 0 = all cores.
-    Gate: min_fitness (inlier fraction of the current cloud), max_inlier_rmse
+    Gate: min_fitness (inlier fraction of the current cloud: the static scene both frames see, which
+    movers taking 30-50 % of the image bring down to 0.17-0.30 on right poses; 0.3 was the former
+    value, README, quality gate), max_inlier_rmse
     (m, the point-to-plane RMS over the best-fitting rmse_share of those inliers), min_inliers,
     max_translation_jump (m, translation against the
     previous pair's T_prev_cur), max_rotation_vs_gyro (deg, rotation against
@@ -108,7 +110,7 @@ class RegistrationConfig:
     kernel_scale: tuple[float, ...] = (0.02,)
     max_iterations: int = 10
     kiss_threads: int = 0
-    min_fitness: float = 0.3
+    min_fitness: float = 0.15
     max_inlier_rmse: float = 0.035
     rmse_share: float = 0.5
     min_inliers: int = 1000
