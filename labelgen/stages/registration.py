@@ -72,10 +72,9 @@ class RegistrationConfig:
     residual component (unitless), and kiss-icp always uses its own
     Geman-McClure kernel with it. kiss_threads: 0 = all cores.
     Gate: min_fitness (inlier fraction of the current cloud: the static scene both frames see, which
-    movers taking 30-50 % of the image bring down to 0.17-0.30 on right poses; 0.3 was the former
-    value, README, quality gate), max_inlier_rmse
-    (m, the point-to-plane RMS over the best-fitting rmse_share of those inliers), min_inliers,
-    max_translation_jump (m, translation against the
+    movers taking 30-50 % of the image bring down to 0.17-0.30 on right poses; the former value was
+    0.3, README, quality gate), max_inlier_rmse (m, the point-to-plane RMS over the best-fitting
+    rmse_share of those inliers), min_inliers, max_translation_jump (m, translation against the
     previous pair's T_prev_cur), max_rotation_vs_gyro (deg, rotation against
     the integrated gyro), min_scale_inliers (with the 'pnp' guess: PnP inliers inside the depth band,
     which fix the length of the step; fewer, or no PnP solution at all, and the scale rests on far
@@ -89,10 +88,10 @@ class RegistrationConfig:
     the label for the gate either way.
     rmse_share: the RMS is taken over the half of the inliers that fit best (0.5), so that a mover
     covering a third of the image, whose points lie off the static scene's planes, does not fail a
-    pose that is right; 1 with max_inlier_rmse 0.08 is the former gate over every inlier, which on the
-    KITTI-like street with a truck rejected 6 of 59 pairs whose poses were within 0.3-1.0 % of the
-    step, and which the best-fitting half tells from a wrong pose better everywhere (README, quality
-    gate).
+    pose that is right. 1 with max_inlier_rmse 0.08 is the former gate over every inlier: it rejected
+    6 of 59 pairs of the KITTI-like street with a truck whose poses were within 0.3-1.0 % of the
+    step, and the best-fitting half tells a wrong pose from a right one better on every street
+    sequence (README, quality gate).
     guided_below: the 'pnp' guess tracks a second time, through its first solution's warp, when the
     first pass has fewer near inliers than this (labelgen.stages.guess.pnp_solve); 0 keeps the
     single pass, which loses near features at highway speeds (bench/label_accuracy.py, highway).
