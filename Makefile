@@ -122,6 +122,7 @@ bench: setup
 	$(PY) bench/profile_labelling.py --top 15 --baseline $(SPEED_BASELINE)
 	$(PY) bench/throughput.py
 	DEEPVIO_REALDATA="$${DEEPVIO_REALDATA:-$(abspath $(REALDATA))}" $(PY) bench/label_accuracy.py
+	DEEPVIO_REALDATA="$${DEEPVIO_REALDATA:-$(abspath $(REALDATA))}" $(PY) bench/quality_gate.py
 	$(PY) bench/train.py
 	$(PY) bench/latency.py
 
