@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from labelgen.core.geometry import make_T, relative_pose
+from labelgen.core.geometry import relative_pose
 from labelgen.pipeline import LabelConfig, frame_geometry, label_sequence
 from labelgen.readers import open_sequence
 from labelgen.readers.euroc import EurocReader
@@ -56,7 +56,8 @@ def former_gate(cfg: RegistrationConfig) -> RegistrationConfig:
 
 
 def wrong_poses(T: np.ndarray, rng: np.random.Generator) -> list[np.ndarray]:
-    """T moved by each STEP_ERRORS share of its step in a random direction, then turned by each TURNS_DEG."""
+    """T moved by each STEP_ERRORS share of its step in a random direction, then T turned by each TURNS_DEG
+    about a random axis (its translation kept)."""
     step = max(float(np.linalg.norm(T[:3, 3])), MIN_STEP_M)
     out = []
     for share in STEP_ERRORS:
@@ -66,8 +67,9 @@ def wrong_poses(T: np.ndarray, rng: np.random.Generator) -> list[np.ndarray]:
         out.append(moved)
     for deg in TURNS_DEG:
         axis = rng.normal(size=3)
-        R = cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(deg))[0]
-        out.append(make_T(R, [0.0, 0.0, 0.0]) @ T)
+        turned = T.copy()  # the camera turned where it stands
+        turned[:3, :3] = cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(deg))[0] @ T[:3, :3]
+        out.append(turned)
     return out
 
 
