@@ -48,7 +48,7 @@ from labelgen.stages.flow import camera_points, project_flow, resize_labels, rig
 from labelgen.stages.guess import GUESSES
 from labelgen.stages.registration import REGISTRATION
 from labelgen.synth.config import SynthConfig
-from labelgen.synth.sequence import already_rendered, render_sequence
+from labelgen.synth.sequence import render_once
 
 ROOT = Path(__file__).resolve().parent.parent
 SYNTH = ROOT / "datasets" / "synthetic"
@@ -56,10 +56,7 @@ SYNTH = ROOT / "datasets" / "synthetic"
 
 def synthetic(name: str, cfg: SynthConfig, workers: int):
     """The reader of a benchmark sequence, rendered first unless an identical one exists."""
-    folder = SYNTH / name
-    if not already_rendered(folder, cfg):
-        print(f"rendering {name}: {cfg.frames} frames ({cfg.layout}) ...", flush=True)
-        render_sequence(cfg, folder, workers=workers)
+    render_once(cfg, SYNTH / name, workers, say=lambda line: print(line, flush=True))
     return open_sequence("synthetic", SYNTH, name)
 
 

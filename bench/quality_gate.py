@@ -39,7 +39,7 @@ from labelgen.readers.euroc import EurocReader
 from labelgen.stages.depth import DEPTH_BANDS
 from labelgen.stages.registration import RegistrationConfig, quality_gate, register
 from labelgen.synth.config import SynthConfig
-from labelgen.synth.sequence import already_rendered, render_sequence
+from labelgen.synth.sequence import render_once
 
 ROOT = Path(__file__).resolve().parent.parent
 SYNTH = ROOT / "datasets" / "synthetic"
@@ -100,10 +100,8 @@ def judge(reader, cfg: LabelConfig, gates: dict[str, RegistrationConfig], seed: 
 
 
 def synthetic(name: str, cfg: SynthConfig, workers: int):
-    folder = SYNTH / name
-    if not already_rendered(folder, cfg):
-        print(f"rendering {name}: {cfg.frames} frames ({cfg.layout}) ...", flush=True)
-        render_sequence(cfg, folder, workers=workers)
+    """The reader of a sequence of this benchmark, rendered first unless an identical one exists."""
+    render_once(cfg, SYNTH / name, workers, say=lambda line: print(line, flush=True))
     return open_sequence("synthetic", SYNTH, name)
 
 

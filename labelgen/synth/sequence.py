@@ -86,6 +86,15 @@ def already_rendered(out: Path, cfg: SynthConfig) -> bool:
         return False
 
 
+def render_once(cfg: SynthConfig, out: Path, workers: int = 1, say: Callable[[str], None] = print) -> bool:
+    """Render cfg into out unless out already holds it (already_rendered), saying so first; whether it did."""
+    if already_rendered(out, cfg):
+        return False
+    say(f"rendering {out.name}: {cfg.frames} frames ({cfg.layout}) ...")
+    render_sequence(cfg, out, workers=workers)
+    return True
+
+
 def format_summary(s: dict, out: Path) -> str:
     """The summary of render_sequence as aligned lines for the console."""
     c = s["config"]

@@ -13,7 +13,7 @@ from labelgen.core.imu import integrate
 from labelgen.errors import ConfigError
 from labelgen.readers import open_sequence
 from labelgen.synth.config import SynthConfig
-from labelgen.synth.sequence import render_sequence
+from labelgen.synth.sequence import render_once, render_sequence
 
 # KITTI field of view at a quarter of the resolution keeps the tests fast.
 SMALL_KITTI = dict(
@@ -148,6 +148,16 @@ def test_output_is_deterministic_for_a_seed(tmp_path):
     render_sequence(SynthConfig.preset("kitti", **{**SMALL_KITTI, "frames": 2, "seed": 8}), tmp_path / "c")
     assert _digest(tmp_path / "a") == _digest(tmp_path / "b")
     assert _digest(tmp_path / "a") != _digest(tmp_path / "c")
+
+
+def test_render_once_renders_a_config_once_and_another_again(tmp_path):
+    tiny = {**SMALL_KITTI, "frames": 2, "width": 64, "height": 32}
+    cfg, other = SynthConfig.preset("kitti", **tiny), SynthConfig.preset("kitti", **{**tiny, "seed": 8})
+    said = []
+    assert render_once(cfg, tmp_path / "s", say=said.append)
+    assert said == ["rendering s: 2 frames (kitti) ..."] and (tmp_path / "s" / "meta.json").is_file()
+    assert not render_once(cfg, tmp_path / "s", say=said.append) and len(said) == 1
+    assert render_once(other, tmp_path / "s", say=said.append) and len(said) == 2
 
 
 def test_follows_a_real_kitti_trajectory(realdata, tmp_path):
