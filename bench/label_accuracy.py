@@ -56,7 +56,7 @@ SYNTH = ROOT / "datasets" / "synthetic"
 
 def synthetic(name: str, cfg: SynthConfig, workers: int):
     """The reader of a benchmark sequence, rendered first unless an identical one exists."""
-    render_once(cfg, SYNTH / name, workers, say=lambda line: print(line, flush=True))
+    render_once(cfg, SYNTH / name, workers)
     return open_sequence("synthetic", SYNTH, name)
 
 

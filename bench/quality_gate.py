@@ -33,7 +33,7 @@ import numpy as np
 import open3d as o3d
 
 from labelgen.core.geometry import relative_pose
-from labelgen.pipeline import LabelConfig, frame_geometry, label_sequence
+from labelgen.pipeline import LabelConfig, frame_geometry, register_pair
 from labelgen.readers import open_sequence
 from labelgen.readers.euroc import EurocReader
 from labelgen.stages.depth import DEPTH_BANDS
@@ -75,33 +75,36 @@ def wrong_poses(T: np.ndarray, rng: np.random.Generator) -> list[np.ndarray]:
 
 def judge(reader, cfg: LabelConfig, gates: dict[str, RegistrationConfig], seed: int, truth: bool) -> dict:
     """Per gate, per kind of pose (POSES): the share of the pairs rejected; and, with truth (the frames'
-    T_world_cam is the camera's true pose), the label poses' errors."""
+    T_world_cam is the camera's true pose), the label poses' errors. The pairs are registered as
+    label_sequence registers them (register_pair, the accepted motion carried along), without the flow stage."""
     rng = np.random.default_rng(seed)
     rejected = {name: np.zeros(len(POSES)) for name in gates}
-    errors, pairs = [], 0
-    geometry = {}
-    for prev, cur, res in label_sequence(reader, cfg):
-        for frame in (prev, cur):
-            if frame.index not in geometry:
-                geometry[frame.index] = frame_geometry(frame, cfg).cloud
-        geometry.pop(prev.index - 1, None)
-        T = res.T_prev_cur
+    errors, previous_T = [], None
+    prev = reader[0]
+    geo_prev = frame_geometry(prev, cfg)
+    for k in range(1, len(reader)):
+        cur = reader[k]
+        geo_cur = frame_geometry(cur, cfg)
+        reg, valid_pair, _ = register_pair(prev, cur, geo_prev, geo_cur, previous_T, cfg)
+        T = reg.T_prev_cur
         if truth and prev.T_world_cam is not None and cur.T_world_cam is not None:
             T_gt = relative_pose(prev.T_world_cam, cur.T_world_cam)
             errors.append(100 * np.linalg.norm(T[:3, 3] - T_gt[:3, 3]) / max(np.linalg.norm(T_gt[:3, 3]), 1e-9))
         poses = [T, *wrong_poses(T, rng)]
         for name, gate in gates.items():
-            for k, pose in enumerate(poses):
-                scored = register(geometry[prev.index], geometry[cur.index], pose, gate, refine=False)
-                rejected[name][k] += not quality_gate(scored, gate)[0]
-        pairs += 1
+            for j, pose in enumerate(poses):
+                scored = register(geo_prev.cloud, geo_cur.cloud, pose, gate, refine=False)
+                rejected[name][j] += not quality_gate(scored, gate)[0]
+        previous_T = T if valid_pair else previous_T  # the accepted motion, as label_sequence carries it
+        prev, geo_prev = cur, geo_cur
+    pairs = len(reader) - 1
     shares = {name: 100 * counts / pairs for name, counts in rejected.items()}
     return dict(pairs=pairs, shares=shares, error_med=float(np.median(errors)) if errors else float("nan"))
 
 
 def synthetic(name: str, cfg: SynthConfig, workers: int):
     """The reader of a sequence of this benchmark, rendered first unless an identical one exists."""
-    render_once(cfg, SYNTH / name, workers, say=lambda line: print(line, flush=True))
+    render_once(cfg, SYNTH / name, workers)
     return open_sequence("synthetic", SYNTH, name)
 
 

@@ -332,7 +332,7 @@ def register(
     return RegistrationResult(T, fitness, rmse, inliers, None, time.perf_counter() - start, name)
 
 
-def _score(source, target, T: np.ndarray, distance: float, share: float = 1.0) -> tuple[float, float, int]:
+def _score(source, target, T: np.ndarray, distance: float, share: float) -> tuple[float, float, int]:
     """Fitness (inlier fraction of source), point-to-plane RMS (m) over the best-fitting share of the pairs
     closer than distance, and their count.
 

@@ -15,6 +15,7 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import asdict
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -86,8 +87,12 @@ def already_rendered(out: Path, cfg: SynthConfig) -> bool:
         return False
 
 
-def render_once(cfg: SynthConfig, out: Path, workers: int = 1, say: Callable[[str], None] = print) -> bool:
-    """Render cfg into out unless out already holds it (already_rendered), saying so first; whether it did."""
+_PRINT_NOW = partial(print, flush=True)
+
+
+def render_once(cfg: SynthConfig, out: Path, workers: int = 1, say: Callable[[str], None] = _PRINT_NOW) -> bool:
+    """Render cfg into out unless out already holds it (already_rendered), saying so first (default: on
+    standard output at once); whether it did."""
     if already_rendered(out, cfg):
         return False
     say(f"rendering {out.name}: {cfg.frames} frames ({cfg.layout}) ...")
