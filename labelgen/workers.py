@@ -89,11 +89,22 @@ def handover_folder() -> str:
     process: labelgen-pieces-HOST-PID-*. Folders of this user that runs on this machine left when they
     were killed (their process is gone) are removed first, with whatever pieces they held."""
     host = socket.gethostname().replace("-", "_")
-    for old in Path(tempfile.gettempdir()).glob(f"{HANDOVER_PREFIX}{host}-*-*"):
+    tmp = Path(tempfile.gettempdir())
+    for old in tmp.glob(f"{HANDOVER_PREFIX}{host}-*-*"):
         pid = old.name[len(HANDOVER_PREFIX) + len(host) + 1 :].split("-")[0]
-        if pid.isdigit() and old.is_dir() and old.stat().st_uid == os.getuid() and not _alive(int(pid)):
+        try:
+            left = pid.isdigit() and old.is_dir() and old.stat().st_uid == os.getuid() and not _alive(int(pid))
+        except OSError:  # removed meanwhile by another run
+            continue
+        if left:
             shutil.rmtree(old, ignore_errors=True)
-    return tempfile.mkdtemp(prefix=f"{HANDOVER_PREFIX}{host}-{os.getpid()}-")
+    try:
+        return tempfile.mkdtemp(prefix=f"{HANDOVER_PREFIX}{host}-{os.getpid()}-")
+    except OSError as exc:
+        raise LabelgenError(
+            f"cannot make a folder for the workers' labels in the temporary folder {tmp} ({exc.strerror}); "
+            "set TMPDIR to a writable folder"
+        ) from None
 
 
 def _alive(pid: int) -> bool:

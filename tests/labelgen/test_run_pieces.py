@@ -166,6 +166,9 @@ def test_a_new_run_removes_the_handover_folders_that_killed_runs_left(monkeypatc
     assert not left[f"node_7-{dead}"].exists()  # its run is gone
     assert left[f"node_7-{alive}"].exists() and left[f"other-{dead}"].exists()  # running, or another machine's
     assert new.parent == tmp_path and new.name.startswith(f"labelgen-pieces-node_7-{alive}-")
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "gone"))
+    with pytest.raises(LabelgenError, match=r"temporary folder .*gone .*set TMPDIR to a writable folder"):
+        workers.handover_folder()
 
 
 def test_start_method_is_fork_on_linux_and_a_bad_choice_is_one_line(monkeypatch):
