@@ -180,8 +180,10 @@ def pnp_solve(inputs: PnpInputs, min_inliers: int = 30) -> PnpSolution | None:
     Levenberg-Marquardt on the inliers. None with fewer than min_inliers inliers.
     """
     grey_prev, grey_cur = _grey(inputs.left_prev), _grey(inputs.left_cur)
-    corners = detect_corners(grey_prev)
     depth, K = inputs.depth_prev, inputs.K
+    corners = detect_corners(grey_prev)
+    z = _depth_of(corners, depth)
+    corners = corners[np.isfinite(z) & (z > 0)]  # PnP drops the others: tracking them (7 % on KITTI) is waste
     first = _solve_pnp(*track_features(grey_prev, grey_cur, corners=corners), depth, K, min_inliers, inputs.near_depth)
     if first is None or first.near_inliers >= inputs.guided_below:
         return first
@@ -190,9 +192,14 @@ def pnp_solve(inputs: PnpInputs, min_inliers: int = 30) -> PnpSolution | None:
     return second if second is not None and second.near_inliers > first.near_inliers else first
 
 
+def _depth_of(uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """(n,) float64 depth (H, W) at the pixels uv (n, 2), each rounded to the nearest."""
+    cols, rows = np.round(uv.astype(np.float64)).astype(int).T
+    return depth[rows, cols].astype(np.float64)
+
+
 def _solve_pnp(uv_prev, uv_cur, depth_prev, K, min_inliers, near_depth) -> PnpSolution | None:
-    cols, rows = np.round(uv_prev).astype(int).T
-    z = depth_prev[rows, cols].astype(np.float64)
+    z = _depth_of(uv_prev, depth_prev)
     keep = np.isfinite(z) & (z > 0)
     if keep.sum() < max(min_inliers, 6):
         return None

@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 from labelgen.core.geometry import inv_T, make_T, rotation_angle_deg, transform_points
 from labelgen.errors import ConfigError
 from labelgen.readers.base import ImuSamples
+from labelgen.stages import guess as guess_module
 from labelgen.stages.guess import (
     GUESSES,
     TRACK_LEVELS,
@@ -225,6 +226,30 @@ def test_tracks_keep_what_both_full_lucas_kanade_passes_keep():
     assert 100 < keep.sum() < (ok_f[:, 0] == 1).sum() < len(corners)
     assert np.array_equal(uv_prev, start[keep, 0].astype(np.float64))
     assert np.array_equal(uv_cur, forward[keep, 0].astype(np.float64))
+
+
+def test_pnp_tracks_only_corners_with_depth_and_solves_as_from_every_corner(monkeypatch):
+    """Corners without depth are not tracked (PnP could not use them): the solution is the one from
+    tracking every corner, bit for bit, and the tracker sees only corners with depth."""
+    prev, cur = textured_plane_pair()
+    depth = np.full(prev.shape, 5.0)
+    depth[:, :320] = np.inf  # no stereo depth on the left half
+    depth[300:, 320:] = 0.0
+    corners = detect_corners(prev)
+    reference = guess_module._solve_pnp(*track_features(prev, cur, corners=corners), depth, K_PLANE, 30, 30.0)
+    tracked = []
+
+    def counting(grey_prev, grey_cur, max_features=0, corners=None):
+        tracked.append(corners)
+        return track_features(grey_prev, grey_cur, corners=corners)
+
+    monkeypatch.setattr(guess_module, "track_features", counting)
+    solution = pnp_solve(PnpInputs(prev, cur, depth, K_PLANE))
+    assert reference is not None and solution is not None
+    assert np.array_equal(solution.T, reference.T) and solution.inliers == reference.inliers
+    (given,) = tracked
+    cols, rows = np.round(given).astype(int).T
+    assert len(given) < len(corners) / 2 and np.isfinite(depth[rows, cols]).all() and (depth[rows, cols] > 0).all()
 
 
 def test_pnp_guess_without_texture_or_depth_falls_back():
