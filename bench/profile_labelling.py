@@ -12,7 +12,8 @@ OpenCV and open3d are not), and prints
 
 * with --baseline REV, the CPU ms per pair of this tree and of the labelling code of git revision
   REV on the same pairs, in alternating runs (each in a fresh process), and the speed-up: on a
-  shared machine the ratio holds better than either figure.
+  shared machine the ratio holds better than either figure. Against TARGET_BASELINE (the code
+  before the per-core speed work) it says whether the 2x target is met.
 
     .venv/bin/python bench/profile_labelling.py                 # 40 pairs
     .venv/bin/python bench/profile_labelling.py --pairs 20 --top 30 --save /tmp/label.prof
@@ -41,6 +42,7 @@ from labelgen.synth.config import SynthConfig
 from labelgen.synth.sequence import already_rendered, render_sequence
 
 ROOT = Path(__file__).resolve().parent.parent
+TARGET_BASELINE = "5d8e4ae"  # the labelling code before the per-core speed work: the 2x target is against it
 DATA = ROOT / "datasets" / "synthetic" / "bench_profile"
 # KITTI odometry 04-10: 1226x370, P0 of sequence 04
 KITTI_1226 = {"width": 1226, "height": 370, "fx": 707.0912, "fy": 707.0912, "cx": 601.8873, "cy": 183.1104}
@@ -101,6 +103,16 @@ def revision_tree(rev: str, into: Path) -> Path | None:
     return into
 
 
+def commit_of(rev: str) -> str | None:
+    """The full commit hash that rev names in this checkout (None where git cannot tell)."""
+    try:
+        command = ["git", "-C", str(ROOT), "rev-parse", "--verify", "--quiet", f"{rev}^{{commit}}"]
+        done = subprocess.run(command, capture_output=True)
+    except FileNotFoundError:
+        return None
+    return done.stdout.decode().strip() if done.returncode == 0 else None
+
+
 def timed_process(code_root: Path, data: Path, out: Path) -> float:
     """CPU seconds of one -j 1 run (label_once) of the labelgen under code_root, in a fresh one-thread
     process of this script (--one-run)."""
@@ -126,10 +138,12 @@ def compare(rev: str, data: Path, pairs: int, rounds: int) -> None:
             old.append(timed_process(old_root, data, Path(tmp) / f"old{i}"))
             new.append(timed_process(ROOT, data, Path(tmp) / f"new{i}"))
     a, b = 1000 * statistics.median(old) / pairs, 1000 * statistics.median(new) / pairs
-    verdict = "met" if a / b >= 2 else "MISSED"
+    # the 2x target is against the code before the speed work; against any other revision, only the figure
+    is_target = commit_of(rev) is not None and commit_of(rev) == commit_of(TARGET_BASELINE)
+    verdict = f"target 2x: {'met' if a / b >= 2 else 'MISSED'}; " if is_target else ""
     print(
         f"\nagainst {rev}, {rounds} alternating rounds (CPU, one thread): {rev} {a:.0f} ms/pair, this tree "
-        f"{b:.0f} ms/pair: {a / b:.2f}x faster (target 2x: {verdict}; per round "
+        f"{b:.0f} ms/pair: {a / b:.2f}x faster ({verdict}per round "
         + ", ".join(f"{x / y:.2f}" for x, y in zip(old, new, strict=True))
         + f"; load average {os.getloadavg()[0]:.1f})"
     )
