@@ -62,6 +62,8 @@ def one_line_error(result) -> str:
     return lines[0]
 
 
+# the bare pickle below is protocol 4 (pickle.dumps' default): torch warns about that before refusing it
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol 4:UserWarning")
 def test_a_checkpoint_with_a_payload_is_refused_and_runs_nothing(evil):
     path, marker = evil
     with pytest.raises(CheckpointError, match="refused to load the checkpoint.*os.system|refused.*posix.system"):
