@@ -11,7 +11,8 @@ pairs, so each sequence here is one shard), one thread per worker:
   machine: rate ratio Ray / -j 2, as measured and without Ray's start-up (attaching to the cluster and
   the first task's imports on each node, timed on its own: seconds per run that do not grow with the
   pairs, where -j 2's forked workers start at once), target >= 0.90 (Ray overhead under 10 %); left
-  out, saying so, when ray is not installed.
+  out, saying so, when ray is not installed. This process imports ray and attaches once before the
+  rounds, untimed, so that its one-off first attach weighs on no round.
 
 The runs of a round alternate and the figures are medians over --repeats rounds, so a load that other
 processes put on the machine weighs on the compared runs alike; the CPU seconds of the local runs (this
@@ -182,6 +183,9 @@ def main() -> None:
             from labelgen.ray_workers import LocalCluster
 
             with LocalCluster(2) as cluster:
+                # once, untimed: this process imports ray and attaches for the first time (0.7 s), which
+                # would otherwise weigh on the first round's Ray run but on none of the start-up timings
+                ray_startup(cluster.address)
                 seconds = rounds(Path(tmp), args.repeats, cluster.address)
         report(seconds, args.pairs, args.three_pairs)
         folders = {("mcap", "raw"): Path(tmp) / "one-j2-0"}  # the defaults
