@@ -139,7 +139,8 @@ def compare(rev: str, data: Path, pairs: int, rounds: int) -> None:
             new.append(timed_process(ROOT, data, Path(tmp) / f"new{i}"))
     a, b = 1000 * statistics.median(old) / pairs, 1000 * statistics.median(new) / pairs
     # the 2x target is against the code before the speed work; against any other revision, only the figure
-    is_target = commit_of(rev) is not None and commit_of(rev) == commit_of(TARGET_BASELINE)
+    commit = commit_of(rev)
+    is_target = commit is not None and commit == commit_of(TARGET_BASELINE)
     verdict = f"target 2x: {'met' if a / b >= 2 else 'MISSED'}; " if is_target else ""
     print(
         f"\nagainst {rev}, {rounds} alternating rounds (CPU, one thread): {rev} {a:.0f} ms/pair, this tree "

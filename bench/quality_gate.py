@@ -37,7 +37,13 @@ from labelgen.pipeline import LabelConfig, frame_geometry, register_pair
 from labelgen.readers import open_sequence
 from labelgen.readers.euroc import EurocReader
 from labelgen.stages.depth import DEPTH_BANDS
-from labelgen.stages.registration import RegistrationConfig, quality_gate, register
+from labelgen.stages.registration import (
+    RegistrationConfig,
+    RegistrationResult,
+    best_share_rms,
+    plane_residuals,
+    quality_gate,
+)
 from labelgen.synth.config import SynthConfig
 from labelgen.synth.sequence import render_once
 
@@ -78,6 +84,7 @@ def judge(reader, cfg: LabelConfig, gates: dict[str, RegistrationConfig], seed: 
     T_world_cam is the camera's true pose), the label poses' errors. The pairs are registered as
     label_sequence registers them (register_pair, the accepted motion carried along), without the flow stage."""
     rng = np.random.default_rng(seed)
+    (distance,) = {gate.max_correspondence_distance[-1] for gate in gates.values()}
     rejected = {name: np.zeros(len(POSES)) for name in gates}
     errors, previous_T = [], None
     prev = reader[0]
@@ -90,10 +97,12 @@ def judge(reader, cfg: LabelConfig, gates: dict[str, RegistrationConfig], seed: 
         if truth and prev.T_world_cam is not None and cur.T_world_cam is not None:
             T_gt = relative_pose(prev.T_world_cam, cur.T_world_cam)
             errors.append(100 * np.linalg.norm(T[:3, 3] - T_gt[:3, 3]) / max(np.linalg.norm(T_gt[:3, 3]), 1e-9))
-        poses = [T, *wrong_poses(T, rng)]
-        for name, gate in gates.items():
-            for j, pose in enumerate(poses):
-                scored = register(geo_prev.cloud, geo_cur.cloud, pose, gate, refine=False)
+        for j, pose in enumerate([T, *wrong_poses(T, rng)]):
+            # the gates share the correspondences and differ in how they judge them: found once per pose
+            fitness, squares = plane_residuals(geo_cur.cloud, geo_prev.cloud, pose, distance)  # cur onto prev
+            for name, gate in gates.items():
+                rmse = best_share_rms(squares, gate.rmse_share)
+                scored = RegistrationResult(pose, fitness, rmse, len(squares), None, 0.0, "none")
                 rejected[name][j] += not quality_gate(scored, gate)[0]
         previous_T = T if valid_pair else previous_T  # the accepted motion, as label_sequence carries it
         prev, geo_prev = cur, geo_cur

@@ -327,28 +327,36 @@ def register(
     if min(len(target.points), len(source.points)) < MIN_POINTS:
         return RegistrationResult(init, 0.0, 0.0, 0, None, time.perf_counter() - start, cfg.backend)
     T = backend(source, target, init, cfg) if refine else init
-    fitness, rmse, inliers = _score(source, target, T, cfg.max_correspondence_distance[-1], cfg.rmse_share)
+    fitness, squares = plane_residuals(source, target, T, cfg.max_correspondence_distance[-1])
     name = cfg.backend if refine else "none"
-    return RegistrationResult(T, fitness, rmse, inliers, None, time.perf_counter() - start, name)
+    rmse = best_share_rms(squares, cfg.rmse_share)
+    return RegistrationResult(T, fitness, rmse, len(squares), None, time.perf_counter() - start, name)
 
 
-def _score(source, target, T: np.ndarray, distance: float, share: float) -> tuple[float, float, int]:
-    """Fitness (inlier fraction of source), point-to-plane RMS (m) over the best-fitting share of the pairs
-    closer than distance, and their count.
+def plane_residuals(source, target, T: np.ndarray, distance: float) -> tuple[float, np.ndarray]:
+    """Fitness (inlier fraction of source) and the squared point-to-plane residuals (n,) m^2 of the pairs
+    closer than distance, source moved by T onto the prepared target cloud.
 
     Point-to-plane rather than point-to-point: on sub-sampled clouds the
     nearest neighbour lies a sampling step away even when aligned.
     """
     pairs = np.asarray(_reg.evaluate_registration(source, target, distance, T).correspondence_set)  # (n, 2)
     if len(pairs) == 0:
-        return 0.0, 0.0, 0
+        return 0.0, np.zeros(0)
     moved = np.asarray(source.points)[pairs[:, 0]] @ T[:3, :3].T + T[:3, 3]
     offset = moved - np.asarray(target.points)[pairs[:, 1]]
     squares = np.einsum("ij,ij->i", offset, np.asarray(target.normals)[pairs[:, 1]]) ** 2
+    return len(pairs) / len(source.points), squares
+
+
+def best_share_rms(squares: np.ndarray, share: float) -> float:
+    """RMS (m) over the best-fitting share of the squared residuals (plane_residuals); 0 without any."""
+    if len(squares) == 0:
+        return 0.0
     keep = max(1, round(share * len(squares)))
     if keep < len(squares):
         squares = np.partition(squares, keep - 1)[:keep]
-    return len(pairs) / len(source.points), float(np.sqrt(np.mean(squares))), len(pairs)
+    return float(np.sqrt(np.mean(squares)))
 
 
 # --- quality gate ------------------------------------------------------------------------------------
