@@ -45,8 +45,7 @@ def flow_to_rgb(flow: np.ndarray, valid: np.ndarray | None = None, max_flow: flo
     ok = np.isfinite(u) & np.isfinite(v)
     if valid is not None:
         ok &= valid
-    zero = np.float32(0.0)
-    u, v = np.where(ok, u, zero), np.where(ok, v, zero)
+    u, v = u[ok], v[ok]  # only the pixels drawn: the others stay black
     rad = np.hypot(u, v)
     scale = float(max_flow) if max_flow is not None else max(float(rad.max(initial=0.0)), 1e-9)
     rad /= np.float32(scale)
@@ -56,13 +55,12 @@ def flow_to_rgb(flow: np.ndarray, valid: np.ndarray | None = None, max_flow: flo
     k1 = (k0 + 1) % n
     f = fk - k0.astype(np.float32)
     inside = rad <= 1
-    out = np.empty((*u.shape, 3), np.uint8)
-    for c in range(3):  # channel by channel: the (h, w, 3) float arrays cost more than the arithmetic
+    out = np.zeros((*ok.shape, 3), np.uint8)
+    for c in range(3):  # channel by channel: an (n, 3) float array costs more than the arithmetic
         wheel = _WHEEL[:, c].astype(np.float32)
         col = ((1 - f) * wheel[k0] + f * wheel[k1]) * np.float32(1 / 255)  # in [0, 1]
         col = np.where(inside, 1 - rad * (1 - col), col * np.float32(0.75))
-        col = np.clip(np.floor(np.float32(255) * col), 0, 255)  # float32 rounding can dip below 0
-        out[..., c] = np.where(ok, col, zero)
+        out[..., c][ok] = np.clip(np.floor(np.float32(255) * col), 0, 255)  # float32 rounding can dip below 0
     return out
 
 
