@@ -71,8 +71,9 @@ def same_state(a: np.ndarray | None, b: np.ndarray | None) -> bool:
 class ShardAssembly:
     """The pieces of one shard, checked in pair order as they come back.
 
-    add() takes a piece's result and returns the pieces to label again; done is set once every
-    piece of the shard has been accepted, and then result() gives what the driver writes.
+    add() takes a piece's result and returns the pieces to label again; news() the pieces accepted
+    since it was last called, in pair order; done is set once every piece of the shard has been
+    accepted, and then result() gives what the driver writes.
     """
 
     shard: ShardJob
@@ -81,6 +82,7 @@ class ShardAssembly:
     _accepted: list[PieceResult] = field(default_factory=list)
     _state: np.ndarray | None = None  # the shard's motion state after the accepted pieces
     _state_before_last: np.ndarray | None = None  # ... and before their last pair
+    _told: int = 0  # accepted pieces news() has given
 
     @property
     def done(self) -> bool:
@@ -107,6 +109,11 @@ class ShardAssembly:
                 self._state = accepted_motion(self._state, record)
             self._accepted.append(result)
         return []
+
+    def news(self) -> list[PieceResult]:
+        new = self._accepted[self._told :]
+        self._told = len(self._accepted)
+        return new
 
     def result(self) -> PieceResult:
         """The shard as one piece: encoded already when a worker labelled it whole, else its records."""

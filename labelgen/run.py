@@ -41,7 +41,7 @@ from labelgen.look import sequence_summary
 from labelgen.pieces import ShardAssembly, plan_pieces
 from labelgen.readers import open_sequence, reader_class
 from labelgen.shard_job import PieceResult, ShardJob, ShardStats, write_payload
-from labelgen.shards import SUFFIXES, encode_shard, read_info, restart_shard, verify_shard
+from labelgen.shards import SUFFIXES, ShardEncoder, encode_shard, read_info, restart_shard, verify_shard
 from labelgen.shards.api import label_steps, write_atomically
 from labelgen.shards.manifest import MANIFEST, file_digest, read_manifest
 from labelgen.shards.mcap_format import chained_poses
@@ -241,7 +241,28 @@ def run_jobs(
             write(after, payload, ShardStats.from_dict(shards[after.name]["stats"]), pending=False)
             starts.written(after, start, steps)
 
+    encoders: dict[str, ShardEncoder] = {}  # shards encoded piece by piece as their pieces come
+
+    def accepted(job: ShardJob, pieces: list[PieceResult]) -> None:
+        """Encode a shard's pieces as they are accepted, while the workers label the rest, when its start
+        pose is known as its first piece comes (else finished() encodes the shard whole)."""
+        for result in pieces:
+            if result.piece.first == job.first and result.messages is not None and result.payload is None:
+                info = result.info
+                start = info.start_pose if info.start_pose is not None else starts.start(job)
+                if start is not None:
+                    if info.start_pose is None:
+                        info = replace(info, start_pose=start, start_pose_source="labels")
+                    info = replace(info, last=job.last, records=job.last - job.first + 1)
+                    encoders[job.name] = ShardEncoder(info, cfg.image_codec)
+            if job.name in encoders:
+                encoders[job.name].add(result.records, result.messages)
+
     def finished(job: ShardJob, result: PieceResult) -> None:
+        encoder = encoders.pop(job.name, None)
+        payload = None if encoder is None else encoder.finish()
+        if payload is not None:
+            result = replace(result, info=encoder.info, payload=payload)
         info, payload = result.info, result.payload
         start = info.start_pose if info.start_pose is not None else starts.start(job)
         if info.start_pose is None and start is not None:
@@ -260,7 +281,7 @@ def run_jobs(
         give_starts(starts.before(job))
     if todo:
         with _pool(todo, cfg, workers, ray, progress) as pool:
-            make_shards(todo, pool, finished)
+            make_shards(todo, pool, finished, accepted)
     return results
 
 
@@ -356,9 +377,15 @@ def _pool(todo: list[ShardJob], cfg: RunConfig, workers: int, ray: str | None, p
     return InlinePool(cfg, progress.on_pairs)
 
 
-def make_shards(todo: list[ShardJob], pool, finished: Callable[[ShardJob, PieceResult], None]) -> None:
-    """Label the shards in pieces planned for the pool's workers; finished(job, result) gets each
-    shard, in the order they are complete."""
+def make_shards(
+    todo: list[ShardJob],
+    pool,
+    finished: Callable[[ShardJob, PieceResult], None],
+    accepted: Callable[[ShardJob, list[PieceResult]], None] = lambda job, pieces: None,
+) -> None:
+    """Label the shards in pieces planned for the pool's workers; accepted(job, pieces) gets a shard's
+    pieces as they are accepted, in pair order, and finished(job, result) each shard, in the order they
+    are complete."""
     pieces = plan_pieces(todo, pool.workers)
     assemblies = {
         job.name: ShardAssembly(job, sorted((p for p in pieces if p.shard is job), key=lambda p: p.first))
@@ -372,6 +399,7 @@ def make_shards(todo: list[ShardJob], pool, finished: Callable[[ShardJob, PieceR
             assembly = assemblies[result.piece.shard.name]
             for piece in assembly.add(result):
                 pool.submit(piece)
+            accepted(assembly.shard, assembly.news())
             if assembly.done:
                 finished(assembly.shard, assembly.result())
                 waiting -= 1

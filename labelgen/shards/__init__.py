@@ -13,6 +13,7 @@ This package is imported by the trainer: it must never import torch or open3d.
 
 from labelgen.shards.api import (
     SUFFIXES,
+    ShardEncoder,
     encode_shard,
     find_shards,
     iter_records,
@@ -30,6 +31,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "SUFFIXES",
     "PairLabel",
+    "ShardEncoder",
     "ShardInfo",
     "encode_shard",
     "find_shards",

@@ -105,6 +105,36 @@ def encode_shard(
     return stream.getvalue()
 
 
+class ShardEncoder:
+    """An MCAP shard encoded piece by piece as its pieces come, in pair order, so that the driver of a run
+    frames and compresses most of a shard while the workers still label its last piece.
+
+    info: the whole shard's metadata (its start pose, last pair and record count included); add() takes
+    a piece's records and their pre_encode messages. finish() gives the bytes encode_shard gives for all
+    the records with these messages, or None when the records are not the info's count (the caller
+    encodes them whole instead); records that do not form a shard raise ValueError as there.
+    """
+
+    def __init__(self, info: ShardInfo, image_codec: str = "raw"):
+        self.info, self._image_codec = info, image_codec
+        self._stream = io.BytesIO()
+        self._shard = mcap_format.ShardStream(self._stream, info)
+        self._records: list[PairLabel] = []
+
+    def add(self, records: Sequence[PairLabel], messages: Sequence[dict[str, bytes]]) -> None:
+        for record, data in zip(records, messages, strict=True):
+            self._shard.add(record.t_cur_ns, data, record.T_prev_cur, record.gt_T_prev_cur)
+        self._records.extend(records)
+
+    def finish(self) -> bytes | None:
+        if len(self._records) != self.info.records:
+            return None
+        info = self.info
+        _check(self._records, info, "mcap", self._image_codec, f"{info.sequence} {info.first}-{info.last}")
+        self._shard.finish()
+        return self._stream.getvalue()
+
+
 def pre_encode(
     records: Sequence[PairLabel], info: ShardInfo, fmt: str, image_codec: str
 ) -> list[dict[str, bytes]] | None:
@@ -136,13 +166,18 @@ def label_steps(path: Path) -> list:
 def _writer(records: Sequence[PairLabel], info: ShardInfo, fmt: str, image_codec: str, suffix: str, name: str):
     """The format module that writes these records; ValueError naming the shard when they do not fit info."""
     module = _module(fmt, suffix)
+    _check(records, info, fmt, image_codec, name)
+    return module
+
+
+def _check(records: Sequence[PairLabel], info: ShardInfo, fmt: str, image_codec: str, name: str) -> None:
+    """ValueError naming the shard when the records do not form one with info in this format."""
     if image_codec not in IMAGE_CODECS:
         raise ValueError(f"image_codec must be one of {', '.join(IMAGE_CODECS)}, found {image_codec!r}")
     problems = shard_problems(records, info, fmt)
     if problems:
         more = f"; and {len(problems) - 5} more" if len(problems) > 5 else ""
         raise ValueError(f"cannot write shard {name}: {'; '.join(problems[:5])}{more}")
-    return module
 
 
 def write_atomically(path: Path, write: Callable[[IO], object], binary: bool = True) -> None:

@@ -125,17 +125,40 @@ def restart(source: IO[bytes], stream: IO[bytes], start_pose: list, start_pose_s
 def _write_messages(stream: IO[bytes], info: ShardInfo, times: list[int], messages: list[dict], steps: list) -> None:
     """The file of a shard: metadata, then per record its messages (topic -> bytes, all but /tf) and the /tf
     chained from info.start_pose over steps ((T_prev_cur, gt_T_prev_cur or None) per record)."""
-    writer = Writer(stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD, enable_data_crcs=True)
-    writer.start(profile="", library=f"labelgen/{__version__} {LIBRARY_IDENTIFIER}")
-    metadata = info.to_strings() | {"labels_message": proto.MESSAGE_NAME, "labels_proto": proto.PROTO_RESOURCE}
-    writer.add_metadata(METADATA_NAME, metadata)
-    channels = _register_channels(writer)
-    poses = [None if T is None else _body(T) for T in chained_poses(info.start_pose, [s[0] for s in steps])]
-    gt_poses = [None if T is None else _body(T) for T in chained_poses(info.start_pose, [s[1] for s in steps])]
-    for seq, (t_ns, data, T, T_gt) in enumerate(zip(times, messages, poses, gt_poses, strict=True)):
+    shard = ShardStream(stream, info)
+    for t_ns, data, (T, T_gt) in zip(times, messages, steps, strict=True):
+        shard.add(t_ns, data, T, T_gt)
+    shard.finish()
+
+
+class ShardStream:
+    """A shard's MCAP file written record by record, in pair order: the bytes _write_messages writes, for
+    a driver that gets a shard's records a piece at a time (labelgen.shards.ShardEncoder). info is the
+    whole shard's metadata (written first); each add() chains the record's /tf on from the one before."""
+
+    def __init__(self, stream: IO[bytes], info: ShardInfo):
+        self._writer = Writer(stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD, enable_data_crcs=True)
+        self._writer.start(profile="", library=f"labelgen/{__version__} {LIBRARY_IDENTIFIER}")
+        metadata = info.to_strings() | {"labels_message": proto.MESSAGE_NAME, "labels_proto": proto.PROTO_RESOURCE}
+        self._writer.add_metadata(METADATA_NAME, metadata)
+        self._channels = _register_channels(self._writer)
+        start = np.eye(4) if info.start_pose is None else np.asarray(info.start_pose, dtype=np.float64)
+        self._T = self._T_gt = np.eye(4) @ start  # chained_poses's first product, bit for bit
+        self._seq = 0
+
+    def add(self, t_ns: int, data: dict[str, bytes], T_prev_cur: np.ndarray | None, gt_T_prev_cur) -> None:
+        """One record's messages (topic -> bytes, all but /tf) at t_ns and its steps (4, 4) or None."""
+        self._T = None if self._T is None or T_prev_cur is None else self._T @ T_prev_cur
+        self._T_gt = None if self._T_gt is None or gt_T_prev_cur is None else self._T_gt @ gt_T_prev_cur
+        T, T_gt = (None if P is None else _body(P) for P in (self._T, self._T_gt))
         for topic, message in (*data.items(), (TF, _transforms(t_ns, T, T_gt))):
-            writer.add_message(channels[topic], log_time=t_ns, data=message, publish_time=t_ns, sequence=seq)
-    writer.finish()
+            self._writer.add_message(
+                self._channels[topic], log_time=t_ns, data=message, publish_time=t_ns, sequence=self._seq
+            )
+        self._seq += 1
+
+    def finish(self) -> None:
+        self._writer.finish()
 
 
 def chained_poses(start_pose, steps: Sequence[np.ndarray | None]) -> list[np.ndarray | None]:

@@ -116,6 +116,37 @@ def test_pieces_finishing_in_any_order_give_the_one_pass_shards(
         assert caplog.text.count(MISSED) == redone
 
 
+class ClaimingPool(InlinePool):
+    """Labels in this process, handing pieces back in the order they were given, and claims `workers`
+    workers for the plan."""
+
+    def __init__(self, cfg, on_pairs, workers: int):
+        super().__init__(cfg, on_pairs)
+        self.workers = workers
+
+
+def test_a_shard_is_encoded_piece_by_piece_while_its_later_pieces_are_labelled(data, tmp_path, monkeypatch, one_pass):
+    """6 pairs in one shard cut into 3 pieces, handed back in order: each piece is framed and compressed
+    as it is accepted, before the next is labelled, and the shard is the one-pass shard."""
+    monkeypatch.setattr(pieces, "MIN_PIECE_PAIRS", 1)
+    monkeypatch.setattr(run, "_pool", lambda todo, cfg, workers, ray, run: ClaimingPool(cfg, run.on_pairs, 3))
+    events = []
+    labelled = workers.label_piece
+    monkeypatch.setattr(
+        workers, "label_piece", lambda p, *a, **k: events.append(f"label {p.first}") or labelled(p, *a, **k)
+    )
+
+    class Encoder(run.ShardEncoder):
+        def add(self, records, messages):
+            events.append(f"encode {records[0].index_cur}")
+            super().add(records, messages)
+
+    monkeypatch.setattr(run, "ShardEncoder", Encoder)
+    label_dataset("synthetic", data, tmp_path, config=load_config(None, SIZE), workers=2)
+    assert events == ["label 1", "encode 1", "label 3", "encode 3", "label 5", "encode 5"]
+    assert output(tmp_path) == one_pass()
+
+
 @pytest.mark.parametrize("method", ["fork", "spawn"])  # Linux's default, and the one elsewhere
 def test_j2_on_one_shard_uses_both_workers_and_relabels_a_missed_state(
     data, tmp_path, monkeypatch, one_pass, caplog, method

@@ -26,6 +26,7 @@ from labelgen.errors import ShardFormatError
 from labelgen.shards import (
     SCHEMA_VERSION,
     PairLabel,
+    ShardEncoder,
     ShardInfo,
     codec,
     encode_shard,
@@ -192,6 +193,26 @@ def test_messages_pre_encoded_in_pieces_give_the_same_shard(tmp_path, codec):
     assert encode_shard(records, info, "mcap", codec, parts) == whole
     assert encode_shard(records, info, "mcap", codec, parts[::-1]) != whole  # the messages are what is written
     assert pre_encode(records, make_info(records, "npz"), "npz", codec) is None
+
+
+@pytest.mark.parametrize("start", [None, se3.exp(np.arange(6) * -0.1).tolist()])
+def test_shard_encoded_piece_by_piece_is_the_shard_encoded_whole(start):
+    """The driver encodes a shard's pieces as they are accepted: the bytes of encoding it whole, the /tf
+    chained on across the pieces (the ground-truth chain ends at the record without it)."""
+    records = make_records()
+    info = dataclasses.replace(make_info(records, "mcap"), start_pose=start, start_pose_source=start and "labels")
+    messages = pre_encode(records, info, "mcap", "raw")
+    encoder = ShardEncoder(info)
+    encoder.add(records[:1], messages[:1])
+    encoder.add(records[1:], messages[1:])
+    assert encoder.finish() == encode_shard(records, info, "mcap", "raw", messages)
+    short = ShardEncoder(info)
+    short.add(records[:2], messages[:2])
+    assert short.finish() is None  # not the records info counts: the caller encodes the shard whole
+    broken = ShardEncoder(info)
+    broken.add([*records[:2], dataclasses.replace(records[2], flow=records[2].flow[..., :1])], messages)
+    with pytest.raises(ValueError, match=r"cannot write shard 05 11-13: record 2: flow must be a \(NxNx2\)"):
+        broken.finish()
 
 
 @pytest.mark.parametrize("keep", [0.999, 0.5, 0.02])
