@@ -33,19 +33,23 @@ class FlowConfig:
     uncovers stays labelled. Masked pixels then take along the depth-continuous
     region of weaker evidence (or of pixels no frame can check,
     ``group_unchecked``) around them, within ``group_reach_px`` of them, so
-    that a partly detected car is masked whole (``group_*``), holes in the
-    mask are filled, the mask's large parts grow ``along_px`` over what is not
-    behind them (a mover's own edge strips, which pass the checks), the mask
-    grows ``behind_px`` over what lies behind its outline (label pixels there
-    straddle the mover) and is dilated by ``dilate_px``. Measured on the
+    that a partly detected car is masked whole (``group_*``); the hidden points
+    that no frame vouches for join only then (``hidden_seeds_regions``: they
+    seed no region), holes in the mask are filled, the mask's large parts grow
+    ``along_px`` over what is not behind them (a mover's own edge strips, which
+    pass the checks), then grow ``behind_px`` over what lies behind their
+    outline (label pixels there straddle the mover) and are dilated by
+    ``dilate_px``; parts smaller than ``grow_min_px``, mostly specks of stereo
+    noise on the static scene, do not grow. Measured on the
     benchmark's 60-frame sequences (README, moving objects): contamination
-    0.02 / 0.07 % of valid label pixels on the KITTI-like / EuRoC-like ones,
-    0.19 / 0.11 % with the hard movers (street / room); static coverage at
-    least 95 % of the geometric check's alone except on the hard street
-    (83 %). The stereo uncertainty is anisotropic: along the
-    viewing ray sigma = z^2 sigma_d / (f b) (disparity error
-    ``disparity_sigma_px``), across it sigma = z sigma_px / f
-    (``pixel_sigma_px``), each plus ``sigma_floor_m``. Defaults chosen by
+    0.05 / 0.07 % of valid label pixels on the KITTI-like / EuRoC-like ones,
+    0.21 / 0.16 % with the hard movers (street / room); static coverage at
+    least 95 % of the geometric check's alone on all four (the hard street
+    95.8 %), and on the 300-frame ones all but the hard street (94.4 %). The
+    stereo uncertainty is anisotropic: along the viewing ray
+    sigma = z^2 sigma_d / (f b) (disparity error ``disparity_sigma_px``),
+    across it sigma = z sigma_px / f (``pixel_sigma_px``), each plus
+    ``sigma_floor_m``. Defaults chosen by
     bench/label_accuracy.py.
     """
 
@@ -63,7 +67,7 @@ class FlowConfig:
     photo_blur_px: float = 0.5  # Gaussian blur before it, grid px (about the label scale)
     photo_window: int = 9  # its correlation window, grid px
     photo_min_var: float = 4.0  # windows with less grey-level variance are not checked
-    photo_open_px: int = 1  # opening radius of the photometric mask, grid px
+    photo_open_px: int = 2  # opening radius of the photometric mask, grid px (was 1)
     group_share: float = 0.5  # a depth-continuous region this much masked is masked whole (> 1: off)
     group_depth_step: float = 0.05  # relative depth step that separates regions
     group_sigmas: float = 1.5  # regions grow only over pixels with this much geometric residual,
@@ -71,12 +75,14 @@ class FlowConfig:
     group_reach_px: int = 15  # a region is taken only this near the masked pixels (0: whole, as before), grid px
     confirm_hidden: bool = True  # a point a mover hides in one frame is dynamic only if no other frame sees it static
     hidden_photo_px: int = 6  # nor does the photometric check count this close to where a mover hides it, grid px
+    hidden_seeds_regions: bool = False  # such unvouched hidden points join the mask after the regions (True: before)
     group_unchecked: bool = True  # regions also grow over pixels that no other frame can check
     fill_holes: bool = True  # mask what the mask encloses (the untextured inside of a mover)
     dilate_px: int = 1  # final dilation of the dynamic mask, grid px
     along_px: int = 2  # before it, the mask grows this far over what is not behind it (a mover's edges; was 0)
     along_min_px: int = 1000  # from the parts of the mask at least this large only (0: all), grid px
     behind_px: int = 2  # then this far over what lies behind it (a mover's outline; was 4), grid px
+    grow_min_px: int = 300  # behind_px and dilate_px grow only the mask's parts at least this large (0: all), grid px
 
     def problems(self) -> list[str]:
         """What is wrong with this config (empty list: nothing)."""
@@ -97,10 +103,10 @@ class FlowConfig:
                 "flow needs -1 <= photo_min_zncc <= 1 and an odd photo_window >= 3; found "
                 f"{self.photo_min_zncc}, {self.photo_window}"
             )
-        if self.along_min_px < 0 or self.group_reach_px < 0:
+        if min(self.along_min_px, self.grow_min_px, self.group_reach_px) < 0:
             out.append(
-                "flow needs along_min_px >= 0 and group_reach_px >= 0; found "
-                f"{self.along_min_px}, {self.group_reach_px}"
+                "flow needs along_min_px >= 0, grow_min_px >= 0 and group_reach_px >= 0; found "
+                f"{self.along_min_px}, {self.grow_min_px}, {self.group_reach_px}"
             )
         if self.photo_blur_px < 0 or self.photo_min_var < 0 or self.group_share <= 0 or self.group_depth_step <= 0:
             out.append(
@@ -395,8 +401,9 @@ def moving_mask(
     others: (frame b, T_b_a (4, 4) mapping a's camera coordinates into b's); K: (3, 3) of the grid.
     Per frame b: the geometric check (dynamic_mask) and the photometric check of the rigid flow
     (labelgen.stages.movers.photometric_mask), where a point hidden by a mover in b (hidden_by_mover)
-    counts only if no other frame sees it static; then depth-continuous regions near the mask (depth_a:
-    (h, w) m), the movers' own edges, what lies behind the outline and the dilation (FlowConfig).
+    counts only if no other frame sees it static (after the regions, unless cfg.hidden_seeds_regions); then
+    depth-continuous regions near the mask (depth_a: (h, w) m), the movers' own edges, what lies behind the
+    outline and the dilation, the last two of the mask's parts of at least cfg.grow_min_px only (FlowConfig).
     forwards: rigid_consistency of a against each of the others, when the caller has them already
     (default: computed here).
     """
@@ -430,16 +437,19 @@ def moving_mask(
             with np.errstate(invalid="ignore"):
                 weak |= ((zncc < cfg.group_zncc) & ~near_hid) | (var < cfg.photo_min_var)
         confirmed |= seen_static
-    mask |= hidden & ~confirmed  # hidden wherever it was not seen static: no frame vouches for it
+    unvouched = hidden & ~confirmed  # hidden wherever it was not seen static: no frame vouches for it
+    if cfg.hidden_seeds_regions:
+        mask |= unvouched
     if cfg.group_unchecked:
         weak |= unchecked
     regions = movers.depth_regions(depth_a, cfg.group_depth_step, within=mask | weak)
-    mask = movers.grow_to_regions(mask, regions, cfg.group_share, cfg.group_reach_px)
+    mask = movers.grow_to_regions(mask, regions, cfg.group_share, cfg.group_reach_px) | unvouched
     if cfg.fill_holes:
         mask = movers.fill_holes(mask)
     mask = movers.dilate_along(mask, depth_a, cfg.along_px, cfg.group_depth_step, cfg.along_min_px)
-    mask = movers.dilate_behind(mask, depth_a, cfg.behind_px, cfg.group_depth_step)
-    return movers.dilate(mask, cfg.dilate_px)
+    grows = movers.large_parts(mask, cfg.grow_min_px)  # specks on the static scene do not grow
+    grown = movers.dilate_behind(grows, depth_a, cfg.behind_px, cfg.group_depth_step)
+    return movers.dilate(grown, cfg.dilate_px) | mask
 
 
 def flow_labels(

@@ -92,14 +92,19 @@ def dilate_along(mask: np.ndarray, depth: np.ndarray, radius: int, step: float, 
     if radius <= 0 or not mask.any():
         return mask
     z = np.where(np.isfinite(depth), depth, np.inf).astype(np.float32)
-    seed = mask
-    if min_px > 1:
-        _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
-        big = np.bincount(labels.ravel()) >= min_px  # (WithStats costs three times as much)
-        big[0] = False
-        seed = big[labels]
+    seed = large_parts(mask, min_px)
     far = cv2.dilate(np.where(seed & np.isfinite(z), z, np.float32(0)), _disc(radius), borderType=cv2.BORDER_REPLICATE)
     return mask | ((far > 0) & np.isfinite(z) & (z <= far * (1 + step)))
+
+
+def large_parts(mask: np.ndarray, min_px: int) -> np.ndarray:
+    """The parts of mask (8-connected) of at least min_px pixels; min_px <= 1 keeps them all."""
+    if min_px <= 1:
+        return mask
+    _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    big = np.bincount(labels.ravel()) >= min_px  # (WithStats costs three times as much)
+    big[0] = False
+    return big[labels]
 
 
 def _disc(radius: int) -> np.ndarray:

@@ -173,6 +173,41 @@ def test_a_point_hidden_by_a_mover_is_static_when_another_frame_sees_it():
     assert alone[inner].all() and old_rule[inner].all()
 
 
+def _hidden_box(rng, band: bool = False):
+    """Frame t shows a box 5 m ahead where frame t-1 sees the wall (30 x 30 px hidden, no other frame to
+    vouch for them); band: the wall beside the box untextured (weak evidence, 12 px wide by the 9 px window)."""
+    K, wall, image = _wall_scene(rng)
+    if band:
+        image[:, 46:66] = 128
+    depth_t, image_t = wall.copy(), image.copy()
+    depth_t[15:45, 20:50] = 5.0
+    image_t[15:45, 20:50] = (rng.random((30, 30)) * 255).astype(np.uint8)
+    return K, wall, GridFrame(camera_points(wall, K), image), GridFrame(camera_points(depth_t, K), image_t)
+
+
+def test_hidden_points_no_frame_vouches_for_seed_no_region():
+    """The hidden wall points are masked, but they do not take the untextured strip beside them along
+    as a region half masked (hidden_seeds_regions, the rule before, does)."""
+    K, wall, a, t = _hidden_box(np.random.default_rng(5), band=True)
+    cfg = FlowConfig(stride=1)
+    now = moving_mask(a, [(t, np.eye(4))], wall, K, 0.5, cfg)
+    before = moving_mask(a, [(t, np.eye(4))], wall, K, 0.5, replace(cfg, hidden_seeds_regions=True))
+    assert now[17:43, 22:48].all() and before[17:43, 22:48].all()
+    assert not now[:, 51:].any() and before[15:45, 50:62].all()  # now: the box and its 1 px dilation
+
+
+def test_only_the_masks_large_parts_grow_behind_and_by_dilation():
+    K, wall, a, t = _hidden_box(np.random.default_rng(6))
+    cfg = FlowConfig(stride=1, along_px=0)
+    box = np.zeros(wall.shape, bool)
+    box[15:45, 20:50] = True
+    small = moving_mask(a, [(t, np.eye(4))], wall, K, 0.5, replace(cfg, grow_min_px=2000))  # a 900 px part
+    large = moving_mask(a, [(t, np.eye(4))], wall, K, 0.5, replace(cfg, grow_min_px=500))
+    assert small[box].mean() > 0.95 and not small[~box].any()
+    ring = movers.dilate(box, 1) & ~box  # the dilation (the wall around is not behind the box)
+    assert large[ring].mean() > 0.9 and (large | ~small).all()
+
+
 def test_regions_grow_over_pixels_no_frame_can_check():
     """A box 5 m ahead at the left border drives off; the camera moves 1 m to the right, so the box's
     left 20 px leave frame t: unchecked, they are masked with the rest of the box only when
@@ -237,5 +272,6 @@ def test_a_region_taken_whole_is_taken_near_the_mask_only():
 def test_the_mask_settings_reject_negative_sizes():
     assert FlowConfig().problems() == []
     assert "along_min_px" in " ".join(FlowConfig(along_min_px=-1).problems())
+    assert "grow_min_px" in " ".join(FlowConfig(grow_min_px=-1).problems())
     assert "group_reach_px" in " ".join(FlowConfig(group_reach_px=-1).problems())
     assert FlowConfig(along_px=-1).problems()
