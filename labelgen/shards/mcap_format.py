@@ -146,7 +146,7 @@ class ShardStream:
         self._T = self._T_gt = np.eye(4) @ start  # chained_poses's first product, bit for bit
         self._seq = 0
 
-    def add(self, t_ns: int, data: dict[str, bytes], T_prev_cur: np.ndarray | None, gt_T_prev_cur) -> None:
+    def add(self, t_ns: int, data: dict[str, bytes], T_prev_cur: np.ndarray | None, gt_T_prev_cur: np.ndarray | None):
         """One record's messages (topic -> bytes, all but /tf) at t_ns and its steps (4, 4) or None."""
         self._T = None if self._T is None or T_prev_cur is None else self._T @ T_prev_cur
         self._T_gt = None if self._T_gt is None or gt_T_prev_cur is None else self._T_gt @ gt_T_prev_cur
