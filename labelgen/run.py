@@ -41,7 +41,7 @@ from labelgen.look import sequence_summary
 from labelgen.pieces import ShardAssembly, plan_pieces
 from labelgen.readers import open_sequence, reader_class
 from labelgen.shard_job import PieceResult, ShardJob, ShardStats, write_payload
-from labelgen.shards import SUFFIXES, ShardEncoder, encode_shard, read_info, restart_shard, verify_shard
+from labelgen.shards import SUFFIXES, ShardEncoder, ShardInfo, encode_shard, read_info, restart_shard, verify_shard
 from labelgen.shards.api import label_steps, write_atomically
 from labelgen.shards.manifest import MANIFEST, file_digest, read_manifest
 from labelgen.shards.mcap_format import chained_poses
@@ -243,17 +243,18 @@ def run_jobs(
 
     encoders: dict[str, ShardEncoder] = {}  # shards encoded piece by piece as their pieces come
 
+    def start_of(job: ShardJob, info: ShardInfo) -> list | None:
+        """job's start pose: the one its first piece knows, else the end of the shard before (None: unknown)."""
+        return info.start_pose if info.start_pose is not None else starts.start(job)
+
     def accepted(job: ShardJob, pieces: list[PieceResult]) -> None:
         """Encode a shard's pieces as they are accepted, while the workers label the rest, when its start
         pose is known as its first piece comes (else finished() encodes the shard whole)."""
         for result in pieces:
             if result.piece.first == job.first and result.messages is not None and result.payload is None:
-                info = result.info
-                start = info.start_pose if info.start_pose is not None else starts.start(job)
+                start = start_of(job, result.info)
                 if start is not None:
-                    if info.start_pose is None:
-                        info = replace(info, start_pose=start, start_pose_source="labels")
-                    info = replace(info, last=job.last, records=job.last - job.first + 1)
+                    info = replace(_started(result.info, start), last=job.last, records=job.last - job.first + 1)
                     encoders[job.name] = ShardEncoder(info, cfg.image_codec)
             if job.name in encoders:
                 encoders[job.name].add(result.records, result.messages)
@@ -264,10 +265,10 @@ def run_jobs(
         if payload is not None:
             result = replace(result, info=encoder.info, payload=payload)
         info, payload = result.info, result.payload
-        start = info.start_pose if info.start_pose is not None else starts.start(job)
+        start = start_of(job, info)
         if info.start_pose is None and start is not None:
             if payload is None:
-                info = replace(info, start_pose=start, start_pose_source="labels")
+                info = _started(info, start)
             else:
                 payload, _ = _restarted(payload, cfg.format, start)
         if payload is None:
@@ -354,6 +355,11 @@ class StartPoses:
             and self.before(job).name not in self._pending
             and self.start(job) is not None
         ]
+
+
+def _started(info: ShardInfo, start: list) -> ShardInfo:
+    """info with start as its start pose, chained from the labels, where it has none of its own."""
+    return info if info.start_pose is not None else replace(info, start_pose=start, start_pose_source="labels")
 
 
 def _restarted(shard: bytes | Path, fmt: str, start: list) -> tuple[bytes, list]:
