@@ -33,7 +33,8 @@ class FlowConfig:
     uncovers stays labelled. Masked pixels then take along the depth-continuous
     region of weaker evidence (or of pixels no frame can check,
     ``group_unchecked``) around them, within ``group_reach_px`` of them, so
-    that a partly detected car is masked whole (``group_*``); the hidden points
+    that a partly detected car is masked whole (``group_*``; only the mask's
+    parts of at least ``group_min_px`` take regions); the hidden points
     that no frame vouches for join only then (``hidden_seeds_regions``: they
     seed no region), holes in the mask are filled, the mask's large parts grow
     ``along_px`` over what is not behind them (a mover's own edge strips, which
@@ -42,10 +43,10 @@ class FlowConfig:
     ``dilate_px``; parts smaller than ``grow_min_px``, mostly specks of stereo
     noise on the static scene, do not grow. Measured on the
     benchmark's 60-frame sequences (README, moving objects): contamination
-    0.05 / 0.07 % of valid label pixels on the KITTI-like / EuRoC-like ones,
-    0.21 / 0.16 % with the hard movers (street / room); static coverage at
+    0.08 / 0.07 % of valid label pixels on the KITTI-like / EuRoC-like ones,
+    0.25 / 0.16 % with the hard movers (street / room); static coverage at
     least 95 % of the geometric check's alone on all four (the hard street
-    95.8 %), and on the 300-frame ones all but the hard street (94.4 %). The
+    97.3 %), and on the 300-frame ones all but the hard street (94.7 %). The
     stereo uncertainty is anisotropic: along the viewing ray
     sigma = z^2 sigma_d / (f b) (disparity error ``disparity_sigma_px``),
     across it sigma = z sigma_px / f (``pixel_sigma_px``), each plus
@@ -73,6 +74,7 @@ class FlowConfig:
     group_sigmas: float = 1.5  # regions grow only over pixels with this much geometric residual,
     group_zncc: float = 0.9  # or correlating below this, or too untextured to check
     group_reach_px: int = 15  # a region is taken only this near the masked pixels (0: whole, as before), grid px
+    group_min_px: int = 300  # only the mask's parts at least this large take regions (0: all, as before), grid px
     confirm_hidden: bool = True  # a point a mover hides in one frame is dynamic only if no other frame sees it static
     hidden_photo_px: int = 6  # nor does the photometric check count this close to where a mover hides it, grid px
     hidden_seeds_regions: bool = False  # such unvouched hidden points join the mask after the regions (True: before)
@@ -103,10 +105,10 @@ class FlowConfig:
                 "flow needs -1 <= photo_min_zncc <= 1 and an odd photo_window >= 3; found "
                 f"{self.photo_min_zncc}, {self.photo_window}"
             )
-        if min(self.along_min_px, self.grow_min_px, self.group_reach_px) < 0:
+        if min(self.along_min_px, self.grow_min_px, self.group_reach_px, self.group_min_px) < 0:
             out.append(
-                "flow needs along_min_px >= 0, grow_min_px >= 0 and group_reach_px >= 0; found "
-                f"{self.along_min_px}, {self.grow_min_px}, {self.group_reach_px}"
+                "flow needs along_min_px, grow_min_px, group_reach_px and group_min_px >= 0; found "
+                f"{self.along_min_px}, {self.grow_min_px}, {self.group_reach_px}, {self.group_min_px}"
             )
         if self.photo_blur_px < 0 or self.photo_min_var < 0 or self.group_share <= 0 or self.group_depth_step <= 0:
             out.append(
@@ -402,8 +404,9 @@ def moving_mask(
     Per frame b: the geometric check (dynamic_mask) and the photometric check of the rigid flow
     (labelgen.stages.movers.photometric_mask), where a point hidden by a mover in b (hidden_by_mover)
     counts only if no other frame sees it static (after the regions, unless cfg.hidden_seeds_regions); then
-    depth-continuous regions near the mask (depth_a: (h, w) m), the movers' own edges, what lies behind the
-    outline and the dilation, the last two of the mask's parts of at least cfg.grow_min_px only (FlowConfig).
+    depth-continuous regions near the mask's parts of at least cfg.group_min_px (depth_a: (h, w) m), the
+    movers' own edges, what lies behind the outline and the dilation, the last two of the mask's parts of at
+    least cfg.grow_min_px only (FlowConfig).
     forwards: rigid_consistency of a against each of the others, when the caller has them already
     (default: computed here).
     """
@@ -443,7 +446,8 @@ def moving_mask(
     if cfg.group_unchecked:
         weak |= unchecked
     regions = movers.depth_regions(depth_a, cfg.group_depth_step, within=mask | weak)
-    mask = movers.grow_to_regions(mask, regions, cfg.group_share, cfg.group_reach_px) | unvouched
+    seeds = movers.large_parts(mask, cfg.group_min_px)  # specks of stereo noise take no region
+    mask = movers.grow_to_regions(seeds, regions, cfg.group_share, cfg.group_reach_px) | mask | unvouched
     if cfg.fill_holes:
         mask = movers.fill_holes(mask)
     mask = movers.dilate_along(mask, depth_a, cfg.along_px, cfg.group_depth_step, cfg.along_min_px)

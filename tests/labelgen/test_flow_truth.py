@@ -208,6 +208,25 @@ def test_only_the_masks_large_parts_grow_behind_and_by_dilation():
     assert large[ring].mean() > 0.9 and (large | ~small).all()
 
 
+def test_a_speck_of_the_mask_takes_no_region():
+    """Frame t measures a 10 x 10 px patch of the wall 10 m farther (flagged) and the 10 x 6 px beside it
+    1.3 m farther (about 2 sigma: weak evidence). The patch is 62 % of that depth-continuous region, but
+    it is smaller than group_min_px: it stays as it is (opened, not grown); with every part taking
+    regions (0, as before) the weak strip goes with it."""
+    rng = np.random.default_rng(7)
+    K, wall, image = _wall_scene(rng)
+    depth_t = wall.copy()
+    depth_t[24:34, 36:46] = 20.0
+    depth_t[24:34, 46:52] = 11.3
+    a, t = GridFrame(camera_points(wall, K), image), GridFrame(camera_points(depth_t, K), image)
+    cfg = FlowConfig(stride=1)
+    now = moving_mask(a, [(t, np.eye(4))], wall, K, 0.5, cfg)
+    before = moving_mask(a, [(t, np.eye(4))], wall, K, 0.5, replace(cfg, group_min_px=0))
+    assert cfg.group_min_px > 100
+    assert now[24:34, 36:46].mean() > 0.9 and not now[:, 46:].any() and not now[:, :36].any()
+    assert before[24:34, 36:52].all() and not before[:, 53:].any()
+
+
 def test_regions_grow_over_pixels_no_frame_can_check():
     """A box 5 m ahead at the left border drives off; the camera moves 1 m to the right, so the box's
     left 20 px leave frame t: unchecked, they are masked with the rest of the box only when
@@ -274,4 +293,5 @@ def test_the_mask_settings_reject_negative_sizes():
     assert "along_min_px" in " ".join(FlowConfig(along_min_px=-1).problems())
     assert "grow_min_px" in " ".join(FlowConfig(grow_min_px=-1).problems())
     assert "group_reach_px" in " ".join(FlowConfig(group_reach_px=-1).problems())
+    assert "group_min_px" in " ".join(FlowConfig(group_min_px=-1).problems())
     assert FlowConfig(along_px=-1).problems()
