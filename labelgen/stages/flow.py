@@ -25,7 +25,10 @@ class FlowConfig:
     than ``dynamic_sigmas`` standard deviations from frame t's surface at its
     projection (and is not merely occluded by a static point, see
     :func:`dynamic_mask`), or when its neighbourhood, moved by the rigid flow,
-    does not match frame t's image (``photo_*``, labelgen.stages.movers); with
+    does not match frame t's image (``photo_*``, labelgen.stages.movers; a
+    window across a depth step is judged by its part at the centre's depth,
+    ``photo_depth_share``, so that the static scene beside a mover is not
+    flagged for the mover's part of its window); with
     ``three_frames`` both checks also run against frame t-2. A point that a
     mover hides in one frame (:func:`hidden_by_mover`) is dynamic only when no
     other frame sees it static (``confirm_hidden``; the photometric check does
@@ -69,6 +72,7 @@ class FlowConfig:
     photo_window: int = 9  # its correlation window, grid px
     photo_min_var: float = 4.0  # windows with less grey-level variance are not checked
     photo_open_px: int = 2  # opening radius of the photometric mask, grid px (was 1)
+    photo_depth_share: float = 0.2  # a window across a depth step: its part at the centre's depth (> 1: off)
     group_share: float = 0.5  # a depth-continuous region this much masked is masked whole (> 1: off)
     group_depth_step: float = 0.05  # relative depth step that separates regions
     group_sigmas: float = 1.5  # regions grow only over pixels with this much geometric residual,
@@ -110,6 +114,8 @@ class FlowConfig:
                 "flow needs along_min_px, grow_min_px, group_reach_px and group_min_px >= 0; found "
                 f"{self.along_min_px}, {self.grow_min_px}, {self.group_reach_px}, {self.group_min_px}"
             )
+        if not self.photo_depth_share > 0:
+            out.append(f"flow needs photo_depth_share > 0 (> 1: whole windows); found {self.photo_depth_share}")
         if self.photo_blur_px < 0 or self.photo_min_var < 0 or self.group_share <= 0 or self.group_depth_step <= 0:
             out.append(
                 "flow needs photo_blur_px >= 0, photo_min_var >= 0, group_share > 0 and group_depth_step > 0; found "
@@ -402,8 +408,10 @@ def moving_mask(
 
     others: (frame b, T_b_a (4, 4) mapping a's camera coordinates into b's); K: (3, 3) of the grid.
     Per frame b: the geometric check (dynamic_mask) and the photometric check of the rigid flow
-    (labelgen.stages.movers.photometric_mask), where a point hidden by a mover in b (hidden_by_mover)
-    counts only if no other frame sees it static (after the regions, unless cfg.hidden_seeds_regions); then
+    (labelgen.stages.movers.photometric_mask; where the geometric check passes a pixel, a window across a
+    depth step is judged by its part at the centre's depth, movers.SameDepthWindows), where a point hidden
+    by a mover in b (hidden_by_mover) counts only if no other frame sees it static (after the regions,
+    unless cfg.hidden_seeds_regions); then
     depth-continuous regions near the mask's parts of at least cfg.group_min_px (depth_a: (h, w) m), the
     movers' own edges, what lies behind the outline and the dilation, the last two of the mask's parts of at
     least cfg.grow_min_px only (FlowConfig).
@@ -417,6 +425,10 @@ def moving_mask(
     weak = np.zeros(shape, bool)  # weaker evidence, or no texture to check: where a group may grow
     unchecked = np.ones(shape, bool)  # no frame could check it (its rigid motion leaves every other image)
     image_a = _grey_of(a, cfg)
+    same_depth = None
+    if cfg.photo_min_zncc > -1 and cfg.photo_depth_share <= 1:
+        same_depth = movers.SameDepthWindows(image_a, depth_a, cfg.photo_window, cfg.group_depth_step)
+    photo_args = (cfg.photo_min_zncc, cfg.photo_depth_share, cfg.photo_min_var)
     for k, (b, T_b_a) in enumerate(others):
         forward = forwards[k] if forwards else rigid_consistency(a.points, T_b_a, b.points, K, baseline, cfg)
         T_a_b = inv_T(T_b_a)
@@ -431,14 +443,18 @@ def moving_mask(
         weak |= np.isfinite(forward.score) & (forward.score > cfg.group_sigmas) & ~hid
         if cfg.photo_min_zncc > -1:
             image_b = _grey_of(b, cfg)
-            zncc, var = movers.warp_zncc(image_a, image_b, forward.flow, cfg.photo_window)
-            photo = movers.photometric_mask(zncc, var, cfg.photo_min_zncc, cfg.photo_min_var, cfg.photo_open_px)
-            photo &= np.isfinite(a.points[..., 2])
+            warped = movers.warp(image_b, forward.flow)
+            zncc, var = movers.window_zncc(image_a, warped, cfg.photo_window)
+            raw = movers.photometric_mask(zncc, var, cfg.photo_min_zncc, cfg.photo_min_var, 0)
+            # a static pixel beside a mover: judged by its window's part at its own depth
+            flagged = (raw & geo) | same_depth.clear(raw & ~geo, warped, *photo_args) if same_depth else raw
+            photo = movers.opening(flagged, cfg.photo_open_px) & np.isfinite(a.points[..., 2])
             mask |= photo & ~near_hid
             seen_static &= ~photo
             unchecked &= np.isnan(zncc)
             with np.errstate(invalid="ignore"):
-                weak |= ((zncc < cfg.group_zncc) & ~near_hid) | (var < cfg.photo_min_var)
+                low = (zncc < cfg.group_zncc) & ~(raw & ~flagged)  # a cleared pixel is no weak evidence
+                weak |= (low & ~near_hid) | (var < cfg.photo_min_var)
         confirmed |= seen_static
     unvouched = hidden & ~confirmed  # hidden wherever it was not seen static: no frame vouches for it
     if cfg.hidden_seeds_regions:

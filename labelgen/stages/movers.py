@@ -30,22 +30,83 @@ def warp_zncc(image_a: np.ndarray, image_b: np.ndarray, flow: np.ndarray, window
     image_b sampled at pixel + flow: ((h, w) float32 in [-1, 1], NaN where the warped window leaves b;
     (h, w) float32 grey-level variance of a's window). image_a, image_b: (h, w) float32; flow: (h, w, 2)
     grid px from a to b, NaN where undefined."""
-    h, w = image_a.shape
+    return window_zncc(image_a, warp(image_b, flow), window)
+
+
+def warp(image_b: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """(h, w) float32: image_b (h, w) float32 sampled at pixel + flow (h, w, 2) grid px (bilinear), NaN
+    where the sample leaves b or the flow is undefined (NaN)."""
+    h, w = image_b.shape
     gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     maps = [np.nan_to_num(flow[..., k], nan=-1e6).astype(np.float32) + g for k, g in enumerate((gx, gy))]
     warped = cv2.remap(image_b, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
-    inside = (cv2.remap(np.ones_like(image_b), maps[0], maps[1], cv2.INTER_LINEAR, borderValue=0.0) > 0.999).astype(
-        np.float32
-    )
-    warped *= inside
+    inside = cv2.remap(np.ones_like(image_b), maps[0], maps[1], cv2.INTER_LINEAR, borderValue=0.0) > 0.999
+    return np.where(inside, warped, np.float32(np.nan))
+
+
+def window_zncc(image_a: np.ndarray, warped: np.ndarray, window: int) -> tuple:
+    """(zncc, var) of warp_zncc from image_a and the warped image_b (warp), both (h, w) float32."""
+    inside = np.isfinite(warped)
+    b = np.where(inside, warped, np.float32(0))
 
     def mean(x: np.ndarray) -> np.ndarray:
         return cv2.boxFilter(x, -1, (window, window), borderType=cv2.BORDER_REFLECT)
 
-    ma, mb = mean(image_a), mean(warped)
-    var_a, var_b = mean(image_a * image_a) - ma**2, mean(warped * warped) - mb**2
-    zncc = (mean(image_a * warped) - ma * mb) / np.sqrt(np.maximum(var_a * var_b, 1e-6))
-    return np.where(mean(inside) > 0.999, zncc, np.nan), var_a
+    ma, mb = mean(image_a), mean(b)
+    var_a, var_b = mean(image_a * image_a) - ma**2, mean(b * b) - mb**2
+    zncc = (mean(image_a * b) - ma * mb) / np.sqrt(np.maximum(var_a * var_b, 1e-6))
+    return np.where(mean(inside.astype(np.float32)) > 0.999, zncc, np.nan), var_a
+
+
+class SameDepthWindows:
+    """The photometric check's windows of frame a cut to the centre pixel's depth, where they straddle
+    a depth step (a pixel of the window nearer or farther than the centre by more than step * depth +
+    2 cm, or one without depth).
+
+    A static pixel beside a mover correlates badly over its whole window, since the mover's part of it
+    moved; over its part at its own depth (within step * depth + 2 cm) it correlates well, while a
+    mover's pixel stays low there too, as its own surface moved. image_a: (h, w) float32 grid image;
+    depth: (h, w) m, inf or NaN invalid. Made once per frame a and used against each other frame."""
+
+    def __init__(self, image_a: np.ndarray, depth: np.ndarray, window: int, step: float):
+        self.window, self.r = window, window // 2
+        z = np.where(np.isfinite(depth), depth, np.float32(0)).astype(np.float32)  # 0: matches no centre
+        square = np.ones((window, window), np.uint8)
+        far, near = cv2.dilate(z, square), cv2.erode(z, square)  # border: replicated (OpenCV's default)
+        self.across = (far > z * (1 + step) + 0.02) | (near < z * (1 - step) - 0.02)
+        self.z, self.step = z, np.float32(step)
+        self.width = depth.shape[1] + 2 * self.r
+        dv, du = np.mgrid[0:window, 0:window]
+        self.offsets = (dv * self.width + du).ravel()  # a window's pixels from its top-left corner, padded
+        self.pad_z, self.pad_a = self._pad(z), self._pad(image_a)
+
+    def _pad(self, x: np.ndarray) -> np.ndarray:
+        return np.pad(x.astype(np.float32), self.r, mode="constant", constant_values=0).ravel()
+
+    def clear(self, flagged: np.ndarray, warped: np.ndarray, min_zncc: float, min_share: float, min_var: float):
+        """flagged (h, w) bool without the windows across a step whose part at the centre's depth, if at
+        least min_share of the window and with a grey-level variance of at least min_var, correlates at
+        least min_zncc with warped (h, w) float32 (frame b sampled at pixel + rigid flow, warp)."""
+        v, u = np.nonzero(flagged & self.across)
+        if len(v) == 0:
+            return flagged
+        index = (v * self.width + u)[:, None] + self.offsets[None]  # (N, window^2) in the padded grids
+        z0 = self.z[v, u][:, None]
+        same = np.abs(np.take(self.pad_z, index) - z0) <= z0 * self.step + np.float32(0.02)  # padding: 0 m
+        n = np.count_nonzero(same, axis=1).astype(np.float32)
+        a = np.take(self.pad_a, index)
+        a *= same
+        b = np.take(self._pad(np.nan_to_num(warped)), index)
+        b *= same
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ma, mb = a.sum(axis=1) / n, b.sum(axis=1) / n
+            va = np.einsum("ij,ij->i", a, a) / n - ma**2
+            vb = np.einsum("ij,ij->i", b, b) / n - mb**2
+            zncc = (np.einsum("ij,ij->i", a, b) / n - ma * mb) / np.sqrt(np.maximum(va * vb, 1e-6))
+        cleared = (n >= min_share * self.window**2) & (va >= min_var) & (zncc >= min_zncc)
+        out = flagged.copy()
+        out[v[cleared], u[cleared]] = False
+        return out
 
 
 def photometric_mask(zncc: np.ndarray, var: np.ndarray, min_zncc: float, min_var: float, open_px: int) -> np.ndarray:

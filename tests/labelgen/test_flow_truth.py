@@ -65,6 +65,27 @@ def test_photometric_check_flags_a_wrong_rigid_flow_and_passes_a_right_one():
     assert np.isnan(movers.warp_zncc(a, b, right + 200, 9)[0]).all()  # no check where the window leaves b
 
 
+def test_a_static_pixel_beside_a_mover_is_judged_by_its_own_surface():
+    rng = np.random.default_rng(1)
+    a = movers.grid_image((rng.random((60, 90)) * 255).astype(np.uint8), 1, 0.5)
+    depth = np.full(a.shape, 20.0)
+    depth[20:40, 30:60] = 8.0  # a car in front of a wall; the camera stands still: the rigid flow is 0
+    b = a.copy()
+    b[20:40, 33:63] = a[20:40, 30:60]  # the car drove 3 px to the right,
+    b[20:40, 30:33] = rng.random((20, 3)) * 255  # uncovering the wall behind it
+    warped = movers.warp(b, np.zeros((*a.shape, 2)))
+    zncc, var = movers.window_zncc(a, warped, 9)
+    flagged = movers.photometric_mask(zncc, var, 0.7, 4.0, 0)
+    cleared = movers.SameDepthWindows(a, depth, 9, 0.05).clear(flagged, warped, 0.7, 0.2, 4.0)
+    beside = np.zeros(a.shape, bool)
+    beside[16:20, 34:56] = beside[40:44, 34:56] = True  # the wall above and below the car, seen in both frames
+    assert flagged[beside].mean() > 0.5  # whole windows take the car's part of them for the wall's
+    assert not cleared[beside].any()
+    assert cleared[21:39, 31:59].all() and (cleared[20:40, 30:60] == flagged[20:40, 30:60]).all()  # the car stays
+    assert (cleared[:, :25] == flagged[:, :25]).all()  # far from any step nothing changes
+    assert not movers.SameDepthWindows(a, depth, 9, 0.05).clear(flagged, warped, 0.7, 0.9, 4.0)[beside].all()
+
+
 def test_groups_grow_over_weak_evidence_only_and_holes_fill():
     depth = np.full((40, 60), 20.0)
     depth[10:30, 10:30] = 8.0  # a car in front of a wall
@@ -294,4 +315,5 @@ def test_the_mask_settings_reject_negative_sizes():
     assert "grow_min_px" in " ".join(FlowConfig(grow_min_px=-1).problems())
     assert "group_reach_px" in " ".join(FlowConfig(group_reach_px=-1).problems())
     assert "group_min_px" in " ".join(FlowConfig(group_min_px=-1).problems())
+    assert "photo_depth_share" in " ".join(FlowConfig(photo_depth_share=0).problems())
     assert FlowConfig(along_px=-1).problems()
