@@ -46,10 +46,10 @@ class FlowConfig:
     ``dilate_px``; parts smaller than ``grow_min_px``, mostly specks of stereo
     noise on the static scene, do not grow. Measured on the
     benchmark's 60-frame sequences (README, moving objects): contamination
-    0.08 / 0.07 % of valid label pixels on the KITTI-like / EuRoC-like ones,
-    0.25 / 0.16 % with the hard movers (street / room); static coverage at
+    0.09 / 0.09 % of valid label pixels on the KITTI-like / EuRoC-like ones,
+    0.30 / 0.18 % with the hard movers (street / room); static coverage at
     least 95 % of the geometric check's alone on all four (the hard street
-    97.3 %), and on the 300-frame ones all but the hard street (94.7 %). The
+    98.9 %), and on the 300-frame ones too (the hard street 95.6 %). The
     stereo uncertainty is anisotropic: along the viewing ray
     sigma = z^2 sigma_d / (f b) (disparity error ``disparity_sigma_px``),
     across it sigma = z sigma_px / f (``pixel_sigma_px``), each plus
