@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import asdict
@@ -42,6 +43,7 @@ def render_sequence(
     if workers < 1:
         raise ConfigError(f"workers must be >= 1, found {workers}")
     out = Path(out)
+    clear_previous(out)
     started = time.perf_counter()
     frames = FrameRenderer.from_config(cfg)
     traj, scene = frames.traj, frames.renderer.scene
@@ -76,6 +78,32 @@ def render_sequence(
     }
     writers.write_json(out / "meta.json", summary)
     return summary
+
+
+# What a rendering writes at the top of its folder, in any layout (labelgen.synth.layouts, .frame).
+RENDERED = ("meta.json", "truth", "sequences", "poses", "raw", "mav0", writers.SYNTH_DATE)
+
+
+def clear_previous(out: Path) -> None:
+    """Make out ready for a new rendering: remove what an earlier rendering wrote there (a shorter
+    sequence rendered over a longer one would otherwise keep the longer one's images, and readers
+    would then refuse the folder). A folder that holds anything else is left alone: ConfigError."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise ConfigError(f"{out}: expected a folder to render into, found a file")
+    entries = sorted(out.iterdir())
+    others = [e.name for e in entries if e.name not in RENDERED]
+    if others:
+        raise ConfigError(
+            f"{out}: holds {', '.join(others[:5])}{' ...' if len(others) > 5 else ''}, which no rendering writes; "
+            "render into an empty or new folder, or into one that holds only an earlier rendering"
+        )
+    for entry in entries:
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry)
+        else:
+            entry.unlink()
 
 
 def already_rendered(out: Path, cfg: SynthConfig) -> bool:

@@ -160,6 +160,26 @@ def test_render_once_renders_a_config_once_and_another_again(tmp_path):
     assert render_once(other, tmp_path / "s", say=said.append) and len(said) == 2
 
 
+@pytest.mark.parametrize("layout", ["kitti", "kitti-raw", "euroc"])
+def test_a_shorter_rendering_over_a_longer_one_leaves_nothing_of_it(tmp_path, layout):
+    small = SMALL_EUROC if layout == "euroc" else SMALL_KITTI
+    tiny = {**small, "width": 64, "height": 40}
+    render_sequence(SynthConfig.preset(layout, **{**tiny, "frames": 4}), tmp_path / "s")
+    render_sequence(SynthConfig.preset(layout, **{**tiny, "frames": 2, "seed": 8}), tmp_path / "s")
+    assert len(list((tmp_path / "s" / "truth").glob("*.npz"))) == 2
+    assert len(list((tmp_path / "s").rglob("*.png"))) == 2 * 2  # two frames, left and right
+    assert len(open_sequence("synthetic", tmp_path, "s")) == 2
+
+
+def test_rendering_into_a_folder_of_other_files_is_refused_and_keeps_them(tmp_path):
+    tiny = {**SMALL_KITTI, "frames": 2, "width": 64, "height": 32}
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match=r"notes\.txt, which no rendering writes"):
+        render_sequence(SynthConfig.preset("kitti", **tiny), tmp_path / "s")
+    assert (tmp_path / "s" / "notes.txt").read_text() == "mine"
+
+
 def test_follows_a_real_kitti_trajectory(realdata, tmp_path):
     poses_file = realdata / "kitti-odom-eval" / "poses" / "05.txt"
     cfg = SynthConfig.preset(
