@@ -447,7 +447,7 @@ def moving_mask(
             zncc, var = movers.window_zncc(image_a, warped, cfg.photo_window)
             raw = movers.photometric_mask(zncc, var, cfg.photo_min_zncc, cfg.photo_min_var, 0)
             # a static pixel beside a mover: judged by its window's part at its own depth
-            flagged = (raw & geo) | same_depth.clear(raw & ~geo, warped, *photo_args) if same_depth else raw
+            flagged = raw if same_depth is None else (raw & geo) | same_depth.clear(raw & ~geo, warped, *photo_args)
             photo = movers.opening(flagged, cfg.photo_open_px) & np.isfinite(a.points[..., 2])
             mask |= photo & ~near_hid
             seen_static &= ~photo
