@@ -115,7 +115,7 @@ def info(dataset: str, root: Path, selection: str | None, raw_root: Path | None,
 def _label(dataset: str, root: Path, reader_options: dict, options: dict) -> None:
     from labelgen.config import load_config
     from labelgen.core.selection import parse_selection
-    from labelgen.look import format_table
+    from labelgen.look import format_table, format_timing
     from labelgen.run import RunProgress, label_dataset
 
     cfg = load_config(options["config_file"], label_overrides(options))
@@ -136,6 +136,7 @@ def _label(dataset: str, root: Path, reader_options: dict, options: dict) -> Non
     if summary.skipped:
         click.echo(f"skipped {len(summary.skipped)} finished shard(s) with the same config")
     click.echo(format_table(summary.rows))
+    click.echo(format_timing(summary.seconds, summary.timed_pairs))
     for sequence, status in summary.imu_status.items():
         click.echo(f"{sequence} IMU: {status}")
     click.echo(f"shards and manifest in {summary.out}")

@@ -349,6 +349,15 @@ def _pose_figures(est_se3: np.ndarray, gt_se3: np.ndarray) -> dict:
     return figures
 
 
+def format_timing(seconds: dict[str, float], pairs: int) -> str:
+    """One line of where a labelling run's time went (RunSummary.seconds over its pairs labelled), e.g.
+    'time per pair (median of 40 pairs, one core each): read 7 ms, disparity 15 ms, ...; a pair 170 ms'."""
+    if not seconds:
+        return "time per pair: no pairs labelled in this run"
+    stages = ", ".join(f"{name} {1000 * s:.0f} ms" for name, s in seconds.items() if name != "pair")
+    return f"time per pair (median of {pairs} pairs, one core each): {stages}; a pair {1000 * seconds['pair']:.0f} ms"
+
+
 def format_table(rows: list[dict]) -> str:
     """A plain-text table, one line per sequence."""
     header = [

@@ -128,4 +128,7 @@ class ShardAssembly:
         parts = [piece.messages for piece in self._accepted]
         messages = None if any(m is None for m in parts) else [m for part in parts for m in part]
         stats = shard_stats(*self._accepted)
-        return PieceResult(whole, None, info, records, truth, stats=stats, steps=steps, messages=messages)
+        seconds = [s for piece in self._accepted for s in piece.seconds]
+        return PieceResult(
+            whole, None, info, records, truth, stats=stats, steps=steps, messages=messages, seconds=seconds
+        )

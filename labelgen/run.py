@@ -29,6 +29,8 @@ import hashlib
 import json
 import logging
 import os
+import statistics
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -40,7 +42,7 @@ from labelgen.errors import LabelgenError
 from labelgen.look import sequence_summary
 from labelgen.pieces import ShardAssembly, plan_pieces
 from labelgen.readers import open_sequence, reader_class
-from labelgen.shard_job import PieceResult, ShardJob, ShardStats, write_payload
+from labelgen.shard_job import STAGES, PieceResult, ShardJob, ShardStats, share_out, write_payload
 from labelgen.shards import SUFFIXES, ShardEncoder, ShardInfo, encode_shard, read_info, restart_shard, verify_shard
 from labelgen.shards.api import label_steps, write_atomically
 from labelgen.shards.manifest import MANIFEST, file_digest, read_manifest
@@ -179,11 +181,13 @@ def is_finished(entry: dict | None, job: ShardJob, digest: str) -> bool:
 @dataclass
 class RunProgress:
     """What a run reports while it goes: the pair count once at the start (label_dataset), pairs done,
-    and shards skipped because they are finished."""
+    shards skipped because they are finished, and the seconds of each stage (labelgen.shard_job.STAGES)
+    of every pair it labels, the driver's encoding and writing of a shard shared out over its pairs."""
 
     on_pairs: Callable[[int], None] = lambda n: None
     on_start: Callable[[int], None] = lambda n: None
     skipped: list[str] = field(default_factory=list)
+    pair_seconds: list[dict[str, float]] = field(default_factory=list)  # per pair labelled, its stages
 
 
 def run_jobs(
@@ -242,6 +246,7 @@ def run_jobs(
             starts.written(after, start, steps)
 
     encoders: dict[str, ShardEncoder] = {}  # shards encoded piece by piece as their pieces come
+    driver_seconds: dict[str, float] = {}  # per shard, the time this process spent encoding it so far
 
     def start_of(job: ShardJob, info: ShardInfo) -> list | None:
         """job's start pose: the one its first piece knows, else the end of the shard before (None: unknown)."""
@@ -250,6 +255,7 @@ def run_jobs(
     def accepted(job: ShardJob, pieces: list[PieceResult]) -> None:
         """Encode a shard's pieces as they are accepted, while the workers label the rest, when its start
         pose is known as its first piece comes (else finished() encodes the shard whole)."""
+        began = time.perf_counter()
         for result in pieces:
             if result.piece.first == job.first and result.messages is not None and result.payload is None:
                 start = start_of(job, result.info)
@@ -258,8 +264,10 @@ def run_jobs(
                     encoders[job.name] = ShardEncoder(info, cfg.image_codec)
             if job.name in encoders:
                 encoders[job.name].add(result.records, result.messages)
+        driver_seconds[job.name] = driver_seconds.get(job.name, 0.0) + time.perf_counter() - began
 
     def finished(job: ShardJob, result: PieceResult) -> None:
+        began = time.perf_counter()
         encoder = encoders.pop(job.name, None)
         payload = None if encoder is None else encoder.finish()
         if payload is not None:
@@ -274,6 +282,8 @@ def run_jobs(
         if payload is None:
             payload = encode_shard(result.records, info, cfg.format, cfg.image_codec, result.messages)
         write(job, payload, result.stats, pending=start is None)
+        spent = driver_seconds.pop(job.name, 0.0) + time.perf_counter() - began
+        progress.pair_seconds.extend(share_out(result.seconds, "shard", spent))
         starts.written(job, start, result.steps)
         if start is not None:
             give_starts(job)
@@ -417,12 +427,16 @@ def make_shards(
 @dataclass(frozen=True)
 class RunSummary:
     """What a labelling run made: one row of figures per sequence (:func:`labelgen.look.sequence_summary`,
-    in selection order), each reader's IMU status, the shards skipped as finished, and the output folder."""
+    in selection order), each reader's IMU status, the shards skipped as finished, and the output folder.
+    seconds: the median seconds per pair of each stage (labelgen.shard_job.STAGES) over the timed_pairs
+    pairs this run labelled, and under 'pair' the median of their sums (empty when it labelled none)."""
 
     out: Path
     rows: list[dict]
     imu_status: dict[str, str]
     skipped: list[str]
+    seconds: dict[str, float] = field(default_factory=dict)
+    timed_pairs: int = 0
 
 
 def label_dataset(
@@ -464,7 +478,17 @@ def label_dataset(
         stats = run_jobs([j for js in jobs.values() for j in js], cfg, folder, workers, progress, ray=ray)
     rows = [sequence_summary(readers[name].sequence, [stats[j.name] for j in jobs[name]]) for name in names]
     imu = {r.sequence: r.imu_status for r in readers.values()}
-    return RunSummary(out=out, rows=rows, imu_status=imu, skipped=list(progress.skipped))
+    seconds, timed = stage_medians(progress.pair_seconds), len(progress.pair_seconds)
+    return RunSummary(out, rows, imu, list(progress.skipped), seconds=seconds, timed_pairs=timed)
+
+
+def stage_medians(pair_seconds: list[dict[str, float]]) -> dict[str, float]:
+    """RunSummary.seconds of the pairs' stage seconds (one dict per pair)."""
+    if not pair_seconds:
+        return {}
+    stages = [s for s in STAGES if any(s in p for p in pair_seconds)]
+    medians = {s: statistics.median(p.get(s, 0.0) for p in pair_seconds) for s in stages}
+    return medians | {"pair": statistics.median(sum(p.values()) for p in pair_seconds)}
 
 
 def _provenance(dataset: str, root: Path, names: list[str], readers: dict, reader_options: dict) -> dict:

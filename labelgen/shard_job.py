@@ -14,6 +14,7 @@ the driver, which sees the shards of a sequence in order, sets it from the label
 
 from __future__ import annotations
 
+import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -218,7 +219,8 @@ class PieceResult:
     (flow EPE, FlowScore) against synthetic truth ((None, None) without it) and the shard metadata of its
     range, and with MCAP their messages encoded already (shards.pre_encode), so that the driver only frames
     and compresses them. steps: T_prev_cur (4, 4) of its records, for the driver's chain of start poses.
-    code_version: the labelgen version of the process that labelled it.
+    code_version: the labelgen version of the process that labelled it. seconds: per record, the seconds
+    of each stage of its pair (pair_seconds), with the piece's encoding shared out over its records.
     """
 
     piece: PieceJob
@@ -231,6 +233,7 @@ class PieceResult:
     steps: list[np.ndarray] = field(default_factory=list)
     messages: list[dict[str, bytes]] | None = None
     code_version: str = __version__
+    seconds: list[dict[str, float]] = field(default_factory=list)
 
 
 def label_piece(piece: PieceJob, cfg: RunConfig, tick=None) -> PieceResult:
@@ -239,6 +242,7 @@ def label_piece(piece: PieceJob, cfg: RunConfig, tick=None) -> PieceResult:
     reader = open_sequence(job.dataset, job.root, job.sequence, **job.reader_options, colour=cfg.colour)
     start = piece.first - 1 - piece.warmup
     state, start_state, records, truth, (pose, source) = piece.previous_T, None, [], [], (None, None)
+    seconds = []
     pairs = label_sequence(reader, cfg.labels, start, piece.last + 1, previous_T=state, labels_from=piece.first)
     for prev, cur, res in pairs:
         if cur.index == piece.first:
@@ -248,19 +252,52 @@ def label_piece(piece: PieceJob, cfg: RunConfig, tick=None) -> PieceResult:
         state = accepted_motion(state, res)
         if cur.index < piece.first:  # a warm-up pair
             continue
+        began = time.perf_counter()
         record = to_record(prev, cur, res, cfg)
         records.append(record)
         truth.append(_against_truth(reader, record, res))
+        seconds.append(pair_seconds(res, time.perf_counter() - began))
         if tick is not None and not piece.redo:  # a redone piece's pairs were counted the first time
             tick()
     info = shard_info(reader, cfg, piece.first, piece.last, len(records), pose, source)
     result = PieceResult(piece, start_state, info, records, truth, steps=[r.T_prev_cur for r in records])
+    began = time.perf_counter()
     if piece.whole_shard:
         result.payload, result.stats = encode_shard(records, info, cfg.format, cfg.image_codec), shard_stats(result)
         result.records, result.truth = [], []
     else:
         result.messages = pre_encode(records, info, cfg.format, cfg.image_codec)
+    result.seconds = share_out(seconds, "shard", time.perf_counter() - began)
     return result
+
+
+# The stages of a pair as the labelling summary names them, in pipeline order (labelgen.look.format_timing)
+STAGES = ("read", "disparity", "depth + cloud", "tracking + PnP", "ICP + gate", "flow", "record", "shard")
+
+
+def pair_seconds(res: PairResult, record: float) -> dict[str, float]:
+    """The seconds of each of STAGES but 'shard' for one labelled pair: the pipeline's steps
+    (PairResult.seconds), its registration split into the initial guess and ICP with the gate's scoring
+    (RegistrationResult.seconds), and record: making the pair's shard record (and scoring it against
+    synthetic truth where there is some)."""
+    steps = res.seconds
+    icp = min(res.registration.seconds, steps["registration"])
+    return {
+        "read": steps["read"],
+        "disparity": steps["disparity"],
+        "depth + cloud": steps["depth"],
+        "tracking + PnP": steps["registration"] - icp,
+        "ICP + gate": icp,
+        "flow": steps["flow"],
+        "record": record,
+    }
+
+
+def share_out(seconds: list[dict[str, float]], stage: str, total: float) -> list[dict[str, float]]:
+    """seconds (one dict per record) with an equal share of total added to each record's stage: time
+    spent on the records together (encoding a shard or a piece of it, writing it)."""
+    share = total / max(len(seconds), 1)
+    return [s | {stage: s.get(stage, 0.0) + share} for s in seconds]
 
 
 def shard_stats(*pieces: PieceResult) -> ShardStats:

@@ -17,7 +17,8 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from labelgen.cli import main
-from labelgen.run import OutputFolder
+from labelgen.run import OutputFolder, stage_medians
+from labelgen.shard_job import STAGES, share_out
 from labelgen.shards import iter_records
 
 ARGS = ["--shard-size", "2", "--width", "320", "--height", "96", "-j", "1"]
@@ -64,6 +65,23 @@ def test_npz_format_has_the_same_labels(data, reference):
     assert len(a) == len(b) == 5
     for x, y in zip(a, b, strict=True):
         assert (x.T_prev_cur == y.T_prev_cur).all() and (x.flow == y.flow).all() and (x.valid == y.valid).all()
+
+
+def test_the_summary_says_where_the_time_of_a_pair_went(data, tmp_path):
+    result = label(data, tmp_path / "timed")
+    assert result.exit_code == 0, result.output
+    line = next(x for x in result.output.splitlines() if x.startswith("time per pair"))
+    assert line.startswith("time per pair (median of 5 pairs, one core each): read ")
+    assert all(f"{stage} " in line for stage in STAGES) and line.endswith(" ms")
+    again = label(data, tmp_path / "timed")
+    assert "time per pair: no pairs labelled in this run" in again.output
+
+
+def test_stage_medians_are_per_stage_and_of_the_whole_pair():
+    pairs = [{"read": 1.0, "flow": 4.0}, {"read": 3.0, "flow": 1.0}, {"read": 2.0, "flow": 2.0}]
+    assert stage_medians(pairs) == {"read": 2.0, "flow": 2.0, "pair": 4.0} and stage_medians([]) == {}
+    shared = share_out([{"shard": 1.0}, {}], "shard", 3.0)
+    assert shared == [{"shard": 2.5}, {"shard": 1.5}]
 
 
 def test_rerun_skips_and_changed_config_recomputes(data, reference):

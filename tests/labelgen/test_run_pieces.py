@@ -19,7 +19,7 @@ from labelgen import pieces, run, workers
 from labelgen.config import load_config
 from labelgen.errors import LabelgenError
 from labelgen.run import RunProgress, label_dataset
-from labelgen.shard_job import PieceJob, ShardJob, label_piece
+from labelgen.shard_job import STAGES, PieceJob, ShardJob, label_piece
 from labelgen.workers import InlinePool, start_method
 from labelgen.workers import _taken_over as take_over
 
@@ -109,9 +109,15 @@ def test_pieces_finishing_in_any_order_give_the_one_pass_shards(
     cfg = load_config(None, {**SIZE, **overrides})
     counted = []
     with caplog.at_level(logging.DEBUG, logger="labelgen.pieces"):
-        label_dataset("synthetic", data, tmp_path, config=cfg, workers=2, progress=RunProgress(on_pairs=counted.append))
+        summary = label_dataset(
+            "synthetic", data, tmp_path, config=cfg, workers=2, progress=RunProgress(on_pairs=counted.append)
+        )
     assert output(tmp_path) == one_pass(**overrides)
     assert sum(counted) == 6  # warm-up pairs and pairs labelled again are not counted twice
+    # and timed once each, every stage of each pair (the driver's encoding and writing shared out)
+    assert summary.timed_pairs == 6 and list(summary.seconds) == [*STAGES, "pair"]
+    assert all(s > 0 for s in summary.seconds.values())
+    assert max(summary.seconds.values()) == summary.seconds["pair"]
     if redone is not None:
         assert caplog.text.count(MISSED) == redone
 
