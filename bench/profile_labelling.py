@@ -6,7 +6,8 @@ under cProfile (deterministic profiling: Python-heavy code is inflated a little,
 OpenCV and open3d are not), and prints
 
 * the wall time and ms per pair without the profiler (median and fastest of --repeats runs; other
-  processes on the machine slow single runs down) and with it,
+  processes on the machine slow single runs down), the last of those runs' labelling summary of
+  where the time went (median ms per pair of each stage), and the time with the profiler,
 * the seconds per stage, read from the profile's cumulative times of the stage functions,
 * the top functions by cumulative time and by own (internal) time.
 
@@ -37,7 +38,8 @@ import time
 from pathlib import Path
 
 import labelgen
-from labelgen.run import label_dataset
+from labelgen.look import format_timing
+from labelgen.run import RunSummary, label_dataset
 from labelgen.synth.config import SynthConfig
 from labelgen.synth.sequence import already_rendered, render_sequence
 
@@ -79,12 +81,13 @@ def sequence(frames: int) -> Path:
     return folder
 
 
-def label_once(data: Path, out: Path) -> tuple[float, float]:
+def label_once(data: Path, out: Path) -> tuple[float, float, RunSummary]:
     """(wall, CPU) seconds of one -j 1 run through the library entry point (default config, KITTI reader
-    + oxts). The CPU seconds of this one-thread process are what other processes' load changes least."""
+    + oxts), and its summary. The CPU seconds of this one-thread process are what other processes' load
+    changes least."""
     start, cpu = time.perf_counter(), time.process_time()
-    label_dataset("kitti", data, out, sequences=["00"], reader_options={"raw_root": data / "raw"}, workers=1)
-    return time.perf_counter() - start, time.process_time() - cpu
+    summary = label_dataset("kitti", data, out, sequences=["00"], reader_options={"raw_root": data / "raw"}, workers=1)
+    return time.perf_counter() - start, time.process_time() - cpu, summary
 
 
 def revision_tree(rev: str, into: Path) -> Path | None:
@@ -174,7 +177,7 @@ def main() -> None:
     parser.add_argument("--one-run", nargs=2, type=Path, metavar=("DATA", "OUT"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one_run:  # one timed run for --baseline: its figures and which labelgen it imported, as JSON
-        wall, cpu = label_once(*args.one_run)
+        wall, cpu, _ = label_once(*args.one_run)
         print(json.dumps({"wall": wall, "cpu": cpu, "code": labelgen.__file__}))
         return
     data = sequence(args.pairs + 1)
@@ -182,9 +185,9 @@ def main() -> None:
         runs = [label_once(data, Path(tmp) / f"plain{i}") for i in range(args.repeats)]
         profiler = cProfile.Profile()
         profiler.enable()
-        profiled, _ = label_once(data, Path(tmp) / "profiled")
+        profiled, _, _ = label_once(data, Path(tmp) / "profiled")
         profiler.disable()
-    plain, cpu = [wall for wall, _ in runs], [c for _, c in runs]
+    plain, cpu = [wall for wall, _, _ in runs], [c for _, c, _ in runs]
     n, best, median = args.pairs, min(plain), statistics.median(plain)
     verdict = "met" if 1000 * median / n <= 150 else "MISSED"
     print(
@@ -192,6 +195,7 @@ def main() -> None:
         f"{1000 * median / n:.0f} ms/pair (target <= 150: {verdict}), fastest {best:.2f} s = {1000 * best / n:.0f} "
         f"ms/pair; CPU median {1000 * statistics.median(cpu) / n:.0f} ms/pair (load average {os.getloadavg()[0]:.1f})"
     )
+    print(f"the last run's summary: {format_timing(runs[-1][2].seconds, runs[-1][2].timed_pairs)}")
     print(f"under cProfile: {profiled:.2f} s = {1000 * profiled / n:.0f} ms/pair")
     if args.save is not None:
         profiler.dump_stats(args.save)
