@@ -38,8 +38,7 @@ import time
 from pathlib import Path
 
 import labelgen
-from labelgen.look import format_timing
-from labelgen.run import RunSummary, label_dataset
+from labelgen.run import label_dataset
 from labelgen.synth.config import SynthConfig
 from labelgen.synth.sequence import already_rendered, render_sequence
 
@@ -81,10 +80,10 @@ def sequence(frames: int) -> Path:
     return folder
 
 
-def label_once(data: Path, out: Path) -> tuple[float, float, RunSummary]:
+def label_once(data: Path, out: Path) -> tuple[float, float, object]:
     """(wall, CPU) seconds of one -j 1 run through the library entry point (default config, KITTI reader
-    + oxts), and its summary. The CPU seconds of this one-thread process are what other processes' load
-    changes least."""
+    + oxts), and its RunSummary. The CPU seconds of this one-thread process are what other processes' load
+    changes least. (--baseline runs this with another revision's labelgen: nothing newer is imported.)"""
     start, cpu = time.perf_counter(), time.process_time()
     summary = label_dataset("kitti", data, out, sequences=["00"], reader_options={"raw_root": data / "raw"}, workers=1)
     return time.perf_counter() - start, time.process_time() - cpu, summary
@@ -195,6 +194,8 @@ def main() -> None:
         f"{1000 * median / n:.0f} ms/pair (target <= 150: {verdict}), fastest {best:.2f} s = {1000 * best / n:.0f} "
         f"ms/pair; CPU median {1000 * statistics.median(cpu) / n:.0f} ms/pair (load average {os.getloadavg()[0]:.1f})"
     )
+    from labelgen.look import format_timing  # not at the top: --one-run imports older revisions' labelgen
+
     print(f"the last run's summary: {format_timing(runs[-1][2].seconds, runs[-1][2].timed_pairs)}")
     print(f"under cProfile: {profiled:.2f} s = {1000 * profiled / n:.0f} ms/pair")
     if args.save is not None:
