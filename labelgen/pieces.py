@@ -23,6 +23,7 @@ import numpy as np
 
 from labelgen.pipeline import accepted_motion
 from labelgen.shard_job import PieceJob, PieceResult, ShardJob, shard_stats
+from labelgen.shards.mcap_format import CHUNK_PAIRS
 
 log = logging.getLogger(__name__)
 
@@ -37,10 +38,11 @@ def plan_pieces(shards: list[ShardJob], workers: int) -> list[PieceJob]:
     With one worker, or shards enough that each is at most 1 / (PIECES_PER_WORKER x workers) of the
     pairs, every shard is one piece. Otherwise the run's pairs, laid end to end in shard order, are cut
     at every multiple of 1 / workers of them, so that the workers can take equal shares with the fewest
-    cuts (each costs a warm-up pair): one shard of 40 pairs for 2 workers gives 2 pieces of 20, three of
-    30 give 30, 15, 15 and 30. No piece is shorter than MIN_PIECE_PAIRS: fewer shares are cut where
-    workers ones would be (bench/throughput.py: on 40 pairs at -j 2, 4 pieces of 10 gave a parallel
-    efficiency of 0.71 where 2 of 20 gave 0.90).
+    cuts (each costs a warm-up pair), each cut moved to the nearest chunk of its shard (CHUNK_PAIRS pairs
+    from the shard's first, so that each piece compresses its own chunks): one shard of 40 pairs for 2
+    workers gives 2 pieces of 20, three of 30 give 30, 16, 14 and 30. No piece is shorter than
+    MIN_PIECE_PAIRS: fewer shares are cut where workers ones would be (bench/throughput.py: on 40 pairs
+    at -j 2, 4 pieces of 10 gave a parallel efficiency of 0.71 where 2 of 20 gave 0.90).
     """
     sizes = [job.last - job.first + 1 for job in shards]
     total = sum(sizes)
@@ -50,7 +52,7 @@ def plan_pieces(shards: list[ShardJob], workers: int) -> list[PieceJob]:
     pieces, offset = [], 0
     for job, n in zip(shards, sizes, strict=True):
         starts = [0]
-        for cut in (c - offset for c in cuts if offset < c < offset + n):
+        for cut in (round((c - offset) / CHUNK_PAIRS) * CHUNK_PAIRS for c in cuts if offset < c < offset + n):
             if cut - starts[-1] >= MIN_PIECE_PAIRS and n - cut >= MIN_PIECE_PAIRS:
                 starts.append(cut)
         for first, end in zip(starts, [*starts[1:], n], strict=True):
@@ -71,9 +73,8 @@ def same_state(a: np.ndarray | None, b: np.ndarray | None) -> bool:
 class ShardAssembly:
     """The pieces of one shard, checked in pair order as they come back.
 
-    add() takes a piece's result and returns the pieces to label again; news() the pieces accepted
-    since it was last called, in pair order; done is set once every piece of the shard has been
-    accepted, and then result() gives what the driver writes.
+    add() takes a piece's result and returns the pieces to label again; done is set once every piece
+    of the shard has been accepted, and then result() gives what the driver writes.
     """
 
     shard: ShardJob
@@ -82,7 +83,6 @@ class ShardAssembly:
     _accepted: list[PieceResult] = field(default_factory=list)
     _state: np.ndarray | None = None  # the shard's motion state after the accepted pieces
     _state_before_last: np.ndarray | None = None  # ... and before their last pair
-    _told: int = 0  # accepted pieces news() has given
 
     @property
     def done(self) -> bool:
@@ -110,13 +110,9 @@ class ShardAssembly:
             self._accepted.append(result)
         return []
 
-    def news(self) -> list[PieceResult]:
-        new = self._accepted[self._told :]
-        self._told = len(self._accepted)
-        return new
-
     def result(self) -> PieceResult:
-        """The shard as one piece: encoded already when a worker labelled it whole, else its records."""
+        """The shard as one piece: encoded already when a worker labelled it whole, else its records (and
+        with MCAP their chunks, compressed by the workers)."""
         assert self.done
         if len(self._accepted) == 1 and self._accepted[0].payload is not None:
             return self._accepted[0]
@@ -125,10 +121,8 @@ class ShardAssembly:
         info = replace(self._accepted[0].info, last=self.shard.last, records=len(records))
         whole = PieceJob(self.shard, self.shard.first, self.shard.last)
         steps = [T for piece in self._accepted for T in piece.steps]
-        parts = [piece.messages for piece in self._accepted]
-        messages = None if any(m is None for m in parts) else [m for part in parts for m in part]
+        parts = [piece.chunks for piece in self._accepted]
+        chunks = None if any(c is None for c in parts) else [c for part in parts for c in part]
         stats = shard_stats(*self._accepted)
         seconds = [s for piece in self._accepted for s in piece.seconds]
-        return PieceResult(
-            whole, None, info, records, truth, stats=stats, steps=steps, messages=messages, seconds=seconds
-        )
+        return PieceResult(whole, None, info, records, truth, stats=stats, steps=steps, chunks=chunks, seconds=seconds)

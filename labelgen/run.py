@@ -43,7 +43,7 @@ from labelgen.look import sequence_summary
 from labelgen.pieces import ShardAssembly, plan_pieces
 from labelgen.readers import open_sequence, reader_class
 from labelgen.shard_job import STAGES, PieceResult, ShardJob, ShardStats, share_out, write_payload
-from labelgen.shards import SUFFIXES, ShardEncoder, ShardInfo, encode_shard, read_info, restart_shard, verify_shard
+from labelgen.shards import SUFFIXES, ShardInfo, encode_shard, read_info, restart_shard, verify_shard
 from labelgen.shards.api import label_steps, write_atomically
 from labelgen.shards.manifest import MANIFEST, file_digest, read_manifest
 from labelgen.shards.mcap_format import chained_poses
@@ -245,33 +245,13 @@ def run_jobs(
             write(after, payload, ShardStats.from_dict(shards[after.name]["stats"]), pending=False)
             starts.written(after, start, steps)
 
-    encoders: dict[str, ShardEncoder] = {}  # shards encoded piece by piece as their pieces come
-    driver_seconds: dict[str, float] = {}  # per shard, the time this process spent encoding it so far
-
     def start_of(job: ShardJob, info: ShardInfo) -> list | None:
         """job's start pose: the one its first piece knows, else the end of the shard before (None: unknown)."""
         return info.start_pose if info.start_pose is not None else starts.start(job)
 
-    def accepted(job: ShardJob, pieces: list[PieceResult]) -> None:
-        """Encode a shard's pieces as they are accepted, while the workers label the rest, when its start
-        pose is known as its first piece comes (else finished() encodes the shard whole)."""
-        began = time.perf_counter()
-        for result in pieces:
-            if result.piece.first == job.first and result.messages is not None and result.payload is None:
-                start = start_of(job, result.info)
-                if start is not None:
-                    info = replace(_started(result.info, start), last=job.last, records=job.last - job.first + 1)
-                    encoders[job.name] = ShardEncoder(info, cfg.image_codec)
-            if job.name in encoders:
-                encoders[job.name].add(result.records, result.messages)
-        driver_seconds[job.name] = driver_seconds.get(job.name, 0.0) + time.perf_counter() - began
-
     def finished(job: ShardJob, result: PieceResult) -> None:
+        """Write a labelled shard: encoded by its worker, or placed here from its pieces' chunks."""
         began = time.perf_counter()
-        encoder = encoders.pop(job.name, None)
-        payload = None if encoder is None else encoder.finish()
-        if payload is not None:
-            result = replace(result, info=encoder.info, payload=payload)
         info, payload = result.info, result.payload
         start = start_of(job, info)
         if info.start_pose is None and start is not None:
@@ -280,10 +260,9 @@ def run_jobs(
             else:
                 payload, _ = _restarted(payload, cfg.format, start)
         if payload is None:
-            payload = encode_shard(result.records, info, cfg.format, cfg.image_codec, result.messages)
+            payload = encode_shard(result.records, info, cfg.format, cfg.image_codec, result.chunks)
         write(job, payload, result.stats, pending=start is None)
-        spent = driver_seconds.pop(job.name, 0.0) + time.perf_counter() - began
-        progress.pair_seconds.extend(share_out(result.seconds, "shard", spent))
+        progress.pair_seconds.extend(share_out(result.seconds, "shard", time.perf_counter() - began))
         starts.written(job, start, result.steps)
         if start is not None:
             give_starts(job)
@@ -292,7 +271,7 @@ def run_jobs(
         give_starts(starts.before(job))
     if todo:
         with _pool(todo, cfg, workers, ray, progress) as pool:
-            make_shards(todo, pool, finished, accepted)
+            make_shards(todo, pool, finished)
     return results
 
 
@@ -393,15 +372,9 @@ def _pool(todo: list[ShardJob], cfg: RunConfig, workers: int, ray: str | None, p
     return InlinePool(cfg, progress.on_pairs)
 
 
-def make_shards(
-    todo: list[ShardJob],
-    pool,
-    finished: Callable[[ShardJob, PieceResult], None],
-    accepted: Callable[[ShardJob, list[PieceResult]], None] = lambda job, pieces: None,
-) -> None:
-    """Label the shards in pieces planned for the pool's workers; accepted(job, pieces) gets a shard's
-    pieces as they are accepted, in pair order, and finished(job, result) each shard, in the order they
-    are complete."""
+def make_shards(todo: list[ShardJob], pool, finished: Callable[[ShardJob, PieceResult], None]) -> None:
+    """Label the shards in pieces planned for the pool's workers; finished(job, result) gets each shard,
+    in the order they are complete."""
     pieces = plan_pieces(todo, pool.workers)
     assemblies = {
         job.name: ShardAssembly(job, sorted((p for p in pieces if p.shard is job), key=lambda p: p.first))
@@ -415,7 +388,6 @@ def make_shards(
             assembly = assemblies[result.piece.shard.name]
             for piece in assembly.add(result):
                 pool.submit(piece)
-            accepted(assembly.shard, assembly.news())
             if assembly.done:
                 finished(assembly.shard, assembly.result())
                 waiting -= 1

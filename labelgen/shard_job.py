@@ -217,8 +217,8 @@ class PieceResult:
     (None: none). A whole shard comes back encoded: payload holds the shard's bytes (from info.start_pose,
     the origin where that is None) and stats its figures; any other piece brings its records, their
     (flow EPE, FlowScore) against synthetic truth ((None, None) without it) and the shard metadata of its
-    range, and with MCAP their messages encoded already (shards.pre_encode), so that the driver only frames
-    and compresses them. steps: T_prev_cur (4, 4) of its records, for the driver's chain of start poses.
+    range, and with MCAP their chunks compressed already (shards.pre_encode), so that the driver only
+    places them. steps: T_prev_cur (4, 4) of its records, for the driver's chain of start poses.
     code_version: the labelgen version of the process that labelled it. seconds: per record, the seconds
     of each stage of its pair (pair_seconds), with the piece's encoding shared out over its records.
     """
@@ -231,7 +231,7 @@ class PieceResult:
     payload: bytes | None = None
     stats: ShardStats | None = None
     steps: list[np.ndarray] = field(default_factory=list)
-    messages: list[dict[str, bytes]] | None = None
+    chunks: list | None = None
     code_version: str = __version__
     seconds: list[dict[str, float]] = field(default_factory=list)
 
@@ -266,7 +266,7 @@ def label_piece(piece: PieceJob, cfg: RunConfig, tick=None) -> PieceResult:
         result.payload, result.stats = encode_shard(records, info, cfg.format, cfg.image_codec), shard_stats(result)
         result.records, result.truth = [], []
     else:
-        result.messages = pre_encode(records, info, cfg.format, cfg.image_codec)
+        result.chunks = pre_encode(records, info, cfg.format, cfg.image_codec, job.first)
     result.seconds = share_out(seconds, "shard", time.perf_counter() - began)
     return result
 

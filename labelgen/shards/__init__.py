@@ -13,7 +13,6 @@ This package is imported by the trainer: it must never import torch or open3d.
 
 from labelgen.shards.api import (
     SUFFIXES,
-    ShardEncoder,
     encode_shard,
     find_shards,
     iter_records,
@@ -31,7 +30,6 @@ __all__ = [
     "SCHEMA_VERSION",
     "SUFFIXES",
     "PairLabel",
-    "ShardEncoder",
     "ShardInfo",
     "encode_shard",
     "find_shards",

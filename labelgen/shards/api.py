@@ -91,59 +91,31 @@ def encode_shard(
     info: ShardInfo,
     fmt: str = "mcap",
     image_codec: str = "raw",
-    messages: Sequence[dict[str, bytes]] | None = None,
+    chunks: Sequence | None = None,
 ) -> bytes:
     """The bytes of the shard write_shard would write, for a process that leaves the writing to another
     (a labelling worker hands them to the run's driver). Invalid input raises ValueError as there.
-    messages: pre_encode's output for these records (MCAP only; None: encoded here)."""
+    chunks: pre_encode's output for these records, piece by piece in pair order (MCAP only; None:
+    encoded here); the bytes are the same either way."""
     module = _writer(records, info, fmt, image_codec, f".{fmt}", f"{info.sequence} {info.first}-{info.last}")
     stream = io.BytesIO()
-    if messages is not None and fmt == "mcap":
-        mcap_format.write(stream, records, info, image_codec, messages)
+    if chunks is not None and fmt == "mcap":
+        mcap_format.write(stream, records, info, image_codec, chunks)
     else:
         module.write(stream, records, info, image_codec)
     return stream.getvalue()
 
 
-class ShardEncoder:
-    """An MCAP shard encoded piece by piece as its pieces come, in pair order, so that the driver of a run
-    frames and compresses most of a shard while the workers still label its last piece.
-
-    info: the whole shard's metadata (its start pose, last pair and record count included); add() takes
-    a piece's records and their pre_encode messages. finish() gives the bytes encode_shard gives for all
-    the records with these messages, or None when the records are not the info's count (the caller
-    encodes them whole instead); records that do not form a shard raise ValueError as there.
-    """
-
-    def __init__(self, info: ShardInfo, image_codec: str = "raw"):
-        self.info, self._image_codec = info, image_codec
-        self._stream = io.BytesIO()
-        self._shard = mcap_format.ShardStream(self._stream, info)
-        self._records: list[PairLabel] = []
-
-    def add(self, records: Sequence[PairLabel], messages: Sequence[dict[str, bytes]]) -> None:
-        for record, data in zip(records, messages, strict=True):
-            self._shard.add(record.t_cur_ns, data, record.T_prev_cur, record.gt_T_prev_cur)
-        self._records.extend(records)
-
-    def finish(self) -> bytes | None:
-        if len(self._records) != self.info.records:
-            return None
-        info = self.info
-        _check(self._records, info, "mcap", self._image_codec, f"{info.sequence} {info.first}-{info.last}")
-        self._shard.finish()
-        return self._stream.getvalue()
-
-
 def pre_encode(
-    records: Sequence[PairLabel], info: ShardInfo, fmt: str, image_codec: str
-) -> list[dict[str, bytes]] | None:
-    """What a worker can encode of a piece of a shard before the shard is put together: the records'
-    MCAP messages but /tf (mcap_format.record_messages), for encode_shard; None for npz, which has
-    nothing to gain (its arrays are stacked over the whole shard)."""
+    records: Sequence[PairLabel], info: ShardInfo, fmt: str, image_codec: str, shard_first: int
+) -> list | None:
+    """What a worker can encode of a piece of a shard before the shard is put together: with MCAP the
+    records' compressed chunks (mcap_format.encode_chunks; the piece must start on a chunk of the shard,
+    whose first pair is shard_first), which encode_shard only places; None for npz, which has nothing to
+    gain (its arrays are stacked over the whole shard)."""
     if fmt != "mcap":
         return None
-    return [mcap_format.record_messages(r, info, image_codec) for r in records]
+    return mcap_format.encode_chunks(records, info, image_codec, shard_first)
 
 
 def restart_shard(shard: bytes | Path, fmt: str, start_pose: list, start_pose_source: str) -> tuple[bytes, list]:

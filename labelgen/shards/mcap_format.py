@@ -22,9 +22,16 @@ Topics, one message per pair on each, all at log_time = publish_time = t_cur_ns:
 The shard metadata is one metadata record ``deepvio``: the ShardInfo fields as plain strings
 (text as is, integers in decimal, config / calibration / start_pose as JSON), and
 ``labels_message`` / ``labels_proto`` naming the /labels schema and its .proto file.
-Bytes are deterministic: fixed chunk size, no wall-clock times anywhere. Only the metadata
-and /tf depend on the start pose: :func:`restart` gives a written shard another one by
-copying every other message.
+
+Layout: the header and the metadata, then one zstd chunk per CHUNK_PAIRS pairs counted from the
+shard's first (the first chunk opening with the schemas and channels), each followed by its message
+indexes, then one chunk of every /tf message, and the summary (schemas, channels, statistics, chunk
+and metadata indexes, summary offsets). A pair's chunk does not depend on the start pose nor on any
+other pair, so the worker that labels a range of a shard compresses its chunks (:func:`encode_chunks`)
+and the process writing the shard only places them; the /tf chunk overlaps the others in log time, as
+MCAP allows, and readers of the index (Foxglove, ``mcap.reader``) merge them. Bytes are
+deterministic: fixed chunks, no wall-clock times anywhere. Only the metadata and /tf depend on the
+start pose: :func:`restart` gives a written shard another one by copying every other message.
 """
 
 from __future__ import annotations
@@ -32,7 +39,7 @@ from __future__ import annotations
 import struct
 import zlib
 from collections.abc import Iterator, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO
 
@@ -42,12 +49,28 @@ from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.timestamp_pb2 import Timestamp
+from mcap.data_stream import RecordBuilder
 from mcap.exceptions import McapError
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Chunk, Footer, Message, Metadata
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 from mcap.stream_reader import CRCValidationError, StreamReader, get_chunk_data_stream
-from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
-from mcap_protobuf.schema import register_schema
+from mcap.writer import LIBRARY_IDENTIFIER
+from mcap_protobuf.schema import build_file_descriptor_set
 
 from labelgen import __version__
 from labelgen.errors import ShardFormatError
@@ -55,7 +78,7 @@ from labelgen.shards import proto
 from labelgen.shards.preview import chain_poses, flow_to_rgb
 from labelgen.shards.record import PairLabel, ShardInfo
 
-CHUNK_SIZE = 4 << 20  # bytes of messages per chunk before compression (a few pairs)
+CHUNK_PAIRS = 2  # pairs per chunk, counted from the shard's first pair (labelgen.pieces cuts on them)
 METADATA_NAME = "deepvio"
 LABELS, IMAGE, FLOW_PREVIEW, TF = "/labels", "/camera/image", "/camera/flow_preview", "/tf"
 CALIBRATION = "/camera/calibration"
@@ -64,6 +87,44 @@ WORLD_FRAME, CAMERA_FRAME, OPTICAL_FRAME, GT_FRAME = "world", "camera", "camera_
 BODY_T_OPTICAL = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
 # What the mcap, zstandard and protobuf libraries raise on a truncated or corrupt file.
 LIBRARY_ERRORS = (McapError, ValueError, KeyError, IndexError, EOFError, struct.error, zstandard.ZstdError)
+MAGIC = b"\x89MCAP0\r\n"
+
+
+def _schema(schema_id: int, message_class) -> Schema:
+    data = build_file_descriptor_set(message_class).SerializeToString()
+    return Schema(id=schema_id, name=message_class.DESCRIPTOR.full_name, encoding="protobuf", data=data)
+
+
+# Schemas and channels, with fixed ids: the shard's first chunk opens with them, the summary repeats them.
+SCHEMAS = (
+    Schema(id=1, name=proto.MESSAGE_NAME, encoding="protobuf", data=proto.schema_bytes()),
+    _schema(2, RawImage),
+    _schema(3, FrameTransforms),
+    _schema(4, CameraCalibration),
+)
+_TOPIC_SCHEMAS = {LABELS: 1, IMAGE: 2, FLOW_PREVIEW: 2, CALIBRATION: 4, TF: 3}
+CHANNELS = tuple(
+    Channel(id=i, topic=topic, message_encoding="protobuf", schema_id=schema, metadata={})
+    for i, (topic, schema) in enumerate(_TOPIC_SCHEMAS.items(), start=1)
+)
+CHANNEL_IDS = {c.topic: c.id for c in CHANNELS}
+
+
+@dataclass(frozen=True)
+class EncodedChunk:
+    """The messages of up to CHUNK_PAIRS pairs as one compressed MCAP chunk, made where they were labelled
+    so that the process writing the shard only places it: record, the serialized Chunk record; index,
+    its MessageIndex records, index_offsets the offset of each channel's within index; counts: messages
+    per channel id; the log-time span and the sizes that the summary's ChunkIndex lists."""
+
+    record: bytes
+    index: bytes
+    index_offsets: dict[int, int]
+    counts: dict[int, int]
+    start_ns: int
+    end_ns: int
+    compressed_size: int
+    uncompressed_size: int
 
 
 def write(
@@ -71,16 +132,16 @@ def write(
     records: Sequence[PairLabel],
     info: ShardInfo,
     image_codec: str,
-    messages: Sequence[dict[str, bytes]] | None = None,
+    chunks: Sequence[EncodedChunk] | None = None,
 ) -> None:
     """Write checked records as one MCAP file to an open binary stream (not closed here).
 
-    messages: the records' record_messages when they were made already (by the workers that labelled
-    them, so that the process writing the shard only frames and compresses)."""
-    if messages is None:
-        messages = [record_messages(r, info, image_codec) for r in records]
+    chunks: the records' encode_chunks when they were made already (by the workers that labelled
+    them, so that the process writing the shard only places them)."""
+    if chunks is None:
+        chunks = encode_chunks(records, info, image_codec, info.first)
     steps = [(r.T_prev_cur, r.gt_T_prev_cur) for r in records]
-    _write_messages(stream, info, [r.t_cur_ns for r in records], messages, steps)
+    _assemble(stream, info, [r.t_cur_ns for r in records], list(chunks), steps)
 
 
 def record_messages(r: PairLabel, info: ShardInfo, image_codec: str) -> dict[str, bytes]:
@@ -92,6 +153,58 @@ def record_messages(r: PairLabel, info: ShardInfo, image_codec: str) -> dict[str
         FLOW_PREVIEW: _raw_image(flow_to_rgb(r.flow, r.valid), r.t_cur_ns),
         CALIBRATION: _calibration(info.calibration, r.t_cur_ns),
     }
+
+
+def encode_chunks(
+    records: Sequence[PairLabel], info: ShardInfo, image_codec: str, shard_first: int
+) -> list[EncodedChunk]:
+    """The chunks of consecutive checked records of the shard whose first pair is shard_first; the first
+    record must open a chunk (ValueError otherwise). info: as for record_messages."""
+    offset = records[0].index_cur - shard_first if records else 0
+    return _chunks([record_messages(r, info, image_codec) for r in records], [r.t_cur_ns for r in records], offset)
+
+
+def _chunks(messages: list[dict[str, bytes]], times: list[int], offset: int) -> list[EncodedChunk]:
+    """The chunks of consecutive pairs' messages (topic -> bytes, all but /tf) at times (ns), the first
+    pair the offset-th of its shard (0-based; each message's sequence is its pair's number): CHUNK_PAIRS
+    pairs a chunk counted from the shard's first, that one opening with the schemas and channels."""
+    if offset % CHUNK_PAIRS:
+        raise ValueError(f"a shard's chunks hold {CHUNK_PAIRS} pairs each: its pair {offset} opens none")
+    chunks = []
+    for k in range(0, len(messages), CHUNK_PAIRS):
+        group = range(k, min(k + CHUNK_PAIRS, len(messages)))
+        found = [(CHANNEL_IDS[topic], times[i], data, offset + i) for i in group for topic, data in messages[i].items()]
+        chunks.append(_chunk(found, opening=offset + k == 0))
+    return chunks
+
+
+def _chunk(messages: list[tuple[int, int, bytes, int]], opening: bool = False) -> EncodedChunk:
+    """One zstd chunk of messages (channel id, log time ns, data, sequence) in this order; opening: the
+    schema and channel records first."""
+    body, indexes = RecordBuilder(), {}
+    if opening:
+        for record in (*SCHEMAS, *CHANNELS):
+            record.write(body)
+    for channel, t_ns, data, sequence in messages:
+        indexes.setdefault(channel, MessageIndex(channel_id=channel, records=[])).records.append((t_ns, body.count))
+        Message(channel_id=channel, log_time=t_ns, data=data, publish_time=t_ns, sequence=sequence).write(body)
+    data = body.end()
+    compressed = zstandard.compress(data)
+    times = [t_ns for _, t_ns, _, _ in messages]
+    start, end = (min(times), max(times)) if times else (0, 0)
+    out = RecordBuilder()
+    chunk = Chunk(
+        compression="zstd", data=compressed, message_start_time=start, message_end_time=end,
+        uncompressed_crc=zlib.crc32(data), uncompressed_size=len(data),
+    )  # fmt: skip
+    chunk.write(out)
+    record = out.end()
+    offsets = {}
+    for channel, index in indexes.items():
+        offsets[channel] = out.count
+        index.write(out)
+    counts = {channel: len(index.records) for channel, index in indexes.items()}
+    return EncodedChunk(record, out.end(), offsets, counts, start, end, len(compressed), len(data))
 
 
 def restart(source: IO[bytes], stream: IO[bytes], start_pose: list, start_pose_source: str) -> list[np.ndarray]:
@@ -118,47 +231,109 @@ def restart(source: IO[bytes], stream: IO[bytes], start_pose: list, start_pose_s
     info = replace(info, start_pose=start_pose, start_pose_source=start_pose_source)
     if info.problems():
         raise ValueError(f"cannot restart the shard: {'; '.join(info.problems())}")
-    _write_messages(stream, info, times, messages, steps)
+    _assemble(stream, info, times, _chunks(messages, times, 0), steps)
     return [T for T, _ in steps]
 
 
-def _write_messages(stream: IO[bytes], info: ShardInfo, times: list[int], messages: list[dict], steps: list) -> None:
-    """The file of a shard: metadata, then per record its messages (topic -> bytes, all but /tf) and the /tf
-    chained from info.start_pose over steps ((T_prev_cur, gt_T_prev_cur or None) per record)."""
-    shard = ShardStream(stream, info)
-    for t_ns, data, (T, T_gt) in zip(times, messages, steps, strict=True):
-        shard.add(t_ns, data, T, T_gt)
-    shard.finish()
+def _assemble(stream: IO[bytes], info: ShardInfo, times: list[int], chunks: list[EncodedChunk], steps: list) -> None:
+    """The file of a shard: header and metadata, the pairs' chunks as they are, a chunk of their /tf
+    chained from info.start_pose over steps ((T_prev_cur, gt_T_prev_cur or None) per record, at times),
+    the data section's end and the summary (schemas, channels, statistics, chunk and metadata indexes)."""
+    data = _DataSection(stream)
+    data.record(Header(profile="", library=f"labelgen/{__version__} {LIBRARY_IDENTIFIER}"))
+    metadata = info.to_strings() | {"labels_message": proto.MESSAGE_NAME, "labels_proto": proto.PROTO_RESOURCE}
+    at = data.offset
+    metadata_index = MetadataIndex(offset=at, length=data.record(Metadata(METADATA_NAME, metadata)), name=METADATA_NAME)
+    poses = _tf_poses(info.start_pose, steps)
+    tf = [(CHANNEL_IDS[TF], t, _transforms(t, *pose), i) for i, (t, pose) in enumerate(zip(times, poses, strict=True))]
+    placed = [*chunks, _chunk(tf)]
+    chunk_indexes = [data.chunk(c) for c in placed]
+    counts = {c.id: sum(chunk.counts.get(c.id, 0) for chunk in placed) for c in CHANNELS}
+    statistics = Statistics(
+        message_count=sum(counts.values()), schema_count=len(SCHEMAS), channel_count=len(CHANNELS),
+        attachment_count=0, metadata_count=1, chunk_count=len(placed),
+        message_start_time=min(times, default=0), message_end_time=max(times, default=0),
+        channel_message_counts=counts,
+    )  # fmt: skip
+    summary_start = data.end()
+    groups = [
+        (Opcode.SCHEMA, SCHEMAS), (Opcode.CHANNEL, CHANNELS), (Opcode.STATISTICS, [statistics]),
+        (Opcode.CHUNK_INDEX, chunk_indexes), (Opcode.METADATA_INDEX, [metadata_index]),
+    ]  # fmt: skip
+    _write_summary(stream, summary_start, groups)
 
 
-class ShardStream:
-    """A shard's MCAP file written record by record, in pair order: the bytes _write_messages writes, for
-    a driver that gets a shard's records a piece at a time (labelgen.shards.ShardEncoder). info is the
-    whole shard's metadata (written first); each add() chains the record's /tf on from the one before."""
+class _DataSection:
+    """Writes the records of a file's data section from the magic on, keeping the offset and the CRC."""
 
-    def __init__(self, stream: IO[bytes], info: ShardInfo):
-        self._writer = Writer(stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD, enable_data_crcs=True)
-        self._writer.start(profile="", library=f"labelgen/{__version__} {LIBRARY_IDENTIFIER}")
-        metadata = info.to_strings() | {"labels_message": proto.MESSAGE_NAME, "labels_proto": proto.PROTO_RESOURCE}
-        self._writer.add_metadata(METADATA_NAME, metadata)
-        self._channels = _register_channels(self._writer)
-        start = np.eye(4) if info.start_pose is None else np.asarray(info.start_pose, dtype=np.float64)
-        self._T = self._T_gt = np.eye(4) @ start  # chained_poses's first product, bit for bit
-        self._seq = 0
+    def __init__(self, stream: IO[bytes]):
+        self._stream, self.offset, self.crc = stream, 0, 0
+        self._put(MAGIC)
 
-    def add(self, t_ns: int, data: dict[str, bytes], T_prev_cur: np.ndarray | None, gt_T_prev_cur: np.ndarray | None):
-        """One record's messages (topic -> bytes, all but /tf) at t_ns and its steps (4, 4) or None."""
-        self._T = None if self._T is None or T_prev_cur is None else self._T @ T_prev_cur
-        self._T_gt = None if self._T_gt is None or gt_T_prev_cur is None else self._T_gt @ gt_T_prev_cur
-        T, T_gt = (None if P is None else _body(P) for P in (self._T, self._T_gt))
-        for topic, message in (*data.items(), (TF, _transforms(t_ns, T, T_gt))):
-            self._writer.add_message(
-                self._channels[topic], log_time=t_ns, data=message, publish_time=t_ns, sequence=self._seq
-            )
-        self._seq += 1
+    def _put(self, data: bytes) -> None:
+        self._stream.write(data)
+        self.offset += len(data)
+        self.crc = zlib.crc32(data, self.crc)
 
-    def finish(self) -> None:
-        self._writer.finish()
+    def record(self, record) -> int:
+        """Write an mcap.records record; its length."""
+        builder = RecordBuilder()
+        record.write(builder)
+        data = builder.end()
+        self._put(data)
+        return len(data)
+
+    def chunk(self, chunk: EncodedChunk) -> ChunkIndex:
+        """Place an encoded chunk and its message indexes; the summary's index of it."""
+        start = self.offset
+        self._put(chunk.record)
+        indexes = self.offset
+        self._put(chunk.index)
+        return ChunkIndex(
+            message_start_time=chunk.start_ns, message_end_time=chunk.end_ns, chunk_start_offset=start,
+            chunk_length=len(chunk.record), message_index_length=len(chunk.index), compression="zstd",
+            message_index_offsets={channel: indexes + o for channel, o in chunk.index_offsets.items()},
+            compressed_size=chunk.compressed_size, uncompressed_size=chunk.uncompressed_size,
+        )  # fmt: skip
+
+    def end(self) -> int:
+        """Close the data section with its CRC; the offset of the summary that follows."""
+        builder = RecordBuilder()
+        DataEnd(data_section_crc=self.crc).write(builder)
+        self._put(builder.end())
+        return self.offset
+
+
+def _write_summary(stream: IO[bytes], start: int, groups: list[tuple[int, Sequence]]) -> None:
+    """The summary section at file offset start (its groups of records, each listed by a summary offset),
+    the footer with the summary's CRC, and the closing magic."""
+    builder, offsets = RecordBuilder(), []
+    for opcode, records in groups:
+        group_start = builder.count
+        for record in records:
+            record.write(builder)
+        offsets.append(SummaryOffset(opcode, start + group_start, builder.count - group_start))
+    offset_start = start + builder.count
+    for offset in offsets:
+        offset.write(builder)
+    summary = builder.end()
+    footer_fields = struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, start, offset_start)
+    crc = zlib.crc32(footer_fields, zlib.crc32(summary))
+    builder = RecordBuilder()
+    Footer(summary_start=start, summary_offset_start=offset_start, summary_crc=crc).write(builder)
+    stream.write(summary + builder.end() + MAGIC)
+
+
+def _tf_poses(start_pose, steps: list) -> Iterator[tuple[np.ndarray | None, np.ndarray | None]]:
+    """(world -> camera, world -> camera_gt) in body axes after each step ((T_prev_cur, gt_T_prev_cur or
+    None) per record), chained from start_pose (None: the origin), bit for bit as chained_poses; None
+    from the first step that has none."""
+    start = np.eye(4) if start_pose is None else np.asarray(start_pose, dtype=np.float64)
+    T = T_gt = np.eye(4) @ start  # chained_poses's first product, bit for bit
+    for step, gt_step in steps:
+        T = None if T is None or step is None else T @ step
+        T_gt = None if T_gt is None or gt_step is None else T_gt @ gt_step
+        yield (None if T is None else _body(T)), (None if T_gt is None else _body(T_gt))
 
 
 def chained_poses(start_pose, steps: Sequence[np.ndarray | None]) -> list[np.ndarray | None]:
@@ -186,14 +361,6 @@ def world_poses(records: Sequence[PairLabel], start_pose, ground_truth: bool) ->
 def _body(T: np.ndarray) -> np.ndarray:
     """A pose between optical frames -> the same pose between body frames."""
     return BODY_T_OPTICAL @ T @ BODY_T_OPTICAL.T
-
-
-def _register_channels(writer: Writer) -> dict[str, int]:
-    labels = writer.register_schema(name=proto.MESSAGE_NAME, encoding="protobuf", data=proto.schema_bytes())
-    image, tf = register_schema(writer, RawImage), register_schema(writer, FrameTransforms)
-    calibration = register_schema(writer, CameraCalibration)
-    schemas = {LABELS: labels, IMAGE: image, FLOW_PREVIEW: image, CALIBRATION: calibration, TF: tf}
-    return {t: writer.register_channel(topic=t, message_encoding="protobuf", schema_id=s) for t, s in schemas.items()}
 
 
 def _stamp(t_ns: int) -> Timestamp:

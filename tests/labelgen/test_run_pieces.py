@@ -76,9 +76,11 @@ def test_plan_keeps_shards_whole_with_one_worker_and_cuts_them_for_more():
     assert shares == [70, 70]
     # one shard: equal pieces, as many as workers unless that makes them shorter than MIN_PIECE_PAIRS
     assert [(p.first, p.last) for p in pieces.plan_pieces([shard_job(1, 40)], 2)] == [(1, 20), (21, 40)]
+    # cuts on the shard's chunks, so that each piece compresses its own: 21 of 42 pairs is not one
+    assert sorted((p.first, p.last) for p in pieces.plan_pieces([shard_job(1, 42)], 2)) == [(1, 20), (21, 42)]
     assert [p.pairs for p in pieces.plan_pieces([shard_job(1, 30)], 8)] == [10, 10, 10]
     three = [shard_job(1, 30), shard_job(31, 60), shard_job(61, 90)]
-    assert sorted((p.first, p.last) for p in pieces.plan_pieces(three, 2)) == [(1, 30), (31, 45), (46, 60), (61, 90)]
+    assert sorted((p.first, p.last) for p in pieces.plan_pieces(three, 2)) == [(1, 30), (31, 46), (47, 60), (61, 90)]
     # many shards already keep the workers busy: none is cut
     many = [shard_job(1 + 100 * i, 100 * (i + 1)) for i in range(8)]
     assert len(pieces.plan_pieces(many, 2)) == 8
@@ -131,25 +133,18 @@ class ClaimingPool(InlinePool):
         self.workers = workers
 
 
-def test_a_shard_is_encoded_piece_by_piece_while_its_later_pieces_are_labelled(data, tmp_path, monkeypatch, one_pass):
-    """6 pairs in one shard cut into 3 pieces, handed back in order: each piece is framed and compressed
-    as it is accepted, before the next is labelled, and the shard is the one-pass shard."""
+def test_the_driver_places_the_chunks_that_the_workers_compressed(data, tmp_path, monkeypatch, one_pass):
+    """6 pairs in one shard cut into 3 pieces: each piece comes back with its chunks compressed, and the
+    shard the driver writes holds them as they are: the one-pass shard."""
     monkeypatch.setattr(pieces, "MIN_PIECE_PAIRS", 1)
     monkeypatch.setattr(run, "_pool", lambda todo, cfg, workers, ray, run: ClaimingPool(cfg, run.on_pairs, 3))
-    events = []
+    results = []
     labelled = workers.label_piece
-    monkeypatch.setattr(
-        workers, "label_piece", lambda p, *a, **k: events.append(f"label {p.first}") or labelled(p, *a, **k)
-    )
-
-    class Encoder(run.ShardEncoder):
-        def add(self, records, messages):
-            events.append(f"encode {records[0].index_cur}")
-            super().add(records, messages)
-
-    monkeypatch.setattr(run, "ShardEncoder", Encoder)
+    monkeypatch.setattr(workers, "label_piece", lambda p, *a, **k: results.append(labelled(p, *a, **k)) or results[-1])
     label_dataset("synthetic", data, tmp_path, config=load_config(None, SIZE), workers=2)
-    assert events == ["label 1", "encode 1", "label 3", "encode 3", "label 5", "encode 5"]
+    assert [(r.piece.first, r.piece.last, len(r.chunks)) for r in results] == [(1, 2, 1), (3, 4, 1), (5, 6, 1)]
+    shard = (tmp_path / "s_000001-000006.mcap").read_bytes()
+    assert all(chunk.record in shard for r in results for chunk in r.chunks)
     assert output(tmp_path) == one_pass()
 
 
@@ -158,7 +153,7 @@ def test_j2_on_one_shard_uses_both_workers_and_relabels_a_missed_state(
     data, tmp_path, monkeypatch, one_pass, caplog, method
 ):
     monkeypatch.setenv("LABELGEN_START_METHOD", method)
-    monkeypatch.setattr(pieces, "MIN_PIECE_PAIRS", 3)  # two pieces of 3 pairs in worker processes
+    monkeypatch.setattr(pieces, "MIN_PIECE_PAIRS", 2)  # pieces of 4 and 2 pairs (cut on a chunk) in workers
     handed = tmp_path / "tmp"
     handed.mkdir()
     monkeypatch.setattr(tempfile, "tempdir", str(handed))
@@ -171,7 +166,7 @@ def test_j2_on_one_shard_uses_both_workers_and_relabels_a_missed_state(
             progress=RunProgress(on_pairs=counted.append),
         )  # fmt: skip
     assert output(tmp_path) == one_pass(**STUCK)
-    assert f"s_000001-000006.mcap pairs 4-6: {MISSED}" in caplog.text
+    assert f"s_000001-000006.mcap pairs 5-6: {MISSED}" in caplog.text
     assert sum(counted) == 6
     # the worker's pieces came back through files of a folder of the run's own, gone after it
     assert taken and all(Path(p).parent.parent == handed for p in taken) and not any(handed.iterdir())

@@ -26,7 +26,6 @@ from labelgen.errors import ShardFormatError
 from labelgen.shards import (
     SCHEMA_VERSION,
     PairLabel,
-    ShardEncoder,
     ShardInfo,
     codec,
     encode_shard,
@@ -183,36 +182,42 @@ def test_encoded_shard_is_the_written_file_and_checked_alike(tmp_path, fmt):
 
 
 @pytest.mark.parametrize("codec", ["raw", "png"])
-def test_messages_pre_encoded_in_pieces_give_the_same_shard(tmp_path, codec):
-    """Workers encode their pieces' messages; the driver frames them into the bytes of encoding it whole."""
+def test_chunks_compressed_in_pieces_give_the_same_shard(codec):
+    """Workers compress their pieces' chunks; the driver places them, as they are, into the bytes of
+    encoding the shard whole. A piece must open a chunk of its shard."""
     records = make_records()
     info = make_info(records, "mcap")
-    parts = pre_encode(records[:1], info, "mcap", codec) + pre_encode(records[1:], info, "mcap", codec)
-    assert len(parts) == len(records) and "/tf" not in parts[0]
+    parts = pre_encode(records[:2], info, "mcap", codec, 11) + pre_encode(records[2:], info, "mcap", codec, 11)
     whole = encode_shard(records, info, "mcap", codec)
     assert encode_shard(records, info, "mcap", codec, parts) == whole
-    assert encode_shard(records, info, "mcap", codec, parts[::-1]) != whole  # the messages are what is written
-    assert pre_encode(records, make_info(records, "npz"), "npz", codec) is None
+    assert len(parts) == 2 and all(chunk.record in whole for chunk in parts)
+    assert encode_shard(records, info, "mcap", codec, parts[::-1]) != whole  # the chunks are what is written
+    with pytest.raises(ValueError, match="its pair 1 opens none"):
+        pre_encode(records[1:], info, "mcap", codec, 11)
+    assert pre_encode(records, make_info(records, "npz"), "npz", codec, 11) is None
 
 
-@pytest.mark.parametrize("start", [None, se3.exp(np.arange(6) * -0.1).tolist()])
-def test_shard_encoded_piece_by_piece_is_the_shard_encoded_whole(start):
-    """The driver encodes a shard's pieces as they are accepted: the bytes of encoding it whole, the /tf
-    chained on across the pieces (the ground-truth chain ends at the record without it)."""
+def test_mcap_shard_reads_in_time_order_with_every_topic_and_an_indexed_summary(tmp_path):
+    """Chunks of CHUNK_PAIRS pairs and one chunk of /tf after them: a reader of the index (as Foxglove)
+    gets every topic of a pair together in log-time order, and the summary counts them all."""
     records = make_records()
-    info = dataclasses.replace(make_info(records, "mcap"), start_pose=start, start_pose_source=start and "labels")
-    messages = pre_encode(records, info, "mcap", "raw")
-    encoder = ShardEncoder(info)
-    encoder.add(records[:1], messages[:1])
-    encoder.add(records[1:], messages[1:])
-    assert encoder.finish() == encode_shard(records, info, "mcap", "raw", messages)
-    short = ShardEncoder(info)
-    short.add(records[:2], messages[:2])
-    assert short.finish() is None  # not the records info counts: the caller encodes the shard whole
-    broken = ShardEncoder(info)
-    broken.add([*records[:2], dataclasses.replace(records[2], flow=records[2].flow[..., :1])], messages)
-    with pytest.raises(ValueError, match=r"cannot write shard 05 11-13: record 2: flow must be a \(NxNx2\)"):
-        broken.finish()
+    path = write(tmp_path, "mcap", records)
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        found = [(channel.topic, message.log_time) for _, channel, message in reader.iter_messages()]
+    topics = ["/labels", "/camera/image", "/camera/flow_preview", "/camera/calibration", "/tf"]
+    assert sorted(found, key=lambda x: x[1]) == found and len(found) == 5 * len(records)
+    assert {t for t, time in found if time == records[1].t_cur_ns} == set(topics)
+    stats = summary.statistics
+    assert (
+        stats.message_count == 15
+        and stats.chunk_count == 3
+        and stats.channel_message_counts == {i: 3 for i in range(1, 6)}
+    )
+    assert [sorted(c.message_index_offsets) for c in summary.chunk_indexes] == [[1, 2, 3, 4], [1, 2, 3, 4], [5]]
+    assert [c.topic for c in summary.channels.values()] == topics and len(summary.schemas) == 4
+    assert verify_shard(path, expected_records=3) == []
 
 
 @pytest.mark.parametrize("keep", [0.999, 0.5, 0.02])
