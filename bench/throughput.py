@@ -11,8 +11,9 @@ pairs, so each sequence here is one shard), one thread per worker:
   machine: rate ratio Ray / -j 2, as measured and without Ray's start-up (attaching to the cluster and
   the first task's imports on each node, timed on its own: seconds per run that do not grow with the
   pairs, where -j 2's forked workers start at once), target >= 0.90 (Ray overhead under 10 %); left
-  out, saying so, when ray is not installed. This process imports ray and attaches once before the
-  rounds, untimed, so that its one-off first attach weighs on no round.
+  out, saying so, when ray is not installed. The Ray runs come after the local ones, on a cluster
+  started for them (its idle daemons would slow -j 2 alone), in rounds of their own, and this process
+  attaches to it once, untimed, before them.
 
 The runs of a round alternate and the figures are medians over --repeats rounds, so a load that other
 processes put on the machine weighs on the compared runs alike; the CPU seconds of the local runs (this
@@ -113,22 +114,35 @@ def ray_startup(address: str) -> float:
     return seconds
 
 
-def rounds(tmp: Path, repeats: int, ray: str | None) -> dict[str, list[float]]:
-    """Seconds of each run over the rounds; the runs of a round alternate."""
+def rounds(tmp: Path, repeats: int, ray: bool) -> dict[str, list[float]]:
+    """Seconds of each run over the rounds; the runs of a round alternate. With ray, the Ray runs come
+    after the local ones, in rounds of their own on a local 2-node cluster started for them: an idle
+    cluster's daemons take 4 % of a core, which would slow the -j 2 runs (both cores busy) and not the
+    -j 1 ones. (One cluster: a process attaches to the first cluster's token only.)"""
     runs = {"one j1": ("one", 1), "one j2": ("one", 2), "three j1": ("three", 1), "three j2": ("three", 2)}
-    extra = {"one ray": [], "three ray": [], "ray start-up": []} if ray else {}
-    seconds: dict[str, list[float]] = {name: [] for name in runs} | extra
+    seconds: dict[str, list[float]] = {name: [] for name in runs}
     for r in range(repeats):
         for name, (kind, workers) in runs.items():
             wall, cpu = run_seconds(kind, tmp / f"{name}-{r}".replace(" ", "-"), workers)
             seconds[name].append(wall)
             seconds.setdefault(f"{name} cpu", []).append(cpu)
-        if ray:
-            for kind in ("one", "three"):
-                seconds[f"{kind} ray"].append(run_seconds(kind, tmp / f"{kind}-ray-{r}", ray=ray)[0])
-            seconds["ray start-up"].append(ray_startup(ray))
         print(f"  round {r + 1}: " + ", ".join(f"{k} {v[-1]:.1f} s" for k, v in seconds.items()), flush=True)
     print(f"  (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores: other processes compete for them)")
+    if not ray:
+        return seconds
+    from labelgen.ray_workers import LocalCluster
+
+    seconds |= {"one ray": [], "three ray": [], "ray start-up": []}
+    with LocalCluster(2) as cluster:
+        # once, untimed: this process imports ray and attaches for the first time (0.7 s), which would
+        # otherwise weigh on the first Ray run but on none of the start-up timings
+        ray_startup(cluster.address)
+        for r in range(repeats):
+            for kind in ("one", "three"):
+                seconds[f"{kind} ray"].append(run_seconds(kind, tmp / f"{kind}-ray-{r}", ray=cluster.address)[0])
+            seconds["ray start-up"].append(ray_startup(cluster.address))
+            done = ("one ray", "three ray", "ray start-up")
+            print(f"  Ray round {r + 1}: " + ", ".join(f"{k} {seconds[k][-1]:.1f} s" for k in done), flush=True)
     return seconds
 
 
@@ -176,17 +190,10 @@ def main() -> None:
     render(args.pairs, args.three_pairs)
     print(f"labelling at 1226x370, default settings, one thread per worker; medians of {args.repeats} rounds")
     with tempfile.TemporaryDirectory() as tmp:
-        if args.no_ray or importlib.util.find_spec("ray") is None:
+        ray = not args.no_ray and importlib.util.find_spec("ray") is not None
+        if not ray:
             print("  (Ray left out: " + ("--no-ray)" if args.no_ray else "ray is not installed, pip install '.[ray]')"))
-            seconds = rounds(Path(tmp), args.repeats, None)
-        else:
-            from labelgen.ray_workers import LocalCluster
-
-            with LocalCluster(2) as cluster:
-                # once, untimed: this process imports ray and attaches for the first time (0.7 s), which
-                # would otherwise weigh on the first round's Ray run but on none of the start-up timings
-                ray_startup(cluster.address)
-                seconds = rounds(Path(tmp), args.repeats, cluster.address)
+        seconds = rounds(Path(tmp), args.repeats, ray)
         report(seconds, args.pairs, args.three_pairs)
         folders = {("mcap", "raw"): Path(tmp) / "one-j2-0"}  # the defaults
         for fmt, codec in (("mcap", "png"), ("npz", "raw"), ("npz", "png")):
