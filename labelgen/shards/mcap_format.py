@@ -28,8 +28,8 @@ shard's first (the first chunk opening with the schemas and channels), each foll
 indexes, then one chunk of every /tf message, and the summary (schemas, channels, statistics, chunk
 and metadata indexes, summary offsets). A pair's chunk does not depend on the start pose nor on any
 other pair, so the worker that labels a range of a shard compresses its chunks (:func:`encode_chunks`)
-and the process writing the shard only places them; the /tf chunk overlaps the others in log time, as
-MCAP allows, and readers of the index (Foxglove, ``mcap.reader``) merge them. Bytes are
+and the process writing the shard only places them (labelgen.shards.mcap_file); the /tf chunk overlaps
+the others in log time, as MCAP allows, and readers of the index (Foxglove, ``mcap.reader``) merge them. Bytes are
 deterministic: fixed chunks, no wall-clock times anywhere. Only the metadata and /tf depend on the
 start pose: :func:`restart` gives a written shard another one by copying every other message.
 """
@@ -39,7 +39,7 @@ from __future__ import annotations
 import struct
 import zlib
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import IO
 
@@ -49,25 +49,9 @@ from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.timestamp_pb2 import Timestamp
-from mcap.data_stream import RecordBuilder
 from mcap.exceptions import McapError
-from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import (
-    Channel,
-    Chunk,
-    ChunkIndex,
-    DataEnd,
-    Footer,
-    Header,
-    Message,
-    MessageIndex,
-    Metadata,
-    MetadataIndex,
-    Schema,
-    Statistics,
-    SummaryOffset,
-)
+from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader, get_chunk_data_stream
 from mcap.writer import LIBRARY_IDENTIFIER
 from mcap_protobuf.schema import build_file_descriptor_set
@@ -75,6 +59,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 from labelgen import __version__
 from labelgen.errors import ShardFormatError
 from labelgen.shards import proto
+from labelgen.shards.mcap_file import EncodedChunk, encode_chunk, write_file
 from labelgen.shards.preview import chain_poses, flow_to_rgb
 from labelgen.shards.record import PairLabel, ShardInfo
 
@@ -87,7 +72,6 @@ WORLD_FRAME, CAMERA_FRAME, OPTICAL_FRAME, GT_FRAME = "world", "camera", "camera_
 BODY_T_OPTICAL = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
 # What the mcap, zstandard and protobuf libraries raise on a truncated or corrupt file.
 LIBRARY_ERRORS = (McapError, ValueError, KeyError, IndexError, EOFError, struct.error, zstandard.ZstdError)
-MAGIC = b"\x89MCAP0\r\n"
 
 
 def _schema(schema_id: int, message_class) -> Schema:
@@ -108,23 +92,6 @@ CHANNELS = tuple(
     for i, (topic, schema) in enumerate(_TOPIC_SCHEMAS.items(), start=1)
 )
 CHANNEL_IDS = {c.topic: c.id for c in CHANNELS}
-
-
-@dataclass(frozen=True)
-class EncodedChunk:
-    """The messages of up to CHUNK_PAIRS pairs as one compressed MCAP chunk, made where they were labelled
-    so that the process writing the shard only places it: record, the serialized Chunk record; index,
-    its MessageIndex records, index_offsets the offset of each channel's within index; counts: messages
-    per channel id; the log-time span and the sizes that the summary's ChunkIndex lists."""
-
-    record: bytes
-    index: bytes
-    index_offsets: dict[int, int]
-    counts: dict[int, int]
-    start_ns: int
-    end_ns: int
-    compressed_size: int
-    uncompressed_size: int
 
 
 def write(
@@ -174,37 +141,8 @@ def _chunks(messages: list[dict[str, bytes]], times: list[int], offset: int) -> 
     for k in range(0, len(messages), CHUNK_PAIRS):
         group = range(k, min(k + CHUNK_PAIRS, len(messages)))
         found = [(CHANNEL_IDS[topic], times[i], data, offset + i) for i in group for topic, data in messages[i].items()]
-        chunks.append(_chunk(found, opening=offset + k == 0))
+        chunks.append(encode_chunk(found, opening=(*SCHEMAS, *CHANNELS) if offset + k == 0 else ()))
     return chunks
-
-
-def _chunk(messages: list[tuple[int, int, bytes, int]], opening: bool = False) -> EncodedChunk:
-    """One zstd chunk of messages (channel id, log time ns, data, sequence) in this order; opening: the
-    schema and channel records first."""
-    body, indexes = RecordBuilder(), {}
-    if opening:
-        for record in (*SCHEMAS, *CHANNELS):
-            record.write(body)
-    for channel, t_ns, data, sequence in messages:
-        indexes.setdefault(channel, MessageIndex(channel_id=channel, records=[])).records.append((t_ns, body.count))
-        Message(channel_id=channel, log_time=t_ns, data=data, publish_time=t_ns, sequence=sequence).write(body)
-    data = body.end()
-    compressed = zstandard.compress(data)
-    times = [t_ns for _, t_ns, _, _ in messages]
-    start, end = (min(times), max(times)) if times else (0, 0)
-    out = RecordBuilder()
-    chunk = Chunk(
-        compression="zstd", data=compressed, message_start_time=start, message_end_time=end,
-        uncompressed_crc=zlib.crc32(data), uncompressed_size=len(data),
-    )  # fmt: skip
-    chunk.write(out)
-    record = out.end()
-    offsets = {}
-    for channel, index in indexes.items():
-        offsets[channel] = out.count
-        index.write(out)
-    counts = {channel: len(index.records) for channel, index in indexes.items()}
-    return EncodedChunk(record, out.end(), offsets, counts, start, end, len(compressed), len(data))
 
 
 def restart(source: IO[bytes], stream: IO[bytes], start_pose: list, start_pose_source: str) -> list[np.ndarray]:
@@ -236,92 +174,13 @@ def restart(source: IO[bytes], stream: IO[bytes], start_pose: list, start_pose_s
 
 
 def _assemble(stream: IO[bytes], info: ShardInfo, times: list[int], chunks: list[EncodedChunk], steps: list) -> None:
-    """The file of a shard: header and metadata, the pairs' chunks as they are, a chunk of their /tf
-    chained from info.start_pose over steps ((T_prev_cur, gt_T_prev_cur or None) per record, at times),
-    the data section's end and the summary (schemas, channels, statistics, chunk and metadata indexes)."""
-    data = _DataSection(stream)
-    data.record(Header(profile="", library=f"labelgen/{__version__} {LIBRARY_IDENTIFIER}"))
+    """The file of a shard: its metadata, the pairs' chunks as they are, then a chunk of their /tf chained
+    from info.start_pose over steps ((T_prev_cur, gt_T_prev_cur or None) per record, at times)."""
     metadata = info.to_strings() | {"labels_message": proto.MESSAGE_NAME, "labels_proto": proto.PROTO_RESOURCE}
-    at = data.offset
-    metadata_index = MetadataIndex(offset=at, length=data.record(Metadata(METADATA_NAME, metadata)), name=METADATA_NAME)
     poses = _tf_poses(info.start_pose, steps)
     tf = [(CHANNEL_IDS[TF], t, _transforms(t, *pose), i) for i, (t, pose) in enumerate(zip(times, poses, strict=True))]
-    placed = [*chunks, _chunk(tf)]
-    chunk_indexes = [data.chunk(c) for c in placed]
-    counts = {c.id: sum(chunk.counts.get(c.id, 0) for chunk in placed) for c in CHANNELS}
-    statistics = Statistics(
-        message_count=sum(counts.values()), schema_count=len(SCHEMAS), channel_count=len(CHANNELS),
-        attachment_count=0, metadata_count=1, chunk_count=len(placed),
-        message_start_time=min(times, default=0), message_end_time=max(times, default=0),
-        channel_message_counts=counts,
-    )  # fmt: skip
-    summary_start = data.end()
-    groups = [
-        (Opcode.SCHEMA, SCHEMAS), (Opcode.CHANNEL, CHANNELS), (Opcode.STATISTICS, [statistics]),
-        (Opcode.CHUNK_INDEX, chunk_indexes), (Opcode.METADATA_INDEX, [metadata_index]),
-    ]  # fmt: skip
-    _write_summary(stream, summary_start, groups)
-
-
-class _DataSection:
-    """Writes the records of a file's data section from the magic on, keeping the offset and the CRC."""
-
-    def __init__(self, stream: IO[bytes]):
-        self._stream, self.offset, self.crc = stream, 0, 0
-        self._put(MAGIC)
-
-    def _put(self, data: bytes) -> None:
-        self._stream.write(data)
-        self.offset += len(data)
-        self.crc = zlib.crc32(data, self.crc)
-
-    def record(self, record) -> int:
-        """Write an mcap.records record; its length."""
-        builder = RecordBuilder()
-        record.write(builder)
-        data = builder.end()
-        self._put(data)
-        return len(data)
-
-    def chunk(self, chunk: EncodedChunk) -> ChunkIndex:
-        """Place an encoded chunk and its message indexes; the summary's index of it."""
-        start = self.offset
-        self._put(chunk.record)
-        indexes = self.offset
-        self._put(chunk.index)
-        return ChunkIndex(
-            message_start_time=chunk.start_ns, message_end_time=chunk.end_ns, chunk_start_offset=start,
-            chunk_length=len(chunk.record), message_index_length=len(chunk.index), compression="zstd",
-            message_index_offsets={channel: indexes + o for channel, o in chunk.index_offsets.items()},
-            compressed_size=chunk.compressed_size, uncompressed_size=chunk.uncompressed_size,
-        )  # fmt: skip
-
-    def end(self) -> int:
-        """Close the data section with its CRC; the offset of the summary that follows."""
-        builder = RecordBuilder()
-        DataEnd(data_section_crc=self.crc).write(builder)
-        self._put(builder.end())
-        return self.offset
-
-
-def _write_summary(stream: IO[bytes], start: int, groups: list[tuple[int, Sequence]]) -> None:
-    """The summary section at file offset start (its groups of records, each listed by a summary offset),
-    the footer with the summary's CRC, and the closing magic."""
-    builder, offsets = RecordBuilder(), []
-    for opcode, records in groups:
-        group_start = builder.count
-        for record in records:
-            record.write(builder)
-        offsets.append(SummaryOffset(opcode, start + group_start, builder.count - group_start))
-    offset_start = start + builder.count
-    for offset in offsets:
-        offset.write(builder)
-    summary = builder.end()
-    footer_fields = struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, start, offset_start)
-    crc = zlib.crc32(footer_fields, zlib.crc32(summary))
-    builder = RecordBuilder()
-    Footer(summary_start=start, summary_offset_start=offset_start, summary_crc=crc).write(builder)
-    stream.write(summary + builder.end() + MAGIC)
+    library = f"labelgen/{__version__} {LIBRARY_IDENTIFIER}"
+    write_file(stream, library, Metadata(METADATA_NAME, metadata), [*chunks, encode_chunk(tf)], SCHEMAS, CHANNELS)
 
 
 def _tf_poses(start_pose, steps: list) -> Iterator[tuple[np.ndarray | None, np.ndarray | None]]:
