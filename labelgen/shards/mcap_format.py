@@ -177,22 +177,13 @@ def _assemble(stream: IO[bytes], info: ShardInfo, times: list[int], chunks: list
     """The file of a shard: its metadata, the pairs' chunks as they are, then a chunk of their /tf chained
     from info.start_pose over steps ((T_prev_cur, gt_T_prev_cur or None) per record, at times)."""
     metadata = info.to_strings() | {"labels_message": proto.MESSAGE_NAME, "labels_proto": proto.PROTO_RESOURCE}
-    poses = _tf_poses(info.start_pose, steps)
-    tf = [(CHANNEL_IDS[TF], t, _transforms(t, *pose), i) for i, (t, pose) in enumerate(zip(times, poses, strict=True))]
+    labels, truth = (_body_poses(info.start_pose, [step[k] for step in steps]) for k in (0, 1))
+    tf = [
+        (CHANNEL_IDS[TF], t, _transforms(t, T, T_gt), i)
+        for i, (t, T, T_gt) in enumerate(zip(times, labels, truth, strict=True))
+    ]
     library = f"labelgen/{__version__} {LIBRARY_IDENTIFIER}"
     write_file(stream, library, Metadata(METADATA_NAME, metadata), [*chunks, encode_chunk(tf)], SCHEMAS, CHANNELS)
-
-
-def _tf_poses(start_pose, steps: list) -> Iterator[tuple[np.ndarray | None, np.ndarray | None]]:
-    """(world -> camera, world -> camera_gt) in body axes after each step ((T_prev_cur, gt_T_prev_cur or
-    None) per record), chained from start_pose (None: the origin), bit for bit as chained_poses; None
-    from the first step that has none."""
-    start = np.eye(4) if start_pose is None else np.asarray(start_pose, dtype=np.float64)
-    T = T_gt = np.eye(4) @ start  # chained_poses's first product, bit for bit
-    for step, gt_step in steps:
-        T = None if T is None or step is None else T @ step
-        T_gt = None if T_gt is None or gt_step is None else T_gt @ gt_step
-        yield (None if T is None else _body(T)), (None if T_gt is None else _body(T_gt))
 
 
 def chained_poses(start_pose, steps: Sequence[np.ndarray | None]) -> list[np.ndarray | None]:
@@ -213,7 +204,11 @@ def world_poses(records: Sequence[PairLabel], start_pose, ground_truth: bool) ->
     The label (or ground-truth) steps chained from start_pose (:func:`chained_poses`), then both ends
     turned from optical to body axes. A missing ground-truth step ends the ground-truth chain (None after it).
     """
-    steps = [r.gt_T_prev_cur if ground_truth else r.T_prev_cur for r in records]
+    return _body_poses(start_pose, [r.gt_T_prev_cur if ground_truth else r.T_prev_cur for r in records])
+
+
+def _body_poses(start_pose, steps: Sequence[np.ndarray | None]) -> list[np.ndarray | None]:
+    """chained_poses with both ends turned from optical to body axes (None stays None)."""
     return [None if T is None else _body(T) for T in chained_poses(start_pose, steps)]
 
 
