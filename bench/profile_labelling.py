@@ -57,7 +57,10 @@ STAGES = {
         [("pipeline.py", "frame_geometry")],
         [("stages/disparity.py", "compute_disparity")],
     ),
-    "  of which cloud preparation (normals)": ([("stages/registration.py", "prepare_cloud")], []),
+    "  of which the cloud's normals": (
+        [("stages/registration.py", "prepare_cloud"), ("stages/registration.py", "grid_normals")],
+        [],
+    ),
     "guess (tracking + PnP)": ([("stages/guess.py", "make_guess")], []),
     "  of which feature tracking (LK)": ([("stages/guess.py", "track_features")], []),
     "registration (GICP where it runs)": ([("stages/registration.py", "register")], []),

@@ -27,6 +27,7 @@ from labelgen.stages.registration import (
     RegistrationConfig,
     RegistrationResult,
     cloud_pixels,
+    grid_normals,
     prepare_cloud,
     quality_gate,
     register,
@@ -109,11 +110,12 @@ def frame_geometry(frame: StereoFrame, cfg: LabelConfig) -> FrameGeometry:
     with timer("depth"):
         depth = disparity_to_depth(disparity, float(frame.K[0, 0]), frame.baseline)
         in_band = band_mask(depth, cfg.depth_band(frame.dataset))
-        points_in_band, _ = back_project(depth, frame.K, cloud_pixels(in_band, cfg.registration))
-        cloud = prepare_cloud(points_in_band, cfg.registration)
+        points_in_band, pixels = back_project(depth, frame.K, cloud_pixels(in_band, cfg.registration))
         s = cfg.flow.stride
         grid_depth = depth[::s, ::s]
         grid = GridFrame(camera_points(grid_depth, grid_K(frame.K, s)), frame.left, grid_grey(frame.left, cfg.flow))
+        normals = grid_normals(grid.points, in_band[::s, ::s], pixels, depth.shape[1], s, cfg.registration)
+        cloud = prepare_cloud(points_in_band, cfg.registration, normals=normals)
     return FrameGeometry(depth, grid_depth, grid, cloud, timer.seconds)
 
 

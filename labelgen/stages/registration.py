@@ -34,6 +34,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import open3d as o3d
 
@@ -47,6 +48,7 @@ MIN_POINTS = 10  # fewer points after down-sampling: ICP is skipped and the pair
 KERNELS = ("tukey", "huber", "none")
 ICP_MODES = ("fallback", "always")
 SAMPLINGS = ("stride", "voxel")
+NORMALS = ("image", "open3d")
 
 
 @dataclass(frozen=True)
@@ -59,11 +61,20 @@ class RegistrationConfig:
     keeps the image-space density: most points where stereo depth is
     precise); 'voxel' averages the points of each voxel_size (m) voxel, which
     biases ICP on noisy stereo clouds. voxel_size is also kiss-icp's map
-    resolution. normal_radius: m, neighbourhood of normals and covariances, of at
-    most normal_neighbours points; None: 15 where ICP is only PnP's fallback (guess 'pnp',
-    icp 'fallback'), so that the normals mostly score the gate's point-to-plane RMSE (1 %
-    above that of 30 neighbours, at two thirds of the time), and 30 where ICP runs on every
-    pair (GICP takes its covariances from them).
+    resolution. The clouds' normals score the gate's point-to-plane RMSE and give ICP its planes
+    (GICP its covariances). normals: 'image' fits each point's normal to the in-band points of the
+    flow stage's grid (every FlowConfig.stride-th pixel of the depth image) within normal_window
+    grid pixels of it, a (2 normal_window + 1)^2 window (grid_normals: 5 ms a KITTI frame against
+    open3d's 19; the gate's RMSE 5-7 % lower on streets and rooms, 20 % on the highway, and it
+    rejects right and wrong poses as before: README); they only score the gate: where ICP runs on
+    clouds with them, it runs on copies with open3d's. 'open3d' searches the cloud itself with
+    open3d's KD-tree; so do clouds sampled by 'voxel', whose points are no pixels, and arrays given
+    to register(). None (default): 'image' where ICP is only PnP's fallback (guess 'pnp', icp
+    'fallback'), 'open3d' where it runs on every pair (normals_source).
+    normal_radius: m, the 'open3d' neighbourhood, of at most normal_neighbours points; None: 15
+    where ICP is only PnP's fallback (guess 'pnp', icp 'fallback'), so that the normals mostly
+    score the gate's point-to-plane RMSE (1 % above that of 30 neighbours, at two thirds of the
+    time), and 30 where ICP runs on every pair (GICP takes its covariances from them).
     max_correspondence_distance and kernel_scale: m, one ICP stage of up to
     max_iterations iterations per entry, coarse to fine, with the robust
     kernel ('tukey', 'huber' or 'none') at that stage's scale; fitness and
@@ -102,6 +113,8 @@ class RegistrationConfig:
     sampling: str = "stride"
     max_points: int = 10000
     voxel_size: float = 0.2
+    normals: str | None = None
+    normal_window: int = 2
     normal_radius: float = 0.5
     normal_neighbours: int | None = None
     max_correspondence_distance: tuple[float, ...] = (0.2,)
@@ -135,6 +148,7 @@ class RegistrationConfig:
             ("kernel", self.kernel, KERNELS),
             ("sampling", self.sampling, SAMPLINGS),
             ("icp", self.icp, ICP_MODES),
+            ("normals", self.normals or NORMALS[0], NORMALS),
         ):
             if value not in allowed:
                 out.append(f"unknown registration.{name} '{value}'; expected one of: {', '.join(allowed)}")
@@ -144,7 +158,7 @@ class RegistrationConfig:
                 "max_correspondence_distance and kernel_scale need the same number of positive values (m), "
                 f"found {stages} and {scales}"
             )
-        positive = ("max_points", "voxel_size", "normal_radius", "max_iterations", "max_inlier_rmse")
+        positive = ("max_points", "voxel_size", "normal_window", "normal_radius", "max_iterations", "max_inlier_rmse")
         for name in (*positive, "max_translation_jump", "max_rotation_vs_gyro"):
             if not getattr(self, name) > 0:
                 out.append(f"registration.{name} must be positive, found {getattr(self, name)}")
@@ -253,10 +267,20 @@ REGISTRATION: dict[str, Callable[..., np.ndarray]] = {
     "o3d-gicp": o3d_gicp,
     "kiss-icp": kiss_icp,
 }
+NEEDS_NORMALS = ("o3d-point-to-plane", "o3d-gicp")  # the backends that read the clouds' normals
 
 
 def _normal_search(cfg: RegistrationConfig) -> o3d.geometry.KDTreeSearchParamHybrid:
     return o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.normal_radius, max_nn=normal_neighbours(cfg))
+
+
+def normals_source(cfg: RegistrationConfig) -> str:
+    """Where the clouds' normals come from (RegistrationConfig.normals): 'image' or 'open3d'."""
+    if cfg.sampling != "stride":
+        return "open3d"  # voxel averages are no pixels of the depth image
+    if cfg.normals is not None:
+        return cfg.normals
+    return "image" if cfg.guess == "pnp" and cfg.icp == "fallback" else "open3d"
 
 
 def normal_neighbours(cfg: RegistrationConfig) -> int:
@@ -267,15 +291,17 @@ def normal_neighbours(cfg: RegistrationConfig) -> int:
 
 
 def _cloud(points: np.ndarray, cfg: RegistrationConfig, name: str):
-    """(N, 3) points -> down-sampled open3d cloud, non-finite points dropped."""
+    """(N, 3) points -> (down-sampled open3d cloud, non-finite points dropped; the (n,) index of the
+    points it keeps, None when voxels average them)."""
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"{name} must be an (N, 3) point array, found shape {points.shape}")
-    points = points[np.isfinite(points).all(axis=1)]
+    kept = np.flatnonzero(np.isfinite(points).all(axis=1))
     if cfg.sampling == "stride":
-        points = points[:: max(1, math.ceil(len(points) / cfg.max_points))]
-        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(cfg.voxel_size)
+        kept = kept[:: max(1, math.ceil(len(kept) / cfg.max_points))]
+        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[kept])), kept
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[kept]))
+    return cloud.voxel_down_sample(cfg.voxel_size), None
 
 
 def cloud_pixels(mask: np.ndarray, cfg: RegistrationConfig) -> np.ndarray:
@@ -290,16 +316,105 @@ def cloud_pixels(mask: np.ndarray, cfg: RegistrationConfig) -> np.ndarray:
     return kept.reshape(mask.shape)
 
 
-def prepare_cloud(points: np.ndarray, cfg: RegistrationConfig, name: str = "cloud") -> o3d.geometry.PointCloud:
+def prepare_cloud(
+    points: np.ndarray, cfg: RegistrationConfig, name: str = "cloud", normals: np.ndarray | None = None
+) -> o3d.geometry.PointCloud:
     """(N, 3) points -> the down-sampled open3d cloud with normals that register() works on.
 
+    normals: (N, 3) unit normals of the points (grid_normals), kept for the points the sampling keeps;
+    None (or with 'voxel' sampling): open3d estimates them (RegistrationConfig.normal_radius).
     A frame's cloud is the current cloud of one pair and the previous cloud of
     the next: preparing it once saves the down-sampling and the normals.
     """
-    cloud = _cloud(points, cfg, name)
-    if len(cloud.points) >= MIN_POINTS:
+    cloud, kept = _cloud(points, cfg, name)
+    if len(cloud.points) < MIN_POINTS:
+        return cloud
+    if normals is not None and kept is not None:
+        cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64)[kept])
+    else:
         cloud.estimate_normals(_normal_search(cfg))
     return cloud
+
+
+def grid_normals(
+    points: np.ndarray, valid: np.ndarray, pixels: np.ndarray, width: int, stride: int, cfg: RegistrationConfig
+) -> np.ndarray | None:
+    """Unit normals (n, 3) of the cloud's points from the depth image (RegistrationConfig.normals
+    'image'), None where open3d is to estimate them ('open3d', or 'voxel' sampling).
+
+    points: (h, w, 3) m, the flow stage's grid (every stride-th pixel, NaN invalid); valid: (h, w) bool,
+    the grid pixels inside the depth band (the cloud's own points); pixels: (n,) flat indices of the
+    cloud's pixels in the input image of the given width. Each normal is fitted to the valid grid points
+    in the (2 normal_window + 1)^2 window around the grid pixel nearest its own.
+    """
+    if normals_source(cfg) != "image":
+        return None
+    v, u = np.divmod(np.asarray(pixels, np.int64), width)
+    h, w = valid.shape
+    rows, cols = np.minimum((v + stride // 2) // stride, h - 1), np.minimum((u + stride // 2) // stride, w - 1)
+    return window_normals(points, valid, rows, cols, cfg.normal_window)
+
+
+def window_normals(points: np.ndarray, valid: np.ndarray, rows: np.ndarray, cols: np.ndarray, radius: int):
+    """(n, 3) unit normals at the pixels (rows, cols) of a (h, w, 3) point image: the direction of least
+    variance of its valid points (valid: (h, w) bool) in the (2 radius + 1)^2 window around each pixel,
+    from box sums of the points and their products (float64: the covariance is a small difference of
+    large sums); (0, 0, 1), the camera's axis, where the window holds fewer than 3 valid points."""
+    size = (2 * radius + 1, 2 * radius + 1)
+
+    def window_sum(image: np.ndarray) -> np.ndarray:
+        return cv2.boxFilter(image, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT)[rows, cols]
+
+    mask = valid & np.isfinite(points[..., 2])
+    x, y, z = (np.where(mask, points[..., k], 0.0).astype(np.float64) for k in range(3))
+    n = window_sum(mask.astype(np.float64))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mx, my, mz = window_sum(x) / n, window_sum(y) / n, window_sum(z) / n
+        cov = (
+            window_sum(x * x) / n - mx * mx,
+            window_sum(x * y) / n - mx * my,
+            window_sum(x * z) / n - mx * mz,
+            window_sum(y * y) / n - my * my,
+            window_sum(y * z) / n - my * mz,
+            window_sum(z * z) / n - mz * mz,
+        )
+    normals = smallest_eigenvectors(*cov)
+    normals[~(n >= 3)] = (0.0, 0.0, 1.0)
+    return normals
+
+
+def smallest_eigenvectors(a, b, c, d, e, f) -> np.ndarray:
+    """(n, 3) unit eigenvectors of the smallest eigenvalue of the symmetric matrices [[a b c] [b d e]
+    [c e f]] ((n,) arrays each), in closed form: the eigenvalue by the trigonometric formula for 3x3
+    symmetric matrices, the vector as the largest cross product of two rows of the matrix less that
+    eigenvalue (numpy's batched eigh takes 14 ms for 10^4 matrices, this 2). (0, 0, 1) where the
+    rows are parallel (a degenerate or non-finite matrix)."""
+    q = (a + d + f) / 3
+    p = np.sqrt(((a - q) ** 2 + (d - q) ** 2 + (f - q) ** 2 + 2 * (b * b + c * c + e * e)) / 6)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        A, D, F, B, C, E = (a - q) / p, (d - q) / p, (f - q) / p, b / p, c / p, e / p
+        half_det = (A * (D * F - E * E) - B * (B * F - E * C) + C * (B * E - D * C)) / 2
+        smallest = q + 2 * p * np.cos(np.arccos(np.clip(half_det, -1, 1)) / 3 + 2 * np.pi / 3)
+    smallest = np.where(p > 0, smallest, q)
+    a, d, f = a - smallest, d - smallest, f - smallest
+    best = nx = ny = nz = None
+    for x, y, z in (  # rows (a b c), (b d e), (c e f): the cross product of each two
+        (b * e - c * d, c * b - a * e, a * d - b * b),
+        (b * f - c * e, c * c - a * f, a * e - b * c),
+        (d * f - e * e, e * c - b * f, b * e - d * c),
+    ):
+        size = x * x + y * y + z * z
+        if best is None:
+            best, nx, ny, nz = size, x, y, z
+            continue
+        larger = size > best
+        best = np.where(larger, size, best)
+        nx, ny, nz = np.where(larger, x, nx), np.where(larger, y, ny), np.where(larger, z, nz)
+    norm = np.sqrt(best)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        normals = np.stack([nx / norm, ny / norm, nz / norm], axis=-1)
+    normals[~(norm > 0)] = (0.0, 0.0, 1.0)
+    return normals
 
 
 def register(
@@ -326,11 +441,24 @@ def register(
     source = cur if isinstance(cur, o3d.geometry.PointCloud) else prepare_cloud(cur, cfg, "cur")
     if min(len(target.points), len(source.points)) < MIN_POINTS:
         return RegistrationResult(init, 0.0, 0.0, 0, None, time.perf_counter() - start, cfg.backend)
-    T = backend(source, target, init, cfg) if refine else init
+    if refine and cfg.backend in NEEDS_NORMALS and normals_source(cfg) == "image":
+        T = backend(_with_kd_tree_normals(source, cfg), _with_kd_tree_normals(target, cfg), init, cfg)
+    elif refine:
+        T = backend(source, target, init, cfg)
+    else:
+        T = init
     fitness, squares = plane_residuals(source, target, T, cfg.max_correspondence_distance[-1])
     name = cfg.backend if refine else "none"
     rmse = best_share_rms(squares, cfg.rmse_share)
     return RegistrationResult(T, fitness, rmse, len(squares), None, time.perf_counter() - start, name)
+
+
+def _with_kd_tree_normals(cloud: o3d.geometry.PointCloud, cfg: RegistrationConfig) -> o3d.geometry.PointCloud:
+    """A copy of the cloud's points with open3d's normals, for ICP on clouds whose own normals came from
+    the depth image (which only score the gate): ICP runs as it did on the code before them."""
+    copy = o3d.geometry.PointCloud(cloud.points)
+    copy.estimate_normals(_normal_search(cfg))
+    return copy
 
 
 def plane_residuals(source, target, T: np.ndarray, distance: float) -> tuple[float, np.ndarray]:

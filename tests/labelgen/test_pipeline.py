@@ -76,6 +76,21 @@ def test_icp_runs_only_where_pnp_has_no_solution_unless_asked(street, labels):
     assert res.registration.backend == "o3d-gicp" and res.valid_pair
 
 
+def test_image_normals_score_the_gate_as_open3d_normals_do(street, labels):
+    # the default fits the normals to the depth image's windows; 'open3d' searches the cloud (the code before)
+    cfg = LabelConfig()
+    by_kd_tree = replace(cfg, registration=replace(cfg.registration, normals="open3d"))
+    prev, cur, res = labels[1]
+    image = [np.asarray(frame_geometry(f, cfg).cloud.normals) for f in (prev, cur)]
+    kd_tree = [np.asarray(frame_geometry(f, by_kd_tree).cloud.normals) for f in (prev, cur)]
+    for a, b in zip(image, kd_tree, strict=True):
+        assert a.shape == b.shape and np.median(np.abs(np.einsum("ij,ij->i", a, b))) > 0.9
+    other = label_pair(prev, cur, frame_geometry(prev, by_kd_tree), frame_geometry(cur, by_kd_tree), None, by_kd_tree)
+    assert np.array_equal(other.T_prev_cur, res.T_prev_cur) and other.valid_pair == res.valid_pair
+    # the windows of the depth image fit the surface better: a lower RMSE (0.74 of it here), never a higher
+    assert 0.6 < res.registration.inlier_rmse / other.registration.inlier_rmse < 1.05
+
+
 @pytest.fixture(scope="module")
 def highway(tmp_path_factory):
     root = tmp_path_factory.mktemp("pipeline")

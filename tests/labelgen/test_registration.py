@@ -31,10 +31,14 @@ from labelgen.stages.guess import (
 from labelgen.stages.registration import (
     REGISTRATION,
     RegistrationConfig,
+    grid_normals,
     normal_neighbours,
+    normals_source,
     prepare_cloud,
     quality_gate,
     register,
+    smallest_eigenvectors,
+    window_normals,
 )
 
 # 1 m forward and 2 deg yaw (about the camera's y axis, which points down).
@@ -321,9 +325,92 @@ def test_normals_take_30_neighbours_only_where_icp_runs_on_every_pair():
         assert np.abs(np.asarray(cloud.normals)[:, 2]).min() > 0.99  # a plane's normals either way
 
 
+def test_closed_form_smallest_eigenvectors_agree_with_eigh():
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(500, 3, 3))
+    C = np.concatenate([A @ A.transpose(0, 2, 1), [np.diag([1.0, 2.0, 3.0]), np.diag([4.0, 4.0, 1e-9])]])
+    C[-3] = np.diag([2.0, 1.0, 1.0]) * 1e-4 + 0.5 * np.outer([1, 2, 2], [1, 2, 2])  # two equal eigenvalues
+    normals = smallest_eigenvectors(*(C[:, i, j] for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))))
+    expected = np.linalg.eigh(C)[1][:, :, 0]
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1.0)
+    cosine = np.abs(np.einsum("ij,ij->i", normals, expected))
+    assert cosine[:-3].min() > 1 - 1e-9 and cosine[-2:].min() > 1 - 1e-9
+    # where the two smallest eigenvalues are equal, any unit vector of their plane is right
+    assert abs(normals[-3] @ [1, 2, 2]) < 1e-6
+    degenerate = smallest_eigenvectors(*(np.zeros(2) if k else np.array([0.0, np.nan]) for k in range(6)))
+    assert degenerate.tolist() == [[0.0, 0.0, 1.0]] * 2
+
+
+def test_window_normals_fit_the_plane_of_a_depth_image_and_need_three_points():
+    h, w = 40, 60
+    v, u = np.mgrid[0:h, 0:w].astype(float)
+    normal = np.array([0.0, -0.6, -0.8])  # a floor tilted towards the camera: n . X = -4
+    rays = np.stack([(u - 30) / 50, (v - 20) / 50, np.ones_like(u)], axis=-1)
+    points = rays * (-4.0 / (rays @ normal))[..., None] + np.random.default_rng(0).normal(0, 1e-4, (h, w, 3))
+    valid = np.ones((h, w), bool)
+    valid[:, 30:] = False  # the right half is not in the band: its points take no part
+    points[:, 30:] = 100.0
+    valid[0:3, 0:3] = False
+    valid[0, 0] = valid[1, 1] = True  # two valid points around pixel (0, 0) within radius 1
+    rows, cols = np.array([20, 5, 39, 0]), np.array([10, 29, 0, 0])
+    normals = window_normals(points, valid, rows, cols, radius=2)
+    assert np.abs(normals[:3] @ normal).min() > 0.999
+    assert window_normals(points, valid, rows, cols, radius=1)[3].tolist() == [0.0, 0.0, 1.0]
+    nan = points.copy()
+    nan[15:25, 5:15] = np.nan  # no depth there: skipped like points outside the band
+    assert abs(window_normals(nan, valid, np.array([20]), np.array([16]), radius=2)[0] @ normal) > 0.999
+
+
+def test_grid_normals_sit_on_the_clouds_points_and_open3d_makes_them_otherwise():
+    h, w, stride = 60, 80, 2
+    v, u = np.mgrid[0:h, 0:w].astype(float)
+    wall = np.array([0.6, 0.0, -0.8])  # a wall turning away to the right: wall . X = -4
+    rays = np.stack([(u - 40) / 50, (v - 30) / 50, np.ones_like(u)], axis=-1)
+    image = rays * (-4.0 / (rays @ wall))[..., None]
+    grid, valid = image[::stride, ::stride], np.ones((h // stride, w // stride), bool)
+    pixels = np.flatnonzero(np.ones((h, w), bool))[::7]
+    cfg = RegistrationConfig(max_points=10**6)
+    normals = grid_normals(grid, valid, pixels, w, stride, cfg)
+    assert normals.shape == (len(pixels), 3) and np.abs(normals @ wall).min() > 0.999
+    for other in (replace(cfg, normals="open3d"), replace(cfg, sampling="voxel"), replace(cfg, icp="always")):
+        assert grid_normals(grid, valid, pixels, w, stride, other) is None
+    points = image.reshape(-1, 3)[pixels]
+    points[3] = np.nan  # dropped by the cloud: the normals must stay with their points
+    marked = np.tile([0.0, 0.0, 1.0], (len(pixels), 1))
+    marked[5] = [1.0, 0.0, 0.0]  # kept: the finite points are 0, 1, 2, 4, 5, ..., every second of them kept
+    cloud = prepare_cloud(points, replace(cfg, max_points=len(pixels) // 2), normals=marked)
+    kept = np.asarray(cloud.points)
+    assert np.array_equal(kept, points[np.isfinite(points[:, 0])][::2])
+    at = np.flatnonzero((kept == points[5]).all(axis=1))
+    assert len(at) == 1 and np.asarray(cloud.normals)[at[0]].tolist() == [1.0, 0.0, 0.0]
+    assert np.asarray(cloud.normals)[:, 2].sum() == len(kept) - 1
+
+
+def test_image_normals_only_where_icp_is_the_fallback_and_icp_itself_gets_open3d_normals():
+    assert normals_source(RegistrationConfig()) == "image"
+    assert (
+        normals_source(RegistrationConfig(icp="always")) == normals_source(RegistrationConfig(guess="gyro")) == "open3d"
+    )
+    assert normals_source(RegistrationConfig(icp="always", normals="image")) == "image"
+    assert normals_source(RegistrationConfig(normals="image", sampling="voxel")) == "open3d"
+    prev, cur = cloud_pair()
+    cfg = COARSE  # ICP only as PnP's fallback: the clouds' own normals are the image's
+    wrong = np.tile([1.0, 0.0, 0.0], (len(prev), 1))  # stand-ins for normals from an image: ICP must not see them
+    with_image = [prepare_cloud(p, cfg, normals=np.tile([1.0, 0.0, 0.0], (len(p), 1))) for p in (prev, cur)]
+    plain = [prepare_cloud(p, cfg) for p in (prev, cur)]
+    assert np.array_equal(np.asarray(with_image[0].normals)[:3], wrong[:3])
+    for backend in ("o3d-gicp", "o3d-point-to-plane"):  # open3d's threads sum in any order: the last bits vary
+        b = replace(cfg, backend=backend)
+        T, T_plain = (register(*clouds, T_GUESS, b).T_prev_cur for clouds in (with_image, plain))
+        assert np.allclose(T, T_plain, rtol=0, atol=1e-9) and pose_error(T, T_TRUE)[0] < 0.02
+    assert np.array_equal(np.asarray(with_image[0].normals)[:3], wrong[:3])  # the frame's cloud is left as it was
+
+
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
+        ({"normals": "pca"}, "unknown registration.normals 'pca'; expected one of: image, open3d"),
+        ({"normal_window": 0}, "normal_window must be positive"),
         ({"min_scale_inliers": -1}, "min_scale_inliers"),
         ({"guided_below": -1}, "guided_below"),
         ({"backend": "icp"}, "o3d-point-to-plane, o3d-gicp, kiss-icp"),
