@@ -366,7 +366,7 @@ def window_normals(points: np.ndarray, valid: np.ndarray, rows: np.ndarray, cols
         return cv2.boxFilter(image, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT)[rows, cols]
 
     mask = valid & np.isfinite(points[..., 2])
-    x, y, z = (np.where(mask, points[..., k], 0.0).astype(np.float64) for k in range(3))
+    x, y, z = (np.where(mask, points[..., k], 0.0).astype(np.float64, copy=False) for k in range(3))
     n = window_sum(mask.astype(np.float64))
     with np.errstate(divide="ignore", invalid="ignore"):
         mx, my, mz = window_sum(x) / n, window_sum(y) / n, window_sum(z) / n
@@ -430,7 +430,8 @@ def register(
     non-finite points dropped, normals); prepared clouds are used as they
     are. With fewer than MIN_POINTS points, ICP is skipped: the result is the
     guess with no inliers, which the gate flags. refine False keeps the guess
-    (backend 'none'), scored on the clouds like an ICP result.
+    (backend 'none'), scored on the clouds like an ICP result. Prepared clouds whose normals came
+    from the depth image (normals_source 'image') are registered on copies with open3d's normals.
     """
     backend = _lookup(REGISTRATION, cfg.backend, "registration backend")
     init = np.asarray(init_T_prev_cur, dtype=np.float64)
@@ -441,10 +442,14 @@ def register(
     source = cur if isinstance(cur, o3d.geometry.PointCloud) else prepare_cloud(cur, cfg, "cur")
     if min(len(target.points), len(source.points)) < MIN_POINTS:
         return RegistrationResult(init, 0.0, 0.0, 0, None, time.perf_counter() - start, cfg.backend)
-    if refine and cfg.backend in NEEDS_NORMALS and normals_source(cfg) == "image":
-        T = backend(_with_kd_tree_normals(source, cfg), _with_kd_tree_normals(target, cfg), init, cfg)
-    elif refine:
-        T = backend(source, target, init, cfg)
+    if refine:
+        # clouds prepared with the depth image's normals (they only score the gate): ICP on copies with open3d's
+        copies = cfg.backend in NEEDS_NORMALS and normals_source(cfg) == "image"
+        icp_source, icp_target = (
+            _with_kd_tree_normals(c, cfg) if copies and isinstance(given, o3d.geometry.PointCloud) else c
+            for c, given in ((source, cur), (target, prev))
+        )
+        T = backend(icp_source, icp_target, init, cfg)
     else:
         T = init
     fitness, squares = plane_residuals(source, target, T, cfg.max_correspondence_distance[-1])
