@@ -148,7 +148,7 @@ class RegistrationConfig:
             ("kernel", self.kernel, KERNELS),
             ("sampling", self.sampling, SAMPLINGS),
             ("icp", self.icp, ICP_MODES),
-            ("normals", self.normals or NORMALS[0], NORMALS),
+            ("normals", self.normals or NORMALS[0], NORMALS),  # None: normals_source chooses
         ):
             if value not in allowed:
                 out.append(f"unknown registration.{name} '{value}'; expected one of: {', '.join(allowed)}")
@@ -280,14 +280,19 @@ def normals_source(cfg: RegistrationConfig) -> str:
         return "open3d"  # voxel averages are no pixels of the depth image
     if cfg.normals is not None:
         return cfg.normals
-    return "image" if cfg.guess == "pnp" and cfg.icp == "fallback" else "open3d"
+    return "image" if icp_is_fallback(cfg) else "open3d"
 
 
 def normal_neighbours(cfg: RegistrationConfig) -> int:
     """At most how many neighbours a normal is fitted to (RegistrationConfig.normal_neighbours)."""
     if cfg.normal_neighbours is not None:
         return cfg.normal_neighbours
-    return 15 if cfg.guess == "pnp" and cfg.icp == "fallback" else 30
+    return 15 if icp_is_fallback(cfg) else 30
+
+
+def icp_is_fallback(cfg: RegistrationConfig) -> bool:
+    """Whether ICP runs only where PnP has no solution (guess 'pnp', icp 'fallback'), not on every pair."""
+    return cfg.guess == "pnp" and cfg.icp == "fallback"
 
 
 def _cloud(points: np.ndarray, cfg: RegistrationConfig, name: str):
@@ -442,16 +447,14 @@ def register(
     source = cur if isinstance(cur, o3d.geometry.PointCloud) else prepare_cloud(cur, cfg, "cur")
     if min(len(target.points), len(source.points)) < MIN_POINTS:
         return RegistrationResult(init, 0.0, 0.0, 0, None, time.perf_counter() - start, cfg.backend)
+    T = init
     if refine:
-        # clouds prepared with the depth image's normals (they only score the gate): ICP on copies with open3d's
+        # clouds given prepared carry the depth image's normals (they only score the gate): ICP on copies
+        # with open3d's; the clouds prepared here have open3d's already
         copies = cfg.backend in NEEDS_NORMALS and normals_source(cfg) == "image"
-        icp_source, icp_target = (
-            _with_kd_tree_normals(c, cfg) if copies and isinstance(given, o3d.geometry.PointCloud) else c
-            for c, given in ((source, cur), (target, prev))
-        )
+        icp_source = _with_kd_tree_normals(source, cfg) if copies and source is cur else source
+        icp_target = _with_kd_tree_normals(target, cfg) if copies and target is prev else target
         T = backend(icp_source, icp_target, init, cfg)
-    else:
-        T = init
     fitness, squares = plane_residuals(source, target, T, cfg.max_correspondence_distance[-1])
     name = cfg.backend if refine else "none"
     rmse = best_share_rms(squares, cfg.rmse_share)
