@@ -60,8 +60,14 @@ def resample_imu(imu: ImuSamples, count: int) -> tuple[np.ndarray, np.ndarray, n
     return t, gyro, accel
 
 
-def to_record(prev: StereoFrame, cur: StereoFrame, res: PairResult, cfg: RunConfig) -> PairLabel:
+def to_record(
+    prev: StereoFrame, cur: StereoFrame, res: PairResult, cfg: RunConfig, image_prev: np.ndarray | None = None
+) -> PairLabel:
+    """The shard record of the pair (prev, cur). image_prev: prev's left image at the training resolution
+    when the caller has it already (the pair before's image_cur), else resized here."""
     size = (cfg.labels.flow.width, cfg.labels.flow.height)
+    if image_prev is None:
+        image_prev = cv2.resize(prev.left, size, interpolation=cv2.INTER_AREA)
     imu = (None, None, None) if cur.imu is None else resample_imu(cur.imu, cfg.imu_samples)
     gt = None
     if prev.T_world_cam is not None and cur.T_world_cam is not None:
@@ -83,7 +89,7 @@ def to_record(prev: StereoFrame, cur: StereoFrame, res: PairResult, cfg: RunConf
         flow=res.flow.astype(np.float16),
         valid=res.valid,
         dynamic=res.dynamic,
-        image_prev=cv2.resize(prev.left, size, interpolation=cv2.INTER_AREA),
+        image_prev=image_prev,
         image_cur=cv2.resize(cur.left, size, interpolation=cv2.INTER_AREA),
         imu_t_ns=imu[0],
         imu_gyro=imu[1],
@@ -253,7 +259,8 @@ def label_piece(piece: PieceJob, cfg: RunConfig, tick=None) -> PieceResult:
         if cur.index < piece.first:  # a warm-up pair
             continue
         began = time.perf_counter()
-        record = to_record(prev, cur, res, cfg)
+        last = records[-1] if records else None
+        record = to_record(prev, cur, res, cfg, last.image_cur if last and last.index_cur == prev.index else None)
         records.append(record)
         truth.append(_against_truth(reader, record, res))
         seconds.append(pair_seconds(res, time.perf_counter() - began))

@@ -8,6 +8,8 @@ is the pose of the camera in the world. Quaternions are scalar-last
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
@@ -56,6 +58,15 @@ def linear(M: np.ndarray, x: np.ndarray) -> np.ndarray:
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply (4, 4) T to points (..., 3)."""
     return linear(T[:3, :3], points) + T[:3, 3]
+
+
+@functools.lru_cache(maxsize=4)
+def pixel_grid(h: int, w: int) -> np.ndarray:
+    """(h, w, 2) float32 [u, v] of every pixel of an h x w image, read-only (made once per size)."""
+    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    grid = np.stack([u, v], axis=-1)
+    grid.flags.writeable = False
+    return grid
 
 
 def is_rigid(T: np.ndarray, tol: float = 1e-6) -> bool:

@@ -7,12 +7,13 @@ camera (the Stereo-se3 of the pair). Pixel centres are integer coordinates.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from labelgen.core.geometry import inv_T, linear, transform_points
+from labelgen.core.geometry import inv_T, linear, pixel_grid, transform_points
 from labelgen.stages import movers
 from labelgen.stages.depth import pixel_rays
 
@@ -183,7 +184,8 @@ def rigid_consistency(
     cfg: FlowConfig,
     only: np.ndarray | None = None,
 ) -> Consistency:
-    """Compare frame a's points (h, w, 3), moved by T_b_a (4, 4) into frame b, with b's points.
+    """Compare frame a's points (h, w, 3), moved by T_b_a (4, 4) into frame b, with b's points (h, w, 3;
+    float32 ones, GridFrame.points32, are used as they are).
 
     b's surface is sampled bilinearly at the sub-pixel projection (nearest pixel where the
     four neighbours are not all measured). The 3D difference is split along and across the
@@ -194,15 +196,18 @@ def rigid_consistency(
     f = float(K[0, 0])
     flat_a = points_a.reshape(-1, 3)
     chosen = flat_a if only is None else flat_a[only]
-    moved = transform_points(T_b_a, chosen).astype(np.float32)  # (N, 3) in camera b, NaN where a has none
+    # (N, 3) in camera b, NaN where a has none: one cv2.transform of [R | t] in float64 (transform_points
+    # adds t in numpy: 1.6 against 0.3 ms on 10^5 points; it differs in the last bit of float64 only)
+    moved = cv2.transform(chosen.reshape(-1, 1, 3), np.ascontiguousarray(T_b_a[:3], np.float64))
+    moved = moved.reshape(-1, 3).astype(np.float32)
     z = moved[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = linear(K.astype(np.float32), moved)[:, :2] / z[:, None]
         front = z > 1e-3
         seen = front & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
     flow = _rigid_flow(uv, front, h, w, only)
-    uv[~seen] = -1.0  # sampled as nothing (the border), marked unseen below
-    sample, nearest = _sample_points(points_b.astype(np.float32), uv)
+    uv[np.flatnonzero(~seen)] = -1.0  # sampled as nothing (the border), marked unseen below
+    sample, nearest = _sample_points(points_b.astype(np.float32, copy=False), uv)
     with np.errstate(divide="ignore", invalid="ignore"):
         (mx, my, mz), (dx, dy, dz) = moved.T, (sample - moved).T  # components: sums over axis 1 are slow
         along = (dx * mx + dy * my + dz * mz) / np.sqrt(mx * mx + my * my + mz * mz)
@@ -229,18 +234,15 @@ def rigid_consistency(
 def _rigid_flow(uv: np.ndarray, front: np.ndarray, h: int, w: int, only: np.ndarray | None) -> np.ndarray:
     """(h, w, 2) float32 flow uv - pixel of the evaluated pixels (all, or the flat indices only) whose
     moved point is in front of the camera (front), NaN elsewhere. uv: (N, 2) float32 projections."""
-    flow = np.full((h * w, 2), np.nan, np.float32)
     if only is None:
-        flow[:] = uv
-        grid = flow.reshape(h, w, 2)
-        grid[..., 0] -= np.arange(w, dtype=np.float32)
-        grid[..., 1] -= np.arange(h, dtype=np.float32)[:, None]
-        flow[~front] = np.nan
-    else:
-        index = np.asarray(only, np.int64)
-        v, u = np.divmod(index, w)
-        flow[index] = uv - np.stack([u, v], axis=1).astype(np.float32)
-        flow[index[~front]] = np.nan
+        flow = uv - pixel_grid(h, w).reshape(-1, 2)
+        flow[np.flatnonzero(~front)] = np.nan  # (indices: a boolean mask over rows of 2 costs twice as much)
+        return flow.reshape(h, w, 2)
+    flow = np.full((h * w, 2), np.nan, np.float32)
+    index = np.asarray(only, np.int64)
+    v, u = np.divmod(index, w)
+    flow[index] = uv - np.stack([u, v], axis=1).astype(np.float32)
+    flow[index[~front]] = np.nan
     return flow.reshape(h, w, 2)
 
 
@@ -376,6 +378,12 @@ class GridFrame:
     image: np.ndarray
     grey: np.ndarray | None = None
 
+    @functools.cached_property
+    def points32(self) -> np.ndarray:
+        """The points in float32, as frame b of rigid_consistency samples them (made once: a frame is
+        frame b of up to four consistency checks)."""
+        return self.points.astype(np.float32)
+
 
 def grid_grey(image: np.ndarray, cfg: FlowConfig) -> np.ndarray | None:
     """(h, w) float32: the image on the flow grid as the photometric check compares it (None when the
@@ -429,10 +437,11 @@ def moving_mask(
     if cfg.photo_min_zncc > -1 and cfg.photo_depth_share <= 1:
         same_depth = movers.SameDepthWindows(image_a, depth_a, cfg.photo_window, cfg.group_depth_step)
     photo_args = (cfg.photo_min_zncc, cfg.photo_depth_share, cfg.photo_min_var)
+    stats_a = movers.window_stats(image_a, cfg.photo_window) if cfg.photo_min_zncc > -1 else None
     for k, (b, T_b_a) in enumerate(others):
-        forward = forwards[k] if forwards else rigid_consistency(a.points, T_b_a, b.points, K, baseline, cfg)
+        forward = forwards[k] if forwards else rigid_consistency(a.points, T_b_a, b.points32, K, baseline, cfg)
         T_a_b = inv_T(T_b_a)
-        backward = rigid_consistency(b.points, T_a_b, a.points, K, baseline, cfg, only=occluder_pixels(forward))
+        backward = rigid_consistency(b.points, T_a_b, a.points32, K, baseline, cfg, only=occluder_pixels(forward))
         geo = dynamic_mask(forward, backward, cfg)
         hid = hidden_by_mover(forward, backward, cfg) if cfg.confirm_hidden else np.zeros(shape, bool)
         hidden |= hid
@@ -444,7 +453,7 @@ def moving_mask(
         if cfg.photo_min_zncc > -1:
             image_b = _grey_of(b, cfg)
             warped = movers.warp(image_b, forward.flow)
-            zncc, var = movers.window_zncc(image_a, warped, cfg.photo_window)
+            zncc, var = movers.window_zncc(image_a, warped, cfg.photo_window, stats_a)
             raw = movers.photometric_mask(zncc, var, cfg.photo_min_zncc, cfg.photo_min_var, 0)
             # a static pixel beside a mover: judged by its window's part at its own depth
             flagged = raw if same_depth is None else (raw & geo) | same_depth.clear(raw & ~geo, warped, *photo_args)
@@ -498,7 +507,7 @@ def flow_labels(
         others.append(before)
     # eqs. 6-7 for the static scene: each point moved rigidly into frame t and projected, which the
     # consistency check against frame t computes anyway
-    forwards = [rigid_consistency(prev.points, T_b_a, b.points, K, baseline, cfg) for b, T_b_a in others]
+    forwards = [rigid_consistency(prev.points, T_b_a, b.points32, K, baseline, cfg) for b, T_b_a in others]
     dynamic = moving_mask(prev, others, depth_prev, K, baseline, cfg, forwards)
     flow = forwards[0].flow * np.float32(stride)  # in input pixels
     in_front = np.isfinite(flow[..., 0])

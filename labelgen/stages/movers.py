@@ -13,6 +13,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from labelgen.core.geometry import pixel_grid
+
 
 def grid_image(image: np.ndarray, stride: int, blur_px: float) -> np.ndarray:
     """(h, w) float32 grey image on the grid of every stride-th pixel, blurred first by a Gaussian of
@@ -36,26 +38,35 @@ def warp_zncc(image_a: np.ndarray, image_b: np.ndarray, flow: np.ndarray, window
 def warp(image_b: np.ndarray, flow: np.ndarray) -> np.ndarray:
     """(h, w) float32: image_b (h, w) float32 sampled at pixel + flow (h, w, 2) grid px (bilinear), NaN
     where the sample leaves b or the flow is undefined (NaN)."""
-    h, w = image_b.shape
-    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    maps = [np.nan_to_num(flow[..., k], nan=-1e6).astype(np.float32) + g for k, g in enumerate((gx, gy))]
+    grid = pixel_grid(*image_b.shape)
+    maps = [np.nan_to_num(flow[..., k], nan=-1e6).astype(np.float32, copy=False) + grid[..., k] for k in range(2)]
     warped = cv2.remap(image_b, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
     inside = cv2.remap(np.ones_like(image_b), maps[0], maps[1], cv2.INTER_LINEAR, borderValue=0.0) > 0.999
     return np.where(inside, warped, np.float32(np.nan))
 
 
-def window_zncc(image_a: np.ndarray, warped: np.ndarray, window: int) -> tuple:
-    """(zncc, var) of warp_zncc from image_a and the warped image_b (warp), both (h, w) float32."""
+def window_zncc(image_a: np.ndarray, warped: np.ndarray, window: int, stats_a: tuple | None = None) -> tuple:
+    """(zncc, var) of warp_zncc from image_a and the warped image_b (warp), both (h, w) float32.
+    stats_a: window_stats(image_a, window), when the caller has them already (a frame a is compared with
+    up to two frames b)."""
     inside = np.isfinite(warped)
     b = np.where(inside, warped, np.float32(0))
+    ma, var_a = window_stats(image_a, window) if stats_a is None else stats_a
+    mb = _window_mean(b, window)
+    var_b = _window_mean(b * b, window) - mb**2
+    zncc = (_window_mean(image_a * b, window) - ma * mb) / np.sqrt(np.maximum(var_a * var_b, 1e-6))
+    return np.where(_window_mean(inside.astype(np.float32), window) > 0.999, zncc, np.nan), var_a
 
-    def mean(x: np.ndarray) -> np.ndarray:
-        return cv2.boxFilter(x, -1, (window, window), borderType=cv2.BORDER_REFLECT)
 
-    ma, mb = mean(image_a), mean(b)
-    var_a, var_b = mean(image_a * image_a) - ma**2, mean(b * b) - mb**2
-    zncc = (mean(image_a * b) - ma * mb) / np.sqrt(np.maximum(var_a * var_b, 1e-6))
-    return np.where(mean(inside.astype(np.float32)) > 0.999, zncc, np.nan), var_a
+def window_stats(image: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """(mean, variance) (h, w) float32 of the grey levels of image (h, w) float32 in each window x window
+    neighbourhood, as window_zncc takes them."""
+    mean = _window_mean(image, window)
+    return mean, _window_mean(image * image, window) - mean**2
+
+
+def _window_mean(x: np.ndarray, window: int) -> np.ndarray:
+    return cv2.boxFilter(x, -1, (window, window), borderType=cv2.BORDER_REFLECT)
 
 
 class SameDepthWindows:

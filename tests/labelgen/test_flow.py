@@ -87,3 +87,26 @@ def test_rigid_flow_of_pure_rotation_matches_homography():
     x = np.array([100.0, 30.0, 1.0])
     y = H @ x
     assert np.allclose(flow[30, 100], y[:2] / y[2] - x[:2], atol=1e-9)
+
+
+def test_rigid_consistency_of_a_subset_and_of_float32_points_agrees_with_the_whole(street):
+    truth = street.truth(0)
+    T_prev_cur = inv_T(street[0].T_world_cam) @ street[1].T_world_cam
+    a, b = camera_points(truth.depth, street.K), camera_points(street.truth(1).depth, street.K)
+    cfg = FlowConfig()
+    whole = rigid_consistency(a, inv_T(T_prev_cur), b, street.K, street.baseline, cfg)
+    assert np.isfinite(whole.score).mean() > 0.5 and np.isnan(whole.flow[~np.isfinite(a[..., 2])]).all()
+    same = rigid_consistency(a, inv_T(T_prev_cur), b.astype(np.float32), street.K, street.baseline, cfg)
+    for name in ("score", "nearer", "target", "flow"):
+        assert np.array_equal(getattr(whole, name), getattr(same, name), equal_nan=True), name
+    only = np.flatnonzero(np.random.default_rng(0).random(a.shape[:2]) < 0.3)
+    part = rigid_consistency(a, inv_T(T_prev_cur), b, street.K, street.baseline, cfg, only=only)
+    # (OpenCV's vector code may round a point's projection by the last bit differently at another place
+    # in the array: a threshold or a rounding may then go the other way)
+    assert np.allclose(part.score.ravel()[only], whole.score.ravel()[only], rtol=1e-4)
+    for name in ("nearer", "target"):
+        assert np.mean(getattr(part, name).ravel()[only] == getattr(whole, name).ravel()[only]) > 0.999, name
+    flow = part.flow.reshape(-1, 2)
+    assert np.allclose(flow[only], whole.flow.reshape(-1, 2)[only], atol=1e-4, equal_nan=True)
+    rest = np.setdiff1d(np.arange(flow.shape[0]), only)
+    assert np.isnan(flow[rest]).all() and np.isinf(part.score.ravel()[rest]).all()

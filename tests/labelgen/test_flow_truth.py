@@ -65,6 +65,21 @@ def test_photometric_check_flags_a_wrong_rigid_flow_and_passes_a_right_one():
     assert np.isnan(movers.warp_zncc(a, b, right + 200, 9)[0]).all()  # no check where the window leaves b
 
 
+def test_window_zncc_takes_frame_a_statistics_made_once():
+    rng = np.random.default_rng(2)
+    a = movers.grid_image((rng.random((50, 70)) * 255).astype(np.uint8), 1, 0.5)
+    flow = rng.normal(0, 2, (50, 70, 2)).astype(np.float32)
+    flow[:5] = np.nan  # no flow there: the warped image is NaN, the check gives NaN
+    warped = movers.warp(np.roll(a, 2, axis=0), flow)
+    zncc, var = movers.window_zncc(a, warped, 9)
+    stats = movers.window_stats(a, 9)
+    again, var_again = movers.window_zncc(a, warped, 9, stats)
+    assert np.array_equal(zncc, again, equal_nan=True) and np.array_equal(var, var_again)
+    assert np.isnan(zncc[:5]).all() and np.isfinite(zncc[15:-15, 15:-15]).all()
+    # the variance is that of each 9 x 9 window (reflected at the border)
+    assert np.isclose(stats[1][25, 35], a[21:30, 31:40].var(), rtol=1e-3)
+
+
 def test_a_static_pixel_beside_a_mover_is_judged_by_its_own_surface():
     rng = np.random.default_rng(1)
     a = movers.grid_image((rng.random((60, 90)) * 255).astype(np.uint8), 1, 0.5)
