@@ -201,9 +201,10 @@ def main() -> None:
             run_seconds("one", folders[fmt, codec], 2, format=fmt, image_codec=codec)
         for (fmt, codec), folder in folders.items():
             rate, mb = stream_rate(folder)
+            verdict = "met" if rate >= 300 else "MISSED"
             print(
-                f"  streaming {fmt} with {codec} images: {rate:.0f} pairs/s decoded on one core (target >= 300), "
-                f"{mb:.2f} MB per pair"
+                f"  streaming {fmt} with {codec} images: {rate:.0f} pairs/s decoded on one core (target >= 300: "
+                f"{verdict}), {mb:.2f} MB per pair"
             )
 
 
