@@ -240,8 +240,7 @@ def _rigid_flow(uv: np.ndarray, front: np.ndarray, h: int, w: int, only: np.ndar
         return flow.reshape(h, w, 2)
     flow = np.full((h * w, 2), np.nan, np.float32)
     index = np.asarray(only, np.int64)
-    v, u = np.divmod(index, w)
-    flow[index] = uv - np.stack([u, v], axis=1).astype(np.float32)
+    flow[index] = uv - pixel_grid(h, w).reshape(-1, 2)[index]
     flow[index[~front]] = np.nan
     return flow.reshape(h, w, 2)
 

@@ -14,7 +14,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from labelgen.core.geometry import inv_T
+from labelgen.core.geometry import inv_T, pixel_grid
 from labelgen.core.imu import integrate
 from labelgen.errors import ConfigError
 from labelgen.readers.base import ImuSamples
@@ -127,7 +127,8 @@ def warp_maps(depth_prev: np.ndarray, K: np.ndarray, T_prev_cur: np.ndarray) -> 
     T = inv_T(T_prev_cur).astype(np.float32)
     M = K.astype(np.float32) @ T[:3, :3] @ np.linalg.inv(K).astype(np.float32)  # rotation part, pixel frame
     m = K.astype(np.float32) @ T[:3, 3]
-    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    grid = pixel_grid(h, w)
+    u, v = grid[..., 0], grid[..., 1]
     x = M[0, 0] * u + M[0, 1] * v + M[0, 2] + m[0] / z
     y = M[1, 0] * u + M[1, 1] * v + M[1, 2] + m[1] / z
     s = M[2, 0] * u + M[2, 1] * v + M[2, 2] + m[2] / z
