@@ -20,6 +20,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -91,6 +92,7 @@ class RayPool:
     def __init__(self, address: str, cfg: RunConfig, on_pairs: Callable[[int], None]):
         self._address, self._cfg, self._on_pairs = address, cfg, on_pairs
         self._pending: dict = {}  # ObjectRef -> PieceJob
+        self._leaving: threading.Thread | None = None  # detaching from the cluster (release)
 
     def __enter__(self) -> RayPool:
         self._ray = ray = import_ray()
@@ -101,9 +103,21 @@ class RayPool:
         return self
 
     def __exit__(self, *exc) -> None:
-        for ref in self._pending:
-            self._ray.cancel(ref, force=True)
-        self._ray.shutdown()
+        if self._leaving is None:
+            for ref in self._pending:
+                self._ray.cancel(ref, force=True)
+            self._ray.shutdown()
+        else:
+            self._leaving.join()
+
+    def release(self) -> None:
+        """Detach from the cluster on a thread of its own, while the driver writes the last shards: ray's
+        shutdown waits 0.25 s (on a 2-node local cluster, 0.006 s of it CPU), which would otherwise come
+        after them."""
+        assert not self._pending
+        if self._leaving is None:
+            self._leaving = threading.Thread(target=self._ray.shutdown, name="labelgen ray shutdown", daemon=True)
+            self._leaving.start()
 
     def submit(self, piece: PieceJob) -> None:
         self._pending[self._task.remote(piece, self._cfg_ref)] = piece

@@ -374,7 +374,9 @@ def _pool(todo: list[ShardJob], cfg: RunConfig, workers: int, ray: str | None, p
 
 def make_shards(todo: list[ShardJob], pool, finished: Callable[[ShardJob, PieceResult], None]) -> None:
     """Label the shards in pieces planned for the pool's workers; finished(job, result) gets each shard,
-    in the order they are complete."""
+    in the order they are complete. Once every piece is back and none is to be labelled again, the pool
+    is told (pool.release()) before the last shards are written, so that it can let its workers go
+    meanwhile."""
     pieces = plan_pieces(todo, pool.workers)
     assemblies = {
         job.name: ShardAssembly(job, sorted((p for p in pieces if p.shard is job), key=lambda p: p.first))
@@ -382,15 +384,22 @@ def make_shards(todo: list[ShardJob], pool, finished: Callable[[ShardJob, PieceR
     }
     for piece in pieces:
         pool.submit(piece)
-    waiting = len(assemblies)
+    out, waiting = len(pieces), len(assemblies)  # pieces handed out and not back yet; shards to finish
     while waiting:
+        done = []
         for result in pool.finished():
+            out -= 1
             assembly = assemblies[result.piece.shard.name]
             for piece in assembly.add(result):
                 pool.submit(piece)
+                out += 1
             if assembly.done:
-                finished(assembly.shard, assembly.result())
-                waiting -= 1
+                done.append(assembly)
+        if not out:
+            pool.release()
+        for assembly in done:
+            finished(assembly.shard, assembly.result())
+            waiting -= 1
 
 
 # --- the entry point -----------------------------------------------------------------------------------

@@ -1,6 +1,8 @@
 """Where pieces are labelled: in this process, in local worker processes, or as Ray tasks
 (labelgen.ray_workers). Each pool takes pieces with submit() and hands results back as they finish
-with finished(); none of them writes a file (the run's driver does).
+with finished(); release() says that no piece will come any more (every one handed out is back), so
+the pool may let its workers go before the block ends. None of them writes a file (the run's driver
+does).
 
 Every labelling process runs open3d and OpenCV on one thread: the results are then bit-reproducible,
 whichever process labels a piece.
@@ -49,6 +51,9 @@ class InlinePool:
 
     def __exit__(self, *exc) -> None:
         self._todo.clear()
+
+    def release(self) -> None:
+        pass
 
     def submit(self, piece: PieceJob) -> None:
         self._todo.append(piece)
@@ -188,6 +193,9 @@ class ProcessPool:
         self._executor.shutdown(wait=True, cancel_futures=True)
         shutil.rmtree(self._handover, ignore_errors=True)
         self._drain()
+
+    def release(self) -> None:
+        pass  # the workers end in __exit__ in 0.01-0.02 s: nothing to gain by ending them earlier
 
     def submit(self, piece: PieceJob) -> None:
         self._todo.append(piece)

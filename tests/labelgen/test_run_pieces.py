@@ -124,6 +124,39 @@ def test_pieces_finishing_in_any_order_give_the_one_pass_shards(
         assert caplog.text.count(MISSED) == redone
 
 
+class ReleaseRecordingPool(LastFirstPool):
+    """LastFirstPool noting, in the run's events, each release() with how many pieces were still out."""
+
+    def __init__(self, cfg, on_pairs, workers: int, events: list):
+        super().__init__(cfg, on_pairs, workers)
+        self.events = events
+
+    def release(self):
+        self.events.append(("release", len(self._todo)))
+
+
+def test_the_pool_is_released_once_every_piece_is_back_and_before_the_last_shard_is_written(
+    data, tmp_path, monkeypatch, one_pass
+):
+    """Two shards of 3 pairs, each cut into pieces, and with STUCK pieces labelled again after their first
+    result: release() comes once, when no piece is out or to come, before the last shard's write."""
+    monkeypatch.setattr(pieces, "MIN_PIECE_PAIRS", 1)
+    events: list = []
+    monkeypatch.setattr(
+        run, "_pool", lambda todo, cfg, workers, ray, run: ReleaseRecordingPool(cfg, run.on_pairs, 4, events)
+    )
+    write_payload = run.write_payload
+    monkeypatch.setattr(
+        run, "write_payload", lambda path, payload: (events.append(("write", path.name)), write_payload(path, payload))
+    )
+    cfg = load_config(None, {**SIZE, **STUCK, "shard_size": 3})
+    label_dataset("synthetic", data, tmp_path, config=cfg, workers=2)
+    releases = [e for e in events if e[0] == "release"]
+    assert releases == [("release", 0)]
+    writes = [e for e in events if e[0] == "write"]
+    assert len(writes) == 2 and events.index(releases[0]) < events.index(writes[-1])
+
+
 class ClaimingPool(InlinePool):
     """Labels in this process, handing pieces back in the order they were given, and claims `workers`
     workers for the plan."""
