@@ -45,7 +45,7 @@ from labelgen.readers import open_sequence, reader_class
 from labelgen.shard_job import STAGES, PieceResult, ShardJob, ShardStats, share_out, write_payload
 from labelgen.shards import SUFFIXES, ShardInfo, encode_shard, read_info, restart_shard, verify_shard
 from labelgen.shards.api import label_steps, write_atomically
-from labelgen.shards.manifest import MANIFEST, file_digest, read_manifest
+from labelgen.shards.manifest import MANIFEST, ManifestText, file_digest, read_manifest
 from labelgen.shards.mcap_format import chained_poses
 from labelgen.workers import InlinePool, ProcessPool
 
@@ -100,6 +100,7 @@ class OutputFolder:
     def __init__(self, path: Path):
         self.path = Path(path)
         self._lock = None
+        self._manifest_text = ManifestText()
 
     def __enter__(self) -> OutputFolder:
         if self.path.exists() and not self.path.is_dir():
@@ -141,7 +142,7 @@ class OutputFolder:
                 tmp.unlink(missing_ok=True)
 
     def save_manifest(self, manifest: dict) -> None:
-        _atomic_text(self.path / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+        _atomic_text(self.path / MANIFEST, self._manifest_text(manifest) + "\n")
 
     def save_config(self, cfg: RunConfig, extra: dict) -> None:
         _atomic_text(self.path / CONFIG, json.dumps({"config": to_dict(cfg), **extra}, indent=2, sort_keys=True) + "\n")

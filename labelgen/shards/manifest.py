@@ -36,6 +36,39 @@ def read_manifest(folder: Path) -> dict | None:
     return manifest
 
 
+class ManifestText:
+    """The text of a manifest, ``json.dumps(manifest, indent=1, sort_keys=True)`` character for character,
+    with each shard entry encoded once and kept: a run saves the manifest after every shard, and encoding
+    it whole each time grows with the square of the shards (KITTI 00-10's 232 shards of 100 pairs: 53 s
+    of the driver's time, a 8.6 MB text at the end).
+
+    An entry is encoded again when the manifest holds another object under its name; one changed in place
+    after a save must be put back as a new dict (labelgen.run makes a new one for every shard it writes).
+    """
+
+    def __init__(self) -> None:
+        self._entries: dict[str, tuple[dict, str]] = {}  # name -> (the entry encoded, its text at depth 2)
+
+    def __call__(self, manifest: dict) -> str:
+        fields = [f" {json.dumps(key)}: {self._value(key, manifest[key])}" for key in sorted(manifest)]
+        return "{\n" + ",\n".join(fields) + "\n}" if fields else "{}"
+
+    def _value(self, key: str, value) -> str:
+        if key != "shards" or not isinstance(value, dict) or not value:
+            return _nested(value, 1)
+        kept = {}
+        for name, entry in value.items():
+            done = self._entries.get(name)
+            kept[name] = done if done is not None and done[0] is entry else (entry, _nested(entry, 2))
+        self._entries = kept
+        return "{\n" + ",\n".join(f"  {json.dumps(name)}: {kept[name][1]}" for name in sorted(kept)) + "\n }"
+
+
+def _nested(value, depth: int) -> str:
+    """value as json.dumps(..., indent=1, sort_keys=True) writes it depth levels down."""
+    return json.dumps(value, indent=1, sort_keys=True).replace("\n", "\n" + " " * depth)
+
+
 def file_digest(path: Path) -> str:
     """sha256 of the file's bytes, hex."""
     with open(path, "rb") as f:

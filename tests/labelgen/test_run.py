@@ -20,6 +20,8 @@ from labelgen.cli import main
 from labelgen.run import OutputFolder, stage_medians
 from labelgen.shard_job import STAGES, share_out
 from labelgen.shards import iter_records
+from labelgen.shards import manifest as manifest_module
+from labelgen.shards.manifest import ManifestText
 
 ARGS = ["--shard-size", "2", "--width", "320", "--height", "96", "-j", "1"]
 
@@ -55,6 +57,33 @@ def test_run_writes_shards_manifest_config_and_summary(reference):
     records = [r for name in sorted(shard_bytes(reference)) for r in iter_records(reference / name)]
     assert [r.index_cur for r in records] == [1, 2, 3, 4, 5]
     assert records[0].flow.shape == (96, 320, 2) and records[0].imu_t_ns is not None
+
+
+def test_the_manifest_text_is_json_dumps_with_each_entry_encoded_once(reference, monkeypatch):
+    """ManifestText gives json.dumps(indent=1, sort_keys=True) to the character, over saves that add,
+    replace and drop entries, with other top-level fields and with no shards; an entry kept from one save
+    to the next is not encoded again."""
+    real = json.loads((reference / "manifest.json").read_text())
+    entry = next(iter(real["shards"].values()))
+    text = ManifestText()
+    manifest: dict = {"shards": {}}
+    assert text(manifest) == json.dumps(manifest, indent=1, sort_keys=True)
+    assert text({}) == json.dumps({}, indent=1, sort_keys=True)
+    encoded = []
+    nested = manifest_module._nested
+    monkeypatch.setattr(
+        manifest_module, "_nested", lambda value, depth: (encoded.append(depth), nested(value, depth))[1]
+    )
+    for name in ("b_3-4.mcap", "a_1-2.mcap", 'c_\u00e9-"q".mcap'):  # unsorted, one needing escapes
+        manifest["shards"][name] = json.loads(json.dumps(entry)) | {"first": len(manifest["shards"])}
+        encoded.clear()
+        assert text(manifest) == json.dumps(manifest, indent=1, sort_keys=True)
+        assert encoded.count(2) == 1  # the new entry only
+    manifest["shards"]["a_1-2.mcap"] = {**entry, "stats": {"se3": [[float("nan"), 1e-300, -0.0]]}}
+    del manifest["shards"]["b_3-4.mcap"]
+    manifest["note"] = {"x": [1, {"y": None}], "empty": []}
+    assert text(manifest) == json.dumps(manifest, indent=1, sort_keys=True)
+    assert (reference / "manifest.json").read_text() == ManifestText()(real) + "\n"
 
 
 def test_npz_format_has_the_same_labels(data, reference):
