@@ -17,7 +17,8 @@ pairs, so each sequence here is one shard), one thread per worker:
 
 The runs of a round alternate and the figures are medians over --repeats rounds, so a load that other
 processes put on the machine weighs on the compared runs alike; the CPU seconds of the local runs (this
-process and its workers) show the extra work of -j 2, which no load changes. Then shard streaming: records/s decoded
+process and its workers) show the extra work of -j 2, which no load changes. Then the seconds the driver
+spends saving the manifest over a run of KITTI 00-10's 234 shards, and shard streaming: records/s decoded
 on one core for both formats (target >= 300) and MB per pair on disk.
 """
 
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import os
 import resource
 import statistics
@@ -93,6 +95,24 @@ def stream_rate(folder: Path) -> tuple[float, float]:
                 n += 1
         rates.append(n / (time.perf_counter() - start))
     return statistics.median(rates), size / n / 1e6
+
+
+def manifest_upkeep(folder: Path, shards: int = 234) -> float:
+    """Seconds the driver spends keeping the manifest over a run of KITTI 00-10's size (234 shards of up to 100
+    pairs, a save after each): entries like the one in folder's manifest, their per-pair lists made 100
+    long, saved as labelgen.run saves them (encoding, temporary file, fsync, rename)."""
+    from labelgen.run import OutputFolder
+
+    entry = next(iter(json.loads((folder / "manifest.json").read_text())["shards"].values()))
+    for key in ("se3", "gt_se3"):
+        entry["stats"][key] = [entry["stats"][key][k % len(entry["stats"][key])] for k in range(100)]
+    with tempfile.TemporaryDirectory() as tmp:
+        out, manifest = OutputFolder(Path(tmp)), {"shards": {}}
+        start = time.perf_counter()
+        for i in range(shards):
+            manifest["shards"][f"{i:02d}_000001-000100.mcap"] = json.loads(json.dumps(entry))
+            out.save_manifest(manifest)
+        return time.perf_counter() - start
 
 
 def _import_labelling() -> None:
@@ -199,6 +219,8 @@ def main() -> None:
         for fmt, codec in (("mcap", "png"), ("npz", "raw"), ("npz", "png")):
             folders[fmt, codec] = Path(tmp) / f"{fmt}-{codec}"
             run_seconds("one", folders[fmt, codec], 2, format=fmt, image_codec=codec)
+        upkeep = manifest_upkeep(folders["mcap", "raw"])
+        print(f"  the driver's manifest upkeep over 234 shards of up to 100 pairs (KITTI 00-10): {upkeep:.1f} s")
         for (fmt, codec), folder in folders.items():
             rate, mb = stream_rate(folder)
             verdict = "met" if rate >= 300 else "MISSED"

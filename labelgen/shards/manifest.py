@@ -39,8 +39,9 @@ def read_manifest(folder: Path) -> dict | None:
 class ManifestText:
     """The text of a manifest, ``json.dumps(manifest, indent=1, sort_keys=True)`` character for character,
     with each shard entry encoded once and kept: a run saves the manifest after every shard, and encoding
-    it whole each time grows with the square of the shards (KITTI 00-10's 232 shards of 100 pairs: 53 s
-    of the driver's time, a 8.6 MB text at the end).
+    it whole each time grows with the square of the shards (232 saves of 100-pair entries, about KITTI
+    00-10: 61.9 s of the driver's time with the whole manifest encoded each time, 8.9 s so, an 8.6 MB
+    text at the end; bench/throughput.py).
 
     An entry is encoded again when the manifest holds another object under its name; one changed in place
     after a save must be put back as a new dict (labelgen.run makes a new one for every shard it writes).
