@@ -163,3 +163,39 @@ def test_a_sequence_without_ground_truth_keeps_its_world_frame_on_the_cluster(tm
     assert output(tmp_path / "ray") == output(tmp_path / "j1")
     second = read_info(tmp_path / "ray" / "00_000004-000006.mcap")
     assert second.start_pose_source == "labels" and second.start_pose is not None
+
+
+@needs_ray
+def test_a_failed_last_write_after_the_driver_detached_is_reported_and_a_rerun_finishes(
+    data, reference, cluster, monkeypatch, tmp_path
+):
+    """The driver detaches from the cluster (on a thread) once every task is back, before it writes the
+    last shard: when that write fails, the run says why and keeps the shard written before, and the next
+    run attaches again and finishes with the -j 1 shards."""
+    from labelgen import ray_workers, run, shard_job
+
+    address, _ = cluster
+    events = []
+    release = ray_workers.RayPool.release
+
+    def noted_release(self):
+        events.append("release")
+        release(self)
+
+    def second_write_fails(path, payload):
+        events.append(path.name)
+        if len(events) > 2:  # the second shard: every result is back by then
+            raise shard_job.LabelgenError("cannot write the shard (disk full); no partial file is left", path)
+        shard_job.write_payload(path, payload)
+
+    monkeypatch.setattr(ray_workers.RayPool, "release", noted_release)
+    monkeypatch.setattr(run, "write_payload", second_write_fails)
+    out = tmp_path / "ray"
+    result = label(data / "data", out, "--ray", address)
+    assert result.exit_code == 1 and "disk full" in result.output and "Traceback" not in result.output, result.output
+    assert "release" in events[:2] and len(events) == 3  # released before the failing (second) write
+    assert [p.name for p in out.glob("*.mcap")] == [n for n in events[:2] if n != "release"]
+    monkeypatch.undo()
+    again = label(data / "data", out, "--ray", address)
+    assert again.exit_code == 0 and "skipped 1 finished shard(s)" in again.output, again.output
+    assert output(out) == output(reference)
