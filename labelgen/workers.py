@@ -131,10 +131,11 @@ def _init_worker(ticks: mp.Queue, handover: str) -> None:
 def _label_in_worker(piece: PieceJob, cfg: RunConfig) -> str:
     """Label the piece and leave the result in a file of the handover folder: its path.
 
-    A piece's records and compressed chunks are tens of MB (with its messages still uncompressed, 45 MB
-    for 20 KITTI-size pairs): through the executor's pipe they reached the driver 0.24 s after the piece
-    was done; 47 MB took 0.39-0.56 s through the pipe and 0.05-0.11 s through a file (pickle protocol 5,
-    the page cache) in a test on its own. A run killed outright leaves the folder behind, and the next
+    A piece's records and compressed chunks are tens of MB (28.9 MB pickled for 20 KITTI-size pairs:
+    20 ms to write, 5 to read from the page cache). With its messages still uncompressed (45 MB) they
+    reached the driver 0.24 s after the piece was done through the executor's pipe; 47 MB took
+    0.39-0.56 s through the pipe and 0.05-0.11 s through a file (pickle protocol 5, the page cache) in a
+    test on its own. A run killed outright leaves the folder behind, and the next
     run on the machine removes it (handover_folder)."""
     result = label_piece(piece, cfg, tick=lambda: _TICKS.put(1))
     path = None
