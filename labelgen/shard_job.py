@@ -259,8 +259,9 @@ def label_piece(piece: PieceJob, cfg: RunConfig, tick=None) -> PieceResult:
         if cur.index < piece.first:  # a warm-up pair
             continue
         began = time.perf_counter()
-        last = records[-1] if records else None
-        record = to_record(prev, cur, res, cfg, last.image_cur if last and last.index_cur == prev.index else None)
+        # the pair before's resized image_cur is this pair's image_prev (records follow each other)
+        image_prev = records[-1].image_cur if records and records[-1].index_cur == prev.index else None
+        record = to_record(prev, cur, res, cfg, image_prev)
         records.append(record)
         truth.append(_against_truth(reader, record, res))
         seconds.append(pair_seconds(res, time.perf_counter() - began))
