@@ -95,7 +95,7 @@ def track_features(
         return np.zeros((0, 2)), np.zeros((0, 2))
     start = corners.reshape(-1, 1, 2).astype(np.float32)
     lk = {"winSize": (TRACK_WINDOW, TRACK_WINDOW), "maxLevel": TRACK_LEVELS}
-    forward, ok_f, _ = cv2.calcOpticalFlowPyrLK(grey_prev, grey_cur, start, None, **lk)
+    forward, ok_f = _lucas_kanade(grey_prev, grey_cur, start, lk)
     h, w = grey_prev.shape
     uv_cur = forward[:, 0]  # (n, 1, 2) -> (n, 2)
     inside = (uv_cur >= 0).all(axis=1) & (uv_cur[:, 0] <= w - 1) & (uv_cur[:, 1] <= h - 1)
@@ -104,10 +104,25 @@ def track_features(
     tracked = np.flatnonzero((ok_f[:, 0] == 1) & inside)
     if len(tracked) == 0:
         return np.zeros((0, 2)), np.zeros((0, 2))
-    backward, ok_b, _ = cv2.calcOpticalFlowPyrLK(grey_cur, grey_prev, forward[tracked], None, **lk)
+    backward, ok_b = _lucas_kanade(grey_cur, grey_prev, forward[tracked], lk)
     back = (ok_b[:, 0] == 1) & (np.linalg.norm(backward[:, 0] - start[tracked, 0], axis=1) < 0.5)
     keep = tracked[back]
     return start[keep, 0].astype(np.float64), uv_cur[keep].astype(np.float64)
+
+
+def _lucas_kanade(
+    grey_a: np.ndarray, grey_b: np.ndarray, points: np.ndarray, lk: dict
+) -> tuple[np.ndarray, np.ndarray]:
+    """cv2.calcOpticalFlowPyrLK of points (n, 1, 2) float32 from grey_a into grey_b: their tracked positions
+    (n, 1, 2) and status (n, 1), in the order given. Each point is tracked on its own, so OpenCV gets them
+    in image-row order: its window reads then stay within a few rows of the pyramid and its gradients
+    (the finest level's 1.8 MB do not fit a 1 MB cache), 5 % of a call on KITTI-size images, to the bit the
+    same tracks (goodFeaturesToTrack returns them by corner strength, scattered over the image)."""
+    order = np.argsort(points[:, 0, 1], kind="stable")
+    moved, ok, _ = cv2.calcOpticalFlowPyrLK(grey_a, grey_b, np.ascontiguousarray(points[order]), None, **lk)
+    tracked, status = np.empty_like(moved), np.empty_like(ok)
+    tracked[order], status[order] = moved, ok
+    return tracked, status
 
 
 def detect_corners(grey: np.ndarray, max_features: int = TRACK_CORNERS) -> np.ndarray:

@@ -215,7 +215,8 @@ def test_pnp_guess_recovers_motion_from_a_textured_plane():
 
 def test_tracks_keep_what_both_full_lucas_kanade_passes_keep():
     """The backward pass runs only on the forward successes inside the image: the kept tracks are
-    those of a backward pass over every corner (Lucas-Kanade tracks each point on its own)."""
+    those of a backward pass over every corner (Lucas-Kanade tracks each point on its own), in the order
+    of the corners given (OpenCV gets them in image-row order)."""
     prev, cur = textured_plane_pair(T=make_T(np.eye(3), [0.3, 0.0, 0.1]))  # corners leave the image
     cur[200:260, 300:380] = 0  # and some cannot be tracked
     corners = detect_corners(prev)
