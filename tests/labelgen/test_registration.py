@@ -233,6 +233,31 @@ def test_tracks_keep_what_both_full_lucas_kanade_passes_keep():
     assert np.array_equal(uv_cur, forward[keep, 0].astype(np.float64))
 
 
+def test_lucas_kanade_gives_what_the_plain_opencv_call_gives_where_windows_leave_the_image():
+    """Tracking in row order with OPTFLOW_LK_GET_MIN_EIGENVALS (no error pass) returns the plain call's
+    positions and status to the bit, also for the tracks that only the error pass fails (their window
+    ends wholly outside the image), which the flag by itself would keep. The image moves sideways by
+    24-60 px, so the corners at one edge leave it; points outside the first image are given too."""
+    prev, _ = textured_plane_pair()
+    rng = np.random.default_rng(5)
+    outside = rng.uniform([-40.0, -40.0], [680.0, 520.0], (400, 1, 2)).astype(np.float32)
+    points = np.concatenate([detect_corners(prev).reshape(-1, 1, 2), outside])
+    lk = {"winSize": (TRACK_WINDOW, TRACK_WINDOW), "maxLevel": TRACK_LEVELS}
+    only_the_error_pass_fails = 0
+    for shift in range(24, 62, 2):
+        left, right = np.zeros_like(prev), np.zeros_like(prev)
+        left[:, :-shift], right[:, shift:] = prev[:, shift:], prev[:, :-shift]
+        for cur in (left, right):
+            plain, ok, _ = cv2.calcOpticalFlowPyrLK(prev, cur, points, None, **lk)
+            flag = cv2.OPTFLOW_LK_GET_MIN_EIGENVALS
+            _, ok_flag, _ = cv2.calcOpticalFlowPyrLK(prev, cur, points, None, flags=flag, **lk)
+            moved, status = guess_module._lucas_kanade(prev, cur, points, lk)
+            assert np.array_equal(moved, plain) and np.array_equal(status, ok), f"{shift} px"
+            assert 100 < ok.sum() < len(points)
+            only_the_error_pass_fails += int(((ok_flag == 1) & (ok == 0)).sum())
+    assert only_the_error_pass_fails > 0  # the case the status test in numpy is there for
+
+
 def test_pnp_tracks_only_corners_with_depth_and_solves_as_from_every_corner(monkeypatch):
     """Corners without depth are not tracked (PnP could not use them): the solution is the one from
     tracking every corner, bit for bit, and the tracker sees only corners with depth."""
