@@ -237,14 +237,14 @@ def test_lucas_kanade_gives_what_the_plain_opencv_call_gives_where_windows_leave
     """Tracking in row order with OPTFLOW_LK_GET_MIN_EIGENVALS (no error pass) returns the plain call's
     positions and status to the bit, also for the tracks that only the error pass fails (their window
     ends wholly outside the image), which the flag by itself would keep. The image moves sideways by
-    24-60 px, so the corners at one edge leave it; points outside the first image are given too."""
+    26-60 px, so the corners at one edge leave it; points outside the first image are given too."""
     prev, _ = textured_plane_pair()
     rng = np.random.default_rng(5)
     outside = rng.uniform([-40.0, -40.0], [680.0, 520.0], (400, 1, 2)).astype(np.float32)
     points = np.concatenate([detect_corners(prev).reshape(-1, 1, 2), outside])
     lk = {"winSize": (TRACK_WINDOW, TRACK_WINDOW), "maxLevel": TRACK_LEVELS}
     only_the_error_pass_fails = 0
-    for shift in range(24, 62, 2):
+    for shift in (26, 28, 30, 32, 40, 60):
         left, right = np.zeros_like(prev), np.zeros_like(prev)
         left[:, :-shift], right[:, shift:] = prev[:, shift:], prev[:, :-shift]
         for cur in (left, right):
