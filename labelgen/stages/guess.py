@@ -114,8 +114,8 @@ def _lucas_kanade(
     grey_a: np.ndarray, grey_b: np.ndarray, points: np.ndarray, lk: dict
 ) -> tuple[np.ndarray, np.ndarray]:
     """cv2.calcOpticalFlowPyrLK of points (n, 1, 2) float32 from grey_a into grey_b: their tracked positions
-    (n, 1, 2) and status (n, 1), in the order given, to the bit those of the plain call, 13 % faster on
-    KITTI-size images (tracks and shards the same):
+    (n, 1, 2) and status (n, 1), in the order given, to the bit those of the plain call, in 0.93 of its
+    time over 98 KITTI-size pairs (tracks and shards the same):
 
     * each point is tracked on its own, so OpenCV gets them in image-row order: its window reads then stay
       within a few rows of the pyramid and its gradients (the finest level's 1.8 MB do not fit a 1 MB
