@@ -200,16 +200,21 @@ def rigid_consistency(
     # adds t in numpy: 1.6 against 0.3 ms on 10^5 points; it differs in the last bit of float64 only)
     moved = cv2.transform(chosen.reshape(-1, 1, 3), np.ascontiguousarray(T_b_a[:3], np.float64))
     moved = moved.reshape(-1, 3).astype(np.float32)
-    z = moved[:, 2]
+    # the arithmetic below on contiguous components: numpy is slow on strided columns and on a broadcast
+    # last axis (uv = xy / z[:, None] cost 1.2 ms of 10^5 points, u and v apart 0.13 ms), same results
+    mx, my, mz = np.ascontiguousarray(moved.T)
+    z = mz
     with np.errstate(divide="ignore", invalid="ignore"):
-        uv = linear(K.astype(np.float32), moved)[:, :2] / z[:, None]
+        projected = linear(K.astype(np.float32), moved)
+        u, v = projected[:, 0] / z, projected[:, 1] / z
         front = z > 1e-3
-        seen = front & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
-    flow = _rigid_flow(uv, front, h, w, only)
-    uv[np.flatnonzero(~seen)] = -1.0  # sampled as nothing (the border), marked unseen below
-    sample, nearest = _sample_points(points_b.astype(np.float32, copy=False), uv)
+        seen = front & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+    flow = _rigid_flow(u, v, front, h, w, only)
+    unseen = np.flatnonzero(~seen)
+    u[unseen], v[unseen] = -1.0, -1.0  # sampled as nothing (the border), marked unseen below
+    sample, nearest = _sample_points(points_b.astype(np.float32, copy=False), u, v)
     with np.errstate(divide="ignore", invalid="ignore"):
-        (mx, my, mz), (dx, dy, dz) = moved.T, (sample - moved).T  # components: sums over axis 1 are slow
+        dx, dy, dz = sample[:, 0] - mx, sample[:, 1] - my, sample[:, 2] - mz
         along = (dx * mx + dy * my + dz * mz) / np.sqrt(mx * mx + my * my + mz * mz)
         across = np.sqrt(np.maximum(dx * dx + dy * dy + dz * dz - along**2, 0.0))
         sigma_par = cfg.sigma_floor_m + z**2 * np.float32(cfg.disparity_sigma_px / (f * baseline))
@@ -231,16 +236,20 @@ def rigid_consistency(
     return Consistency(score.reshape(h, w), nearer.reshape(h, w), target.reshape(h, w), flow)
 
 
-def _rigid_flow(uv: np.ndarray, front: np.ndarray, h: int, w: int, only: np.ndarray | None) -> np.ndarray:
-    """(h, w, 2) float32 flow uv - pixel of the evaluated pixels (all, or the flat indices only) whose
-    moved point is in front of the camera (front), NaN elsewhere. uv: (N, 2) float32 projections."""
+def _rigid_flow(u: np.ndarray, v: np.ndarray, front: np.ndarray, h: int, w: int, only: np.ndarray | None) -> np.ndarray:
+    """(h, w, 2) float32 flow (u, v) - pixel of the evaluated pixels (all, or the flat indices only) whose
+    moved point is in front of the camera (front), NaN elsewhere. u, v: (N,) float32 projections."""
+    grid = pixel_grid(h, w).reshape(-1, 2)
     if only is None:
-        flow = uv - pixel_grid(h, w).reshape(-1, 2)
+        flow = np.empty((h * w, 2), np.float32)
+        np.subtract(u, grid[:, 0], out=flow[:, 0])
+        np.subtract(v, grid[:, 1], out=flow[:, 1])
         flow[np.flatnonzero(~front)] = np.nan  # (indices: a boolean mask over rows of 2 costs twice as much)
         return flow.reshape(h, w, 2)
     flow = np.full((h * w, 2), np.nan, np.float32)
     index = np.asarray(only, np.int64)
-    flow[index] = uv - pixel_grid(h, w).reshape(-1, 2)[index]
+    flow[index, 0] = u - grid[index, 0]
+    flow[index, 1] = v - grid[index, 1]
     flow[index[~front]] = np.nan
     return flow.reshape(h, w, 2)
 
@@ -248,24 +257,24 @@ def _rigid_flow(uv: np.ndarray, front: np.ndarray, h: int, w: int, only: np.ndar
 _REMAP_COLS = 1024
 
 
-def _sample_points(points: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bilinear samples (N, 3) of a (h, w, 3) float32 point grid at (N, 2) positions, and the flat
-    index (N,) of the nearest pixel (-1 outside the grid); where a neighbour is unmeasured the nearest
-    pixel's point is used, NaN outside. Bilinear weights are OpenCV's (cv2.remap, steps of 1/32 px)."""
+def _sample_points(points: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear samples (N, 3) of a (h, w, 3) float32 point grid at the (N,) positions u, v (finite), and
+    the flat index (N,) of the nearest pixel (-1 outside the grid); where a neighbour is unmeasured the
+    nearest pixel's point is used, NaN outside. Bilinear weights are OpenCV's (cv2.remap, steps of 1/32 px)."""
     h, w = points.shape[:2]
-    n = len(uv)
+    n = len(u)
     if n == 0:
         return np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
     rows = -(-n // _REMAP_COLS)  # cv2.remap wants fewer than 2^15 rows and columns: sample in a block
     maps = np.full((rows * _REMAP_COLS, 2), -1.0, np.float32)
-    maps[:n] = uv
+    maps[:n, 0], maps[:n, 1] = u, v
     nan = (float("nan"),) * 3
     block = maps.reshape(rows, _REMAP_COLS, 2)
     bilinear = cv2.remap(points, block, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=nan)
     bilinear = bilinear.reshape(-1, 3)[:n]
-    u, v = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
-    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    nearest = np.where(inside, v * w + u, -1)
+    col, row = np.round(u).astype(np.int64), np.round(v).astype(np.int64)
+    inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    nearest = np.where(inside, row * w + col, -1)
     fix = np.flatnonzero(~np.isfinite(bilinear[:, 0] + bilinear[:, 1] + bilinear[:, 2]) & inside)  # any not finite
     bilinear[fix] = points.reshape(-1, 3)[nearest[fix]]
     return bilinear, nearest
