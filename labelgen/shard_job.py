@@ -34,6 +34,7 @@ from labelgen.readers.base import ImuSamples, StereoFrame
 from labelgen.readers.synthetic import SyntheticReader
 from labelgen.shards import SCHEMA_VERSION, PairLabel, ShardInfo, encode_shard, pre_encode
 from labelgen.shards.api import write_atomically
+from labelgen.shards.codec import to_float16
 from labelgen.stages.flow import resize_labels
 
 
@@ -86,7 +87,7 @@ def to_record(
         fitness=res.registration.fitness,
         inlier_rmse=res.registration.inlier_rmse,
         inliers=res.registration.inliers,
-        flow=res.flow.astype(np.float16),
+        flow=to_float16(res.flow),
         valid=res.valid,
         dynamic=res.dynamic,
         image_prev=image_prev,

@@ -627,3 +627,43 @@ def test_flow_to_rgb_blacks_out_invalid_pixels_and_normalises_by_the_largest_flo
     assert rgb[0, 0].tolist() == [255, 0, 0]  # the largest valid flow is fully saturated
     assert rgb[0, 2].tolist() == [0, 0, 0] and rgb[0, 3].tolist() == [0, 0, 0]
     assert flow_to_rgb(np.zeros((2, 3, 2), np.float16)).tolist() == np.full((2, 3, 3), 255).tolist()
+
+
+def _float16_edges() -> np.ndarray:
+    """float32 values where a conversion to float16 can go wrong: every float16 value, the midpoints
+    between neighbours (ties: round to even), one float32 step either side of them, the subnormals and
+    the overflow threshold (65520 rounds to inf, just below it to 65504), signed zeros and infinities."""
+    finite = np.arange(0x7C00, dtype=np.uint16).view(np.float16).astype(np.float32)  # 0 .. 65504
+    upper = np.append(finite[1:], np.float32(65536.0))  # float16's next value (65536: where inf begins)
+    mid = ((finite.astype(np.float64) + upper) / 2).astype(np.float32)  # exact in float32
+    near = [mid, np.nextafter(mid, np.float32(0)), np.nextafter(mid, np.float32(np.inf)), finite]
+    special = np.array([0.0, np.inf, 65519.996, 65520.0, 1e-8, 3e-8, 1e30], np.float32)
+    values = np.concatenate([*near, special])
+    return np.concatenate([values, -values])
+
+
+def test_to_float16_gives_numpys_float16_to_the_bit_through_opencv(monkeypatch):
+    values = _float16_edges()
+    calls = []
+    multiply = cv2.multiply
+    monkeypatch.setattr(cv2, "multiply", lambda *a, **k: calls.append(1) or multiply(*a, **k))
+    for x in (values[: len(values) // 2 * 2].reshape(-1, 2), values[: len(values) // 4 * 4].reshape(-1, 2, 2)):
+        got = codec.to_float16(x)
+        assert got.dtype == np.float16 and got.shape == x.shape
+        with np.errstate(over="ignore"):
+            assert got.view(np.uint16).tolist() == x.astype(np.float16).view(np.uint16).tolist()
+    assert len(calls) == 2  # both went through OpenCV
+    with_nan = values[:64].reshape(8, 8).copy()
+    with_nan[3, 3] = np.float32(np.nan)  # NaN, a float64 array and a strided one: numpy's own conversion
+    for x in (with_nan, values[:64].reshape(8, 8).astype(np.float64), values[:128].reshape(8, 16)[:, ::2]):
+        assert codec.to_float16(x).view(np.uint16).tolist() == x.astype(np.float16).view(np.uint16).tolist()
+    assert len(calls) == 2
+
+
+def test_flow_to_rgb_of_float16_flow_is_that_of_the_same_flow_in_float32():
+    rng = np.random.default_rng(4)
+    flow = (rng.normal(size=(30, 50, 2)) * 20).astype(np.float16)
+    flow[0, :5] = [[np.nan, 1], [np.inf, 0], [-0.0, -0.0], [-0.0, 1e-7], [6e-8, -6e-8]]
+    valid = rng.random((30, 50)) > 0.2
+    for args in ((flow,), (flow, valid), (flow[:, ::2], valid[:, ::2])):
+        assert flow_to_rgb(*args).tolist() == flow_to_rgb(args[0].astype(np.float32), *args[1:]).tolist()
