@@ -25,6 +25,7 @@ def colour_wheel() -> np.ndarray:
 
 
 _WHEEL = colour_wheel()
+_WHEEL_CLOSED = np.ascontiguousarray(np.concatenate([_WHEEL, _WHEEL[:1]]).T, np.float32)  # (3, 56): entry 55 is entry 0
 
 
 def flow_to_rgb(flow: np.ndarray, valid: np.ndarray | None = None, max_flow: float | None = None) -> np.ndarray:
@@ -41,11 +42,14 @@ def flow_to_rgb(flow: np.ndarray, valid: np.ndarray | None = None, max_flow: flo
         raise ValueError(f"flow must be (h, w, 2), found {flow.shape}")
     if max_flow is not None and not max_flow > 0:
         raise ValueError(f"max_flow must be positive, found {max_flow}")
+    import cv2  # here: reading shards needs no OpenCV (a trainer machine may have none)
+
+    if flow.dtype == np.float16 and flow.size:  # a shard's flow: OpenCV converts it in a tenth of numpy's time (F16C)
+        flow = cv2.multiply(np.ascontiguousarray(flow), 1.0, dtype=cv2.CV_32F)  # NaN stays NaN, its bits may not
     u, v = flow[..., 0].astype(np.float32), flow[..., 1].astype(np.float32)  # float32: a preview
     ok = np.isfinite(u) & np.isfinite(v)
     if valid is not None:
         ok &= valid
-    import cv2  # here: reading shards needs no OpenCV (a trainer machine may have none)
 
     # only the pixels drawn (the others stay black); OpenCV's angle, good to about 0.3 deg, instead of
     # numpy's arctan2: 2.9 against 4.6 ms a 640x192 preview, a colour channel 1 of 255 off on 0.2 % of pixels
@@ -55,13 +59,14 @@ def flow_to_rgb(flow: np.ndarray, valid: np.ndarray | None = None, max_flow: flo
     n = len(_WHEEL)
     fk = angle * np.float32((n - 1) / (2 * np.pi))  # in [0, n - 1]: +u (angle 0) is the wheel's red
     k0 = np.clip(np.floor(fk).astype(np.intp), 0, n - 1)
-    k1 = (k0 + 1) % n
+    k1 = k0 + 1  # on the closed wheel: (k0 + 1) % n costs more than the colour
     f = fk - k0.astype(np.float32)
+    g = 1 - f
     inside = rad <= 1
     out = np.zeros((*ok.shape, 3), np.uint8)
     for c in range(3):  # channel by channel: an (n, 3) float array costs more than the arithmetic
-        wheel = _WHEEL[:, c].astype(np.float32)
-        col = ((1 - f) * wheel[k0] + f * wheel[k1]) * np.float32(1 / 255)  # in [0, 1]
+        wheel = _WHEEL_CLOSED[c]
+        col = (g * wheel[k0] + f * wheel[k1]) * np.float32(1 / 255)  # in [0, 1]
         col = np.where(inside, 1 - rad * (1 - col), col * np.float32(0.75))
         out[..., c][ok] = np.clip(np.floor(np.float32(255) * col), 0, 255)  # float32 rounding can dip below 0
     return out
