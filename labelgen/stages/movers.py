@@ -38,10 +38,10 @@ def warp_zncc(image_a: np.ndarray, image_b: np.ndarray, flow: np.ndarray, window
 def warp(image_b: np.ndarray, flow: np.ndarray) -> np.ndarray:
     """(h, w) float32: image_b (h, w) float32 sampled at pixel + flow (h, w, 2) grid px (bilinear), NaN
     where the sample leaves b or the flow is undefined (NaN)."""
-    grid = pixel_grid(*image_b.shape)
-    maps = [np.nan_to_num(flow[..., k], nan=-1e6).astype(np.float32, copy=False) + grid[..., k] for k in range(2)]
-    warped = cv2.remap(image_b, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
-    inside = cv2.remap(np.ones_like(image_b), maps[0], maps[1], cv2.INTER_LINEAR, borderValue=0.0) > 0.999
+    # one (h, w, 2) map: OpenCV samples it as the two planes (the same positions), numpy skips the strided planes
+    maps = np.nan_to_num(flow, nan=-1e6).astype(np.float32, copy=False) + pixel_grid(*image_b.shape)
+    warped = cv2.remap(image_b, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+    inside = cv2.remap(np.ones_like(image_b), maps, None, cv2.INTER_LINEAR, borderValue=0.0) > 0.999
     return np.where(inside, warped, np.float32(np.nan))
 
 
@@ -92,13 +92,14 @@ class SameDepthWindows:
         self.pad_z, self.pad_a = self._pad(z), self._pad(image_a)
 
     def _pad(self, x: np.ndarray) -> np.ndarray:
-        return np.pad(x.astype(np.float32), self.r, mode="constant", constant_values=0).ravel()
+        r = self.r  # (OpenCV pads in half numpy's time)
+        return cv2.copyMakeBorder(x.astype(np.float32), r, r, r, r, cv2.BORDER_CONSTANT, value=0).ravel()
 
     def clear(self, flagged: np.ndarray, warped: np.ndarray, min_zncc: float, min_share: float, min_var: float):
         """flagged (h, w) bool without the windows across a step whose part at the centre's depth, if at
         least min_share of the window and with a grey-level variance of at least min_var, correlates at
         least min_zncc with warped (h, w) float32 (frame b sampled at pixel + rigid flow, warp)."""
-        v, u = np.nonzero(flagged & self.across)
+        v, u = np.divmod(np.flatnonzero(flagged & self.across), flagged.shape[1])  # (np.nonzero: 3x the time)
         if len(v) == 0:
             return flagged
         index = (v * self.width + u)[:, None] + self.offsets[None]  # (N, window^2) in the padded grids
@@ -107,7 +108,7 @@ class SameDepthWindows:
         n = np.count_nonzero(same, axis=1).astype(np.float32)
         a = np.take(self.pad_a, index)
         a *= same
-        b = np.take(self._pad(np.nan_to_num(warped)), index)
+        b = np.nan_to_num(np.take(self._pad(warped), index))  # NaN to 0 on the windows' pixels only
         b *= same
         with np.errstate(invalid="ignore", divide="ignore"):
             ma, mb = a.sum(axis=1) / n, b.sum(axis=1) / n
