@@ -129,7 +129,10 @@ def camera_points(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(H, W, 3) float64 points d K^-1 [u, v, 1] (eq. 2) of every pixel; NaN where depth is not finite."""
     rays = pixel_rays(K, depth.shape[1], depth.shape[0])
     z = np.where(np.isfinite(depth), depth, np.nan).astype(np.float64)
-    return rays * z[..., None]
+    points = np.empty(rays.shape)
+    for c in range(3):  # component by component: numpy broadcasts z[..., None] at twice the cost
+        np.multiply(rays[..., c], z, out=points[..., c])
+    return points
 
 
 def rigid_flow_3d(points_prev: np.ndarray, T_prev_cur: np.ndarray) -> np.ndarray:
@@ -286,28 +289,39 @@ def occluder_pixels(forward: Consistency) -> np.ndarray:
     return np.unique(forward.target[forward.nearer & (forward.target >= 0)])
 
 
-def dynamic_mask(forward: Consistency, backward: Consistency, cfg: FlowConfig) -> np.ndarray:
+def nearer_split(forward: Consistency, backward: Consistency, cfg: FlowConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Where frame b measures something nearer than frame a's moved point, (occluded, hidden) (h, w) bool
+    over frame a: the nearer thing is itself static (its backward score is at most cfg.dynamic_sigmas), so
+    the point is merely occluded; or it is not: a mover hides the point in b, or the point came closer.
+    forward, backward as for dynamic_mask."""
+    static_b = (backward.score <= cfg.dynamic_sigmas).reshape(-1)
+    target = forward.target.reshape(-1)
+    nearer = forward.nearer.reshape(-1) & (target >= 0)
+    static_there = static_b[np.maximum(target, 0)]
+    shape = forward.score.shape
+    return (nearer & static_there).reshape(shape), (nearer & ~static_there).reshape(shape)
+
+
+def dynamic_mask(
+    forward: Consistency, backward: Consistency, cfg: FlowConfig, split: tuple[np.ndarray, np.ndarray] | None = None
+) -> np.ndarray:
     """(h, w) bool over frame t-1: points that do not move rigidly, thin strips removed by opening.
 
     forward compares t-1 with t, backward t with t-1. A point of t-1 is dynamic when its
     score exceeds cfg.dynamic_sigmas, except when frame t measures something nearer there
     that is itself static (its own backward score is low): then the point is merely occluded.
+    split: nearer_split(forward, backward, cfg), when the caller has it already.
     """
-    static_b = (backward.score <= cfg.dynamic_sigmas).reshape(-1)
-    target = forward.target.reshape(-1)
-    occluded = forward.nearer.reshape(-1) & (target >= 0) & static_b[np.maximum(target, 0)]
-    mask = (np.isfinite(forward.score) & (forward.score > cfg.dynamic_sigmas)).reshape(-1) & ~occluded
-    return movers.opening(mask.reshape(forward.score.shape), cfg.open_px)
+    occluded = (split or nearer_split(forward, backward, cfg))[0]
+    mask = np.isfinite(forward.score) & (forward.score > cfg.dynamic_sigmas) & ~occluded
+    return movers.opening(mask, cfg.open_px)
 
 
 def hidden_by_mover(forward: Consistency, backward: Consistency, cfg: FlowConfig) -> np.ndarray:
     """(h, w) bool over frame a: frame b measures something nearer than the moved point that is not
     itself static (its backward score exceeds cfg.dynamic_sigmas): a mover hides the point in b, or the
     point came closer; dynamic_mask counts these as dynamic. forward, backward as for dynamic_mask."""
-    static_b = (backward.score <= cfg.dynamic_sigmas).reshape(-1)
-    target = forward.target.reshape(-1)
-    hidden = forward.nearer.reshape(-1) & (target >= 0) & ~static_b[np.maximum(target, 0)]
-    return hidden.reshape(forward.score.shape)
+    return nearer_split(forward, backward, cfg)[1]
 
 
 def resize_labels(
@@ -450,8 +464,9 @@ def moving_mask(
         forward = forwards[k] if forwards else rigid_consistency(a.points, T_b_a, b.points32, K, baseline, cfg)
         T_a_b = inv_T(T_b_a)
         backward = rigid_consistency(b.points, T_a_b, a.points32, K, baseline, cfg, only=occluder_pixels(forward))
-        geo = dynamic_mask(forward, backward, cfg)
-        hid = hidden_by_mover(forward, backward, cfg) if cfg.confirm_hidden else np.zeros(shape, bool)
+        split = nearer_split(forward, backward, cfg)
+        geo = dynamic_mask(forward, backward, cfg, split)
+        hid = split[1] if cfg.confirm_hidden else np.zeros(shape, bool)  # hidden_by_mover
         hidden |= hid
         mask |= geo & ~hid
         seen_static = np.isfinite(forward.score) & (forward.score <= cfg.dynamic_sigmas)
