@@ -83,8 +83,9 @@ def sgbm(left: np.ndarray, right: np.ndarray, cfg: DisparityConfig) -> np.ndarra
     disp = raw.astype(np.float32) / 16.0
     disp[raw < 0] = np.nan
     disp[:, :nd] = np.nan
-    if cfg.scale != 1.0:
-        disp = cv2.resize(disp, (w, h), interpolation=cv2.INTER_NEAREST) / cfg.scale
+    if cfg.scale != 1.0:  # nearest-neighbour resizing copies values: dividing first is the same, on fewer pixels
+        disp /= cfg.scale
+        disp = cv2.resize(disp, (w, h), interpolation=cv2.INTER_NEAREST)
     return disp
 
 
