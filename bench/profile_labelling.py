@@ -171,7 +171,7 @@ def stage_seconds(stats: pstats.Stats) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--pairs", type=int, default=40, help="frame pairs to label (frames = pairs + 1)")
-    parser.add_argument("--top", type=int, default=25, help="rows of each function table")
+    parser.add_argument("--top", type=int, default=25, help="rows of each function table (0: none)")
     parser.add_argument("--repeats", type=int, default=3, help="runs without the profiler (median and fastest)")
     parser.add_argument("--save", type=Path, default=None, help="also write the raw profile here (pstats format)")
     parser.add_argument("--baseline", metavar="REV", help="also time git revision REV's labelgen against this tree")
@@ -207,7 +207,7 @@ def main() -> None:
     print("\nseconds per stage (cumulative in the profile, whole run / ms per pair):")
     for stage, seconds in stage_seconds(stats).items():
         print(f"  {stage:<58} {seconds:7.2f} s  {1000 * seconds / n:6.1f} ms")
-    for key, title in (("cumulative", "cumulative time"), ("tottime", "own time")):
+    for key, title in (("cumulative", "cumulative time"), ("tottime", "own time")) if args.top > 0 else ():
         text = io.StringIO()
         pstats.Stats(profiler, stream=text).strip_dirs().sort_stats(key).print_stats(args.top)
         body = text.getvalue()
