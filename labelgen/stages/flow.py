@@ -297,7 +297,7 @@ def nearer_split(forward: Consistency, backward: Consistency, cfg: FlowConfig) -
     static_b = (backward.score <= cfg.dynamic_sigmas).reshape(-1)
     target = forward.target.reshape(-1)
     nearer = forward.nearer.reshape(-1) & (target >= 0)
-    static_there = static_b[np.maximum(target, 0)]
+    static_there = np.take(static_b, np.maximum(target, 0))  # (take: half the time of indexing)
     shape = forward.score.shape
     return (nearer & static_there).reshape(shape), (nearer & ~static_there).reshape(shape)
 

@@ -177,7 +177,7 @@ def large_parts(mask: np.ndarray, min_px: int) -> np.ndarray:
     _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
     big = np.bincount(labels.ravel()) >= min_px  # (WithStats costs three times as much)
     big[0] = False
-    return big[labels]
+    return np.take(big, labels)  # (take: half the time of big[labels])
 
 
 def _disc(radius: int) -> np.ndarray:
@@ -211,7 +211,7 @@ def grow_to_regions(mask: np.ndarray, labels: np.ndarray, share: float, reach_px
     hit = np.bincount(labels.ravel(), weights=mask.ravel().astype(np.float64), minlength=len(total))
     whole = hit >= share * np.maximum(total, 1)
     whole[0] = False
-    grown = whole[labels]
+    grown = np.take(whole, labels)
     if reach_px > 0 and grown.any():
         square = np.ones((2 * reach_px + 1, 2 * reach_px + 1), np.uint8)  # separable: cheaper than a disc
         grown &= cv2.dilate(mask.astype(np.uint8), square).astype(bool)
@@ -226,4 +226,4 @@ def fill_holes(mask: np.ndarray) -> np.ndarray:
     enclosed = np.ones(n, bool)
     enclosed[border] = False
     enclosed[0] = False  # label 0 is the mask itself
-    return mask | enclosed[labels]
+    return mask | np.take(enclosed, labels)
