@@ -366,9 +366,10 @@ def window_normals(points: np.ndarray, valid: np.ndarray, rows: np.ndarray, cols
     from box sums of the points and their products (float64: the covariance is a small difference of
     large sums); (0, 0, 1), the camera's axis, where the window holds fewer than 3 valid points."""
     size = (2 * radius + 1, 2 * radius + 1)
+    at = np.asarray(rows, np.int64) * points.shape[1] + cols  # flat: np.take in half the time of [rows, cols]
 
     def window_sum(image: np.ndarray) -> np.ndarray:
-        return cv2.boxFilter(image, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT)[rows, cols]
+        return np.take(cv2.boxFilter(image, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT), at)
 
     mask = valid & np.isfinite(points[..., 2])
     x, y, z = (np.where(mask, points[..., k], 0.0).astype(np.float64, copy=False) for k in range(3))
