@@ -52,17 +52,17 @@ def decode_image(data: bytes, shape: tuple[int, ...], codec: str = "png") -> np.
 
 def to_float16(x: np.ndarray) -> np.ndarray:
     """x as float16, to the bit what ``x.astype(np.float16)`` gives (round to nearest even, inf beyond
-    65504). A C-contiguous float32 (h, w) or (h, w, 2..4) array without NaN is converted by OpenCV, which
+    65504). A C-contiguous float32 (h, w) or (h, w, c) array without NaN is converted by OpenCV, which
     uses the CPU's F16C instructions where numpy converts in software (0.05 against 0.5 ms a 640x192 flow;
     the same result for every float32 but NaN, checked over all 2^32 of them); anything else by numpy
     (OpenCV makes every NaN its own quiet NaN)."""
     x = np.asarray(x)
-    shape_ok = x.ndim == 2 or (x.ndim == 3 and 2 <= x.shape[2] <= 4)
-    if x.dtype != np.float32 or not shape_ok or x.size == 0 or not x.flags.c_contiguous or np.isnan(x).any():
+    if x.dtype != np.float32 or x.ndim not in (2, 3) or x.size == 0 or not x.flags.c_contiguous or np.isnan(x).any():
         return x.astype(np.float16)
     import cv2
 
-    return cv2.multiply(x, 1.0, dtype=cv2.CV_16F)
+    # as one channel: OpenCV 4 reads the number as the scalar (1, 0, 0, 0), which scales the first channel only
+    return cv2.multiply(x.reshape(x.shape[0], -1), 1.0, dtype=cv2.CV_16F).reshape(x.shape)
 
 
 def flow_to_bytes(flow: np.ndarray) -> bytes:

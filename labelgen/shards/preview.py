@@ -45,7 +45,8 @@ def flow_to_rgb(flow: np.ndarray, valid: np.ndarray | None = None, max_flow: flo
     import cv2  # here: reading shards needs no OpenCV (a trainer machine may have none)
 
     if flow.dtype == np.float16 and flow.size:  # a shard's flow: OpenCV converts it in a tenth of numpy's time (F16C)
-        flow = cv2.multiply(np.ascontiguousarray(flow), 1.0, dtype=cv2.CV_32F)  # NaN stays NaN, its bits may not
+        flat = np.ascontiguousarray(flow).reshape(flow.shape[0], -1)  # one channel: OpenCV 4 scales by (1, 0, 0, 0)
+        flow = cv2.multiply(flat, 1.0, dtype=cv2.CV_32F).reshape(flow.shape)  # NaN stays NaN, its bits may not
     u, v = flow[..., 0].astype(np.float32), flow[..., 1].astype(np.float32)  # float32: a preview
     ok = np.isfinite(u) & np.isfinite(v)
     if valid is not None:
