@@ -2,7 +2,8 @@
 
 Decoders raise ValueError with what was expected and found; the format
 modules add the file and record and raise ShardFormatError. OpenCV is
-imported only for PNG and JPEG images: raw-image shards read without it.
+imported only for PNG and JPEG images and the float16 conversions of writing
+and previews: raw-image shards read without it.
 """
 
 from __future__ import annotations
@@ -59,10 +60,24 @@ def to_float16(x: np.ndarray) -> np.ndarray:
     x = np.asarray(x)
     if x.dtype != np.float32 or x.ndim not in (2, 3) or x.size == 0 or not x.flags.c_contiguous or np.isnan(x).any():
         return x.astype(np.float16)
+    return _opencv_cast(x, "CV_16F")
+
+
+def float16_to_float32(x: np.ndarray) -> np.ndarray:
+    """A float16 (h, w) or (h, w, c) array x in float32, by OpenCV (F16C, a tenth of numpy's time): the
+    values of ``x.astype(np.float32)``, NaN staying NaN (OpenCV quiets it: its bits may differ)."""
+    x = np.asarray(x)
+    if x.dtype != np.float16 or x.ndim not in (2, 3) or x.size == 0:
+        return x.astype(np.float32)
+    return _opencv_cast(np.ascontiguousarray(x), "CV_32F")
+
+
+def _opencv_cast(x: np.ndarray, depth: str) -> np.ndarray:
+    """C-contiguous x (h, w[, c]) converted to OpenCV's depth (a cv2 constant's name) by multiplying by 1."""
     import cv2
 
     # as one channel: OpenCV 4 reads the number as the scalar (1, 0, 0, 0), which scales the first channel only
-    return cv2.multiply(x.reshape(x.shape[0], -1), 1.0, dtype=cv2.CV_16F).reshape(x.shape)
+    return cv2.multiply(x.reshape(x.shape[0], -1), 1.0, dtype=getattr(cv2, depth)).reshape(x.shape)
 
 
 def flow_to_bytes(flow: np.ndarray) -> bytes:

@@ -6,6 +6,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from labelgen.shards.codec import float16_to_float32
+
 # Middlebury colour wheel (Baker et al., "A Database and Evaluation Methodology
 # for Optical Flow", IJCV 2011): segment length, channel held at 255, channel
 # ramped, ramp rising; red -> yellow -> green -> cyan -> blue -> magenta -> red.
@@ -44,9 +46,8 @@ def flow_to_rgb(flow: np.ndarray, valid: np.ndarray | None = None, max_flow: flo
         raise ValueError(f"max_flow must be positive, found {max_flow}")
     import cv2  # here: reading shards needs no OpenCV (a trainer machine may have none)
 
-    if flow.dtype == np.float16 and flow.size:  # a shard's flow: OpenCV converts it in a tenth of numpy's time (F16C)
-        flat = np.ascontiguousarray(flow).reshape(flow.shape[0], -1)  # one channel: OpenCV 4 scales by (1, 0, 0, 0)
-        flow = cv2.multiply(flat, 1.0, dtype=cv2.CV_32F).reshape(flow.shape)  # NaN stays NaN, its bits may not
+    if flow.dtype == np.float16:  # a shard's flow
+        flow = float16_to_float32(flow)
     u, v = flow[..., 0].astype(np.float32), flow[..., 1].astype(np.float32)  # float32: a preview
     ok = np.isfinite(u) & np.isfinite(v)
     if valid is not None:
