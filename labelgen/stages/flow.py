@@ -205,8 +205,7 @@ def rigid_consistency(
     moved = moved.reshape(-1, 3).astype(np.float32)
     # the arithmetic below on contiguous components: numpy is slow on strided columns and on a broadcast
     # last axis (uv = xy / z[:, None] cost 1.2 ms of 10^5 points, u and v apart 0.13 ms), same results
-    mx, my, mz = np.ascontiguousarray(moved.T)
-    z = mz
+    mx, my, z = np.ascontiguousarray(moved.T)
     with np.errstate(divide="ignore", invalid="ignore"):
         projected = linear(K.astype(np.float32), moved)
         u, v = projected[:, 0] / z, projected[:, 1] / z
@@ -217,8 +216,8 @@ def rigid_consistency(
     u[unseen], v[unseen] = -1.0, -1.0  # sampled as nothing (the border), marked unseen below
     sample, nearest = _sample_points(points_b.astype(np.float32, copy=False), u, v)
     with np.errstate(divide="ignore", invalid="ignore"):
-        dx, dy, dz = sample[:, 0] - mx, sample[:, 1] - my, sample[:, 2] - mz
-        along = (dx * mx + dy * my + dz * mz) / np.sqrt(mx * mx + my * my + mz * mz)
+        dx, dy, dz = sample[:, 0] - mx, sample[:, 1] - my, sample[:, 2] - z
+        along = (dx * mx + dy * my + dz * z) / np.sqrt(mx * mx + my * my + z * z)
         across = np.sqrt(np.maximum(dx * dx + dy * dy + dz * dz - along**2, 0.0))
         sigma_par = cfg.sigma_floor_m + z**2 * np.float32(cfg.disparity_sigma_px / (f * baseline))
         sigma_perp = cfg.sigma_floor_m + z * np.float32(cfg.pixel_sigma_px / f)
