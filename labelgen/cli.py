@@ -19,6 +19,7 @@ from labelgen.cli_options import (
     label_options,
     label_overrides,
     synth_options,
+    synth_overrides,
 )
 from labelgen.console import Progress, VerbosityGroup, pose_format_option
 from labelgen.errors import LabelgenError
@@ -44,12 +45,15 @@ def synth(out: Path, layout: str, frames: int, workers: int, force: bool, **opti
     layout, so `labelgen kitti`/`kitti-raw`/`euroc` and the readers take it
     unchanged, plus truth/ (per frame: depth, disparity, flow to the next
     frame, dynamic mask, object ids; IMU states with true biases) and
-    meta.json. Example: labelgen synth --out datasets/synthetic/kitti_like
+    meta.json. --width/--height alone scale the preset camera's intrinsics.
+    --speed, --gyro-bias and --accel-bias take random:... to draw one value
+    per sequence from its seed; --extrinsic-jitter moves the IMU likewise.
+    Example: labelgen synth --out datasets/synthetic/kitti_like
     """
     from labelgen.synth.config import SynthConfig
     from labelgen.synth.sequence import already_rendered, format_summary, render_sequence
 
-    cfg = SynthConfig.preset(layout, frames=frames, **options)
+    cfg = SynthConfig.preset(layout, frames=frames, **synth_overrides(options))
     cfg.validate()
     if not force and already_rendered(out, cfg):
         click.echo(f"{out} already holds this sequence (same config); nothing to do (--force renders it again)")

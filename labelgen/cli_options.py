@@ -7,6 +7,7 @@ Only :mod:`labelgen.cli` imports this module.
 from __future__ import annotations
 
 import functools
+import math
 import os
 import sys
 from pathlib import Path
@@ -129,7 +130,23 @@ def synth_options(fn):
         click.option("--baseline", type=float, default=None, help="Stereo baseline, metres."),
         click.option("--rate", "rate_hz", type=float, default=None, help="Frame rate, Hz."),
         click.option("--imu-rate", "imu_rate_hz", type=float, default=None, help="IMU rate, Hz."),
-        click.option("--speed", type=float, default=None, help="Mean speed of the 'car' trajectory, m/s."),
+        click.option(
+            "--speed",
+            callback=_speed,
+            default=None,
+            help="Speed of the 'car' trajectory, m/s (the mean for 'cruise', the peak for 'stop-and-go', the last "
+            "for 'ramp'), or random:LO-HI, e.g. random:4-16, for one speed per sequence drawn uniformly from LO-HI "
+            "with its seed. Default 10 (highway 25).",
+        ),
+        click.option(
+            "--speed-profile",
+            type=click.Choice(["cruise", "stop-and-go", "ramp"]),
+            default=None,
+            help="How the 'car' drives: 'cruise' (default: about --speed, +-20 % smooth changes); 'stop-and-go' "
+            "(cruises at 70-100 % of --speed, brakes to a full stop held 1-3 s, pulls away again, over and over: "
+            "first stop after 1-3 s, then every 3-8 s of cruising); 'ramp' (stands 1 s, then speeds up steadily "
+            "to --speed at the last frame).",
+        ),
         click.option("--moving", type=int, default=None, help="Number of independently moving objects."),
         click.option(
             "--movers",
@@ -146,6 +163,29 @@ def synth_options(fn):
             show_default=True,
             help="White noise and bias random walk (EuRoC imu0 densities) or a perfect IMU.",
         ),
+        click.option(
+            "--gyro-bias",
+            callback=_bias,
+            default=None,
+            help="The gyro's initial bias X,Y,Z in rad/s (IMU frame; default 0.002,-0.001,0.0015), or random:MAX, "
+            "e.g. random:0.004: a bias of uniformly random direction and magnitude uniform in [0, MAX] drawn per "
+            "sequence from its seed. Use --gyro-bias=X,Y,Z when X is negative.",
+        ),
+        click.option(
+            "--accel-bias",
+            callback=_bias,
+            default=None,
+            help="The accelerometer's initial bias X,Y,Z in m/s^2 (default 0.05,-0.03,0.04), or random:MAX as "
+            "--gyro-bias, e.g. random:0.1.",
+        ),
+        click.option(
+            "--extrinsic-jitter",
+            callback=_jitter,
+            default=None,
+            help="DEG,M, e.g. 2,0.05: turn the IMU by an angle uniform in [0, DEG] about a random axis and move it "
+            "by a random vector of length uniform in [0, M], drawn per sequence from its seed; every layout's "
+            "calibration files and the synthesized IMU use that T_cam_imu. Default 0,0 (the layout's rig).",
+        ),
         click.option("--image-noise", type=float, default=None, help="Image noise std in grey levels (default 1)."),
         workers_option("the output is identical for any number"),
         click.option("--force", is_flag=True, help="Render even when OUT already holds a sequence with this config."),
@@ -157,6 +197,55 @@ def synth_options(fn):
         ),
     ]
     return _apply(options, fn)
+
+
+def _numbers(text: str, count: int | None, param) -> tuple[float, ...]:
+    """'a,b,...' -> floats (count of them, when given), or click's one-line usage error naming the option."""
+    try:
+        values = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        values = ()
+    if not values or (count is not None and len(values) != count) or not all(map(math.isfinite, values)):
+        raise click.BadParameter(f"expected {count or 'some'} comma-separated numbers, found '{text}'", param=param)
+    return values
+
+
+def _speed(ctx, param, text: str | None) -> dict | None:
+    """--speed V or random:LO-HI -> the SynthConfig overrides {speed} or {speed_range}."""
+    if text is None:
+        return None
+    if not text.startswith("random:"):
+        return {"speed": _numbers(text, 1, param)[0]}
+    lo, sep, hi = text[len("random:") :].partition("-")
+    if not sep:
+        raise click.BadParameter(f"expected random:LO-HI, e.g. random:4-16, found '{text}'", param=param)
+    return {"speed_range": (_numbers(lo, 1, param)[0], _numbers(hi, 1, param)[0])}
+
+
+def _bias(ctx, param, text: str | None) -> dict | None:
+    """--gyro-bias/--accel-bias X,Y,Z or random:MAX -> the SynthConfig overrides {gyro_bias} or {gyro_bias_max}."""
+    if text is None:
+        return None
+    name = param.name  # gyro_bias or accel_bias
+    if text.startswith("random:"):
+        return {f"{name}_max": _numbers(text[len("random:") :], 1, param)[0]}
+    return {name: _numbers(text, 3, param)}
+
+
+def _jitter(ctx, param, text: str | None) -> dict | None:
+    """--extrinsic-jitter DEG,M -> the SynthConfig override {extrinsic_jitter}."""
+    return None if text is None else {"extrinsic_jitter": _numbers(text, 2, param)}
+
+
+def synth_overrides(options: dict) -> dict:
+    """The SynthConfig overrides of the synth options (those that parse into several fields expanded)."""
+    overrides = {}
+    for key, value in options.items():
+        if isinstance(value, dict):
+            overrides.update(value)
+        else:
+            overrides[key] = value
+    return overrides
 
 
 # The names the labelling options accept and the config defaults they show, kept here so that --help

@@ -31,7 +31,8 @@ EUROC_T_BODY_CAM0 = make_T(  # EuRoC V1 cam0 extrinsics rounded: camera looks al
 
 
 def rig_T_cam_imu(layout: str) -> np.ndarray:
-    """(4, 4) float64 camera-IMU extrinsics of the layout's rig, maps IMU to camera."""
+    """(4, 4) float64 camera-IMU extrinsics of the layout's rig, maps IMU to camera (a sequence's own, with
+    its jitter: labelgen.synth.draws.T_cam_imu)."""
     return KITTI_T_CAM_IMU if layout in ("kitti", "kitti-raw") else inv_T(EUROC_T_BODY_CAM0)
 
 
@@ -122,7 +123,7 @@ def write_euroc_layout(cfg: SynthConfig, out: Path, m: Motion) -> tuple[int, np.
         size=(cfg.width, cfg.height),
         baseline=cfg.baseline,
         rate_hz=cfg.rate_hz,
-        T_body_cam0=EUROC_T_BODY_CAM0,
+        T_body_cam0=inv_T(m.T_cam_imu),
         imu_rate=cfg.imu_rate_hz,
         noise=densities,
     )

@@ -4,6 +4,8 @@ World frame: z up, gravity (0, 0, -9.81) m/s^2. Camera frame: x right,
 y down, z forward. A :class:`Trajectory` is C2 in position (cubic spline)
 and in rotation (scipy ``RotationSpline``), so accelerations and angular
 rates are continuous and the synthesized IMU integrates back to the poses.
+A drive with a speed profile (:func:`car_profiled`) is a path of arc length
+driven at a C3 distance s(t), so where the car stands it stands exactly still.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+from scipy.interpolate import BPoly, CubicSpline
 from scipy.spatial.transform import Rotation, RotationSpline
 
 from labelgen.core.geometry import make_T
@@ -26,8 +28,8 @@ _H = 1e-4  # s, step of the central differences for angular rate
 class Trajectory:
     """Camera pose T_world_cam(t) for t in [0, duration] seconds."""
 
-    position: CubicSpline  # t -> (3,) camera centre in the world, m
-    rotation: RotationSpline  # t -> R_world_cam
+    position: CubicSpline | PathPosition  # (t, nu) -> (3,) camera centre in the world (nu-th derivative), m
+    rotation: RotationSpline | PathRotation  # t -> R_world_cam
     duration: float
 
     def pose(self, t: float | np.ndarray) -> np.ndarray:
@@ -55,6 +57,36 @@ class Trajectory:
     def angular_acceleration(self, t: np.ndarray) -> np.ndarray:
         """(M, 3) derivative of angular_rate (camera frame), rad/s^2."""
         return (self.angular_rate(t + _H) - self.angular_rate(t - _H)) / (2 * _H)
+
+
+@dataclass(frozen=True)
+class PathPosition:
+    """Camera centre p(s(t)) of a path p(s) (cubic spline over arc length s, m) driven at s(t) (m, C3):
+    called as position(t, nu) with nu = 0, 1, 2 like a CubicSpline (chain rule for the derivatives)."""
+
+    path: CubicSpline  # s -> (3,) m
+    distance: BPoly  # t -> s, m
+
+    def __call__(self, t, nu: int = 0) -> np.ndarray:
+        s = self.distance(t)
+        if nu == 0:
+            return self.path(s)
+        ds = np.asarray(self.distance(t, 1))[..., None]
+        if nu == 1:
+            return self.path(s, 1) * ds
+        dds = np.asarray(self.distance(t, 2))[..., None]
+        return self.path(s, 2) * ds**2 + self.path(s, 1) * dds
+
+
+@dataclass(frozen=True)
+class PathRotation:
+    """R_world_cam(t) of a path whose body yaw, pitch and roll (ZYX, rad) are cubic splines over arc length."""
+
+    angles: CubicSpline  # s -> (3,) yaw, pitch, roll
+    distance: BPoly  # t -> s, m
+
+    def __call__(self, t) -> Rotation:
+        return Rotation.from_euler("ZYX", self.angles(self.distance(t))) * Rotation.from_matrix(R_BODY_CAM)
 
 
 def from_keys(times: np.ndarray, positions: np.ndarray, rotations: Rotation) -> Trajectory:
@@ -108,6 +140,75 @@ def car_like(
         np.column_stack([xy, z])[keys],
         R_world_body[keys] * Rotation.from_matrix(R_BODY_CAM),
     )
+
+
+def speed_curve(profile: str, duration: float, speed: float, rng: np.random.Generator) -> BPoly:
+    """Distance driven s(t) (m) over [0, duration] s for a speed profile; s(t, 1) is the speed, s(t, 2) the
+    acceleration. The speed moves between levels as quintic steps with zero acceleration and jerk at both
+    ends (so s is C3) and holds each level exactly.
+
+    'stop-and-go': cruises at 70-100 % of `speed` (a new level after each stop), brakes at 1.5-3 m/s^2
+    (peak) to a stop held 1-3 s, pulls away at 1-2.5 m/s^2; the first stop comes after 1-3 s, later ones
+    after 3-8 s of cruising. 'ramp': stands for 1 s, then speeds up steadily to `speed` at `duration`.
+    """
+    if profile == "ramp":
+        knots = [(0.0, 0.0), (1.0, 0.0), (max(duration, 2.0), speed)]
+    elif profile == "stop-and-go":
+        level = speed * rng.uniform(0.7, 1.0)
+        t, knots = rng.uniform(1.0, 3.0), [(0.0, level)]
+        while t < duration:
+            knots.append((t, level))
+            t += 1.875 * level / rng.uniform(1.5, 3.0)  # a quintic step's peak rate is 1.875x its mean
+            knots.append((t, 0.0))
+            t += rng.uniform(1.0, 3.0)
+            knots.append((t, 0.0))
+            level = speed * rng.uniform(0.7, 1.0)
+            t += 1.875 * level / rng.uniform(1.0, 2.5)
+            knots.append((t, level))
+            t += rng.uniform(3.0, 8.0)
+        knots.append((max(t, duration), level))
+    else:
+        raise ValueError(f"no speed curve for profile '{profile}'")
+    times, levels = np.array(knots).T
+    return BPoly.from_derivatives(times, [[v, 0.0, 0.0] for v in levels]).antiderivative()
+
+
+def car_profiled(
+    duration: float,
+    speed: float,
+    profile: str,
+    seed: int,
+    camera_height: float = 1.65,
+    turn_deg: float = 90.0,
+    turn_s: float = 1.2,
+) -> Trajectory:
+    """A car_like drive whose speed follows a profile (:func:`speed_curve`; `speed` > 0 m/s sets its scale).
+
+    The road is laid out over arc length with car_like's curves, turns (each turn_s seconds long at
+    `speed`), height and pitch/roll changes, so the camera stands exactly still (pose, velocity and
+    angular rate) where the speed is 0. The camera starts at (0, 0, camera_height) looking along world +x.
+    """
+    rng = np.random.default_rng(seed)
+    distance = speed_curve(profile, duration + 2.0, speed, rng)
+    length = float(distance(duration + 2.0)) + 5.0
+    span = length / speed  # s, the time the road takes at `speed`: it sets the density of the features
+    ds = 0.5
+    s = np.arange(0.0, length + ds, ds)
+    turn = np.zeros(len(s))
+    sigma = turn_s * speed
+    for centre in rng.uniform(0.15, 0.85, size=max(1, int(span / 25))) * length:
+        turn += rng.choice([-1, 1]) * np.exp(-0.5 * ((s - centre) / sigma) ** 2) / (sigma * np.sqrt(2 * np.pi))
+    curvature = 0.03 / speed * _smooth_noise(rng, len(s), max(4, int(span / 4))) + np.radians(turn_deg) * turn
+    yaw = np.cumsum(curvature) * ds
+    yaw -= yaw[0]
+    xy = np.cumsum(np.stack([np.cos(yaw), np.sin(yaw)], axis=1), axis=0) * ds
+    xy -= xy[0]
+    z = camera_height + 0.3 * _smooth_noise(rng, len(s), max(4, int(span / 10)))
+    pitch = np.radians(0.8) * _smooth_noise(rng, len(s), max(4, int(span)))
+    roll = np.radians(0.5) * _smooth_noise(rng, len(s), max(4, int(span)))
+    path = CubicSpline(s, np.column_stack([xy, z]), bc_type="natural")
+    angles = CubicSpline(s, np.column_stack([yaw, pitch, roll]), bc_type="natural")
+    return Trajectory(PathPosition(path, distance), PathRotation(angles, distance), duration + 2.0)
 
 
 def handheld(duration: float, seed: int, room: tuple[float, float, float]) -> Trajectory:

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from labelgen.errors import ConfigError
+from labelgen.synth import draws
 from labelgen.synth import trajectory as traj_mod
 from labelgen.synth.config import SynthConfig
 from labelgen.synth.highway import build_highway
@@ -24,10 +25,11 @@ def frame_time(rate_hz: float, k: int) -> float:
 
 def make_trajectory(cfg: SynthConfig) -> traj_mod.Trajectory:
     duration = frame_time(cfg.rate_hz, cfg.frames) + 1.0
-    if cfg.trajectory == "car" and cfg.scene == "highway":
-        return traj_mod.car_like(duration, cfg.speed, cfg.seed, turn_deg=12.0, turn_s=4.0)
+    turns = {"turn_deg": 12.0, "turn_s": 4.0} if cfg.scene == "highway" else {}
+    if cfg.trajectory == "car" and cfg.speed_profile != "cruise":
+        return traj_mod.car_profiled(duration, draws.speed(cfg), cfg.speed_profile, cfg.seed, **turns)
     if cfg.trajectory == "car":
-        return traj_mod.car_like(duration, cfg.speed, cfg.seed)
+        return traj_mod.car_like(duration, draws.speed(cfg), cfg.seed, **turns)
     if cfg.trajectory == "handheld":
         return traj_mod.handheld(duration, cfg.seed, ROOM)
     path = Path(cfg.trajectory)
@@ -47,5 +49,5 @@ def make_scene(cfg: SynthConfig, traj: traj_mod.Trajectory) -> Scene:
     if cfg.layout == "euroc":
         return build_room(cfg.moving, cfg.seed, traj.pose if hard else None)
     if cfg.scene == "highway":
-        return build_highway(camera_path(traj, 1.65), cfg.moving, cfg.speed, cfg.seed)
-    return build_street(camera_path(traj, 1.65), cfg.moving, cfg.speed, cfg.seed, hard=hard)
+        return build_highway(camera_path(traj, 1.65), cfg.moving, draws.speed(cfg), cfg.seed)
+    return build_street(camera_path(traj, 1.65), cfg.moving, draws.speed(cfg), cfg.seed, hard=hard)

@@ -24,6 +24,11 @@ SMALL_EUROC = dict(
 )
 
 
+def at_size(small: dict, width: int, height: int) -> dict:
+    """small at width x height, the preset's intrinsics scaled to that size (SynthConfig.preset)."""
+    return {**{k: v for k, v in small.items() if k not in ("fx", "fy", "cx", "cy")}, "width": width, "height": height}
+
+
 @pytest.fixture(scope="module")
 def kitti_seq(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("synth")
@@ -123,7 +128,7 @@ def test_noise_free_imu_integrates_to_gt_relative_pose_euroc(euroc_seq):
 
 
 def test_imu_noise_and_bias_are_written_and_nonzero(tmp_path):
-    cfg = SynthConfig.preset("kitti", **{**SMALL_KITTI, "imu_noise": True, "frames": 2, "width": 64, "height": 32})
+    cfg = SynthConfig.preset("kitti", **{**at_size(SMALL_KITTI, 64, 32), "imu_noise": True, "frames": 2})
     render_sequence(cfg, tmp_path / "n")
     reader = open_sequence("synthetic", tmp_path, "n")
     state = reader.imu_state()
@@ -151,7 +156,7 @@ def test_output_is_deterministic_for_a_seed(tmp_path):
 
 
 def test_render_once_renders_a_config_once_and_another_again(tmp_path):
-    tiny = {**SMALL_KITTI, "frames": 2, "width": 64, "height": 32}
+    tiny = {**at_size(SMALL_KITTI, 64, 32), "frames": 2}
     cfg, other = SynthConfig.preset("kitti", **tiny), SynthConfig.preset("kitti", **{**tiny, "seed": 8})
     said = []
     assert render_once(cfg, tmp_path / "s", say=said.append)
@@ -163,7 +168,7 @@ def test_render_once_renders_a_config_once_and_another_again(tmp_path):
 @pytest.mark.parametrize("layout", ["kitti", "kitti-raw", "euroc"])
 def test_a_shorter_rendering_over_a_longer_one_leaves_nothing_of_it(tmp_path, layout):
     small = SMALL_EUROC if layout == "euroc" else SMALL_KITTI
-    tiny = {**small, "width": 64, "height": 40}
+    tiny = at_size(small, 64, 40)
     render_sequence(SynthConfig.preset(layout, **{**tiny, "frames": 4}), tmp_path / "s")
     render_sequence(SynthConfig.preset(layout, **{**tiny, "frames": 2, "seed": 8}), tmp_path / "s")
     assert len(list((tmp_path / "s" / "truth").glob("*.npz"))) == 2
@@ -172,7 +177,7 @@ def test_a_shorter_rendering_over_a_longer_one_leaves_nothing_of_it(tmp_path, la
 
 
 def test_rendering_into_a_folder_of_other_files_is_refused_and_keeps_them(tmp_path):
-    tiny = {**SMALL_KITTI, "frames": 2, "width": 64, "height": 32}
+    tiny = {**at_size(SMALL_KITTI, 64, 32), "frames": 2}
     (tmp_path / "s").mkdir()
     (tmp_path / "s" / "notes.txt").write_text("mine")
     with pytest.raises(ConfigError, match=r"notes\.txt, which no rendering writes"):
@@ -182,9 +187,7 @@ def test_rendering_into_a_folder_of_other_files_is_refused_and_keeps_them(tmp_pa
 
 def test_follows_a_real_kitti_trajectory(realdata, tmp_path):
     poses_file = realdata / "kitti-odom-eval" / "poses" / "05.txt"
-    cfg = SynthConfig.preset(
-        "kitti", **{**SMALL_KITTI, "frames": 5, "width": 64, "height": 32, "trajectory": str(poses_file)}
-    )
+    cfg = SynthConfig.preset("kitti", **{**at_size(SMALL_KITTI, 64, 32), "frames": 5, "trajectory": str(poses_file)})
     render_sequence(cfg, tmp_path / "f")
     reader = open_sequence("synthetic", tmp_path, "f")
     kitti = np.loadtxt(poses_file, max_rows=20).reshape(-1, 3, 4)
