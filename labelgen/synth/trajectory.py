@@ -142,10 +142,11 @@ def car_like(
     )
 
 
-def speed_curve(profile: str, duration: float, speed: float, rng: np.random.Generator) -> BPoly:
-    """Distance driven s(t) (m) over [0, duration] s for a speed profile; s(t, 1) is the speed, s(t, 2) the
-    acceleration. The speed moves between levels as quintic steps with zero acceleration and jerk at both
-    ends (so s is C3) and holds each level exactly.
+def speed_curve(profile: str, duration: float, speed: float, rng: np.random.Generator, ahead: float = 80.0) -> BPoly:
+    """Distance driven s(t) (m) for a speed profile over [0, duration] s, then on at the last speed for
+    `ahead` m more (the road the camera sees beyond its last frame; the curve ends there, at .x[-1]).
+    s(t, 1) is the speed, s(t, 2) the acceleration. The speed moves between levels as quintic steps with
+    zero acceleration and jerk at both ends (so s is C3) and holds each level exactly.
 
     'stop-and-go': cruises at 70-100 % of `speed` (a new level after each stop), brakes at 1.5-3 m/s^2
     (peak) to a stop held 1-3 s, pulls away at 1-2.5 m/s^2; the first stop comes after 1-3 s, later ones
@@ -169,6 +170,8 @@ def speed_curve(profile: str, duration: float, speed: float, rng: np.random.Gene
         knots.append((max(t, duration), level))
     else:
         raise ValueError(f"no speed curve for profile '{profile}'")
+    end, last = knots[-1]  # both profiles end on a level above 0
+    knots.append((end + ahead / last, last))
     times, levels = np.array(knots).T
     return BPoly.from_derivatives(times, [[v, 0.0, 0.0] for v in levels]).antiderivative()
 
@@ -190,7 +193,8 @@ def car_profiled(
     """
     rng = np.random.default_rng(seed)
     distance = speed_curve(profile, duration + 2.0, speed, rng)
-    length = float(distance(duration + 2.0)) + 5.0
+    end = float(distance.x[-1])
+    length = float(distance(end)) + 5.0
     span = length / speed  # s, the time the road takes at `speed`: it sets the density of the features
     ds = 0.5
     s = np.arange(0.0, length + ds, ds)
@@ -208,7 +212,7 @@ def car_profiled(
     roll = np.radians(0.5) * _smooth_noise(rng, len(s), max(4, int(span)))
     path = CubicSpline(s, np.column_stack([xy, z]), bc_type="natural")
     angles = CubicSpline(s, np.column_stack([yaw, pitch, roll]), bc_type="natural")
-    return Trajectory(PathPosition(path, distance), PathRotation(angles, distance), duration + 2.0)
+    return Trajectory(PathPosition(path, distance), PathRotation(angles, distance), end)
 
 
 def handheld(duration: float, seed: int, room: tuple[float, float, float]) -> Trajectory:

@@ -193,6 +193,7 @@ def test_a_stop_and_go_rendering_stands_still_and_its_imu_integrates_to_the_pose
     state = reader.imu_state()
     assert (np.linalg.norm(state[:, 8:11], axis=1) < 1e-9).sum() >= 100  # the IMU stands still too (100 Hz)
     assert summary["speed_m_s"]["min"] == 0.0 and 2.1 <= summary["speed_m_s"]["max"] <= 3.0
+    assert summary["sky_pixel_fraction"] < 0.3  # the street goes on ahead of a car that stands
     rot, trans = integration_errors(reader)
     assert rot < 0.01 and trans < 1e-3
 
