@@ -143,9 +143,9 @@ def synth_options(fn):
             type=click.Choice(["cruise", "stop-and-go", "ramp"]),
             default=None,
             help="How the 'car' drives: 'cruise' (default: about --speed, +-20 % smooth changes); 'stop-and-go' "
-            "(cruises at 70-100 % of --speed, brakes to a full stop held 1-3 s, pulls away again, over and over: "
-            "first stop after 1-3 s, then every 3-8 s of cruising); 'ramp' (stands 1 s, then speeds up steadily "
-            "to --speed at the last frame).",
+            "(cruises at 70-100 % of --speed, brakes at up to 2.5-4.5 m/s^2 to a full stop held 1-3 s, pulls away "
+            "at up to 2-3.5 m/s^2, over and over: the first stop after 1-3 s, the next after every 2-6 s of "
+            "cruising); 'ramp' (stands 1 s, then speeds up steadily to --speed just after the last frame).",
         ),
         click.option("--moving", type=int, default=None, help="Number of independently moving objects."),
         click.option(

@@ -148,9 +148,9 @@ def speed_curve(profile: str, duration: float, speed: float, rng: np.random.Gene
     s(t, 1) is the speed, s(t, 2) the acceleration. The speed moves between levels as quintic steps with
     zero acceleration and jerk at both ends (so s is C3) and holds each level exactly.
 
-    'stop-and-go': cruises at 70-100 % of `speed` (a new level after each stop), brakes at 1.5-3 m/s^2
-    (peak) to a stop held 1-3 s, pulls away at 1-2.5 m/s^2; the first stop comes after 1-3 s, later ones
-    after 3-8 s of cruising. 'ramp': stands for 1 s, then speeds up steadily to `speed` at `duration`.
+    'stop-and-go': cruises at 70-100 % of `speed` (a new level after each stop), brakes at 2.5-4.5 m/s^2
+    (peak) to a stop held 1-3 s, pulls away at 2-3.5 m/s^2; the first stop comes after 1-3 s, later ones
+    after 2-6 s of cruising. 'ramp': stands for 1 s, then speeds up steadily to `speed` at `duration`.
     """
     if profile == "ramp":
         knots = [(0.0, 0.0), (1.0, 0.0), (max(duration, 2.0), speed)]
@@ -159,14 +159,14 @@ def speed_curve(profile: str, duration: float, speed: float, rng: np.random.Gene
         t, knots = rng.uniform(1.0, 3.0), [(0.0, level)]
         while t < duration:
             knots.append((t, level))
-            t += 1.875 * level / rng.uniform(1.5, 3.0)  # a quintic step's peak rate is 1.875x its mean
+            t += 1.875 * level / rng.uniform(2.5, 4.5)  # a quintic step's peak rate is 1.875x its mean
             knots.append((t, 0.0))
             t += rng.uniform(1.0, 3.0)
             knots.append((t, 0.0))
             level = speed * rng.uniform(0.7, 1.0)
-            t += 1.875 * level / rng.uniform(1.0, 2.5)
+            t += 1.875 * level / rng.uniform(2.0, 3.5)
             knots.append((t, level))
-            t += rng.uniform(3.0, 8.0)
+            t += rng.uniform(2.0, 6.0)
         knots.append((max(t, duration), level))
     else:
         raise ValueError(f"no speed curve for profile '{profile}'")
@@ -185,14 +185,15 @@ def car_profiled(
     turn_deg: float = 90.0,
     turn_s: float = 1.2,
 ) -> Trajectory:
-    """A car_like drive whose speed follows a profile (:func:`speed_curve`; `speed` > 0 m/s sets its scale).
+    """A car_like drive whose speed follows a profile (:func:`speed_curve`; `speed` > 0 m/s sets its scale)
+    over the `duration` s that the frames need, and on for 80 m past it.
 
     The road is laid out over arc length with car_like's curves, turns (each turn_s seconds long at
     `speed`), height and pitch/roll changes, so the camera stands exactly still (pose, velocity and
     angular rate) where the speed is 0. The camera starts at (0, 0, camera_height) looking along world +x.
     """
     rng = np.random.default_rng(seed)
-    distance = speed_curve(profile, duration + 2.0, speed, rng)
+    distance = speed_curve(profile, duration, speed, rng)
     end = float(distance.x[-1])
     length = float(distance(end)) + 5.0
     span = length / speed  # s, the time the road takes at `speed`: it sets the density of the features
