@@ -121,8 +121,14 @@ def synth_options(fn):
             help="'car' (KITTI-like, ~1 m/frame), 'handheld' (EuRoC-like, strong rotations), or a KITTI "
             "pose file to follow (e.g. poses/05.txt, read at 10 Hz). Default from --layout.",
         ),
-        click.option("--width", type=int, default=None, help="Image width in pixels."),
-        click.option("--height", type=int, default=None, help="Image height in pixels."),
+        click.option(
+            "--width",
+            type=int,
+            default=None,
+            help="Image width in pixels; with --height, and without --fx/--fy/--cx/--cy, the layout's camera "
+            "scaled to the size (the same view).",
+        ),
+        click.option("--height", type=int, default=None, help="Image height in pixels (see --width)."),
         click.option("--fx", type=float, default=None, help="Focal length x, pixels."),
         click.option("--fy", type=float, default=None, help="Focal length y, pixels."),
         click.option("--cx", type=float, default=None, help="Principal point x, pixels."),
@@ -132,6 +138,7 @@ def synth_options(fn):
         click.option("--imu-rate", "imu_rate_hz", type=float, default=None, help="IMU rate, Hz."),
         click.option(
             "--speed",
+            metavar="V|random:LO-HI",
             callback=_speed,
             default=None,
             help="Speed of the 'car' trajectory, m/s (the mean for 'cruise', the peak for 'stop-and-go', the last "
@@ -143,8 +150,8 @@ def synth_options(fn):
             type=click.Choice(["cruise", "stop-and-go", "ramp"]),
             default=None,
             help="How the 'car' drives: 'cruise' (default: about --speed, +-20 % smooth changes); 'stop-and-go' "
-            "(cruises at 70-100 % of --speed, brakes at up to 2.5-4.5 m/s^2 to a full stop held 1-3 s, pulls away "
-            "at up to 2-3.5 m/s^2, over and over: the first stop after 1-3 s, the next after every 2-6 s of "
+            "(cruises at 70-100 % of --speed, brakes (peak 2.5-4.5 m/s^2) to a full stop held 1-3 s, pulls away "
+            "(peak 2-3.5 m/s^2), over and over: the first stop after 1-3 s, the next after every 2-6 s of "
             "cruising); 'ramp' (stands 1 s, then speeds up steadily to --speed just after the last frame).",
         ),
         click.option("--moving", type=int, default=None, help="Number of independently moving objects."),
@@ -165,14 +172,16 @@ def synth_options(fn):
         ),
         click.option(
             "--gyro-bias",
+            metavar="X,Y,Z|random:MAX",
             callback=_bias,
             default=None,
             help="The gyro's initial bias X,Y,Z in rad/s (IMU frame; default 0.002,-0.001,0.0015), or random:MAX, "
             "e.g. random:0.004: a bias of uniformly random direction and magnitude uniform in [0, MAX] drawn per "
-            "sequence from its seed. Use --gyro-bias=X,Y,Z when X is negative.",
+            "sequence from its seed.",
         ),
         click.option(
             "--accel-bias",
+            metavar="X,Y,Z|random:MAX",
             callback=_bias,
             default=None,
             help="The accelerometer's initial bias X,Y,Z in m/s^2 (default 0.05,-0.03,0.04), or random:MAX as "
@@ -180,6 +189,7 @@ def synth_options(fn):
         ),
         click.option(
             "--extrinsic-jitter",
+            metavar="DEG,M",
             callback=_jitter,
             default=None,
             help="DEG,M, e.g. 2,0.05: turn the IMU by an angle uniform in [0, DEG] about a random axis and move it "
