@@ -35,56 +35,80 @@ lint: setup
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
-# The main job on the embedded synthetic default: render KITTI-like training and held-out
-# streets (exact ground truth), label them, train the small network, evaluate it on the
-# held-out street against the baselines (trainer.evaluate) and check that it beats LSTM-IMU alone,
-# gyro integration with a constant speed, full strapdown integration and constant velocity in t_rel.
+# The main job on the embedded synthetic default: render KITTI-like streets (exact ground truth), label
+# them, train the small network and, with the same budget, an IMU-only network, evaluate both online on
+# the held-out street against the baselines (trainer.evaluate) and check that VIO-U beats the IMU-only
+# network, gyro integration with a constant speed, full strapdown integration and constant velocity.
+# Training streets draw their IMU biases, speed and camera-IMU extrinsic from ranges (each from its own
+# seed); the validation street has its own draw and chooses every setting; the held-out street, only
+# reported, has a gyro bias twice the largest training magnitude in another direction and a speed
+# profile (standing, then a steady ramp to 12 m/s) that no training street drives.
 DEMO_LABELS ?= labels/demo
 DEMO_RUNS ?= runs/demo
 DEMO_CAMERA := --width 640 --height 192 --fx 370 --fy 370 --cx 320 --cy 95
-DEMO_BASELINES := lstm-imu,gyro-const-speed,strapdown,constant-velocity
+DEMO_DRAW := --gyro-bias random:0.004 --accel-bias random:0.1 --extrinsic-jitter 1,0.02
+DEMO_HELDOUT := --gyro-bias=-0.005,0.006,-0.003 --accel-bias=-0.12,0.1,0.08 --speed 12 --speed-profile ramp
+DEMO_BASELINES := IMU-only,gyro-const-speed,strapdown,constant-velocity
+DEMO_EVAL = $(VENV)/bin/trainer eval --labels $(DEMO_LABELS) --seq heldout,valstreet --truth $(DATA)
 demo-labels: setup
-	$(VENV)/bin/labelgen synth --out $(DATA)/street_a $(DEMO_CAMERA) --frames 600 --seed 1 -j 2
-	$(VENV)/bin/labelgen synth --out $(DATA)/street_b $(DEMO_CAMERA) --frames 300 --seed 3 -j 2
-	$(VENV)/bin/labelgen synth --out $(DATA)/heldout $(DEMO_CAMERA) --frames 300 --seed 2 -j 2
-	$(VENV)/bin/labelgen synthetic --root $(DATA) --seq street_a,street_b,heldout --out $(DEMO_LABELS) \
+	$(VENV)/bin/labelgen synth --out $(DATA)/street_a $(DEMO_CAMERA) --frames 600 --seed 1 $(DEMO_DRAW) \
+		--speed random:5-15 -j 2
+	$(VENV)/bin/labelgen synth --out $(DATA)/street_b $(DEMO_CAMERA) --frames 300 --seed 3 $(DEMO_DRAW) \
+		--speed random:8-16 --speed-profile stop-and-go -j 2
+	$(VENV)/bin/labelgen synth --out $(DATA)/valstreet $(DEMO_CAMERA) --frames 320 --seed 4 $(DEMO_DRAW) \
+		--speed random:5-15 --speed-profile stop-and-go -j 2
+	$(VENV)/bin/labelgen synth --out $(DATA)/heldout $(DEMO_CAMERA) --frames 320 --seed 2 $(DEMO_HELDOUT) -j 2
+	$(VENV)/bin/labelgen synthetic --root $(DATA) --seq street_a,street_b,valstreet,heldout --out $(DEMO_LABELS) \
 		--width 320 --height 128 -j 2
+
+# The IMU-only baseline: LSTM-IMU trained on its own with the demo's budget and IMU inputs.
+DEMO_IMU_ONLY := --set model.use_vision=false --set model.status_update=false
 
 demo: demo-labels
 	$(VENV)/bin/labelgen inspect $(DEMO_LABELS) --seq street_a --png $(DEMO_RUNS)/pairs --pairs 0,100,200 \
 		--plot $(DEMO_RUNS)/label_trajectory.png
 	$(VENV)/bin/trainer train --config demo --labels $(DEMO_LABELS) --out $(DEMO_RUNS)/train
-	$(VENV)/bin/trainer eval --ckpt VIO-U=$(DEMO_RUNS)/train/best.pt --labels $(DEMO_LABELS) --seq heldout \
+	$(VENV)/bin/trainer train --config demo --labels $(DEMO_LABELS) --out $(DEMO_RUNS)/imu-only $(DEMO_IMU_ONLY)
+	$(DEMO_EVAL) --ckpt VIO-U=$(DEMO_RUNS)/train/best.pt --ckpt IMU-only=$(DEMO_RUNS)/imu-only/best.pt \
 		--out $(DEMO_RUNS)/eval --expect-better $(DEMO_BASELINES)
 
-# The demo's headline figures over 3 seeds (seed 0 is the demo's own run): mean and spread per method.
+# The demo's headline figures over 3 seeds (seed 0 is the demo's own run): mean and spread per method;
+# fails when any seed misses any baseline.
 demo-seeds: demo
 	for s in 1 2; do $(VENV)/bin/trainer train --config demo --labels $(DEMO_LABELS) \
-		--out $(DEMO_RUNS)/seed$$s --set seed=$$s || exit 1; done
-	$(VENV)/bin/trainer eval --ckpt seed0=$(DEMO_RUNS)/train/best.pt --ckpt seed1=$(DEMO_RUNS)/seed1/best.pt \
-		--ckpt seed2=$(DEMO_RUNS)/seed2/best.pt --labels $(DEMO_LABELS) --seq heldout --out $(DEMO_RUNS)/seeds
+		--out $(DEMO_RUNS)/seed$$s --set seed=$$s || exit 1; \
+		$(VENV)/bin/trainer train --config demo --labels $(DEMO_LABELS) --out $(DEMO_RUNS)/imu-only-seed$$s \
+		--set seed=$$s $(DEMO_IMU_ONLY) || exit 1; done
+	$(DEMO_EVAL) --ckpt seed0=$(DEMO_RUNS)/train/best.pt --ckpt seed1=$(DEMO_RUNS)/seed1/best.pt \
+		--ckpt seed2=$(DEMO_RUNS)/seed2/best.pt --ckpt IMU-only=$(DEMO_RUNS)/imu-only/best.pt \
+		--out $(DEMO_RUNS)/seeds --expect-better $(DEMO_BASELINES)
 	$(PY) bench/seeds.py $(DEMO_RUNS)/seeds/metrics.json
 
-# The longer synthetic recipe: four more training streets (other seeds, speeds and movers) beside the
-# demo's two, a validation street, 4000 steps (trainer/configs/synth-long.yaml); 50-60 minutes on 2 cores.
-# Evaluated on the demo's held-out street (seed 2, no training street shares it) and the validation one.
+# The longer synthetic recipe: four more training streets (other seeds, speed profiles, movers and IMU draws)
+# beside the demo's two, 4000 steps (trainer/configs/synth-long.yaml). Evaluated online on the demo's
+# held-out and validation streets (no training street shares their seeds or draws).
 SYNTH_LABELS ?= labels/synth
 SYNTH_RUNS ?= runs/synth
 synth-labels: demo-labels
-	$(VENV)/bin/labelgen synth --out $(DATA)/street_c $(DEMO_CAMERA) --frames 400 --seed 11 --speed 7 --moving 4 -j 2
-	$(VENV)/bin/labelgen synth --out $(DATA)/street_d $(DEMO_CAMERA) --frames 400 --seed 12 --speed 12 --moving 2 -j 2
-	$(VENV)/bin/labelgen synth --out $(DATA)/street_e $(DEMO_CAMERA) --frames 400 --seed 13 --speed 9 --moving 5 -j 2
-	$(VENV)/bin/labelgen synth --out $(DATA)/street_f $(DEMO_CAMERA) --frames 400 --seed 14 --speed 13 --moving 3 -j 2
-	$(VENV)/bin/labelgen synth --out $(DATA)/valstreet $(DEMO_CAMERA) --frames 300 --seed 4 -j 2
-	$(VENV)/bin/labelgen synthetic --root $(DATA) --seq street_c,street_d,street_e,street_f,valstreet \
+	$(VENV)/bin/labelgen synth --out $(DATA)/street_c $(DEMO_CAMERA) --frames 400 --seed 11 $(DEMO_DRAW) \
+		--speed random:4-10 --speed-profile stop-and-go --moving 4 -j 2
+	$(VENV)/bin/labelgen synth --out $(DATA)/street_d $(DEMO_CAMERA) --frames 400 --seed 12 $(DEMO_DRAW) \
+		--speed random:10-16 --moving 2 -j 2
+	$(VENV)/bin/labelgen synth --out $(DATA)/street_e $(DEMO_CAMERA) --frames 400 --seed 13 $(DEMO_DRAW) \
+		--speed random:6-14 --speed-profile stop-and-go --moving 5 -j 2
+	$(VENV)/bin/labelgen synth --out $(DATA)/street_f $(DEMO_CAMERA) --frames 400 --seed 14 $(DEMO_DRAW) \
+		--speed random:5-15 --moving 3 -j 2
+	$(VENV)/bin/labelgen synthetic --root $(DATA) --seq street_c,street_d,street_e,street_f \
 		--out $(SYNTH_LABELS) --width 320 --height 128 -j 2
 
 train-synth: synth-labels
 	$(VENV)/bin/trainer train --config synth-long --labels $(DEMO_LABELS) --labels $(SYNTH_LABELS) \
 		--out $(SYNTH_RUNS)/train
-	$(VENV)/bin/trainer eval --ckpt VIO-U=$(SYNTH_RUNS)/train/best.pt --labels $(DEMO_LABELS) --labels $(SYNTH_LABELS) \
-		--seq heldout,valstreet --out $(SYNTH_RUNS)/eval --expect-better $(DEMO_BASELINES)
-	$(PY) bench/targets.py $(SYNTH_RUNS)/eval/metrics.json --seq heldout --t-rel 5 --r-rel 3
+	$(VENV)/bin/trainer train --config synth-long --labels $(DEMO_LABELS) --labels $(SYNTH_LABELS) \
+		--out $(SYNTH_RUNS)/imu-only $(DEMO_IMU_ONLY)
+	$(DEMO_EVAL) --ckpt VIO-U=$(SYNTH_RUNS)/train/best.pt --ckpt IMU-only=$(SYNTH_RUNS)/imu-only/best.pt \
+		--out $(SYNTH_RUNS)/eval --expect-better $(DEMO_BASELINES)
+	$(PY) bench/targets.py $(SYNTH_RUNS)/eval/metrics.json --seq heldout --t-rel 2 --r-rel 0.8
 
 # The paper's ablation (Fig. 8) on the demo's labels: VO-F (vision only), VIO-N (no status update)
 # and VIO-U trained with the same settings, evaluated in one table, with the Table IV robustness tests.

@@ -185,16 +185,24 @@ def _checkpoint(text: str) -> tuple[str, Path]:
 @click.option("--device", default="auto", show_default=True, help=DEVICE_HELP)
 @click.option(
     "--reset-every",
-    type=int,
-    default=None,
-    help="Restart LSTM and bias state every N pairs (0: never; default: as the model was trained).",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="Restart the LSTM and bias state every N pairs (0: never, online odometry over the whole sequence).",
+)
+@click.option(
+    "--truth",
+    "truth",
+    multiple=True,
+    type=click.Path(path_type=Path, exists=True, file_okay=False),
+    help="Synthetic data root (or sequence folder) whose truth/ holds the true IMU biases: S is compared with them.",
 )
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the perturbations.")
 @click.option(
     "--expect-better", default="", help="Fail unless the model's t_rel beats these, e.g. lstm-imu,gyro-const-speed."
 )
 @_friendly
-def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_every, seed, expect_better) -> None:
+def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_every, truth, seed, expect_better) -> None:
     """Run trained models over whole sequences; write poses (KITTI, TUM), the Table-I metrics table with
     the baselines (trainer.evaluate), trajectory and error plots.
 
@@ -211,13 +219,20 @@ def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_eve
         with Progress("evaluating pairs") as progress:
             summary = run_evaluation(
                 checkpoints, labels, parse_selection(seq), out, perturb=perturb, robustness=robustness,
-                device=device, reset_every=reset_every, seed=seed, progress=progress,
+                device=device, reset_every=reset_every, seed=seed, progress=progress, truth=truth,
             )  # fmt: skip
     except ValueError as exc:  # a malformed --perturb
         raise click.ClickException(str(exc)) from None
     click.echo(summary.table_md)
     for name, lat in summary.latency.items():
         click.echo(f"{name}: {lat['median_ms']:.2f} ms per frame (median of {lat['calls']} calls, batch 1, {device})")
+    for name, sequences in summary.bias.items():
+        for sequence, tracked in sequences.items():
+            for at, check in tracked["checks"].items():
+                click.echo(
+                    f"{name} {sequence}: gyro bias from S after {at}: error {check['gyro_error']:.5f} rad/s "
+                    f"({100 * check['gyro_relative']:.0f} % of the true bias)"
+                )
     click.echo(f"metrics, poses and plots in {out} (table.md, metrics.json, */*_trajectory.png, */*_errors.png)")
     if expect_better:
         try:

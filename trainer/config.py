@@ -80,6 +80,8 @@ class TrainConfig:
             problems.append(f"lr > 0, lr_min >= 0, grad_clip >= 0; found {self.lr}, {self.lr_min}, {self.grad_clip}")
         if not self.labels:
             problems.append("labels: give at least one label folder or shard")
+        if self.init_encoder and not self.model.use_vision:
+            problems.append("init_encoder needs a CNN-Flow encoder; the IMU-only model (model.use_vision=false) has none")
         return problems
 
     def validate(self) -> None:

@@ -7,7 +7,8 @@ ranks and DataLoader workers, windows pass through a seeded shuffle buffer,
 and each window becomes a dict of tensors (:func:`window_tensors`):
 
   frames:     [T x 2C x H x W] float32, the pair (previous, current) stacked on channels, normalised
-  imu:        [T x N x 6] float32, [accel m/s^2, gyro rad/s] in the IMU frame (zeros where absent)
+  imu:        [T x N x 6] float32, [accel m/s^2, gyro rad/s] in the IMU frame (NaN where absent: LSTM-IMU
+              reads a missing interval as the mean training reading and the status update skips it)
   imu_valid:  [T] bool, the interval has IMU readings without a gap
   flow:       [T x 2 x h x w] float32, label px at the label resolution (h, w)
   flow_valid: [T x h x w] bool (labelgen's valid mask already excludes dynamic pixels)
@@ -263,12 +264,13 @@ def pair_arrays(r: PairLabel, size: tuple[int, int], flip: bool) -> dict[str, np
 
 
 def imu_array(r: PairLabel) -> tuple[np.ndarray, bool]:
-    """[N x 6] [accel, gyro] and whether it is usable; zeros (and False) without IMU or across a gap."""
+    """[N x 6] [accel, gyro] and whether it is usable; NaN (and False) without IMU or across a gap, never
+    zeros (a zero accelerometer reading is a free fall the network would take at its word)."""
     if not r.has_imu:
-        return np.zeros((1, 6)), False
+        return np.full((1, 6), np.nan), False
     imu = np.concatenate([r.imu_accel, r.imu_gyro], axis=1)
     ok = bool(r.imu_valid) and bool(np.isfinite(imu).all())
-    return (imu if ok else np.zeros_like(imu)), ok
+    return (imu if ok else np.full_like(imu, np.nan)), ok
 
 
 def _channels(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:

@@ -37,6 +37,7 @@ from labelgen.core import se3 as np_se3
 from labelgen.eval.kitti_devkit import chain
 from labelgen.shards import PairLabel, find_shards, iter_records
 from trainer import baselines
+from trainer.bias import bias_tracking, find_bias_truth, plot_bias
 from trainer.checkpoint import load_model
 from trainer.config import from_dict
 from trainer.data import DataConfig, pair_arrays
@@ -64,7 +65,8 @@ BASELINES = ("imu-branch", "lstm-imu", "gyro-const-speed", "strapdown", "stereo-
 class SequenceResult:
     """One sequence: timestamps (M + 1,) ns, trajectories (M + 1, 4, 4) by method ('gt' included),
     per-call model latency in ms, and what the perturbations did: a summary line and, for those that
-    keep the pairs, how far they moved the integrated gyro (see gyro_change; None else)."""
+    keep the pairs, how far they moved the integrated gyro (see gyro_change; None else). status: (M, 6)
+    the bias state S each pair was fed (VIO models; None for VO-F)."""
 
     sequence: str
     t_ns: np.ndarray
@@ -72,6 +74,7 @@ class SequenceResult:
     latency_ms: list[float] = field(default_factory=list)
     perturbation: str = ""
     gyro_change: dict | None = None
+    status: np.ndarray | None = None
 
 
 def sequence_records(labels: Sequence[str | Path], sequence: str) -> list[PairLabel]:
@@ -105,12 +108,13 @@ def mean_label_motion(shards: Sequence[Path]) -> np.ndarray:
 @dataclass
 class ModelRun:
     """Per pair (M, 6) float64 [omega, rho]: VIO-se3, the model's IMU-se3 and LSTM-IMU alone (both None
-    for VO-F); and the per-call latency of the whole model (ms)."""
+    for VO-F); the per-call latency of the whole model (ms); status: (M, 6) the S each pair was fed."""
 
     vio: np.ndarray
     imu: np.ndarray | None
     lstm: np.ndarray | None
     latency_ms: list[float]
+    status: np.ndarray | None = None
 
 
 @torch.no_grad()
@@ -126,7 +130,7 @@ def run_model(
     tick(1) after each pair."""
     model.eval().to(device)
     cfg, size = model.config, (model.config.width, model.config.height)
-    hidden, bias, vio, imu, latency = None, None, [], [], []
+    hidden, bias, vio, imu, latency, status = None, None, [], [], [], []
     lstm, lstm_hidden = [], None
     for k, r in enumerate(records):
         if reset_every and k % reset_every == 0:
@@ -140,13 +144,14 @@ def run_model(
         latency.append(1000 * (time.perf_counter() - start))
         if cfg.use_imu:
             imu.append(out["imu_se3"][0, 0].double().cpu().numpy())
+            status.append(out["bias"][0, 0].double().cpu().numpy())
             hidden, bias = out["hidden"], out["next_bias"]
             alone, lstm_hidden = model.imu_net(readings[:, 0], readings.new_zeros(1, 6), lstm_hidden)
             lstm.append(alone[0].double().cpu().numpy())
         tick(1)
     if not cfg.use_imu:
         return ModelRun(np.array(vio), None, None, latency)
-    return ModelRun(np.array(vio), np.array(imu), np.array(lstm), latency)
+    return ModelRun(np.array(vio), np.array(imu), np.array(lstm), latency, np.array(status))
 
 
 def trajectories(
@@ -198,7 +203,7 @@ def evaluate_sequence(
     if mean_step is None:  # checkpoints without statistics: the step of the mean motion
         mean_step = float(np.linalg.norm(np_se3.exp(mean_motion)[:3, 3]))
     poses = trajectories(records, run, mean_motion, mean_step, pair_seconds)
-    return SequenceResult(records[0].sequence, t_ns, poses, run.latency_ms, summary, change)
+    return SequenceResult(records[0].sequence, t_ns, poses, run.latency_ms, summary, change, run.status)
 
 
 def median_pair_seconds(sequences) -> float:
@@ -225,7 +230,8 @@ class Evaluation:
     out: the output folder. tables: per model, the devkit figures per method (:func:`metrics_table`).
     latency: per model, the per-frame latency summary. plots: the PNG paths written. robustness: per
     model, the Table IV figures (empty unless asked for). perturbation: the perturbation text applied.
-    table_md: the markdown table (with the robustness table when there is one).
+    table_md: the markdown table (with the robustness table when there is one). bias: per model and
+    sequence, how S tracked the true IMU bias (trainer.bias; only where the truth was found).
     """
 
     out: Path
@@ -235,6 +241,7 @@ class Evaluation:
     robustness: dict[str, dict]
     perturbation: str
     table_md: str
+    bias: dict[str, dict] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         """The summary as written to metrics.json (every field but ``out``)."""
@@ -254,15 +261,18 @@ def run_evaluation(
     perturb: str = "",
     robustness: bool = False,
     device: str = "cpu",
-    reset_every: int | None = None,
+    reset_every: int = 0,
     seed: int = 0,
     progress=None,
+    truth: Sequence[Path] = (),
 ) -> Evaluation:
     """Evaluate each named checkpoint on the sequences and write every artifact (poses, plots,
     out/metrics.json, out/table.md); returns their summary. progress: an object with start(total) and
     update(n) (labelgen.console.Progress), told the pairs the models will run and each pair run. A
     checkpoint in a training folder also gets the metrics and plots in that run's TensorBoard
-    (trainer.train_log.log_evaluation)."""
+    (trainer.train_log.log_evaluation). reset_every: restart the LSTM and bias state every N pairs
+    (0: never, the online odometry the paper runs). truth: synthetic data roots whose truth/ holds the
+    true IMU biases: S is then compared with them (plot and errors after 10 s and 30 s)."""
     out.mkdir(parents=True, exist_ok=True)
     records = {s: sequence_records(labels, s) for s in sequences}
     perturbations = parse_perturbations(perturb)
@@ -270,14 +280,14 @@ def run_evaluation(
         passes = len(checkpoints) * (1 + (len(ROBUSTNESS) + 1 if robustness else 0))
         progress.start(passes * sum(len(r) for r in records.values()))
     torch_device = torch.device(device)
-    tables, latency, plots, robust = {}, {}, [], {}
+    tables, latency, plots, robust, bias = {}, {}, [], {}, {}
     for name, path in checkpoints.items():
         model, ckpt = load_model(path)
         data, motion = from_dict(ckpt["train_config"]).data, np.asarray(ckpt["mean_motion"])
         stats = ckpt.get("statistics", {})
         step = stats.get("mean_step")
         seconds = stats.get("pair_seconds") or median_pair_seconds(records.values())
-        reset = trained_reset(data) if reset_every is None else reset_every
+        reset = reset_every
         log.info("%s: state restarted every %s pairs", name, reset or "(never)")
         run = functools.partial(
             evaluate_sequence,
@@ -298,6 +308,10 @@ def run_evaluation(
             top, errors = plot_sequence(out / name, result, name)
             plots += [str(top), str(errors)]
             figures |= {f"{result.sequence}/trajectory": top, f"{result.sequence}/errors": errors}
+            tracked = track_bias(out / name, result, truth, name)
+            if tracked is not None:
+                bias.setdefault(name, {})[result.sequence] = tracked
+                plots.append(tracked["plot"])
         tables[name] = metrics_table(results)
         run_folder = training_folder(path)
         if run_folder is not None:  # the run's TensorBoard shows its evaluation beside its curves
@@ -309,10 +323,21 @@ def run_evaluation(
     table_md = format_table(tables)
     if robustness:
         table_md += "\n\n" + format_robustness(robust)
-    summary = Evaluation(out, tables, latency, plots, robust, perturb, table_md)
+    summary = Evaluation(out, tables, latency, plots, robust, perturb, table_md, bias)
     (out / "table.md").write_text(summary.table_md + "\n")
     write_json(out / "metrics.json", summary.to_dict())
     return summary
+
+
+def track_bias(folder: Path, result: SequenceResult, roots: Sequence[Path], title: str) -> dict | None:
+    """S against the true bias of result's sequence (trainer.bias), plotted to
+    folder/<sequence>_bias.png; None for VO-F or when no root holds the sequence's truth."""
+    truth = find_bias_truth(roots, result.sequence) if result.status is not None else None
+    if truth is None:
+        return None
+    tracked = bias_tracking(result.t_ns[:-1], result.status, truth)
+    path = plot_bias(folder / f"{result.sequence}_bias.png", tracked, f"sequence {result.sequence}, model {title}: S")
+    return {"checks": tracked["checks"], "plot": str(path), "series": tracked}
 
 
 def robustness_table(run, records: Mapping[str, list], sequences: Sequence[str]) -> dict:

@@ -113,13 +113,14 @@ def deepvio_loss(
     label px (PairLabel.flow is (H, W, 2): permute); flow_valid: [B x T x H x W] bool (PairLabel.valid,
     which already excludes dynamic pixels); se3: [B x T x 6] Stereo-se3; valid_pair: [B x T] bool.
     imu_valid: [B x T] bool, pairs whose IMU interval is usable (None: all); L_IMU skips the others.
-    -> {"total", "flow", "flow_{h}x{w}"..., "imu", "vio"}; "imu" is 0 for VO-F.
+    -> {"total", "flow", "flow_{h}x{w}"..., "imu", "vio"}; "imu" is 0 for VO-F, "flow" 0 without flows
+    (the IMU-only baseline).
     """
     config = config or LossConfig()
     valid_pair = valid_pair.bool()
     pixels = flow_valid.bool() & valid_pair[..., None, None]
-    terms = flow_loss(out["flows"], flow, pixels, config)
     vio = out["vio_se3"]
+    terms = flow_loss(out["flows"], flow, pixels, config) if out["flows"] else {"flow": vio.new_zeros(())}
     terms["vio"] = pose_loss(vio, se3, valid_pair, config.beta_vio)
     imu = out["imu_se3"]
     imu_pairs = valid_pair if imu_valid is None else valid_pair & imu_valid.bool()

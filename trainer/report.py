@@ -125,16 +125,27 @@ def _clean(x):
     return x
 
 
-def comparisons(tables: Mapping[str, dict], baselines: Sequence[str]) -> list[tuple[str, str, float, float, bool]]:
+def comparisons(
+    tables: Mapping[str, dict], baselines: Sequence[str], models: Sequence[str] | None = None
+) -> list[tuple[str, str, float, float, bool]]:
     """(model, baseline, model t_rel, baseline t_rel, model better) for each model and baseline,
-    on the mean-over-sequences t_rel; a nan figure is never better."""
+    on the mean-over-sequences t_rel; a nan figure is never better. A baseline is a method of the
+    model's own table (lstm-imu, gyro-const-speed, ...) or the name of another evaluated checkpoint,
+    whose output row stands for it (e.g. an IMU-only network trained on its own). models: the
+    checkpoints to check (default: every one that is not named as a baseline)."""
     rows = []
-    for model, table in tables.items():
+    models = [m for m in tables if m not in baselines] if models is None else list(models)
+    for model in models:
+        table = tables[model]
         ours = table["deepvio"]["mean"]["t_rel"]
         for baseline in baselines:
-            if baseline not in table:
-                raise ValueError(f"no baseline {baseline!r}; the table has {', '.join(table)}")
-            theirs = table[baseline]["mean"]["t_rel"]
+            if baseline in table:
+                theirs = table[baseline]["mean"]["t_rel"]
+            elif baseline in tables:
+                theirs = tables[baseline]["deepvio"]["mean"]["t_rel"]
+            else:
+                known = ", ".join([*table, *tables])
+                raise ValueError(f"no baseline {baseline!r}; the tables have {known}")
             better = bool(np.isfinite(ours) and (not np.isfinite(theirs) or ours < theirs))
             rows.append((model, baseline, ours, theirs, better))
     return rows

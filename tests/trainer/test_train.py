@@ -22,6 +22,7 @@ from trainer.data import ShardWindows, check_shards
 from trainer.errors import DataError
 from trainer.losses import deepvio_loss
 from trainer.models import DeepVIO
+from trainer.stats import training_statistics
 from trainer.train import train
 
 
@@ -50,12 +51,18 @@ def test_overfitting_eight_pairs_cuts_pose_loss_by_90_and_epe_by_half(trainer_la
     windows = ShardWindows(shards, cfg.data, (cfg.model.width, cfg.model.height), split="all", shuffle=False)
     batch = next(iter(DataLoader(windows, batch_size=8)))
     assert batch["frames"].shape[:2] == (8, 1)
-    torch.manual_seed(cfg.seed)  # train() builds its model from the same seed
-    before = eval_terms(DeepVIO(cfg.model), batch)
+    torch.manual_seed(cfg.seed)  # train() builds its model from the same seed, with the statistics set
+    start = DeepVIO(cfg.model)
+    stats = training_statistics(shards, cfg.data.flip)
+    start.set_statistics(
+        stats.imu_mean, stats.imu_std, stats.se3_mean, stats.se3_std, stats.preintegration, stats.pair_intervals
+    )
+    before = eval_terms(start, batch)
     result = train(cfg)
     after = eval_terms(checkpoint.load_model(result.last)[0], batch)
     finest = f"flow_{cfg.model.height // 4}x{cfg.model.width // 4}"
     pose = lambda t: t["imu"] + t["vio"]  # noqa: E731
+    print("before", before, "after", after)
     assert pose(after) < 0.1 * pose(before), (before, after)
     assert after[finest] < 0.5 * before[finest], (before, after)
 

@@ -5,7 +5,8 @@ IMU-se3 from the pair's IMU samples and the bias state S_t; FC-Fusion gives
 VIO-se3 from [IMU-se3, OFF]; the status update (eqs. 8-10) re-estimates S
 from the feedback between IMU-se3(S) and VIO-se3 and hands it to pair t+1.
 Ablations (paper Sec. IV): VIO-U (default), VIO-N (``status_update=False``),
-VO-F (``use_imu=False``).
+VO-F (``use_imu=False``); and the IMU-only baseline (``use_vision=False``): LSTM-IMU
+alone, trained on its own, whose IMU-se3 is its output.
 """
 
 from __future__ import annotations
@@ -95,6 +96,7 @@ class ModelConfig:
     imu_skip: bool = True
     off_norm: bool = False
     use_imu: bool = True
+    use_vision: bool = True
     status_update: bool = True
     status: StatusUpdateConfig = field(default_factory=StatusUpdateConfig)
 
@@ -118,6 +120,8 @@ class ModelConfig:
             out.append(f"{len(self.decoder)} decoder levels need more than the encoder's {strides} strides")
         if self.status_update and not self.use_imu:
             out.append("status_update needs use_imu (VO-F has no IMU state to update)")
+        if not self.use_vision and (not self.use_imu or self.status_update):
+            out.append("use_vision=false (the IMU-only baseline) needs use_imu=true and status_update=false")
         return out
 
     @property
@@ -227,15 +231,19 @@ class DeepVIO(nn.Module):
     def __init__(self, config: ModelConfig | None = None) -> None:
         super().__init__()
         self.config = config = config or ModelConfig()
-        self.cnn_flow = CNNFlow(config.in_channels, config.encoder, config.decoder, config.off_norm)
+        self.cnn_flow = (
+            CNNFlow(config.in_channels, config.encoder, config.decoder, config.off_norm) if config.use_vision else None
+        )
         self.imu_net = (
             LSTMIMU(config.imu_dim, config.lstm_hidden, config.lstm_layers, config.lstm_dropout, config.imu_skip)
             if config.use_imu
             else None
         )
         c, h, w = config.off_shape
-        self.fusion = FCFusion(
-            c * h * w, config.fusion, 6 if config.use_imu else 0, config.fusion_dropout, config.fusion_residual
+        self.fusion = (
+            FCFusion(c * h * w, config.fusion, 6 if config.use_imu else 0, config.fusion_dropout, config.fusion_residual)
+            if config.use_vision
+            else None
         )
 
     def set_statistics(self, imu_mean, imu_std, se3_mean, se3_std, preintegration=None, intervals=0.0) -> None:
@@ -245,8 +253,9 @@ class DeepVIO(nn.Module):
         training pair, which scales IMU-se3 over longer pairs (trainer.stats, trainer.models.lstm_imu)."""
         if self.imu_net is not None:
             self.imu_net.set_statistics(imu_mean, imu_std, se3_mean, se3_std, preintegration, intervals)
-        self.fusion.se3_mean.copy_(torch.as_tensor(se3_mean, dtype=torch.float32))
-        self.fusion.se3_std.copy_(torch.as_tensor(se3_std, dtype=torch.float32))
+        if self.fusion is not None:
+            self.fusion.se3_mean.copy_(torch.as_tensor(se3_mean, dtype=torch.float32))
+            self.fusion.se3_std.copy_(torch.as_tensor(se3_std, dtype=torch.float32))
 
     def forward(
         self,
@@ -260,13 +269,16 @@ class DeepVIO(nn.Module):
         bias: [B x 6] initial S = [b_a, b_g] (None: zeros); hidden: LSTM (h, c) from the previous window.
 
         Returns a dict:
-          flows: list, coarse to fine, of [B x T x 2 x h_i x w_i] (px of each grid, see cnn_flow);
+          flows: list, coarse to fine, of [B x T x 2 x h_i x w_i] (px of each grid, see cnn_flow; empty
+          for the IMU-only baseline, whose vio_se3 is its imu_se3);
           vio_se3: [B x T x 6]; imu_se3: [B x T x 6]; bias: [B x T x 6], the S each pair was fed;
           next_bias: [B x 6], S after the last update; hidden: LSTM state after the window (not detached:
           detach it before feeding the next window to truncate backpropagation through time).
           The last four are None for VO-F.
         """
         B, T = self._check(frames, imu)
+        if self.cnn_flow is None:  # the IMU-only baseline
+            return self._imu_only(imu, bias, hidden)
         flows, off = self.cnn_flow(frames.flatten(0, 1))  # the encoder has no state: all B*T pairs at once
         flows = [f.unflatten(0, (B, T)) for f in flows]
         off = off.unflatten(0, (B, T))  # [B x T x C x h x w]
@@ -280,11 +292,23 @@ class DeepVIO(nn.Module):
             x, h_next = self.imu_net(imu[:, t], S, hidden)
             vio_se3.append(self.fusion(x, off[:, t]))
             imu_se3.append(x)
-            if self.config.status_update:
-                S = self._update(imu[:, t], S, hidden, vio_se3[-1])
+            if self.config.status_update:  # a pair without IMU readings tells nothing about the bias
+                seen = torch.isfinite(imu[:, t]).flatten(1).all(1, keepdim=True)  # [B x 1]
+                S = torch.where(seen, self._update(imu[:, t], S, hidden, vio_se3[-1]), S)
             hidden = h_next
         vio_se3, imu_se3, biases = (torch.stack(xs, 1) for xs in (vio_se3, imu_se3, biases))  # [B x T x 6]
         return dict(flows=flows, vio_se3=vio_se3, imu_se3=imu_se3, bias=biases, next_bias=S, hidden=hidden)
+
+    def _imu_only(self, imu: torch.Tensor, bias: torch.Tensor | None, hidden) -> dict:
+        """LSTM-IMU over the window with S held (zeros unless given): IMU-se3 is also the output."""
+        B, T = imu.shape[:2]
+        S = imu.new_zeros(B, 6) if bias is None else bias.detach()
+        out = []
+        for t in range(T):
+            x, hidden = self.imu_net(imu[:, t], S, hidden)
+            out.append(x)
+        se3 = torch.stack(out, 1)  # [B x T x 6]
+        return dict(flows=[], vio_se3=se3, imu_se3=se3, bias=S[:, None].expand(B, T, 6), next_bias=S, hidden=hidden)
 
     def _update(self, imu: torch.Tensor, S: torch.Tensor, hidden, vio_se3: torch.Tensor) -> torch.Tensor:
         """S for the next pair from this pair's IMU samples [B x N x 6], incoming LSTM state and VIO-se3 [B x 6]."""

@@ -45,7 +45,7 @@ class LSTMIMU(nn.Module):
         self.lstm = nn.LSTM(2 * imu_dim, hidden, num_layers=layers, dropout=dropout, batch_first=True)
         self.head = nn.Linear(hidden, 6)
         # skip: a linear path from the interval's mean [reading, S] to IMU-se3 beside the LSTM, the
-        # first-order preintegration (rotation ~ R_cam_imu * mean gyro * dt); zero at the start.
+        # first-order preintegration (rotation ~ R_cam_imu * mean (gyro - b_g) * dt); zero at the start.
         self.skip = nn.Linear(2 * imu_dim, 6) if skip else None
         if self.skip is not None:
             nn.init.zeros_(self.skip.weight)
@@ -63,7 +63,9 @@ class LSTMIMU(nn.Module):
 
     def set_statistics(self, imu_mean, imu_std, se3_mean, se3_std, preintegration=None, intervals=0.0) -> None:
         """Per-channel input (imu_dim,) and output (6,) statistics of the training data; preintegration:
-        (6, imu_dim + 1) [W | b] starts the skip path (the S half of its input starts at zero weight);
+        (6, imu_dim + 1) [W | b] starts the skip path on the bias-corrected mean reading: the S half of
+        its input starts at -W, so that the path computes W (reading - S - mean) / std and S acts as
+        the bias [b_a, b_g] it stands for (the status update, eqs. 8-10, then moves a physical bias);
         intervals: IMU sampling intervals of a training pair (see the module docstring)."""
         self.intervals.fill_(float(intervals))
         for name, value in (("imu_mean", imu_mean), ("imu_std", imu_std), ("se3_mean", se3_mean), ("se3_std", se3_std)):
@@ -74,6 +76,7 @@ class LSTMIMU(nn.Module):
             with torch.no_grad():
                 self.skip.weight.zero_()
                 self.skip.weight[:, : self.imu_dim] = W[:, : self.imu_dim]
+                self.skip.weight[:, self.imu_dim :] = -W[:, : self.imu_dim]
                 self.skip.bias.copy_(W[:, self.imu_dim])
 
     def forward(
@@ -82,10 +85,11 @@ class LSTMIMU(nn.Module):
         bias: torch.Tensor,
         hidden: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
-        """imu: [B x N x 6] samples of one frame interval (both ends included), bias: [B x 6] state S,
+        """imu: [B x N x 6] samples of one frame interval (both ends included; NaN: missing), bias: [B x 6] S,
         hidden: (h, c) each [layers x B x hidden] from the previous pair, or None (zeros)
         -> (imu_se3: [B x 6] [omega, rho], hidden: (h, c) after the last sample)."""
-        readings = (imu - self.imu_mean) / self.imu_std  # [B x N x 6], standardised
+        # [B x N x 6], standardised; a missing interval (NaN, trainer.data) reads as the mean training reading
+        readings = torch.nan_to_num((imu - self.imu_mean) / self.imu_std, nan=0.0)
         state = (bias / self.imu_std)[:, None, :].expand(-1, imu.shape[1], -1)  # [B x N x 6]
         dtype = self.lstm.weight_ih_l0.dtype  # the weights' own precision, also under autocast
         x = torch.cat([readings, state], -1).to(dtype)  # [B x N x 12]
