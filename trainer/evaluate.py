@@ -27,7 +27,7 @@ import json
 import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -42,7 +42,7 @@ from trainer.config import from_dict
 from trainer.data import DataConfig, pair_arrays
 from trainer.errors import DataError
 from trainer.faults import gyro_change
-from trainer.metrics import metrics_table
+from trainer.metrics import SequenceResult, metrics_table
 from trainer.models import DeepVIO
 from trainer.perturb import Perturbation, apply_perturbations, parse_perturbations
 from trainer.report import (
@@ -58,20 +58,6 @@ from trainer.train_log import log_evaluation, training_folder
 
 log = logging.getLogger(__name__)
 BASELINES = ("imu-branch", "lstm-imu", "gyro-const-speed", "strapdown", "stereo-se3", "constant-velocity")
-
-
-@dataclass
-class SequenceResult:
-    """One sequence: timestamps (M + 1,) ns, trajectories (M + 1, 4, 4) by method ('gt' included),
-    per-call model latency in ms, and what the perturbations did: a summary line and, for those that
-    keep the pairs, how far they moved the integrated gyro (see gyro_change; None else)."""
-
-    sequence: str
-    t_ns: np.ndarray
-    poses: dict[str, np.ndarray]
-    latency_ms: list[float] = field(default_factory=list)
-    perturbation: str = ""
-    gyro_change: dict | None = None
 
 
 def sequence_records(labels: Sequence[str | Path], sequence: str) -> list[PairLabel]:

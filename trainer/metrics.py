@@ -1,18 +1,30 @@
 """Figures of integrated trajectories per method (numpy only): the KITTI devkit t_rel / r_rel, and APE /
-RPE as evo computes them, per sequence and averaged, as `trainer eval` writes them to metrics.json."""
+RPE as evo computes them, per sequence and averaged, as `trainer eval` writes them to metrics.json;
+and :class:`SequenceResult`, the trajectories they are computed from."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from labelgen.eval import evo
 from labelgen.eval.kitti_devkit import combine_sequences, kitti_segment_errors
 
-if TYPE_CHECKING:
-    from trainer.evaluate import SequenceResult
+
+@dataclass
+class SequenceResult:
+    """One sequence: timestamps (M + 1,) ns, trajectories (M + 1, 4, 4) by method ('gt' included),
+    per-call model latency in ms, and what the perturbations did: a summary line and, for those that
+    keep the pairs, how far they moved the integrated gyro (see trainer.faults.gyro_change; None else)."""
+
+    sequence: str
+    t_ns: np.ndarray
+    poses: dict[str, np.ndarray]
+    latency_ms: list[float] = field(default_factory=list)
+    perturbation: str = ""
+    gyro_change: dict | None = None
 
 
 def metrics_table(results: Sequence[SequenceResult]) -> dict:

@@ -13,15 +13,12 @@ import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from labelgen.eval.kitti_devkit import errors_by_length, kitti_segment_errors
 from labelgen.eval.trajectory_io import write_kitti, write_tum
-
-if TYPE_CHECKING:
-    from trainer.evaluate import SequenceResult
+from trainer.metrics import SequenceResult
 
 STYLE = {"gt": ("k", "-"), "deepvio": ("tab:red", "-"), "imu-branch": ("tab:blue", "--")}
 STYLE |= {"stereo-se3": ("tab:green", ":"), "constant-velocity": ("tab:grey", "-.")}

@@ -1,14 +1,13 @@
 """Pictures: the pair mosaic of `labelgen inspect --png` (panel titles, depth colour bar, flow key, mask
-legend), the flow colour-wheel key, and the start marker and titles of the trajectory and error plots."""
+legend), the flow colour-wheel key, and the start marker of the label trajectory plot."""
 
 from __future__ import annotations
 
 import dataclasses
-from types import SimpleNamespace
 
 import matplotlib
-import matplotlib.figure
 import numpy as np
+from figures import captured_figures
 
 from labelgen import look
 from labelgen.core import se3
@@ -82,38 +81,6 @@ def test_flow_key_is_the_colour_wheel_of_the_flow_pictures():
     rim = np.array([[[32, 0], [0, 32], [-32, 0], [0, -32]]], np.float32)  # right, down, left, up
     expected = flow_to_rgb(rim, max_flow=32.0)[0]
     assert np.array_equal(key[[32, 64, 32, 0], [64, 32, 0, 32]], expected)
-
-
-def captured_figures(monkeypatch) -> list:
-    """Figures as they are saved (savefig still writes the file)."""
-    saved, savefig = [], matplotlib.figure.Figure.savefig
-
-    def keep(fig, *args, **kwargs):
-        saved.append(fig)
-        return savefig(fig, *args, **kwargs)
-
-    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", keep)
-    return saved
-
-
-def test_evaluation_plots_mark_the_start_and_name_sequence_and_model(tmp_path, monkeypatch):
-    from trainer.report import plot_sequence
-
-    steps = 150
-    gt = np.tile(np.eye(4), (steps + 1, 1, 1))
-    gt[:, 2, 3] = np.arange(steps + 1)  # 1 m per pair along z: segments up to 150 m
-    gt[:, 0, 3] = 5.0  # the start is not at the origin of the plot
-    est = gt.copy()
-    est[:, 0, 3] += 0.01 * np.arange(steps + 1)
-    result = SimpleNamespace(sequence="09", poses={"gt": gt, "deepvio": est})  # a SequenceResult, without torch
-    saved = captured_figures(monkeypatch)
-    top, errors = plot_sequence(tmp_path, result, "VIO-U")
-    assert top.is_file() and errors.is_file()
-    (ax,) = saved[0].axes
-    assert ax.get_title() == "sequence 09, model VIO-U"
-    start = next(line for line in ax.get_lines() if line.get_label() == "start")
-    assert (start.get_xdata()[0], start.get_ydata()[0]) == (5.0, 0.0)
-    assert saved[1]._suptitle.get_text().startswith("sequence 09, model VIO-U")
 
 
 def test_label_trajectory_plot_marks_the_start(tmp_path, monkeypatch):
