@@ -17,7 +17,10 @@ and each window becomes a dict of tensors (:func:`window_tensors`):
 
 Images are resized to the model's input size when the labels were made at
 another resolution; flows stay at the label resolution (the loss pools them
-onto each prediction grid).
+onto each prediction grid). Training windows are augmented (:class:`Augmentation`:
+a horizontal flip with the matching sign changes of flow, pose and IMU, and
+intensity jitter). Before a run, :func:`check_shards` and
+:func:`check_supervision` refuse shards the model cannot train on.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from labelgen.shards import PairLabel, iter_records, read_info
-from trainer.augment import FLIP_SE3, MIRROR, Augmentation, draw_augmentation, flip_imu
+from labelgen.shards.manifest import read_manifest
 from trainer.errors import DataError
 
 
@@ -77,6 +80,39 @@ class DataConfig:
         return out
 
 
+@dataclass(frozen=True)
+class Augmentation:
+    """One window's augmentation: a horizontal flip, and intensity gain and offset (on [0, 1] images)."""
+
+    flip: bool = False
+    gain: float = 1.0
+    offset: float = 0.0
+
+
+def draw_augmentation(config: DataConfig, rng: random.Random) -> Augmentation:
+    """Always two draws, so that the stream of draws does not depend on the settings' values."""
+    flip, jitter = rng.random() < config.flip, rng.uniform(-1.0, 1.0)
+    return Augmentation(flip, 1.0 + config.jitter * jitter, config.jitter * jitter / 2)
+
+
+# A horizontal flip mirrors the camera frame with M = diag(-1, 1, 1): T -> M T M. For se3 = [omega, rho]
+# the rotation vector is a pseudo-vector (omega -> det(M) M omega) and rho a vector (rho -> M rho).
+MIRROR = np.diag([-1.0, 1.0, 1.0, 1.0])
+FLIP_SE3 = np.array([1, -1, -1, -1, 1, 1], dtype=np.float32)
+
+
+def flip_imu(imu: np.ndarray, T_cam_imu: np.ndarray | None) -> np.ndarray:
+    """[N x 6] [accel, gyro] in the IMU frame under the camera mirror M: the mirror in IMU coordinates is
+    M_i = R^T M R (R = rotation of T_cam_imu); accel -> M_i accel, gyro (pseudo-vector) -> -M_i gyro.
+    The lever arm between camera and IMU is ignored (exact for accelerations of a rigid body only
+    without rotation)."""
+    if T_cam_imu is None:
+        return imu
+    R = T_cam_imu[:3, :3]
+    M_i = R.T @ MIRROR[:3, :3] @ R
+    return np.concatenate([imu[:, :3] @ M_i.T, -(imu[:, 3:] @ M_i.T)], axis=1)
+
+
 def check_shards(shards: Sequence[Path], use_imu: bool, in_channels: int) -> None:
     """Fail early, naming the shard, when the model cannot train on it: VIO without IMU, or
     images with other channels than the model's input (2: grey pair, 6: RGB pair)."""
@@ -99,6 +135,49 @@ def check_shards(shards: Sequence[Path], use_imu: bool, in_channels: int) -> Non
                 f"{path}: the shards hold {kind} images ({channels} channels per pair), the model takes "
                 f"{in_channels}; set model.in_channels={channels} or label with {option}"
             )
+
+
+def check_supervision(shards: Sequence[Path]) -> None:
+    """DataError unless some pair of the shards is valid (labelgen rejects a pair with its flow and pose):
+    a run on labels rejected throughout would train on a loss of exactly zero.
+
+    Counts come from each folder's manifest where it lists the shard, else from reading the shard.
+    """
+    pairs, valid, pixels, reasons = 0, 0, 0.0, {}
+    for path in shards:
+        n, ok, px, why = _shard_counts(Path(path))
+        pairs, valid, pixels = pairs + n, valid + ok, pixels + px
+        for reason, count in why.items():
+            reasons[reason] = reasons.get(reason, 0) + count
+    if valid == 0:
+        top = ", ".join(f"{reason} x{count}" for reason, count in sorted(reasons.items(), key=lambda kv: -kv[1])[:3])
+        raise DataError(
+            f"nothing to train on: 0 of {pairs} label pairs are valid and {round(pixels)} flow pixels are valid "
+            f"(labelgen rejected every pair: {top or 'no reason given'}); see `labelgen inspect` on the labels"
+        )
+
+
+def _shard_counts(path: Path) -> tuple[int, int, float, dict[str, int]]:
+    """(pairs, valid pairs, valid flow pixels, rejections by reason) of one shard."""
+    entry = manifest_entry(path)
+    if entry is not None and "stats" in entry:
+        stats, size = entry["stats"], read_info(path).calibration["training_size"]
+        rejected = sum(stats["rejected"].values())
+        return stats["pairs"], stats["pairs"] - rejected, stats["coverage_sum"] * size[0] * size[1], stats["rejected"]
+    pairs, valid, pixels, reasons = 0, 0, 0.0, {}
+    for r in iter_records(path):
+        pairs += 1
+        if r.valid_pair:
+            valid, pixels = valid + 1, pixels + float(r.valid.sum())
+        else:
+            reasons[r.reject_reason or "rejected"] = reasons.get(r.reject_reason or "rejected", 0) + 1
+    return pairs, valid, pixels, reasons
+
+
+def manifest_entry(path: Path) -> dict | None:
+    """The entry of the shard at path in its folder's manifest (labelgen's per-shard stats), None when unlisted."""
+    manifest = read_manifest(Path(path).parent)
+    return None if manifest is None else manifest["shards"].get(Path(path).name)
 
 
 def windows_of(records: Iterator[PairLabel], size: int) -> Iterator[list[PairLabel]]:

@@ -23,7 +23,6 @@ written through :mod:`trainer.report`, optionally the Table IV robustness tests.
 from __future__ import annotations
 
 import functools
-import json
 import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -70,22 +69,6 @@ def sequence_records(labels: Sequence[str | Path], sequence: str) -> list[PairLa
     if any(r.gt_T_prev_cur is None for r in records):
         raise DataError(f"sequence {sequence} has no ground truth in its shards; evaluation needs it")
     return records
-
-
-def mean_label_motion(shards: Sequence[Path]) -> np.ndarray:
-    """(6,) mean Stereo-se3 of the training shards, from their folders' manifests (labelgen's per-pair
-    stats) where present, else read from the shards."""
-    motions = []
-    for path in shards:
-        manifest = Path(path).parent / "manifest.json"
-        entry = json.loads(manifest.read_text()).get("shards", {}).get(Path(path).name) if manifest.is_file() else None
-        if entry is not None and entry.get("stats", {}).get("se3"):
-            motions += entry["stats"]["se3"]
-        else:
-            motions += [r.se3.tolist() for r in iter_records(path) if r.valid_pair]
-    if not motions:
-        raise DataError("no training labels to take the constant-velocity motion from")
-    return np.asarray(motions, dtype=np.float64).mean(axis=0)
 
 
 @dataclass

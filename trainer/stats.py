@@ -1,10 +1,11 @@
-"""Training-data statistics that scale the networks' inputs and outputs (ModelConfig.normalise).
+"""Training-data statistics: those that scale the networks' inputs and outputs (ModelConfig.normalise),
+and the mean label motion of evaluation's constant-velocity baseline.
 
 Computed once from the training shards before training, stored in the model's
-state dict (and so in every checkpoint) and reused unchanged at evaluation.
-A horizontal flip with probability p changes the signs of some IMU and se3
-components, so the statistics are those of the augmented stream: a mixture of
-the raw and the flipped values with weights 1 - p and p.
+state dict or the checkpoint and reused unchanged at evaluation. A horizontal
+flip with probability p changes the signs of some IMU and se3 components, so
+the scaling statistics are those of the augmented stream: a mixture of the raw
+and the flipped values with weights 1 - p and p.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import numpy as np
 
 from labelgen.core import se3 as np_se3
 from labelgen.shards import iter_records
-from trainer.augment import FLIP_SE3, flip_imu
+from trainer.data import FLIP_SE3, flip_imu, manifest_entry
 from trainer.errors import DataError
 
 IMU_STD_FLOOR = 1e-3  # m/s^2 or rad/s: a channel that never moves is not blown up
@@ -107,3 +108,18 @@ def _preintegration(pairs, stats: Statistics, flip: float) -> np.ndarray:
     Y = (Y - stats.se3_mean) / stats.se3_std * w
     solution, *_ = np.linalg.lstsq(X, Y, rcond=None)  # [7 x 6]
     return solution.T
+
+
+def mean_label_motion(shards: Sequence[Path]) -> np.ndarray:
+    """(6,) mean Stereo-se3 of the training shards, from their folders' manifests (labelgen's per-pair
+    stats) where present, else read from the shards."""
+    motions = []
+    for path in shards:
+        entry = manifest_entry(path)
+        if entry is not None and entry.get("stats", {}).get("se3"):
+            motions += entry["stats"]["se3"]
+        else:
+            motions += [r.se3.tolist() for r in iter_records(path) if r.valid_pair]
+    if not motions:
+        raise DataError("no training labels to take the constant-velocity motion from")
+    return np.asarray(motions, dtype=np.float64).mean(axis=0)

@@ -28,8 +28,7 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from labelgen.shards import PairLabel, iter_records, read_info
-from trainer.augment import Augmentation, draw_augmentation
-from trainer.data import DataConfig, is_validation, window_tensors
+from trainer.data import Augmentation, DataConfig, draw_augmentation, is_validation, window_tensors
 from trainer.errors import DataError
 
 MAX_STARTS = 1000  # random starts in a row that found no window: the data cannot feed a stream

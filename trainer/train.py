@@ -29,13 +29,12 @@ from labelgen.core.selection import parse_selection
 from labelgen.shards import find_shards, read_info
 from trainer import checkpoint
 from trainer.config import TrainConfig, from_dict
-from trainer.data import ShardWindows, check_shards
+from trainer.data import ShardWindows, check_shards, check_supervision
 from trainer.errors import CheckpointError, DeviceError
-from trainer.evaluate import mean_label_motion
-from trainer.guard import check_finite_loss, check_finite_weights, check_supervision
+from trainer.guard import check_finite_loss, check_finite_weights
 from trainer.losses import deepvio_loss
 from trainer.models import DeepVIO, ModelConfig
-from trainer.stats import Statistics, training_statistics
+from trainer.stats import Statistics, mean_label_motion, training_statistics
 from trainer.streams import StreamBatches, StreamState
 from trainer.train_log import RunLog
 

@@ -10,8 +10,7 @@ from torch.utils.data import DataLoader
 from labelgen.core import se3 as np_se3
 from labelgen.errors import ShardNotFoundError
 from labelgen.shards import find_shards, iter_records
-from trainer.augment import flip_imu
-from trainer.data import DataConfig, ShardWindows, check_shards, pair_arrays
+from trainer.data import DataConfig, ShardWindows, check_shards, flip_imu, pair_arrays
 from trainer.errors import DataError
 
 

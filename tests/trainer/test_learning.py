@@ -11,9 +11,8 @@ from training import params, small_config
 from labelgen.core.geometry import rotation_angle_deg
 from labelgen.shards import find_shards, iter_records
 from trainer import baselines, checkpoint
-from trainer.augment import FLIP_SE3, flip_imu
 from trainer.config import from_dict
-from trainer.data import DataConfig, is_validation
+from trainer.data import FLIP_SE3, DataConfig, flip_imu, is_validation
 from trainer.evaluate import sequence_records, trained_reset
 from trainer.models import DeepVIO, ModelConfig
 from trainer.models.deepvio import StatusUpdateConfig
