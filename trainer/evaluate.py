@@ -158,8 +158,8 @@ def evaluate_sequence(
     summary, change = "", None
     if perturbations:
         clean = records
-        records, report = apply_perturbations(records, perturbations, seed)
-        summary = report.summary()
+        records, applied = apply_perturbations(records, perturbations, seed)
+        summary = applied.summary()
         change = gyro_change(clean, records)
         log.info("%s", summary)
     run = run_model(model, records, data, device, reset_every, tick)
@@ -176,7 +176,7 @@ def median_pair_seconds(sequences) -> float:
     return float(np.median([r.seconds for records in sequences for r in records]))
 
 
-def trained_reset(data: DataConfig) -> int:
+def reset_every_as_trained(data: DataConfig) -> int:
     """How often evaluation restarts the state to run as the model was trained: never when training
     carried it from window to window (data.carry_state), else at every training window."""
     return 0 if data.carry_state else data.window
@@ -209,10 +209,10 @@ class Evaluation:
         """The summary as written to metrics.json (every field but ``out``)."""
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "out"}
 
-    def checks(self, baselines: Sequence[str]) -> list[tuple[str, str, float, float, bool]]:
-        """(model, baseline, model t_rel, baseline t_rel, model better) per model and baseline
-        (:func:`trainer.report.comparisons`); ValueError names a baseline the tables lack."""
-        return comparisons(self.tables, baselines)
+    def checks(self, names: Sequence[str]) -> list[tuple[str, str, float, float, bool]]:
+        """(model, baseline, model t_rel, baseline t_rel, model better) per model and each baseline of
+        names (:func:`trainer.report.comparisons`); ValueError names a baseline the tables lack."""
+        return comparisons(self.tables, names)
 
 
 def run_evaluation(
@@ -243,12 +243,12 @@ def run_evaluation(
     for name, path in checkpoints.items():
         model, ckpt = load_model(path)
         data, motion = from_dict(ckpt["train_config"]).data, np.asarray(ckpt["mean_motion"])
-        stats = ckpt.get("statistics", {})
-        step = stats.get("mean_step")
-        seconds = stats.get("pair_seconds") or median_pair_seconds(records.values())
-        reset = trained_reset(data) if reset_every is None else reset_every
+        statistics = ckpt.get("statistics", {})
+        step = statistics.get("mean_step")
+        seconds = statistics.get("pair_seconds") or median_pair_seconds(records.values())
+        reset = reset_every_as_trained(data) if reset_every is None else reset_every
         log.info("%s: state restarted every %s pairs", name, reset or "(never)")
-        run = functools.partial(
+        evaluate_records = functools.partial(
             evaluate_sequence,
             model,
             data=data,
@@ -260,7 +260,7 @@ def run_evaluation(
             pair_seconds=seconds,
             tick=progress.update if progress is not None else (lambda n: None),
         )
-        results = [run(records[s], perturbations=perturbations) for s in sequences]
+        results = [evaluate_records(records[s], perturbations=perturbations) for s in sequences]
         figures = {}
         for result in results:
             write_poses(out / name, result)
@@ -274,7 +274,7 @@ def run_evaluation(
             log_evaluation(run_folder, int(ckpt["step"]), tables[name], figures, prefix)
         latency[name] = latency_summary([ms for r in results for ms in r.latency_ms])
         if robustness:
-            robust[name] = robustness_table(run, records, sequences)
+            robust[name] = robustness_table(evaluate_records, records, sequences)
     table_md = format_table(tables)
     if robustness:
         table_md += "\n\n" + format_robustness(robust)
@@ -284,14 +284,15 @@ def run_evaluation(
     return summary
 
 
-def robustness_table(run, records: Mapping[str, list], sequences: Sequence[str]) -> dict:
+def robustness_table(evaluate_records, records: Mapping[str, list], sequences: Sequence[str]) -> dict:
     """Per test (clean first): mean-over-sequences t_rel / r_rel of the model, its IMU branch and LSTM-IMU
     alone ('methods'), and how far the test moved the integrated gyro ('gyro_change': gyro_change's
-    figures, mean over sequences; None for clean and camera-frame drops)."""
+    figures, mean over sequences; None for clean and camera-frame drops). evaluate_records: evaluate_sequence
+    with the model and its settings bound."""
     table = {}
     for spec in ("",) + ROBUSTNESS:
         perturbations = parse_perturbations(spec)
-        results = [run(records[s], perturbations=perturbations) for s in sequences]
+        results = [evaluate_records(records[s], perturbations=perturbations) for s in sequences]
         methods = metrics_table(results)
         label = perturbations[0].label if perturbations else "clean"
         changes = [r.gyro_change for r in results if r.gyro_change is not None]

@@ -104,7 +104,7 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return moved | {k: batch[k] for k in ("stream", "reset") if k in batch}
 
 
-def losses(
+def loss_terms(
     model, batch: dict, config: TrainConfig, device: torch.device, state: StreamState | None = None
 ) -> dict[str, torch.Tensor]:
     """Forward one batch of windows (on device) and return the loss terms (float32).
@@ -161,9 +161,9 @@ def build(config: TrainConfig, ctx: Context, total: int, stats: Statistics | Non
         )
     model = model.to(ctx.device)
     if config.init_encoder:
-        report = checkpoint.load_encoder_weights(model, Path(config.init_encoder))
+        loaded = checkpoint.load_encoder_weights(model, Path(config.init_encoder))
         if ctx.main:
-            log.info("%s", report.summary())
+            log.info("%s", loaded.summary())
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_factor(config, total))
     scaler = torch.amp.GradScaler(ctx.device.type, enabled=config.precision == "fp16")
@@ -205,7 +205,7 @@ def validate(model, val_set: ShardWindows, config: TrainConfig, ctx: Context) ->
     count = 0
     with torch.no_grad():
         for batch in DataLoader(val_set, batch_size=config.batch_size, num_workers=0):
-            terms = losses(model, to_device(batch, ctx.device), config, ctx.device)
+            terms = loss_terms(model, to_device(batch, ctx.device), config, ctx.device)
             n = len(batch["frames"])
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * n
@@ -294,7 +294,7 @@ def optimise(
     model, batch, config: TrainConfig, ctx: Context, optimizer, scaler, state: StreamState | None = None
 ) -> dict[str, torch.Tensor]:
     """One optimiser step on a batch; returns the loss terms (detached) plus the gradient norm."""
-    terms = losses(model, batch, config, ctx.device, state)
+    terms = loss_terms(model, batch, config, ctx.device, state)
     optimizer.zero_grad(set_to_none=True)
     scaler.scale(terms["total"]).backward()
     scaler.unscale_(optimizer)

@@ -13,7 +13,7 @@ from labelgen.shards import find_shards, iter_records
 from trainer import baselines, checkpoint
 from trainer.config import from_dict
 from trainer.data import FLIP_SE3, DataConfig, flip_imu, is_validation
-from trainer.evaluate import sequence_records, trained_reset
+from trainer.evaluate import reset_every_as_trained, sequence_records
 from trainer.models import DeepVIO, ModelConfig
 from trainer.models.deepvio import StatusUpdateConfig
 from trainer.models.fc_fusion import FCFusion
@@ -168,7 +168,7 @@ def test_carried_state_training_resumes_exactly_and_evaluates_as_trained(trainer
     a, b = checkpoint.load_model(whole.last)[0], checkpoint.load_model(rest.last)[0]
     assert torch.allclose(params(a), params(b), rtol=0, atol=1e-6)
     assert checkpoint.load(rest.last)["streams"][0]  # the carried states are in the checkpoint
-    assert trained_reset(cut.data) == 0 and trained_reset(DataConfig(window=4)) == 4
+    assert reset_every_as_trained(cut.data) == 0 and reset_every_as_trained(DataConfig(window=4)) == 4
 
 
 def test_imu_skip_starts_as_the_lstm_and_fits_a_linear_preintegration():
