@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from training import small_config
 
 from labelgen.errors import ConfigError
 from labelgen.shards import find_shards, iter_records, read_info, write_shard
@@ -28,12 +29,6 @@ from trainer.config import from_dict
 from trainer.errors import CheckpointError, DataError, DivergedError
 from trainer.guard import check_finite_loss
 from trainer.train import train
-
-
-def small_config(labels, out, **top) -> dict:
-    base = dict(labels=[str(labels)], sequences="", out=str(out), preset="small", model={"in_channels": 2})
-    base |= dict(batch_size=2, steps=2, log_every=1, data={"window": 2, "workers": 0, "val_fraction": 0.0})
-    return {**base, **top}
 
 
 class Payload:

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from training import small_config
 
 from labelgen.eval.trajectory_io import read_kitti_trajectory, read_tum_trajectory
 from trainer.cli import main
@@ -19,9 +20,7 @@ from trainer.train import train
 @pytest.fixture(scope="module")
 def tiny_checkpoint(trainer_labels, tmp_path_factory):
     out = tmp_path_factory.mktemp("tiny_run")
-    cfg = dict(labels=[str(trainer_labels)], sequences="", out=str(out), preset="small", model={"in_channels": 2})
-    cfg |= dict(batch_size=2, steps=2, log_every=1, data={"window": 2, "workers": 0, "val_fraction": 0.0})
-    return train(from_dict(cfg)).last
+    return train(from_dict(small_config(trainer_labels, out, steps=2))).last
 
 
 def test_eval_writes_poses_table_plots_and_latency(trainer_labels, tiny_checkpoint, tmp_path):

@@ -28,3 +28,8 @@ def test_trainer_loads_neither_open3d_nor_readers():
 
 def test_the_check_sees_a_wrong_arrow():
     assert "open3d" in loaded_after("labelgen.pipeline")
+
+
+def test_metrics_and_report_are_numpy_only():
+    loaded = loaded_after("trainer.metrics", "trainer.report")
+    assert "trainer.metrics" in loaded and "torch" not in loaded
