@@ -1,10 +1,10 @@
 """Evaluation: run a trained DeepVIO over whole sequences and compare trajectories with the devkit metric.
 
-Per sequence the model sees the pairs in order, one pair per call at batch 1
-(as a running VIO would), with the LSTM state and the bias state S carried
-from pair to pair as in training (``reset_every`` restarts them: 0 never, None
-as the model was trained). VIO-se3 is integrated into a trajectory; so are the
-baselines on the same pairs:
+Per sequence the model sees the pairs in order, one pair per call at batch 1,
+as a running VIO would and as the paper runs: the LSTM state and the bias
+state S are carried over the whole sequence (``reset_every`` N restarts them
+every N pairs, an ablation). VIO-se3 is integrated into a trajectory; so are
+the baselines on the same pairs:
 
   imu-branch         the model's own IMU-se3 (LSTM-IMU fed the status S, which carries vision's
                      feedback: not an IMU-only estimate); VIO models only
@@ -23,11 +23,10 @@ written through :mod:`trainer.report`, optionally the Table IV robustness tests.
 from __future__ import annotations
 
 import functools
-import json
 import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +42,7 @@ from trainer.config import from_dict
 from trainer.data import DataConfig, pair_arrays
 from trainer.errors import DataError
 from trainer.faults import gyro_change
-from trainer.metrics import metrics_table
+from trainer.metrics import SequenceResult, metrics_table
 from trainer.models import DeepVIO
 from trainer.perturb import Perturbation, apply_perturbations, parse_perturbations
 from trainer.report import (
@@ -61,22 +60,6 @@ log = logging.getLogger(__name__)
 BASELINES = ("imu-branch", "lstm-imu", "gyro-const-speed", "strapdown", "stereo-se3", "constant-velocity")
 
 
-@dataclass
-class SequenceResult:
-    """One sequence: timestamps (M + 1,) ns, trajectories (M + 1, 4, 4) by method ('gt' included),
-    per-call model latency in ms, and what the perturbations did: a summary line and, for those that
-    keep the pairs, how far they moved the integrated gyro (see gyro_change; None else). status: (M, 6)
-    the bias state S each pair was fed (VIO models; None for VO-F)."""
-
-    sequence: str
-    t_ns: np.ndarray
-    poses: dict[str, np.ndarray]
-    latency_ms: list[float] = field(default_factory=list)
-    perturbation: str = ""
-    gyro_change: dict | None = None
-    status: np.ndarray | None = None
-
-
 def sequence_records(labels: Sequence[str | Path], sequence: str) -> list[PairLabel]:
     """All pairs of one sequence in order, from the label folders; DataError when there are none or gaps."""
     records = [r for path in find_shards(labels, [sequence]) for r in iter_records(path)]
@@ -87,22 +70,6 @@ def sequence_records(labels: Sequence[str | Path], sequence: str) -> list[PairLa
     if any(r.gt_T_prev_cur is None for r in records):
         raise DataError(f"sequence {sequence} has no ground truth in its shards; evaluation needs it")
     return records
-
-
-def mean_label_motion(shards: Sequence[Path]) -> np.ndarray:
-    """(6,) mean Stereo-se3 of the training shards, from their folders' manifests (labelgen's per-pair
-    stats) where present, else read from the shards."""
-    motions = []
-    for path in shards:
-        manifest = Path(path).parent / "manifest.json"
-        entry = json.loads(manifest.read_text()).get("shards", {}).get(Path(path).name) if manifest.is_file() else None
-        if entry is not None and entry.get("stats", {}).get("se3"):
-            motions += entry["stats"]["se3"]
-        else:
-            motions += [r.se3.tolist() for r in iter_records(path) if r.valid_pair]
-    if not motions:
-        raise DataError("no training labels to take the constant-velocity motion from")
-    return np.asarray(motions, dtype=np.float64).mean(axis=0)
 
 
 @dataclass
@@ -194,8 +161,8 @@ def evaluate_sequence(
     summary, change = "", None
     if perturbations:
         clean = records
-        records, report = apply_perturbations(records, perturbations, seed)
-        summary = report.summary()
+        records, applied = apply_perturbations(records, perturbations, seed)
+        summary = applied.summary()
         change = gyro_change(clean, records)
         log.info("%s", summary)
     run = run_model(model, records, data, device, reset_every, tick)
@@ -210,12 +177,6 @@ def median_pair_seconds(sequences) -> float:
     """Median pair duration (s) of the clean evaluation records: the nominal interval for checkpoints
     whose statistics predate pair_seconds."""
     return float(np.median([r.seconds for records in sequences for r in records]))
-
-
-def trained_reset(data: DataConfig) -> int:
-    """How often evaluation restarts the state to run as the model was trained: never when training
-    carried it from window to window (data.carry_state), else at every training window."""
-    return 0 if data.carry_state else data.window
 
 
 # The paper's Table IV tests (EuRoC MH05 there): 10 deg mis-calibration, 20 ms offset, 90 % IMU and 50 %
@@ -247,10 +208,10 @@ class Evaluation:
         """The summary as written to metrics.json (every field but ``out``)."""
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "out"}
 
-    def checks(self, baselines: Sequence[str]) -> list[tuple[str, str, float, float, bool]]:
-        """(model, baseline, model t_rel, baseline t_rel, model better) per model and baseline
-        (:func:`trainer.report.comparisons`); ValueError names a baseline the tables lack."""
-        return comparisons(self.tables, baselines)
+    def checks(self, names: Sequence[str]) -> list[tuple[str, str, float, float, bool]]:
+        """(model, baseline, model t_rel, baseline t_rel, model better) per model and each baseline of
+        names (:func:`trainer.report.comparisons`); ValueError names a baseline the tables lack."""
+        return comparisons(self.tables, names)
 
 
 def run_evaluation(
@@ -284,12 +245,12 @@ def run_evaluation(
     for name, path in checkpoints.items():
         model, ckpt = load_model(path)
         data, motion = from_dict(ckpt["train_config"]).data, np.asarray(ckpt["mean_motion"])
-        stats = ckpt.get("statistics", {})
-        step = stats.get("mean_step")
-        seconds = stats.get("pair_seconds") or median_pair_seconds(records.values())
+        statistics = ckpt.get("statistics", {})
+        step = statistics.get("mean_step")
+        seconds = statistics.get("pair_seconds") or median_pair_seconds(records.values())
         reset = reset_every
         log.info("%s: state restarted every %s pairs", name, reset or "(never)")
-        run = functools.partial(
+        evaluate_records = functools.partial(
             evaluate_sequence,
             model,
             data=data,
@@ -301,7 +262,7 @@ def run_evaluation(
             pair_seconds=seconds,
             tick=progress.update if progress is not None else (lambda n: None),
         )
-        results = [run(records[s], perturbations=perturbations) for s in sequences]
+        results = [evaluate_records(records[s], perturbations=perturbations) for s in sequences]
         figures = {}
         for result in results:
             write_poses(out / name, result)
@@ -319,7 +280,7 @@ def run_evaluation(
             log_evaluation(run_folder, int(ckpt["step"]), tables[name], figures, prefix)
         latency[name] = latency_summary([ms for r in results for ms in r.latency_ms])
         if robustness:
-            robust[name] = robustness_table(run, records, sequences)
+            robust[name] = robustness_table(evaluate_records, records, sequences)
     table_md = format_table(tables)
     if robustness:
         table_md += "\n\n" + format_robustness(robust)
@@ -340,14 +301,15 @@ def track_bias(folder: Path, result: SequenceResult, roots: Sequence[Path], titl
     return {"checks": tracked["checks"], "plot": str(path), "series": tracked}
 
 
-def robustness_table(run, records: Mapping[str, list], sequences: Sequence[str]) -> dict:
+def robustness_table(evaluate_records, records: Mapping[str, list], sequences: Sequence[str]) -> dict:
     """Per test (clean first): mean-over-sequences t_rel / r_rel of the model, its IMU branch and LSTM-IMU
     alone ('methods'), and how far the test moved the integrated gyro ('gyro_change': gyro_change's
-    figures, mean over sequences; None for clean and camera-frame drops)."""
+    figures, mean over sequences; None for clean and camera-frame drops). evaluate_records: evaluate_sequence
+    with the model and its settings bound."""
     table = {}
     for spec in ("",) + ROBUSTNESS:
         perturbations = parse_perturbations(spec)
-        results = [run(records[s], perturbations=perturbations) for s in sequences]
+        results = [evaluate_records(records[s], perturbations=perturbations) for s in sequences]
         methods = metrics_table(results)
         label = perturbations[0].label if perturbations else "clean"
         changes = [r.gyro_change for r in results if r.gyro_change is not None]
