@@ -81,7 +81,9 @@ class TrainConfig:
         if not self.labels:
             problems.append("labels: give at least one label folder or shard")
         if self.init_encoder and not self.model.use_vision:
-            problems.append("init_encoder needs a CNN-Flow encoder; the IMU-only model (model.use_vision=false) has none")
+            problems.append(
+                "init_encoder needs a CNN-Flow encoder; the IMU-only model (model.use_vision=false) has none"
+            )
         return problems
 
     def validate(self) -> None:

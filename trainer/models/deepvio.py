@@ -241,7 +241,9 @@ class DeepVIO(nn.Module):
         )
         c, h, w = config.off_shape
         self.fusion = (
-            FCFusion(c * h * w, config.fusion, 6 if config.use_imu else 0, config.fusion_dropout, config.fusion_residual)
+            FCFusion(
+                c * h * w, config.fusion, 6 if config.use_imu else 0, config.fusion_dropout, config.fusion_residual
+            )
             if config.use_vision
             else None
         )
