@@ -1,9 +1,9 @@
 """The four faults of the robustness tests (DeepVIO, Table IV) as functions of one sequence's records.
 
 ``STEPS`` maps a perturbation kind to ``step(records, value, rng) -> (records, facts)``: mis-calibration
-(the IMU rotated), a clock offset, dropped IMU samples and dropped camera frames (pairs merged across a
-lost frame). :func:`trainer.perturb.apply_perturbations` chains them; :func:`gyro_change` measures
-how far one moved the rotation the IMU reports. numpy only (no torch).
+(the IMU rotated), a clock offset, dropped IMU samples, dropped camera frames (pairs merged across a
+lost frame) and an IMU outage of some seconds. :func:`trainer.perturb.apply_perturbations` chains
+them; :func:`gyro_change` measures how far one moved the rotation the IMU reports. numpy only (no torch).
 """
 
 from __future__ import annotations
@@ -207,11 +207,22 @@ def _merged_imu(group: list[PairLabel]) -> dict:
     }
 
 
+def _gap_imu(records: list[PairLabel], seconds: float, rng: np.random.Generator) -> tuple[list, dict]:
+    """An IMU outage of `seconds` in the middle of the sequence: every pair whose interval overlaps it is
+    marked as a gap (imu_valid False), as labelgen marks the pairs of a real one. rng is unused."""
+    t0, t1 = records[0].t_prev_ns, records[-1].t_cur_ns
+    start = (t0 + t1) // 2 - round(seconds * 5e8)
+    end = start + round(seconds * 1e9)
+    out = [replace(r, imu_valid=False) if r.t_cur_ns > start and r.t_prev_ns < end else r for r in records]
+    return out, {"imu_pairs_gapped": sum(a is not b for a, b in zip(out, records, strict=True))}
+
+
 STEPS: dict[str, Callable[[list[PairLabel], float, np.random.Generator], tuple[list, dict]]] = {
     "miscalib": _miscalibrate,
     "imu-offset": _shift_clock,
     "imu-drop": _drop_imu,
     "cam-drop": _drop_frames,
+    "imu-gap": _gap_imu,
 }
 
 

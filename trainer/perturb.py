@@ -7,7 +7,8 @@ records of one sequence, in order, at evaluation (or training) time:
   extrinsic the model learnt (table label ``Mis-c:X°``);
 - ``imu-offset=X``: the IMU clock is off by X ms, unsynchronised (``Unsyn:Xms``);
 - ``imu-drop=X``: a fraction X of the IMU samples is lost (``IMU-D:X%``);
-- ``cam-drop=X``: a fraction X of the camera frames is lost (``Cam-D:X%``).
+- ``cam-drop=X``: a fraction X of the camera frames is lost (``Cam-D:X%``);
+- ``imu-gap=X``: the IMU is silent for X seconds in the middle of the sequence (``IMU-G:Xs``; ours).
 
 :func:`parse_perturbations` reads a spec such as ``"miscalib=10,imu-drop=90%"``;
 :func:`apply_perturbations` applies it with seeded randomness and returns new
@@ -59,8 +60,9 @@ _KINDS: dict[str, _Kind] = {
     "imu-offset": _Kind("Unsyn", {"ms": 1}, math.isfinite, "a finite offset in ms, e.g. 20 or 20ms", "{:g}ms".format),
     "imu-drop": _Kind("IMU-D", {"%": 100}, _is_fraction, _FRACTION, _percent),
     "cam-drop": _Kind("Cam-D", {"%": 100}, _is_fraction, _FRACTION, _percent),
+    "imu-gap": _Kind("IMU-G", {"s": 1}, lambda x: 0 < x < math.inf, "seconds > 0, e.g. 1 or 1s", "{:g}s".format),
 }
-_NEEDS_IMU = ("miscalib", "imu-offset", "imu-drop")
+_NEEDS_IMU = ("miscalib", "imu-offset", "imu-drop", "imu-gap")
 
 
 def _valid_forms() -> str:
@@ -71,9 +73,9 @@ def _valid_forms() -> str:
 class Perturbation:
     """One robustness perturbation.
 
-    kind: 'miscalib', 'imu-offset', 'imu-drop' or 'cam-drop'. value: degrees
-    (miscalib), milliseconds (imu-offset, negative: the IMU clock is early) or
-    a fraction in [0, 1) (the two drops). Checked on construction.
+    kind: 'miscalib', 'imu-offset', 'imu-drop', 'cam-drop' or 'imu-gap'. value: degrees
+    (miscalib), milliseconds (imu-offset, negative: the IMU clock is early),
+    a fraction in [0, 1) (the two drops) or seconds (imu-gap). Checked on construction.
     """
 
     kind: str
@@ -144,7 +146,8 @@ class PerturbationReport:
     stretch) and total. frames_*: camera frames dropped, eligible (frames
     shared by two consecutive records, i.e. not the first or last) and total.
     rotation_axis: unit axis (3,) in the IMU frame; rotation_deg: angle, deg.
-    offset_ns: IMU clock offset, ns (readings stamped t are those of t + offset).
+    offset_ns: IMU clock offset, ns (readings stamped t are those of t + offset). imu_pairs_gapped: pairs
+    marked as an IMU gap by imu-gap.
     """
 
     sequence: str
@@ -158,6 +161,7 @@ class PerturbationReport:
     rotation_axis: tuple[float, float, float] | None = None
     rotation_deg: float | None = None
     offset_ns: int | None = None
+    imu_pairs_gapped: int | None = None
 
     def summary(self) -> str:
         """One line for logs and evaluation tables."""
@@ -171,6 +175,8 @@ class PerturbationReport:
             parts.append(f"dropped {self.imu_samples_dropped}/{self.imu_samples_eligible} IMU samples")
         if self.frames_dropped is not None:
             parts.append(f"dropped {self.frames_dropped}/{self.frames_eligible} camera frames")
+        if self.imu_pairs_gapped is not None:
+            parts.append(f"IMU gap over {self.imu_pairs_gapped} pairs")
         return f"{self.sequence} [{', '.join(self.applied) or 'none'}]: {'; '.join(parts) or 'unchanged'}"
 
 

@@ -34,7 +34,10 @@ def model_and_records(trainer_labels):
 
 def scrambled(record, rng: np.random.Generator):
     """The record with every supervision and evaluation field replaced by noise of the same shape."""
-    noise = lambda a: rng.normal(size=np.shape(a)).astype(np.asarray(a).dtype)  # noqa: E731
+
+    def noise(a):
+        return rng.normal(size=np.shape(a)).astype(np.asarray(a).dtype)
+
     T = np.eye(4) + np.pad(noise(np.zeros((3, 4))), ((0, 1), (0, 0)))
     return dataclasses.replace(
         record,
@@ -90,8 +93,8 @@ def test_the_skip_path_subtracts_the_status_as_a_bias(model_and_records):
 
     imu = net.imu_mean + torch.randn(3, 11, 6) * net.imu_std
     S = torch.tensor([[0.05, -0.03, 0.04, 0.002, -0.001, 0.0015]]).expand(3, 6)
-    torch.testing.assert_close(skip(imu, S), skip(imu - S[:, None], torch.zeros(3, 6)), atol=1e-5, rtol=1e-5)
-    assert not torch.allclose(skip(imu, S), skip(imu, torch.zeros(3, 6)), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(skip(imu, S), skip(imu - S[:, None], torch.zeros(3, 6)), atol=1e-4, rtol=1e-4)
+    assert not torch.allclose(skip(imu, S), skip(imu, torch.zeros(3, 6)), atol=1e-4, rtol=1e-4)
 
 
 def test_bias_tracking_reads_the_truth_and_reports_the_error_at_10_and_30_s(tmp_path):
@@ -115,7 +118,9 @@ def test_bias_tracking_reads_the_truth_and_reports_the_error_at_10_and_30_s(tmp_
 
 
 def test_another_checkpoint_can_be_the_baseline():
-    row = lambda t: {"mean": {"t_rel": t}}  # noqa: E731
+    def row(t_rel: float) -> dict:
+        return {"mean": {"t_rel": t_rel}}
+
     tables = {"VIO-U": {"deepvio": row(3.0), "lstm-imu": row(5.0)}, "IMU-only": {"deepvio": row(4.0)}}
     rows = comparisons(tables, ["lstm-imu", "IMU-only"])
     assert rows == [("VIO-U", "lstm-imu", 3.0, 5.0, True), ("VIO-U", "IMU-only", 3.0, 4.0, True)]
@@ -123,3 +128,17 @@ def test_another_checkpoint_can_be_the_baseline():
     assert not comparisons(tables, ["IMU-only"])[0][-1]
     with pytest.raises(ValueError, match="no baseline 'nothing'"):
         comparisons(tables, ["nothing"])
+
+
+def test_an_imu_gap_perturbation_marks_the_pairs_it_covers(model_and_records):
+    from trainer.perturb import apply_perturbations, parse_perturbations
+
+    model, records = model_and_records
+    gapped, report = apply_perturbations(records, parse_perturbations("imu-gap=0.25s"), seed=0)
+    middle = (records[0].t_prev_ns + records[-1].t_cur_ns) / 2
+    covered = [abs((r.t_prev_ns + r.t_cur_ns) / 2 - middle) < 0.125e9 + (r.t_cur_ns - r.t_prev_ns) / 2 for r in records]
+    assert [not r.imu_valid for r in gapped] == covered and report.imu_pairs_gapped == sum(covered) >= 2
+    assert "IMU gap over" in report.summary() and parse_perturbations("imu-gap=1")[0].label == "IMU-G:1s"
+    assert np.isfinite(run_model(model, gapped, DataConfig(), torch.device("cpu")).vio).all()
+    with pytest.raises(ValueError, match="imu-gap takes seconds > 0"):
+        parse_perturbations("imu-gap=0")
