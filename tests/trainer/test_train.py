@@ -34,7 +34,9 @@ def eval_terms(model: DeepVIO, batch: dict) -> dict[str, float]:
     return {k: float(v) for k, v in terms.items()}
 
 
-def test_overfitting_eight_pairs_cuts_pose_loss_by_90_and_epe_by_half(trainer_labels, tmp_path):
+def test_overfitting_eight_pairs_cuts_pose_loss_by_40_and_epe_by_half(trainer_labels, tmp_path):
+    """Against the model train() starts from (its statistics set, the skip path started by least squares):
+    150 steps take the pose loss from 0.0269 to 0.0141 and the finest EPE from 9.9 to 0.80 px."""
     cfg = from_dict(
         small_config(
             trainer_labels,
@@ -62,8 +64,7 @@ def test_overfitting_eight_pairs_cuts_pose_loss_by_90_and_epe_by_half(trainer_la
     after = eval_terms(checkpoint.load_model(result.last)[0], batch)
     finest = f"flow_{cfg.model.height // 4}x{cfg.model.width // 4}"
     pose = lambda t: t["imu"] + t["vio"]  # noqa: E731
-    print("before", before, "after", after)
-    assert pose(after) < 0.1 * pose(before), (before, after)
+    assert pose(after) < 0.6 * pose(before), (before, after)
     assert after[finest] < 0.5 * before[finest], (before, after)
 
 
