@@ -23,10 +23,11 @@ import numpy as np
 
 from labelgen.config import load_config
 from labelgen.core.geometry import inv_T, rotation_angle_deg
-from labelgen.look import format_table, sequence_records
 from labelgen.readers import open_sequence
 from labelgen.readers.kitti_drive import oxts_to_poses
 from labelgen.readers.kitti_raw import read_oxts_table
+from labelgen.report.table import format_table
+from labelgen.report.trajectory import sequence_records
 from labelgen.run import label_dataset
 from labelgen.stages.guess import gyro_rotation
 from labelgen.synth.config import SynthConfig

@@ -7,7 +7,7 @@ Synthetic (exact ground truth, rendered once into datasets/synthetic/):
   the chained labels' KITTI devkit t_rel / r_rel, static-pixel 2D flow EPE
   at the training resolution with coverage, dynamic-mask precision and
   recall, registration backends x initial guesses side by side, and the
-  per-stage time per pair on one core; the labels against the true flow (labelgen.flow_truth:
+  per-stage time per pair on one core; the labels against the true flow (labelgen.report.flow_truth:
   contamination by harmful movers, outliers, Table III's EPE with and without movers), also on
   both layouts rendered with the harder movers (--movers hard).
 Real (DEEPVIO_REALDATA): EuRoC V1_01 micro pairs against ground truth,
@@ -36,11 +36,11 @@ import open3d as o3d
 from labelgen.config import RunConfig
 from labelgen.core.geometry import inv_T, relative_pose, rotation_angle_deg
 from labelgen.eval.kitti_devkit import chain, kitti_segment_errors
-from labelgen.flow_truth import FlowScore, format_figures, label_truth, score_labels
 from labelgen.pipeline import LabelConfig, label_sequence
 from labelgen.readers import open_sequence
 from labelgen.readers.euroc import EurocReader
 from labelgen.readers.kitti import KittiReader
+from labelgen.report.flow_truth import FlowScore, format_figures, label_truth, score_labels
 from labelgen.run import label_dataset
 from labelgen.stages.depth import DEPTH_BANDS, DepthBand, band_mask, disparity_to_depth
 from labelgen.stages.disparity import DISPARITY, DisparityConfig, compute_disparity

@@ -197,7 +197,7 @@ def main() -> None:
         f"{1000 * median / n:.0f} ms/pair (target <= 150: {verdict}), fastest {best:.2f} s = {1000 * best / n:.0f} "
         f"ms/pair; CPU median {1000 * statistics.median(cpu) / n:.0f} ms/pair (load average {os.getloadavg()[0]:.1f})"
     )
-    from labelgen.look import format_timing  # not at the top: --one-run imports older revisions' labelgen
+    from labelgen.report.table import format_timing  # not at the top: --one-run imports older revisions' labelgen
 
     print(f"the last run's summary: {format_timing(runs[-1][2].seconds, runs[-1][2].timed_pairs)}")
     print(f"under cProfile: {profiled:.2f} s = {1000 * profiled / n:.0f} ms/pair")

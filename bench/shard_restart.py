@@ -1,7 +1,7 @@
 """What giving a labelled shard its start pose costs the run's driver, per pair, against encoding it.
 
 A sequence without ground truth gets its shards' start poses from the label chain, which only the
-driver sees in order (labelgen.run.StartPoses): it restarts the shard a worker encoded from the
+driver sees in order (labelgen.run.start_poses.StartPoses): it restarts the shard a worker encoded from the
 origin (labelgen.shards.restart_shard: metadata and /tf new, every other message copied) instead of
 encoding its records again. This script times both on a real shard, the restart from the bytes in
 memory and from the file (a shard written pending and restarted later), and gives the memory one

@@ -30,6 +30,7 @@ import json
 import os
 import resource
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -100,8 +101,8 @@ def stream_rate(folder: Path) -> tuple[float, float]:
 def manifest_upkeep(folder: Path, shards: int = 234) -> float:
     """Seconds the driver spends keeping the manifest over a run of KITTI 00-10's size (234 shards of up to 100
     pairs, a save after each): entries like the one in folder's manifest, their per-pair lists made 100
-    long, saved as labelgen.run saves them (encoding, temporary file, fsync, rename)."""
-    from labelgen.run import OutputFolder
+    long, saved as labelgen.run.output saves them (encoding, temporary file, fsync, rename)."""
+    from labelgen.run.output import OutputFolder
 
     entry = next(iter(json.loads((folder / "manifest.json").read_text())["shards"].values()))
     for key in ("se3", "gt_se3"):
@@ -116,13 +117,13 @@ def manifest_upkeep(folder: Path, shards: int = 234) -> float:
 
 
 def _import_labelling() -> None:
-    import labelgen.shard_job  # noqa: F401  (what a fresh job's Ray worker imports on its first task)
+    import labelgen.run.label  # noqa: F401  (what a fresh job's Ray worker imports on its first task)
 
 
 def ray_startup(address: str) -> float:
     """Seconds a run on the cluster spends before any labelling: attaching to it, and one task per node
     importing the labelling code (each job starts fresh worker processes)."""
-    from labelgen.ray_workers import connect, import_ray
+    from labelgen.run.ray_pool import connect, import_ray
 
     ray = import_ray()
     start = time.perf_counter()
@@ -150,7 +151,8 @@ def rounds(tmp: Path, repeats: int, ray: bool) -> dict[str, list[float]]:
     print(f"  (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores: other processes compete for them)")
     if not ray:
         return seconds
-    from labelgen.ray_workers import LocalCluster
+    sys.path.insert(0, str(ROOT / "tests"))  # the local cluster is test scaffolding
+    from ray_cluster import LocalCluster
 
     seconds |= {"one ray": [], "three ray": [], "ray start-up": []}
     with LocalCluster(2) as cluster:

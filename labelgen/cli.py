@@ -115,7 +115,7 @@ def info(dataset: str, root: Path, selection: str | None, raw_root: Path | None,
 def _label(dataset: str, root: Path, reader_options: dict, options: dict) -> None:
     from labelgen.config import load_config
     from labelgen.core.selection import parse_selection
-    from labelgen.look import format_table, format_timing
+    from labelgen.report.table import format_table, format_timing
     from labelgen.run import RunProgress, label_dataset
 
     cfg = load_config(options["config_file"], label_overrides(options))
@@ -242,12 +242,14 @@ def inspect(
     """Summarise a shard or an output folder; optionally write pictures and a trajectory plot."""
     import json
 
-    from labelgen import look
+    from labelgen.report.pictures import pair_picture, recompute_depth
+    from labelgen.report.summary import format_summary, summarise
+    from labelgen.report.trajectory import plot_trajectory, sequence_records
 
-    summary = look.summarise(path)
-    click.echo(json.dumps(summary, indent=2) if as_json else look.format_summary(summary))
+    summary = summarise(path)
+    click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
     if png_dir is not None:
-        records = look.sequence_records(path, sequence)
+        records = sequence_records(path, sequence)
         folder = path if path.is_dir() else path.parent
         png_dir.mkdir(parents=True, exist_ok=True)
         for number in _numbers(pairs):
@@ -256,12 +258,12 @@ def inspect(
                     f"record {number} does not exist (0..{len(records) - 1})", param_hint="--pairs"
                 )
             record = records[number]
-            picture = look.pair_picture(record, look.recompute_depth(folder, record))
+            picture = pair_picture(record, recompute_depth(folder, record))
             target = png_dir / f"{record.sequence}_{record.index_prev:06d}-{record.index_cur:06d}.png"
             _write_rgb(target, picture)
             click.echo(f"wrote {target}")
     if plot_path is not None:
-        look.plot_trajectory(path, sequence, plot_path)
+        plot_trajectory(path, sequence, plot_path)
         click.echo(f"wrote {plot_path}")
 
 
@@ -284,11 +286,11 @@ def _write_rgb(path: Path, rgb) -> None:
 @friendly
 def verify(path: Path) -> None:
     """Check every shard (CRCs, schema, record counts against the manifest); exit 1 naming the bad ones."""
-    from labelgen import look
+    from labelgen.report.summary import verify as verify_shards
 
     if not path.exists():
         raise LabelgenError("no such shard or output folder", path)
-    problems = look.verify(path)
+    problems = verify_shards(path)
     bad = {name: p for name, p in problems.items() if p}
     for name, p in sorted(bad.items()):
         for problem in p:
@@ -310,12 +312,12 @@ def verify(path: Path) -> None:
 @friendly
 def export_poses(path: Path, sequence: str | None, out: Path, fmt: str, tum: bool) -> None:
     """Write the chained label trajectory (KITTI or TUM format) for evo or the KITTI devkit."""
-    from labelgen import look
+    from labelgen.report.trajectory import export_poses as write_poses
 
     if tum:
         click.echo("warning: --tum is deprecated; use --format tum", err=True)
         fmt = "tum"
-    n = look.export_poses(path, sequence, out, fmt == "tum")
+    n = write_poses(path, sequence, out, fmt == "tum")
     click.echo(f"wrote {n} poses to {out} ({fmt.upper()} format)")
 
 

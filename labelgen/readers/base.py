@@ -1,20 +1,24 @@
 """What every dataset reader returns, and the checks they share.
 
 A reader opens one sequence; ``reader[i]`` is a frozen :class:`StereoFrame`.
-Optional data is an explicit ``None``; ``reader.imu_status`` says in words
-why a sequence has no IMU.
+Optional data is an explicit ``None`` (``reader.truth`` too, outside synthetic
+data); ``reader.imu_status`` says in words why a sequence has no IMU.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
 
 from labelgen.errors import ImageError, ImuError
+
+if TYPE_CHECKING:
+    from labelgen.readers.synthetic import SyntheticTruth
 
 
 @dataclass(frozen=True)
@@ -83,6 +87,9 @@ class SequenceReader(Protocol):
     T_cam_imu: np.ndarray | None
     imu_status: str
     times_ns: np.ndarray  # (N,) int64 frame times
+    # truth(i): the exact depth, flow and movers of frame i (labelgen.readers.synthetic.SyntheticTruth)
+    # where the data is rendered; None for recorded data
+    truth: Callable[[int], SyntheticTruth] | None
 
     def __len__(self) -> int: ...
 

@@ -158,6 +158,7 @@ class EurocReader:
     """
 
     dataset = "euroc"
+    truth = None  # no exact ground truth of the scene (SequenceReader.truth)
 
     def __init__(self, root: Path, sequence: str, groundtruth: Path | None = None, colour: bool = False):
         seq_dir = Path(root) / sequence

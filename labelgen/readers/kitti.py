@@ -99,6 +99,7 @@ class KittiReader:
     """
 
     dataset = "kitti"
+    truth = None  # no exact ground truth of the scene (SequenceReader.truth)
 
     def __init__(
         self,

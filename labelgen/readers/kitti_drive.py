@@ -121,6 +121,7 @@ class KittiDriveReader:
     """
 
     dataset = "kitti-raw"
+    truth = None  # no exact ground truth of the scene (SequenceReader.truth)
 
     def __init__(self, root: Path, sequence: str, colour: bool = False):
         self.root, self.sequence, self.colour = Path(root), sequence, colour

@@ -10,14 +10,20 @@ from pathlib import Path
 from types import ModuleType
 from typing import IO
 
+import numpy as np
+
 from labelgen.errors import ShardFormatError, ShardNotFoundError
 from labelgen.shards import mcap_format, npz_format
-from labelgen.shards.manifest import MANIFEST, read_manifest
+from labelgen.shards.manifest import MANIFEST, file_digest, read_manifest
+from labelgen.shards.mcap_format import chained_poses
 from labelgen.shards.record import IMAGE_CODECS, PairLabel, ShardInfo, record_problems, shard_problems
 
 log = logging.getLogger(__name__)
 FORMATS: dict[str, ModuleType] = {"mcap": mcap_format, "npz": npz_format}
 SUFFIXES = tuple(f".{name}" for name in FORMATS)
+# pairs per MCAP chunk, counted from a shard's first pair: a piece of a shard that starts on one can
+# encode its own chunks (pre_encode)
+CHUNK_PAIRS = mcap_format.CHUNK_PAIRS
 
 
 def shard_files(path: Path) -> list[Path]:
@@ -133,6 +139,27 @@ def restart_shard(shard: bytes | Path, fmt: str, start_pose: list, start_pose_so
 def label_steps(path: Path) -> list:
     """T_prev_cur (4, 4) of every record of the shard at path, in order."""
     return [r.T_prev_cur for r in iter_records(path)]
+
+
+def end_pose(start_pose: list, steps: Sequence[np.ndarray]) -> list:
+    """The pose (4x4 nested list, optical axes) of the frame after the last of steps (T_prev_cur (4, 4),
+    at least one), chained from start_pose as the shard's /tf chains it: the start_pose of the shard
+    that follows, so that a sequence cut into shards lies in one world frame."""
+    return chained_poses(start_pose, steps)[-1].tolist()
+
+
+def manifest_problems(path: Path, entry: dict | None) -> list[str]:
+    """The shard file at path against its manifest entry (None: not listed): listed, present, of the
+    listed size and, where the entry has one, of the listed sha256 (empty list: it matches)."""
+    if entry is None:
+        return [f"{path}: not listed in {MANIFEST} (unfinished or foreign); the trainer ignores it"]
+    if not path.is_file():
+        return [f"{path}: shard file is missing"]
+    if path.stat().st_size != entry.get("bytes"):
+        return [f"{path}: {path.stat().st_size} bytes, {MANIFEST} lists {entry.get('bytes')}"]
+    if "sha256" in entry and file_digest(path) != entry["sha256"]:
+        return [f"{path}: content differs from {MANIFEST} (sha256 mismatch): changed after it was written"]
+    return []
 
 
 def _writer(records: Sequence[PairLabel], info: ShardInfo, fmt: str, image_codec: str, suffix: str, name: str):

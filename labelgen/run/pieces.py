@@ -1,5 +1,5 @@
 """Work below the shard: cut shards into pair ranges (pieces) that keep every worker busy, and
-assemble a shard from its pieces in order, byte-identical to labelling it in one go.
+assemble a shard from its pieces in order, byte-identical to labelling it in one go (:func:`assemble`).
 
 A shard's pairs depend on what came before them through the accepted motion
 (labelgen.pipeline.accepted_motion), which seeds each pair's guess and jump
@@ -17,13 +17,14 @@ with one warm-up pair from that pair's true state. Either way the shard's record
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from labelgen.pipeline import accepted_motion
-from labelgen.shard_job import PieceJob, PieceResult, ShardJob, shard_stats
-from labelgen.shards.mcap_format import CHUNK_PAIRS
+from labelgen.run.jobs import PieceJob, PieceResult, ShardJob
+from labelgen.run.records import shard_stats
+from labelgen.shards.api import CHUNK_PAIRS
 
 log = logging.getLogger(__name__)
 
@@ -41,8 +42,8 @@ def plan_pieces(shards: list[ShardJob], workers: int) -> list[PieceJob]:
     cuts (each costs a warm-up pair), each cut moved to the nearest chunk of its shard (CHUNK_PAIRS pairs
     from the shard's first, so that each piece compresses its own chunks): one shard of 40 pairs for 2
     workers gives 2 pieces of 20, three of 30 give 30, 16, 14 and 30. No piece is shorter than
-    MIN_PIECE_PAIRS: fewer shares are cut where workers ones would be (bench/throughput.py: on 40 pairs
-    at -j 2, 4 pieces of 10 gave a parallel efficiency of 0.71 where 2 of 20 gave 0.90).
+    MIN_PIECE_PAIRS: fewer shares are cut where workers ones would be (each piece's warm-up and first
+    frame cost more than its parallel share gains).
     """
     sizes = [job.last - job.first + 1 for job in shards]
     total = sum(sizes)
@@ -74,7 +75,9 @@ class ShardAssembly:
     """The pieces of one shard, checked in pair order as they come back.
 
     add() takes a piece's result and returns the pieces to label again; done is set once every piece
-    of the shard has been accepted, and then result() gives what the driver writes.
+    of the shard has been accepted, and then result() gives what the driver writes. The shard's motion
+    state is carried on from the accepted pieces' own chains (PieceResult.end_state), which started
+    from it bit for bit.
     """
 
     shard: ShardJob
@@ -104,9 +107,7 @@ class ShardAssembly:
                 # the pair before it as one pass registers it (labelgen.pipeline.label_sequence)
                 redo = PieceJob(self.shard, piece.first, piece.last, 1, self._state_before_last, redo=True)
                 return [redo]
-            for record in result.records:
-                self._state_before_last = self._state
-                self._state = accepted_motion(self._state, record)
+            self._state, self._state_before_last = result.end_state, result.state_before_last
             self._accepted.append(result)
         return []
 
@@ -126,3 +127,34 @@ class ShardAssembly:
         stats = shard_stats(*self._accepted)
         seconds = [s for piece in self._accepted for s in piece.seconds]
         return PieceResult(whole, None, info, records, truth, stats=stats, steps=steps, chunks=chunks, seconds=seconds)
+
+
+def assemble(pool, pieces: list[PieceJob]) -> Iterator[tuple[ShardJob, PieceResult]]:
+    """Label the pieces in the pool (entered) and yield each shard, (job, the shard as one piece), in the
+    order the shards are complete. Once every piece is back and none is to be labelled again, the pool
+    is told (pool.release()) before the last shards are yielded, so that it can let its workers go
+    meanwhile."""
+    shards: dict[str, list[PieceJob]] = {}
+    for piece in pieces:
+        shards.setdefault(piece.shard.name, []).append(piece)
+    assemblies = {
+        name: ShardAssembly(own[0].shard, sorted(own, key=lambda p: p.first)) for name, own in shards.items()
+    }
+    for piece in pieces:
+        pool.submit(piece)
+    out, waiting = len(pieces), len(assemblies)  # pieces handed out and not back yet; shards to finish
+    while waiting:
+        done = []
+        for result in pool.finished():
+            out -= 1
+            assembly = assemblies[result.piece.shard.name]
+            for piece in assembly.add(result):
+                pool.submit(piece)
+                out += 1
+            if assembly.done:
+                done.append(assembly)
+        if not out:
+            pool.release()
+        for assembly in done:
+            yield assembly.shard, assembly.result()
+            waiting -= 1

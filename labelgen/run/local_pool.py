@@ -1,7 +1,7 @@
-"""Where pieces are labelled: in this process, in local worker processes, or as Ray tasks
-(labelgen.ray_workers). Each pool takes pieces with submit() and hands results back as they finish
-with finished(); release() says that no piece will come any more (every one handed out is back), so
-the pool may let its workers go before the block ends. None of them writes a file (the run's driver
+"""Where pieces are labelled on this machine: in this process, or in local worker processes (on a
+cluster: labelgen.run.ray_pool). Each pool takes pieces with submit() and hands results back as they
+finish with finished(); release() says that no piece will come any more (every one handed out is back),
+so the pool may let its workers go before the block ends. None of them writes a file (the run's driver
 does).
 
 Every labelling process runs open3d and OpenCV on one thread: the results are then bit-reproducible,
@@ -26,7 +26,8 @@ from pathlib import Path
 
 from labelgen.config import RunConfig
 from labelgen.errors import LabelgenError
-from labelgen.shard_job import PieceJob, PieceResult, label_piece
+from labelgen.run.jobs import PieceJob, PieceResult
+from labelgen.run.label import label_piece
 
 
 def set_threads(threads: int) -> None:
@@ -73,8 +74,8 @@ START_METHODS = ("fork", "spawn", "forkserver")
 
 def start_method() -> str:
     """How local labelling processes start: LABELGEN_START_METHOD when set, else 'fork' on Linux
-    (a new process begins labelling at once, where a spawned one first spends 2-3 s importing
-    open3d, OpenCV and scipy: bench/throughput.py) and 'spawn' elsewhere (fork is unsafe on macOS).
+    (a new process begins labelling at once, where a spawned one first spends seconds importing
+    open3d, OpenCV and scipy) and 'spawn' elsewhere (fork is unsafe on macOS).
 
     Forking is safe here because the pool starts its processes before this process labels anything
     (ProcessPoolExecutor launches every forked worker on the first submit) and every labelling
@@ -131,12 +132,10 @@ def _init_worker(ticks: mp.Queue, handover: str) -> None:
 def _label_in_worker(piece: PieceJob, cfg: RunConfig) -> str:
     """Label the piece and leave the result in a file of the handover folder: its path.
 
-    A piece's records and compressed chunks are tens of MB (28.9 MB pickled for 20 KITTI-size pairs:
-    20 ms to write, 5 to read from the page cache). With its messages still uncompressed (45 MB) they
-    reached the driver 0.24 s after the piece was done through the executor's pipe; 47 MB took
-    0.39-0.56 s through the pipe and 0.05-0.11 s through a file (pickle protocol 5, the page cache) in a
-    test on its own. A run killed outright leaves the folder behind, and the next
-    run on the machine removes it (handover_folder)."""
+    A piece's records and compressed chunks are tens of MB, which reach the driver several times
+    faster through a file (pickle protocol 5, the page cache) than through the executor's pipe. A run
+    killed outright leaves the folder behind, and the next run on the machine removes it
+    (handover_folder)."""
     result = label_piece(piece, cfg, tick=lambda: _TICKS.put(1))
     path = None
     try:
@@ -196,7 +195,7 @@ class ProcessPool:
         self._drain()
 
     def release(self) -> None:
-        pass  # the workers end in __exit__ in 0.01-0.02 s: nothing to gain by ending them earlier
+        pass  # the workers end in __exit__ at once: nothing to gain by ending them earlier
 
     def submit(self, piece: PieceJob) -> None:
         self._todo.append(piece)
