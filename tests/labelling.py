@@ -13,7 +13,7 @@ from click.testing import CliRunner
 from labelgen.cli import main
 from labelgen.config import load_config
 from labelgen.errors import LabelgenError
-from labelgen.run import RunProgress, label_dataset, driver
+from labelgen.run import RunProgress, driver, label_dataset
 from labelgen.run.label import label_piece
 from labelgen.run.local_pool import InlinePool
 from labelgen.run.pieces import plan_pieces
@@ -32,14 +32,14 @@ def config(**overrides):
     return load_config(None, {**SIZE, "shard_size": 2, **overrides})
 
 
-def label(street: Path, out: Path, *extra: str):
+def label(rendered: Path, out: Path, *extra: str):
     """`labelgen synthetic` of the street into out with ARGS (extra options after them win)."""
-    return CliRunner().invoke(main, ["synthetic", "--root", str(street / "data"), "--out", str(out), *ARGS, *extra])
+    return CliRunner().invoke(main, ["synthetic", "--root", str(rendered / "data"), "--out", str(out), *ARGS, *extra])
 
 
-def command(street: Path, out: Path, *extra: str) -> list[str]:
+def command(rendered: Path, out: Path, *extra: str) -> list[str]:
     """The command line of label(), for a process of its own."""
-    args = ["synthetic", "--root", str(street / "data"), "--out", str(out), *ARGS, *extra]
+    args = ["synthetic", "--root", str(rendered / "data"), "--out", str(out), *ARGS, *extra]
     return [sys.executable, "-m", "labelgen.cli", *args]
 
 
@@ -68,13 +68,14 @@ class OrderedPool(InlinePool):
     """Labels in this process and claims `workers` workers for the plan; last_first: hand back the most
     recently submitted piece first, as a pool whose early pieces are slow would; fail_on: a shard whose
     labelling fails, as a corrupt image would make it; labelled and released note the shards it labels and
-    each release() with the pieces still to come."""
+    each release() with the pieces still to come, results what it handed back."""
 
     def __init__(self, cfg, on_pairs, workers: int = 1, last_first: bool = True, fail_on: str | None = None):
         super().__init__(cfg, on_pairs)
         self.workers, self.last_first, self.fail_on = workers, last_first, fail_on
         self.labelled: list[str] = []
         self.released: list[int] = []
+        self.results: list = []
 
     def release(self):
         self.released.append(len(self._todo))
@@ -86,7 +87,8 @@ class OrderedPool(InlinePool):
         if piece.shard.name == self.fail_on:
             raise LabelgenError("cannot read the image", piece.shard.path)
         self.labelled.append(piece.shard.name)
-        return [label_piece(piece, self._cfg, tick=lambda: self._on_pairs(1))]
+        self.results.append(label_piece(piece, self._cfg, tick=lambda: self._on_pairs(1)))
+        return self.results[-1:]
 
 
 def use_pool(monkeypatch, **options) -> list[OrderedPool]:

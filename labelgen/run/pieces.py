@@ -137,9 +137,7 @@ def assemble(pool, pieces: list[PieceJob]) -> Iterator[tuple[ShardJob, PieceResu
     shards: dict[str, list[PieceJob]] = {}
     for piece in pieces:
         shards.setdefault(piece.shard.name, []).append(piece)
-    assemblies = {
-        name: ShardAssembly(own[0].shard, sorted(own, key=lambda p: p.first)) for name, own in shards.items()
-    }
+    assemblies = {name: ShardAssembly(own[0].shard, sorted(own, key=lambda p: p.first)) for name, own in shards.items()}
     for piece in pieces:
         pool.submit(piece)
     out, waiting = len(pieces), len(assemblies)  # pieces handed out and not back yet; shards to finish

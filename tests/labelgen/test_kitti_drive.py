@@ -14,11 +14,11 @@ from click.testing import CliRunner
 from labelgen.cli import main
 from labelgen.core.geometry import inv_T, is_rigid, rotation_angle_deg
 from labelgen.errors import CalibrationError, DatasetError, ImuError, SequenceSelectionError
-from labelgen.look import sequence_records
 from labelgen.readers import SequenceReader, open_sequence
 from labelgen.readers.kitti_calib import raw_T_cam_imu, rectified_projection, rectified_size
 from labelgen.readers.kitti_drive import KittiDriveReader, oxts_to_poses, poses_at_stamps
 from labelgen.readers.kitti_raw import parse_kitti_timestamps, read_oxts_records, read_oxts_table
+from labelgen.report.trajectory import sequence_records
 from labelgen.synth.config import SynthConfig
 from labelgen.synth.layouts import KITTI_T_CAM_IMU
 from labelgen.synth.sequence import render_sequence

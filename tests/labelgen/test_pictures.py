@@ -10,8 +10,8 @@ import matplotlib
 import matplotlib.figure
 import numpy as np
 
-from labelgen import look
 from labelgen.core import se3
+from labelgen.report import pictures, trajectory
 from labelgen.shards import PairLabel, flow_to_rgb
 from labelgen.shards.preview import flow_key
 
@@ -47,7 +47,7 @@ def texts(fig) -> list[str]:
 def test_pair_figure_titles_every_panel_and_keys_depth_flow_and_masks():
     depth = np.linspace(2.0, 40.0, 2 * H * 2 * W).reshape(2 * H, 2 * W)  # another resolution: resized
     depth[0, 0] = np.nan
-    fig = look.pair_figure(pair(), depth)
+    fig = pictures.pair_figure(pair(), depth)
     titles = [ax.get_title() for ax in fig.axes]
     for title in ("previous image (frame 4)", "depth of frame 4 (black: unknown)", "masks"):
         assert title in titles, titles
@@ -63,14 +63,14 @@ def test_pair_figure_titles_every_panel_and_keys_depth_flow_and_masks():
     labels = [t.get_text() for t in legend.get_texts()]
     assert labels == ["valid flow\n75.0 %", "dynamic\n12.5 %"]
     colours = [tuple(np.round(np.array(p.get_facecolor()[:3]) * 255)) for p in legend.get_patches()]
-    assert colours == [look.VALID_COLOUR, look.DYNAMIC_COLOUR]
+    assert colours == [pictures.VALID_COLOUR, pictures.DYNAMIC_COLOUR]
 
 
 def test_pair_picture_without_depth_says_so_and_names_the_rejection():
-    fig = look.pair_figure(pair(valid_pair=False), None)
+    fig = pictures.pair_figure(pair(valid_pair=False), None)
     assert "depth: dataset not available" in texts(fig)
     assert fig.texts[0].get_text() == "synthetic s, pair 4 -> 5: REJECTED: fitness 0.1 < 0.3"
-    picture = look.pair_picture(pair(), None)
+    picture = pictures.pair_picture(pair(), None)
     assert picture.dtype == np.uint8 and picture.ndim == 3 and picture.shape[2] == 3
     assert picture.shape[1] > 2 * W and picture.shape[0] > 2 * H
 
@@ -125,7 +125,7 @@ def test_label_trajectory_plot_marks_the_start(tmp_path, monkeypatch):
     info = ShardInfo(SCHEMA_VERSION, "0", {}, calibration, "synthetic", "s", 5, 6, 2, "mcap")
     write_shard(tmp_path / "s.mcap", [first, second], info)
     saved = captured_figures(monkeypatch)
-    look.plot_trajectory(tmp_path, None, tmp_path / "traj.png")
+    trajectory.plot_trajectory(tmp_path, None, tmp_path / "traj.png")
     (ax,) = saved[0].axes
     start = next(line for line in ax.get_lines() if line.get_label() == "start (frame 4)")
     assert (start.get_xdata()[0], start.get_ydata()[0]) == (0.0, 0.0)

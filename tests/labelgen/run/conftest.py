@@ -13,8 +13,8 @@ from labelgen.run import label_dataset
 
 
 @pytest.fixture(scope="session")
-def street(render_street) -> Path:
-    """A rendered 7-frame KITTI-like street (6 pairs) at data/s, in a folder other users may read."""
+def rendered(render_street) -> Path:
+    """The rendered street: 7 KITTI-like frames (6 pairs) at data/s, in a folder other users may read."""
     root = Path(tempfile.mkdtemp(prefix="labelgen-run-"))
     root.chmod(0o755)  # the non-root test of test_faults reads it as another user
     render_street(root / "data" / "s", frames=7)
@@ -23,8 +23,8 @@ def street(render_street) -> Path:
 
 
 @pytest.fixture(scope="session")
-def reference_run(street, tmp_path_factory):
-    """reference_run(**overrides): the output folder of a -j 1 run of the street with config(**overrides)
+def reference_run(rendered, tmp_path_factory):
+    """reference_run(**overrides): the output folder of a -j 1 run of the rendered with config(**overrides)
     (each shard labelled in one pass), made once per overrides."""
     made = {}
 
@@ -32,7 +32,7 @@ def reference_run(street, tmp_path_factory):
         key = tuple(sorted(overrides.items()))
         if key not in made:
             made[key] = tmp_path_factory.mktemp("reference")
-            label_dataset("synthetic", street / "data", made[key], config=config(**overrides), workers=1)
+            label_dataset("synthetic", rendered / "data", made[key], config=config(**overrides), workers=1)
         return made[key]
 
     return get
@@ -40,13 +40,13 @@ def reference_run(street, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def reference(reference_run) -> Path:
-    """The -j 1 run of the street as the CLI labels it with labelling.ARGS (shards of 2 pairs)."""
+    """The -j 1 run of the rendered as the CLI labels it with labelling.ARGS (shards of 2 pairs)."""
     return reference_run()
 
 
 @pytest.fixture(scope="session")
 def no_truth_street(tmp_path_factory, render_street) -> Path:
-    """A 9-frame street in the KITTI odometry layout with its poses file removed: no ground truth."""
+    """A 9-frame rendered in the KITTI odometry layout with its poses file removed: no ground truth."""
     root = tmp_path_factory.mktemp("no-truth") / "kitti"
     render_street(root, frames=9)
     (root / "poses" / "00.txt").unlink()
@@ -55,7 +55,7 @@ def no_truth_street(tmp_path_factory, render_street) -> Path:
 
 @pytest.fixture(scope="session")
 def no_truth_reference(no_truth_street, tmp_path_factory) -> Path:
-    """The -j 1 run of the street without ground truth (labelling.label_without_truth)."""
+    """The -j 1 run of the rendered without ground truth (labelling.label_without_truth)."""
     out = tmp_path_factory.mktemp("no-truth-j1")
     label_without_truth(no_truth_street, out)
     return out

@@ -4,58 +4,33 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
-import pytest
 from click.testing import CliRunner
+from labelling import SHARDS, command, label, shard_bytes
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from labelgen.cli import main
-from labelgen.run import OutputFolder, stage_medians
-from labelgen.shard_job import STAGES, share_out
+from labelgen.run.label import STAGES, share_out
+from labelgen.run.output import OutputFolder
+from labelgen.run.summary import stage_medians
 from labelgen.shards import iter_records
 from labelgen.shards import manifest as manifest_module
 from labelgen.shards.manifest import ManifestText
 
-ARGS = ["--shard-size", "2", "--width", "320", "--height", "96", "-j", "1"]
-
-
-@pytest.fixture(scope="module")
-def data(tmp_path_factory, render_street) -> Path:
-    root = tmp_path_factory.mktemp("lg")
-    render_street(root / "data" / "s", frames=6)
-    return root
-
-
-def label(data: Path, out: Path, *extra: str):
-    return CliRunner().invoke(main, ["synthetic", "--root", str(data / "data"), "--out", str(out), *ARGS, *extra])
-
-
-def shard_bytes(folder: Path) -> dict[str, bytes]:
-    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.suffix in (".mcap", ".npz")}
-
-
-@pytest.fixture(scope="module")
-def reference(data) -> Path:
-    out = data / "reference"
-    result = label(data, out)
-    assert result.exit_code == 0, result.output
-    return out
-
 
 def test_run_writes_shards_manifest_config_and_summary(reference):
-    assert sorted(shard_bytes(reference)) == ["s_000001-000002.mcap", "s_000003-000004.mcap", "s_000005-000005.mcap"]
+    assert sorted(shard_bytes(reference)) == SHARDS
     manifest = json.loads((reference / "manifest.json").read_text())
-    assert sum(e["records"] for e in manifest["shards"].values()) == 5
+    assert sum(e["records"] for e in manifest["shards"].values()) == 6
     assert json.loads((reference / "config.json").read_text())["config"]["labels"]["flow"]["width"] == 320
     records = [r for name in sorted(shard_bytes(reference)) for r in iter_records(reference / name)]
-    assert [r.index_cur for r in records] == [1, 2, 3, 4, 5]
+    assert [r.index_cur for r in records] == [1, 2, 3, 4, 5, 6]
     assert records[0].flow.shape == (96, 320, 2) and records[0].imu_t_ns is not None
 
 
@@ -86,23 +61,29 @@ def test_the_manifest_text_is_json_dumps_with_each_entry_encoded_once(reference,
     assert (reference / "manifest.json").read_text() == ManifestText()(real) + "\n"
 
 
-def test_npz_format_has_the_same_labels(data, reference):
-    out = data / "npz"
-    assert label(data, out, "--format", "npz").exit_code == 0
+def test_the_cli_run_gives_the_reference_shards(rendered, reference, tmp_path):
+    result = label(rendered, tmp_path)
+    assert result.exit_code == 0, result.output
+    assert shard_bytes(tmp_path) == shard_bytes(reference)
+
+
+def test_npz_format_has_the_same_labels(rendered, reference, tmp_path):
+    out = tmp_path / "npz"
+    assert label(rendered, out, "--format", "npz").exit_code == 0
     a = [r for n in sorted(shard_bytes(reference)) for r in iter_records(reference / n)]
     b = [r for n in sorted(shard_bytes(out)) for r in iter_records(out / n)]
-    assert len(a) == len(b) == 5
+    assert len(a) == len(b) == 6
     for x, y in zip(a, b, strict=True):
         assert (x.T_prev_cur == y.T_prev_cur).all() and (x.flow == y.flow).all() and (x.valid == y.valid).all()
 
 
-def test_the_summary_says_where_the_time_of_a_pair_went(data, tmp_path):
-    result = label(data, tmp_path / "timed")
+def test_the_summary_says_where_the_time_of_a_pair_went(rendered, tmp_path):
+    result = label(rendered, tmp_path / "timed")
     assert result.exit_code == 0, result.output
     line = next(x for x in result.output.splitlines() if x.startswith("time per pair"))
-    assert line.startswith("time per pair (median of 5 pairs, one core each): read ")
+    assert line.startswith("time per pair (median of 6 pairs, one core each): read ")
     assert all(f"{stage} " in line for stage in STAGES) and line.endswith(" ms")
-    again = label(data, tmp_path / "timed")
+    again = label(rendered, tmp_path / "timed")
     assert "time per pair: no pairs labelled in this run" in again.output
 
 
@@ -113,22 +94,21 @@ def test_stage_medians_are_per_stage_and_of_the_whole_pair():
     assert shared == [{"shard": 2.5}, {"shard": 1.5}]
 
 
-def test_rerun_skips_and_changed_config_recomputes(data, reference):
-    again = label(data, reference)
+def test_rerun_skips_and_changed_config_recomputes(rendered, reference, tmp_path):
+    out = tmp_path / "changed"
+    shutil.copytree(reference, out)
+    again = label(rendered, out)
     assert again.exit_code == 0 and "skipped 3 finished shard(s)" in again.output
-    out = data / "changed"
-    assert label(data, out).exit_code == 0
     before = shard_bytes(out)
-    changed = label(data, out, "--guess", "constant-velocity")
+    changed = label(rendered, out, "--guess", "constant-velocity")
     assert changed.exit_code == 0 and "skipped" not in changed.output
     manifest = json.loads((out / "manifest.json").read_text())
     assert len(manifest["shards"]) == 3 and shard_bytes(out).keys() == before.keys()
 
 
-def test_resume_after_sigkill_gives_identical_shards(data, reference):
-    out = data / "killed"
-    cmd = [sys.executable, "-m", "labelgen.cli", "synthetic", "--root", str(data / "data"), "--out", str(out), *ARGS]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+def test_resume_after_sigkill_gives_identical_shards(rendered, reference, tmp_path):
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(command(rendered, out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and not any(p.suffix == ".mcap" for p in out.glob("*")):
         time.sleep(0.05)
@@ -137,38 +117,38 @@ def test_resume_after_sigkill_gives_identical_shards(data, reference):
     # How far the run got before the kill landed depends on scheduling (a loaded machine may let it
     # finish): what must hold is that the rerun keeps exactly the listed shards and remakes the rest.
     listed = json.loads((out / "manifest.json").read_text())["shards"] if (out / "manifest.json").is_file() else {}
-    resumed = label(data, out)
+    resumed = label(rendered, out)
     assert resumed.exit_code == 0, resumed.output
     assert (f"skipped {len(listed)} finished shard(s)" in resumed.output) == bool(listed), resumed.output
     assert shard_bytes(out) == shard_bytes(reference)
     assert not list(out.glob("*.tmp"))
 
 
-def test_verify_names_a_truncated_shard_and_the_next_run_remakes_it(data, reference):
-    out = data / "truncated"
-    assert label(data, out).exit_code == 0
+def test_verify_names_a_truncated_shard_and_the_next_run_remakes_it(rendered, reference, tmp_path):
+    out = tmp_path / "truncated"
+    shutil.copytree(reference, out)
     bad = out / "s_000003-000004.mcap"
     bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])
     result = CliRunner().invoke(main, ["verify", str(out)])
     assert result.exit_code == 1 and "BAD s_000003-000004.mcap" in result.output
     assert "BAD s_000001-000002.mcap" not in result.output
-    assert label(data, out).exit_code == 0
+    assert label(rendered, out).exit_code == 0
     assert shard_bytes(out) == shard_bytes(reference)
     assert CliRunner().invoke(main, ["verify", str(out)]).exit_code == 0
 
 
-def test_lock_refuses_a_second_run(data):
-    out = data / "locked"
+def test_lock_refuses_a_second_run(rendered, tmp_path):
+    out = tmp_path / "locked"
     with OutputFolder(out):
-        result = label(data, out)
+        result = label(rendered, out)
     assert result.exit_code == 1
     assert "another labelgen run is using this output folder" in result.output
 
 
-def test_inspect_summary_pngs_plot_and_export(data, reference, tmp_path):
+def test_inspect_summary_pngs_plot_and_export(reference, tmp_path):
     runner = CliRunner()
     summary = runner.invoke(main, ["inspect", str(reference), "--json"])
-    assert summary.exit_code == 0 and json.loads(summary.output)["s"]["pairs"] == 5
+    assert summary.exit_code == 0 and json.loads(summary.output)["s"]["pairs"] == 6
     pngs = runner.invoke(
         main,
         ["inspect", str(reference), "--png", str(tmp_path), "--pairs", "0,4", "--plot", str(tmp_path / "traj.png")],
@@ -178,16 +158,18 @@ def test_inspect_summary_pngs_plot_and_export(data, reference, tmp_path):
     assert (tmp_path / "traj.png").stat().st_size > 1000
     export = runner.invoke(main, ["export-poses", str(reference), "--out", str(tmp_path / "s.txt")])
     assert export.exit_code == 0
-    assert len((tmp_path / "s.txt").read_text().splitlines()) == 6
+    assert len((tmp_path / "s.txt").read_text().splitlines()) == 7
 
 
-def test_user_errors_are_one_line(data, tmp_path):
+def test_user_errors_are_one_line(rendered, tmp_path):
     runner = CliRunner()
     missing = runner.invoke(main, ["kitti", "--root", str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
     assert missing.exit_code == 1 and missing.output.startswith("error:") and "Traceback" not in missing.output
-    unknown = label(data, tmp_path / "o", "--seq", "zz")
+    unknown = label(rendered, tmp_path / "o", "--seq", "zz")
     assert unknown.exit_code == 1 and "no sequence 'zz'" in unknown.output
-    bad = label(data, tmp_path / "o", "--registration", "nope")  # a click Choice: a usage error naming the valid ones
+    bad = label(
+        rendered, tmp_path / "o", "--registration", "nope"
+    )  # a click Choice: a usage error naming the valid ones
     assert bad.exit_code == 2 and "'nope' is not one of 'o3d-point-to-plane', 'o3d-gicp', 'kiss-icp'" in bad.output
 
 
@@ -199,7 +181,7 @@ def test_foxglove_world_frame_runs_on_across_shards(reference):
 
     names = sorted(shard_bytes(reference))
     records = [r for name in names for r in iter_records(reference / name)]
-    truth = chain(np.array([r.gt_T_prev_cur for r in records]))  # (6, 4, 4), frame 0 at the origin
+    truth = chain(np.array([r.gt_T_prev_cur for r in records]))  # (7, 4, 4), frame 0 at the origin
     B = mcap_format.BODY_T_OPTICAL
     gt, label_starts = [], []
     for name in names:
@@ -217,5 +199,5 @@ def test_foxglove_world_frame_runs_on_across_shards(reference):
         first = poses[0]["camera"].translation
         label_starts.append(([first.x, first.y, first.z], (B @ truth[info.first])[:3, 3]))
     assert np.allclose(gt, (B @ truth[1:])[:, :3, 3], atol=1e-9)
-    for label, true in label_starts:
-        assert np.linalg.norm(np.subtract(label, true)) < 0.05
+    for start, true in label_starts:
+        assert np.linalg.norm(np.subtract(start, true)) < 0.05

@@ -10,44 +10,16 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
+from labelling import SHARDS, command, label, shard_bytes
 
 from labelgen.cli import main
 from labelgen.errors import LabelgenError
-from labelgen.run import LOCK, OutputFolder
-
-ARGS = ["--shard-size", "2", "--width", "320", "--height", "96", "-j", "1"]
-SHARDS = ["s_000001-000002.mcap", "s_000003-000004.mcap", "s_000005-000005.mcap"]
-
-
-@pytest.fixture(scope="module")
-def data(render_street) -> Path:
-    """A rendered 6-frame KITTI-like sequence (5 pairs, 3 shards) in a folder other users may read."""
-    root = Path(tempfile.mkdtemp(prefix="labelgen-faults-"))
-    root.chmod(0o755)  # the non-root test reads it as another user
-    render_street(root / "data" / "s", frames=6)
-    yield root
-    shutil.rmtree(root, ignore_errors=True)
-
-
-def label(data: Path, out: Path, *extra: str):
-    return CliRunner().invoke(main, ["synthetic", "--root", str(data / "data"), "--out", str(out), *ARGS, *extra])
-
-
-def command(data: Path, out: Path, *extra: str) -> list[str]:
-    args = ["synthetic", "--root", str(data / "data"), "--out", str(out), *ARGS, *extra]
-    return [sys.executable, "-m", "labelgen.cli", *args]
-
-
-def shard_bytes(folder: Path) -> dict[str, bytes]:
-    if not folder.is_dir():  # a run killed before it made its output folder
-        return {}
-    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.suffix in (".mcap", ".npz")}
+from labelgen.run.output import LOCK, OutputFolder
 
 
 def one_line_error(result) -> str:
@@ -67,17 +39,8 @@ def flip_bytes(path: Path) -> None:
     path.write_bytes(bytes(blob))
 
 
-@pytest.fixture(scope="module")
-def reference(data) -> Path:
-    out = data / "reference"
-    result = label(data, out)
-    assert result.exit_code == 0, result.output
-    assert sorted(shard_bytes(out)) == SHARDS
-    return out
-
-
 @pytest.fixture
-def labelled(data, reference, tmp_path) -> Path:
+def labelled(reference, tmp_path) -> Path:
     """A finished copy of the reference output folder."""
     out = tmp_path / "out"
     shutil.copytree(reference, out)
@@ -87,7 +50,7 @@ def labelled(data, reference, tmp_path) -> Path:
 # --- the cache never keeps a corrupt shard -------------------------------------------------------------
 
 
-def test_a_shard_corrupted_in_place_is_reported_and_remade(data, reference, labelled):
+def test_a_shard_corrupted_in_place_is_reported_and_remade(rendered, reference, labelled):
     bad = labelled / SHARDS[1]
     size = bad.stat().st_size
     flip_bytes(bad)
@@ -95,7 +58,7 @@ def test_a_shard_corrupted_in_place_is_reported_and_remade(data, reference, labe
     verify = CliRunner().invoke(main, ["verify", str(labelled)])
     assert verify.exit_code == 1 and f"BAD {SHARDS[1]}" in verify.output, verify.output
     assert "sha256 mismatch" in verify.output and f"BAD {SHARDS[0]}" not in verify.output
-    rerun = label(data, labelled)
+    rerun = label(rendered, labelled)
     assert rerun.exit_code == 0 and "skipped 2 finished shard(s)" in rerun.output, rerun.output
     assert shard_bytes(labelled) == shard_bytes(reference)
     assert CliRunner().invoke(main, ["verify", str(labelled)]).exit_code == 0
@@ -108,12 +71,12 @@ def test_a_shard_the_manifest_does_not_list_is_reported(labelled):
     assert "not listed in manifest.json" in verify.output
 
 
-def test_entries_written_before_digests_are_adopted_when_their_crcs_hold(data, reference, labelled):
+def test_entries_written_before_digests_are_adopted_when_their_crcs_hold(rendered, reference, labelled):
     manifest = json.loads((labelled / "manifest.json").read_text())
     for entry in manifest["shards"].values():
         del entry["sha256"]
     (labelled / "manifest.json").write_text(json.dumps(manifest))
-    rerun = label(data, labelled)
+    rerun = label(rendered, labelled)
     assert rerun.exit_code == 0 and "skipped 3 finished shard(s)" in rerun.output, rerun.output
     after = json.loads((labelled / "manifest.json").read_text())
     assert all(len(e["sha256"]) == 64 for e in after["shards"].values())
@@ -129,26 +92,26 @@ def test_verify_fails_on_a_folder_without_shards(tmp_path):
 
 
 @pytest.mark.parametrize(("text", "found"), [("{not json", "not valid JSON"), ("[1, 2]", "found list")])
-def test_a_broken_manifest_is_one_line_for_verify_and_rerun(data, labelled, text, found):
+def test_a_broken_manifest_is_one_line_for_verify_and_rerun(rendered, labelled, text, found):
     (labelled / "manifest.json").write_text(text)
     verify = one_line_error(CliRunner().invoke(main, ["verify", str(labelled)]))
     assert "manifest.json" in verify and found in verify
-    rerun = one_line_error(label(data, labelled))
+    rerun = one_line_error(label(rendered, labelled))
     assert "manifest.json" in rerun and found in rerun and "remove it to remake every shard" in rerun
 
 
-def test_out_that_is_a_file_or_under_a_file_is_one_line(data, tmp_path):
+def test_out_that_is_a_file_or_under_a_file_is_one_line(rendered, tmp_path):
     file = tmp_path / "file"
     file.write_text("x")
-    assert f"{file}: the output folder is an existing file" in one_line_error(label(data, file))
-    message = one_line_error(label(data, file / "sub"))
+    assert f"{file}: the output folder is an existing file" in one_line_error(label(rendered, file))
+    message = one_line_error(label(rendered, file / "sub"))
     assert str(file / "sub") in message and "cannot create or write the output folder" in message
 
 
-def test_an_output_folder_this_user_cannot_write_is_one_line(data):
+def test_an_output_folder_this_user_cannot_write_is_one_line(rendered):
     if os.geteuid() != 0 or shutil.which("setpriv") is None:
         pytest.skip("needs root and setpriv to run labelgen as another user")
-    parent = data / "read-only"
+    parent = rendered / "read-only"
     parent.mkdir(mode=0o755, exist_ok=True)  # root's: user 65534 may read it but not write in it
     as_nobody = ["setpriv", "--reuid", "65534", "--regid", "65534", "--clear-groups"]
     probe = subprocess.run([*as_nobody, "true"], capture_output=True)
@@ -159,13 +122,13 @@ def test_an_output_folder_this_user_cannot_write_is_one_line(data):
     if imports.returncode != 0:  # e.g. a checkout inside a 0700 folder (mktemp -d): user 65534 cannot read it
         pytest.skip(f"user 65534 cannot import labelgen from this checkout: {imports.stderr.decode().strip()[-200:]}")
     result = subprocess.run(
-        [*as_nobody, *command(data, parent / "out")], capture_output=True, text=True, timeout=300, env=env
+        [*as_nobody, *command(rendered, parent / "out")], capture_output=True, text=True, timeout=300, env=env
     )
     message = one_line_error(result)
     assert str(parent / "out") in message and "Permission denied" in message
 
 
-def test_a_full_disk_leaves_no_partial_file_and_the_manifest_intact(data, reference, labelled):
+def test_a_full_disk_leaves_no_partial_file_and_the_manifest_intact(rendered, reference, labelled):
     if shutil.which("prlimit") is None:
         pytest.skip("needs prlimit to limit the file size")
     (labelled / SHARDS[1]).unlink()
@@ -173,14 +136,14 @@ def test_a_full_disk_leaves_no_partial_file_and_the_manifest_intact(data, refere
     limit = max(len(manifest), (labelled / "config.json").stat().st_size) + 4096  # below any shard's size
     assert limit < min(len(b) for b in shard_bytes(reference).values())
     result = subprocess.run(
-        ["prlimit", f"--fsize={limit}", *command(data, labelled)], capture_output=True, text=True, timeout=300
+        ["prlimit", f"--fsize={limit}", *command(rendered, labelled)], capture_output=True, text=True, timeout=300
     )
     message = one_line_error(result)
     assert f"{labelled / SHARDS[1]}: cannot write the shard (File too large)" in message
     assert not list(labelled.glob("*.tmp")) and sorted(shard_bytes(labelled)) == [SHARDS[0], SHARDS[2]]
     listed = json.loads((labelled / "manifest.json").read_text())["shards"]
     assert sorted(listed) == [SHARDS[0], SHARDS[2]]
-    rerun = label(data, labelled)
+    rerun = label(rendered, labelled)
     assert rerun.exit_code == 0 and "skipped 2 finished shard(s)" in rerun.output, rerun.output
     assert shard_bytes(labelled) == shard_bytes(reference)
 
@@ -216,9 +179,9 @@ def killed_at(cmd: list[str], delay_s: float) -> None:
 
 
 @pytest.mark.parametrize("workers", [1, 2])
-def test_sigkill_at_random_points_and_a_corrupt_shard_end_in_identical_shards(data, reference, tmp_path, workers):
+def test_sigkill_at_random_points_and_a_corrupt_shard_end_in_identical_shards(rendered, reference, tmp_path, workers):
     out = tmp_path / "killed"
-    cmd = command(data, out, "-j", str(workers))
+    cmd = command(rendered, out, "-j", str(workers))
     started = time.perf_counter()
     killed_at(cmd, 600)  # an uninterrupted run sets the scale of the kill times
     whole = time.perf_counter() - started
@@ -231,7 +194,7 @@ def test_sigkill_at_random_points_and_a_corrupt_shard_end_in_identical_shards(da
     finished = sorted(shard_bytes(out))
     if finished:  # corrupt one that a run has finished, keeping its size
         flip_bytes(out / rng.choice(finished))
-    result = label(data, out, "-j", str(workers))
+    result = label(rendered, out, "-j", str(workers))
     assert result.exit_code == 0, result.output
     assert shard_bytes(out) == shard_bytes(reference)
     assert not list(out.glob("*.tmp"))

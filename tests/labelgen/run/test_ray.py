@@ -5,7 +5,6 @@ middle of a run, and the errors for a missing ray package and an address where n
 from __future__ import annotations
 
 import importlib.util
-import json
 import os
 import signal
 import socket
@@ -16,48 +15,23 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
+from labelling import NO_TRUTH_SHARDS, label, label_without_truth, output
 
-from labelgen import pieces
 from labelgen.cli import main
-from labelgen.config import load_config
-from labelgen.run import label_dataset
+from labelgen.errors import LabelgenError
+from labelgen.run import pieces
 from labelgen.shards import read_info
 
 needs_ray = pytest.mark.skipif(
     importlib.util.find_spec("ray") is None, reason="ray is not installed (pip install 'deepvio[ray]'; make test does)"
 )
-ARGS = ["--shard-size", "3", "--width", "320", "--height", "96"]
+SHARDS_OF_3 = ("--shard-size", "3")  # the rendered's 6 pairs: shards of pairs 1-3 and 4-6
 
 
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def label(root: Path, out: Path, *extra: str):
-    return CliRunner().invoke(main, ["synthetic", "--root", str(root), "--out", str(out), *ARGS, *extra])
-
-
-def output(folder: Path) -> tuple[dict[str, bytes], dict]:
-    shards = {p.name: p.read_bytes() for p in sorted(folder.glob("*.mcap"))}
-    return shards, json.loads((folder / "manifest.json").read_text())["shards"]
-
-
-@pytest.fixture(scope="module")
-def data(tmp_path_factory, render_street) -> Path:
-    """7 frames: shards of pairs 1-3 and 4-6."""
-    root = tmp_path_factory.mktemp("ray")
-    render_street(root / "data" / "s", frames=7)
-    return root
-
-
-@pytest.fixture(scope="module")
-def reference(data) -> Path:
-    out = data / "reference"
-    result = label(data / "data", out, "-j", "1")
-    assert result.exit_code == 0, result.output
-    return out
 
 
 def children(pid: int) -> list[int]:
@@ -83,29 +57,30 @@ def _read(path: str) -> str:
 @pytest.fixture(scope="module")
 def cluster():
     """(HOST:PORT of a 2-node local cluster, one CPU per node; the second node's ray start process)."""
-    from labelgen.ray_workers import LocalCluster
+    from ray_cluster import LocalCluster
 
     with LocalCluster(2) as local:
         yield local.address, local.nodes[1]
 
 
 @needs_ray
-def test_ray_cluster_gives_the_j1_shards_and_a_rerun_skips_them(data, reference, cluster, monkeypatch):
+def test_ray_cluster_gives_the_j1_shards_and_a_rerun_skips_them(
+    rendered, reference_run, cluster, monkeypatch, tmp_path
+):
     address, _ = cluster
     monkeypatch.setattr(pieces, "MIN_PIECE_PAIRS", 1)  # 2 CPUs, one shard of 6 pairs: cut into 2 ranges
     one_shard = ("--shard-size", "6")
-    assert label(data / "data", data / "reference6", "-j", "1", *one_shard).exit_code == 0
-    out = data / "ray"
-    result = label(data / "data", out, "--ray", address, *one_shard)
+    out = tmp_path / "ray"
+    result = label(rendered, out, "--ray", address, *one_shard)
     assert result.exit_code == 0, result.output
-    assert output(out) == output(data / "reference6")
-    again = label(data / "data", out, "--ray", address, *one_shard)
+    assert output(out) == output(reference_run(shard_size=6))
+    again = label(rendered, out, "--ray", address, *one_shard)
     assert again.exit_code == 0 and "skipped 1 finished shard(s)" in again.output, again.output
     assert CliRunner().invoke(main, ["verify", str(out)]).exit_code == 0
 
 
 @needs_ray
-def test_a_node_killed_during_the_run_leaves_identical_shards(data, reference, cluster, monkeypatch):
+def test_a_node_killed_during_the_run_leaves_identical_shards(rendered, reference_run, cluster, monkeypatch, tmp_path):
     """SIGKILL the second node's raylet as soon as it runs a labelling task: Ray runs the task again on
     the head and the shards are those of -j 1."""
     address, second = cluster
@@ -123,60 +98,57 @@ def test_a_node_killed_during_the_run_leaves_identical_shards(data, reference, c
 
     killer = threading.Thread(target=kill_when_busy, daemon=True)
     killer.start()
-    out = data / "ray-killed"
-    result = label(data / "data", out, "--ray", address)
+    out = tmp_path / "ray-killed"
+    result = label(rendered, out, "--ray", address, *SHARDS_OF_3)
     stop.set()
     killer.join(timeout=10)
     assert result.exit_code == 0, result.output
     assert killed, "no labelling task ran on the second node"
-    assert output(out) == output(reference)
+    assert output(out) == output(reference_run(shard_size=3))
 
 
-def test_without_ray_installed_the_error_says_how_to_install_it(data, tmp_path, monkeypatch):
+def test_without_ray_installed_the_error_says_how_to_install_it(rendered, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
-    result = label(data / "data", tmp_path / "out", "--ray", "auto")
+    result = label(rendered, tmp_path / "out", "--ray", "auto")
     assert result.exit_code == 1 and "Traceback" not in result.output
     assert "--ray needs the ray package" in result.output and "pip install 'deepvio[ray]'" in result.output
 
 
 @needs_ray
-def test_an_address_where_no_cluster_answers_fails_at_once(data, tmp_path):
+def test_an_address_where_no_cluster_answers_fails_at_once(rendered, tmp_path):
     started = time.monotonic()
     port = free_port()
-    result = label(data / "data", tmp_path / "out", "--ray", f"127.0.0.1:{port}")
+    result = label(rendered, tmp_path / "out", "--ray", f"127.0.0.1:{port}")
     assert result.exit_code == 1 and "Traceback" not in result.output, result.output
     assert f":{port}" in result.output and "no Ray cluster answers at" in result.output
     assert time.monotonic() - started < 60
 
 
 @needs_ray
-def test_a_sequence_without_ground_truth_keeps_its_world_frame_on_the_cluster(tmp_path, cluster, render_street):
+def test_a_sequence_without_ground_truth_keeps_its_world_frame_on_the_cluster(
+    no_truth_street, no_truth_reference, cluster, tmp_path
+):
     """The driver gives each shard the label chain's end pose of the one before, as with -j 1."""
     address, _ = cluster
-    root = tmp_path / "kitti"
-    render_street(root, frames=7)
-    (root / "poses" / "00.txt").unlink()  # no ground truth
-    config = load_config(None, {"labels.flow.width": 320, "labels.flow.height": 96, "shard_size": 3})
-    options = {"raw_root": root / "raw"}
-    for out, ray in ((tmp_path / "j1", None), (tmp_path / "ray", address)):
-        label_dataset("kitti", root, out, sequences=["00"], reader_options=options, config=config, ray=ray)
-    assert output(tmp_path / "ray") == output(tmp_path / "j1")
-    second = read_info(tmp_path / "ray" / "00_000004-000006.mcap")
+    label_without_truth(no_truth_street, tmp_path, ray=address)
+    assert output(tmp_path) == output(no_truth_reference)
+    second = read_info(tmp_path / NO_TRUTH_SHARDS[1])
     assert second.start_pose_source == "labels" and second.start_pose is not None
 
 
 @needs_ray
 def test_a_failed_last_write_after_the_driver_detached_is_reported_and_a_rerun_finishes(
-    data, reference, cluster, monkeypatch, tmp_path
+    rendered, reference_run, cluster, monkeypatch, tmp_path
 ):
     """The driver detaches from the cluster (on a thread) once every task is back, before it writes the
     last shard: when that write fails, the run says why and keeps the shard written before, and the next
     run attaches again and finishes with the -j 1 shards."""
-    from labelgen import ray_workers, run, shard_job
+    from labelgen.run import output as output_module
+    from labelgen.run import ray_pool
 
     address, _ = cluster
     events = []
-    release = ray_workers.RayPool.release
+    release = ray_pool.RayPool.release
 
     def noted_release(self):
         events.append("release")
@@ -185,17 +157,18 @@ def test_a_failed_last_write_after_the_driver_detached_is_reported_and_a_rerun_f
     def second_write_fails(path, payload):
         events.append(path.name)
         if len(events) > 2:  # the second shard: every result is back by then
-            raise shard_job.LabelgenError("cannot write the shard (disk full); no partial file is left", path)
-        shard_job.write_payload(path, payload)
+            raise LabelgenError("cannot write the shard (disk full); no partial file is left", path)
+        write_payload(path, payload)
 
-    monkeypatch.setattr(ray_workers.RayPool, "release", noted_release)
-    monkeypatch.setattr(run, "write_payload", second_write_fails)
+    write_payload = output_module.write_payload
+    monkeypatch.setattr(ray_pool.RayPool, "release", noted_release)
+    monkeypatch.setattr(output_module, "write_payload", second_write_fails)
     out = tmp_path / "ray"
-    result = label(data / "data", out, "--ray", address)
+    result = label(rendered, out, "--ray", address, *SHARDS_OF_3)
     assert result.exit_code == 1 and "disk full" in result.output and "Traceback" not in result.output, result.output
     assert "release" in events[:2] and len(events) == 3  # released before the failing (second) write
     assert [p.name for p in out.glob("*.mcap")] == [n for n in events[:2] if n != "release"]
     monkeypatch.undo()
-    again = label(data / "data", out, "--ray", address)
+    again = label(rendered, out, "--ray", address, *SHARDS_OF_3)
     assert again.exit_code == 0 and "skipped 1 finished shard(s)" in again.output, again.output
-    assert output(out) == output(reference)
+    assert output(out) == output(reference_run(shard_size=3))
