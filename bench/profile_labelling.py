@@ -67,9 +67,9 @@ STAGES = {
     "quality gate": ([("stages/registration.py", "quality_gate")], []),
     "flow labels": ([("stages/flow.py", "flow_labels")], []),
     "  of which rigid consistency checks": ([("stages/flow.py", "rigid_consistency")], []),
-    "record (resize images, IMU resampling)": ([("shard_job.py", "to_record")], []),
+    "record (resize images, IMU resampling)": ([("run/records.py", "to_record")], []),
     "shard encoding (MCAP, zstd, previews)": ([("shards/api.py", "encode_shard")], []),
-    "shard write (file, fsync, rename)": ([("shard_job.py", "write_payload")], []),
+    "shard write (file, fsync, rename)": ([("run/output.py", "write_payload")], []),
 }
 
 
