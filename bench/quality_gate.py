@@ -32,18 +32,15 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from labelgen.config import LabelConfig
 from labelgen.core.geometry import relative_pose
-from labelgen.pipeline import LabelConfig, frame_geometry, register_pair
+from labelgen.pipeline import frame_geometry, register_pair
 from labelgen.readers import open_sequence
 from labelgen.readers.euroc import EurocReader
 from labelgen.stages.depth import DEPTH_BANDS
-from labelgen.stages.registration import (
-    RegistrationConfig,
-    RegistrationResult,
-    best_share_rms,
-    plane_residuals,
-    quality_gate,
-)
+from labelgen.stages.gate import quality_gate
+from labelgen.stages.registration import RegistrationResult, best_share_rms, plane_residuals
+from labelgen.stages.registration_config import RegistrationConfig
 from labelgen.synth.config import SynthConfig
 from labelgen.synth.sequence import render_once
 
@@ -103,7 +100,7 @@ def judge(reader, cfg: LabelConfig, gates: dict[str, RegistrationConfig], seed: 
             for name, gate in gates.items():
                 rmse = best_share_rms(squares, gate.rmse_share)
                 scored = RegistrationResult(pose, fitness, rmse, len(squares), None, 0.0, "none")
-                rejected[name][j] += not quality_gate(scored, gate)[0]
+                rejected[name][j] += not quality_gate(scored, gate).valid
         previous_T = T if valid_pair else previous_T  # the accepted motion, as label_sequence carries it
         prev, geo_prev = cur, geo_cur
     pairs = len(reader) - 1

@@ -3,7 +3,8 @@
 ``load_config(path, overrides)`` reads YAML or TOML, applies dotted
 overrides (``{"registration.backend": "kiss-icp"}``) and builds a
 :class:`RunConfig`; unknown keys and badly typed values raise ConfigError
-naming the key. ``config_hash`` identifies the label-affecting part.
+naming the key. ``config_hash`` identifies the label-affecting part. It loads
+without open3d: the stages' configs are dataclasses apart from the code that runs them.
 """
 
 from __future__ import annotations
@@ -15,10 +16,36 @@ from pathlib import Path
 
 from labelgen.core import configtree
 from labelgen.core.configtree import to_dict
-from labelgen.pipeline import LabelConfig
+from labelgen.stages.depth import DEPTH_BANDS, DepthBand, band_problems
+from labelgen.stages.disparity import DisparityConfig
+from labelgen.stages.flow import FlowConfig
+from labelgen.stages.registration_config import RegistrationConfig
 
 FORMATS = ("mcap", "npz")
 IMAGE_CODECS = ("raw", "png", "jpeg")
+
+
+@dataclass(frozen=True)
+class LabelConfig:
+    """The whole label pipeline (labelgen.pipeline); ``band`` None takes the dataset's default from DEPTH_BANDS."""
+
+    disparity: DisparityConfig = field(default_factory=DisparityConfig)
+    band: tuple[float, float] | None = None
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+
+    def problems(self) -> list[str]:
+        """What is wrong with this config (empty list: nothing)."""
+        out = self.disparity.problems() + self.registration.problems() + self.flow.problems()
+        if self.band is not None and (len(self.band) != 2 or band_problems(*self.band)):
+            out.append(f"band: expected (d_min, d_max) with 0 <= d_min < d_max m, found {self.band}")
+        return out
+
+    def depth_band(self, dataset: str) -> DepthBand:
+        if self.band is not None:
+            return DepthBand(*self.band)
+        key = "euroc" if dataset == "euroc" else "kitti"
+        return DepthBand(*DEPTH_BANDS[key])
 
 
 @dataclass(frozen=True)

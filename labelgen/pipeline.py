@@ -10,51 +10,24 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from operator import attrgetter
 
 import numpy as np
 import open3d as o3d
 
+from labelgen.config import LabelConfig
 from labelgen.core import se3
 from labelgen.errors import ConfigError
 from labelgen.readers.base import SequenceReader, StereoFrame
-from labelgen.stages.depth import DEPTH_BANDS, DepthBand, back_project, band_mask, band_problems, disparity_to_depth
-from labelgen.stages.disparity import DisparityConfig, compute_disparity
-from labelgen.stages.flow import FlowConfig, FlowLabels, GridFrame, camera_points, flow_labels, grid_grey, grid_K
+from labelgen.stages.depth import back_project, band_mask, disparity_to_depth
+from labelgen.stages.disparity import compute_disparity
+from labelgen.stages.flow import FlowLabels, GridFrame, camera_points, flow_labels, grid_K
+from labelgen.stages.gate import quality_gate
 from labelgen.stages.guess import PnpInputs, gyro_rotation, make_guess
-from labelgen.stages.registration import (
-    RegistrationConfig,
-    RegistrationResult,
-    cloud_pixels,
-    grid_normals,
-    prepare_cloud,
-    quality_gate,
-    register,
-)
-
-
-@dataclass(frozen=True)
-class LabelConfig:
-    """The whole label pipeline; ``band`` None takes the dataset's default from DEPTH_BANDS."""
-
-    disparity: DisparityConfig = field(default_factory=DisparityConfig)
-    band: tuple[float, float] | None = None
-    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
-    flow: FlowConfig = field(default_factory=FlowConfig)
-
-    def problems(self) -> list[str]:
-        """What is wrong with this config (empty list: nothing)."""
-        out = self.disparity.problems() + self.registration.problems() + self.flow.problems()
-        if self.band is not None and (len(self.band) != 2 or band_problems(*self.band)):
-            out.append(f"band: expected (d_min, d_max) with 0 <= d_min < d_max m, found {self.band}")
-        return out
-
-    def depth_band(self, dataset: str) -> DepthBand:
-        if self.band is not None:
-            return DepthBand(*self.band)
-        key = "euroc" if dataset == "euroc" else "kitti"
-        return DepthBand(*DEPTH_BANDS[key])
+from labelgen.stages.movers import grid_grey
+from labelgen.stages.normals import grid_normals
+from labelgen.stages.registration import RegistrationResult, cloud_pixels, prepare_cloud, register
 
 
 @dataclass(frozen=True)
@@ -166,8 +139,8 @@ def register_pair(
     reg = register(geo_prev.cloud, geo_cur.cloud, guess.T, rc, refine=refine)
     # quality gate: fitness, inlier RMSE and count, jump against the previous pair, gyro rotation,
     # and whether the PnP guess had enough near inliers to fix the step's length
-    valid_pair, reason = quality_gate(reg, rc, previous_T, gyro_rotation(cur.imu, cur.T_cam_imu), guess)
-    return reg, valid_pair, reason
+    verdict = quality_gate(reg, rc, previous_T, gyro_rotation(cur.imu, cur.T_cam_imu), guess)
+    return reg, verdict.valid, verdict.reason
 
 
 class StepTimer:

@@ -9,7 +9,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from labelgen.core.geometry import inv_T, make_T, rotation_angle_deg
-from labelgen.stages.registration import RegistrationConfig
+from labelgen.stages.registration_config import RegistrationConfig
 
 SCRIPT = Path(__file__).resolve().parents[1] / "bench" / "quality_gate.py"
 spec = importlib.util.spec_from_file_location("quality_gate", SCRIPT)

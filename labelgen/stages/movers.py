@@ -1,19 +1,26 @@
-"""Pieces of the dynamic mask beyond the geometric check: the photometric check of the rigid flow at the
-label scale, grouping masked pixels into depth-continuous regions, and dilation.
+"""The dynamic mask (paper Sec. III-A): the points of a frame that do not move rigidly.
 
-The geometric check (labelgen.stages.flow.rigid_consistency) misses a car whose surface slides along
-itself (the side of an oncoming car: the rigidly moved point lands on the same plane) and far movers
-whose motion hides in the stereo noise; their texture still moves, so the image of the other frame,
-sampled where the rigid flow points, no longer matches. All functions work on the flow stage's grid
-(every stride-th input pixel, (h, w)); measured choices in bench/label_accuracy.py.
+:func:`moving_mask` joins the geometric check (labelgen.stages.consistency) with the photometric
+check of the rigid flow at the label scale, groups masked pixels into depth-continuous regions and
+dilates the result. The geometric check misses a car whose surface slides along itself (the side of
+an oncoming car: the rigidly moved point lands on the same plane) and far movers whose motion hides
+in the stereo noise; their texture still moves, so the image of the other frame, sampled where the
+rigid flow points, no longer matches. All functions work on the flow stage's grid (every stride-th
+input pixel, (h, w)); measured choices in bench/label_accuracy.py.
 """
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import cv2
 import numpy as np
 
-from labelgen.core.geometry import pixel_grid
+from labelgen.core.geometry import inv_T, pixel_grid
+from labelgen.stages.consistency import Consistency, nearer_split, occluder_pixels, rigid_consistency
+
+if TYPE_CHECKING:
+    from labelgen.stages.flow import FlowConfig, GridFrame
 
 
 def grid_image(image: np.ndarray, stride: int, blur_px: float) -> np.ndarray:
@@ -227,3 +234,118 @@ def fill_holes(mask: np.ndarray) -> np.ndarray:
     enclosed[border] = False
     enclosed[0] = False  # label 0 is the mask itself
     return mask | np.take(enclosed, labels)
+
+
+# --- the moving mask of one frame ----------------------------------------------------------------
+
+
+def dynamic_mask(
+    forward: Consistency, backward: Consistency, cfg: FlowConfig, split: tuple[np.ndarray, np.ndarray] | None = None
+) -> np.ndarray:
+    """(h, w) bool over frame t-1: points that do not move rigidly, thin strips removed by opening.
+
+    forward compares t-1 with t, backward t with t-1. A point of t-1 is dynamic when its
+    score exceeds cfg.dynamic_sigmas, except when frame t measures something nearer there
+    that is itself static (its own backward score is low): then the point is merely occluded.
+    split: nearer_split(forward, backward, cfg), when the caller has it already.
+    """
+    occluded = (split or nearer_split(forward, backward, cfg))[0]
+    mask = np.isfinite(forward.score) & (forward.score > cfg.dynamic_sigmas) & ~occluded
+    return opening(mask, cfg.open_px)
+
+
+def grid_grey(image: np.ndarray, cfg: FlowConfig) -> np.ndarray | None:
+    """(h, w) float32: the image on the flow grid as the photometric check compares it (None when the
+    check is off, photo_min_zncc <= -1)."""
+    return grid_image(image, cfg.stride, cfg.photo_blur_px) if cfg.photo_min_zncc > -1 else None
+
+
+def _grey_of(frame: GridFrame, cfg: FlowConfig) -> np.ndarray | None:
+    """The frame's grid image: the one it carries, else made here (grid_grey)."""
+    if frame.grey is None:
+        return grid_grey(frame.image, cfg)
+    if frame.grey.shape != frame.points.shape[:2]:
+        raise ValueError(
+            f"the frame's grid image is {frame.grey.shape}, its points {frame.points.shape[:2]}: "
+            "made with another stride"
+        )
+    return frame.grey
+
+
+def moving_mask(
+    a: GridFrame,
+    others: list[tuple[GridFrame, np.ndarray]],
+    depth_a: np.ndarray,
+    K: np.ndarray,
+    baseline: float,
+    cfg,
+    forwards: list[Consistency] | None = None,
+) -> np.ndarray:
+    """(h, w) bool over frame a: pixels whose points do not move rigidly into any of the other frames.
+
+    others: (frame b, T_b_a (4, 4) mapping a's camera coordinates into b's); K: (3, 3) of the grid.
+    Per frame b: the geometric check (dynamic_mask) and the photometric check of the rigid flow
+    (photometric_mask; where the geometric check passes a pixel, a window across a
+    depth step is judged by its part at the centre's depth, SameDepthWindows), where a point hidden
+    by a mover in b (hidden_by_mover) counts only if no other frame sees it static (after the regions,
+    unless cfg.hidden_seeds_regions); then
+    depth-continuous regions near the mask's parts of at least cfg.group_min_px (depth_a: (h, w) m), the
+    movers' own edges, what lies behind the outline and the dilation, the last two of the mask's parts of at
+    least cfg.grow_min_px only (FlowConfig).
+    forwards: rigid_consistency of a against each of the others, when the caller has them already
+    (default: computed here).
+    """
+    shape = depth_a.shape
+    mask = np.zeros(shape, bool)  # seen moving in some frame
+    hidden = np.zeros(shape, bool)  # hidden by a mover in some frame
+    confirmed = np.zeros(shape, bool)  # seen static in some frame, by both checks
+    weak = np.zeros(shape, bool)  # weaker evidence, or no texture to check: where a group may grow
+    unchecked = np.ones(shape, bool)  # no frame could check it (its rigid motion leaves every other image)
+    image_a = _grey_of(a, cfg)
+    same_depth = None
+    if cfg.photo_min_zncc > -1 and cfg.photo_depth_share <= 1:
+        same_depth = SameDepthWindows(image_a, depth_a, cfg.photo_window, cfg.group_depth_step)
+    photo_args = (cfg.photo_min_zncc, cfg.photo_depth_share, cfg.photo_min_var)
+    stats_a = window_stats(image_a, cfg.photo_window) if cfg.photo_min_zncc > -1 else None
+    for k, (b, T_b_a) in enumerate(others):
+        forward = forwards[k] if forwards else rigid_consistency(a.points, T_b_a, b.points32, K, baseline, cfg)
+        T_a_b = inv_T(T_b_a)
+        backward = rigid_consistency(b.points, T_a_b, a.points32, K, baseline, cfg, only=occluder_pixels(forward))
+        split = nearer_split(forward, backward, cfg)
+        geo = dynamic_mask(forward, backward, cfg, split)
+        hid = split[1] if cfg.confirm_hidden else np.zeros(shape, bool)  # hidden_by_mover
+        hidden |= hid
+        mask |= geo & ~hid
+        seen_static = np.isfinite(forward.score) & (forward.score <= cfg.dynamic_sigmas)
+        unchecked &= ~np.isfinite(forward.score)
+        near_hid = dilate(hid, cfg.hidden_photo_px)  # evidence there says only that a mover hides it
+        weak |= np.isfinite(forward.score) & (forward.score > cfg.group_sigmas) & ~hid
+        if cfg.photo_min_zncc > -1:
+            image_b = _grey_of(b, cfg)
+            warped = warp(image_b, forward.flow)
+            zncc, var = window_zncc(image_a, warped, cfg.photo_window, stats_a)
+            raw = photometric_mask(zncc, var, cfg.photo_min_zncc, cfg.photo_min_var, 0)
+            # a static pixel beside a mover: judged by its window's part at its own depth
+            flagged = raw if same_depth is None else (raw & geo) | same_depth.clear(raw & ~geo, warped, *photo_args)
+            photo = opening(flagged, cfg.photo_open_px) & np.isfinite(a.points[..., 2])
+            mask |= photo & ~near_hid
+            seen_static &= ~photo
+            unchecked &= np.isnan(zncc)
+            with np.errstate(invalid="ignore"):
+                low = (zncc < cfg.group_zncc) & ~(raw & ~flagged)  # a cleared pixel is no weak evidence
+                weak |= (low & ~near_hid) | (var < cfg.photo_min_var)
+        confirmed |= seen_static
+    unvouched = hidden & ~confirmed  # hidden wherever it was not seen static: no frame vouches for it
+    if cfg.hidden_seeds_regions:
+        mask |= unvouched
+    if cfg.group_unchecked:
+        weak |= unchecked
+    regions = depth_regions(depth_a, cfg.group_depth_step, within=mask | weak)
+    seeds = large_parts(mask, cfg.group_min_px)  # specks of stereo noise take no region
+    mask = grow_to_regions(seeds, regions, cfg.group_share, cfg.group_reach_px) | mask | unvouched
+    if cfg.fill_holes:
+        mask = fill_holes(mask)
+    mask = dilate_along(mask, depth_a, cfg.along_px, cfg.group_depth_step, cfg.along_min_px)
+    grows = large_parts(mask, cfg.grow_min_px)  # specks on the static scene do not grow
+    grown = dilate_behind(grows, depth_a, cfg.behind_px, cfg.group_depth_step)
+    return dilate(grown, cfg.dilate_px) | mask

@@ -8,10 +8,12 @@ one (``x_prev = T_prev_cur @ x_cur``), so ICP aligns ``cur`` (source) onto
 
 A pair is registered in three steps: an initial guess (:data:`labelgen.stages.guess.GUESSES`), ICP
 with a robust kernel, in one or more stages from coarse to fine, behind one
-interface (:data:`REGISTRATION`), and a quality gate (:func:`quality_gate`)
+interface (:data:`REGISTRATION`), and the quality gate (labelgen.stages.gate)
 that flags a doubtful pair; flagged pairs are kept, never dropped. By default
 (``RegistrationConfig.icp = 'fallback'``) a PnP solution is kept as it is and
 ICP runs only where PnP has none; ``'always'`` refines every guess, as the paper does.
+The config is labelgen.stages.registration_config; the clouds' normals from the
+depth image are labelgen.stages.normals.
 
 Stereo depth noise grows with z^2 and a street canyon barely constrains
 forward motion, so ICP cannot find a motion far from its guess, and a wide
@@ -34,147 +36,15 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import open3d as o3d
 
-from labelgen.core import configtree
-from labelgen.core.geometry import is_rigid, rotation_angle_deg
+from labelgen.core.geometry import is_rigid
 from labelgen.errors import ConfigError
-from labelgen.stages.guess import GUESSES, Guess
+from labelgen.stages.registration_config import BACKENDS, RegistrationConfig, normal_neighbours, normals_source
 
 _reg = o3d.pipelines.registration
 MIN_POINTS = 10  # fewer points after down-sampling: ICP is skipped and the pair fails the gate
-KERNELS = ("tukey", "huber", "none")
-ICP_MODES = ("fallback", "always")
-SAMPLINGS = ("stride", "voxel")
-NORMALS = ("image", "open3d")
-
-
-@dataclass(frozen=True)
-class RegistrationConfig:
-    """How a pair of stereo clouds is registered and when the result is trusted.
-
-    backend: a REGISTRATION key. guess: a GUESSES key.
-    sampling: 'stride' keeps every k-th point so that at most max_points
-    remain (on a cloud from back_project that is a regular pixel grid, which
-    keeps the image-space density: most points where stereo depth is
-    precise); 'voxel' averages the points of each voxel_size (m) voxel, which
-    biases ICP on noisy stereo clouds. voxel_size is also kiss-icp's map
-    resolution. The clouds' normals score the gate's point-to-plane RMSE and give ICP its planes
-    (GICP its covariances). normals: 'image' fits each point's normal to the in-band points of the
-    flow stage's grid (every FlowConfig.stride-th pixel of the depth image) within normal_window
-    grid pixels of it, a (2 normal_window + 1)^2 window (grid_normals: 5 ms a KITTI frame against
-    open3d's 19; the gate's RMSE 5-7 % lower on streets and rooms, 20 % on the highway, and it
-    rejects right and wrong poses as before: README); they only score the gate: where ICP runs on
-    clouds with them, it runs on copies with open3d's. 'open3d' searches the cloud itself with
-    open3d's KD-tree; so do clouds sampled by 'voxel', whose points are no pixels, and arrays given
-    to register(). None (default): 'image' where ICP is only PnP's fallback (guess 'pnp', icp
-    'fallback'), 'open3d' where it runs on every pair (normals_source).
-    normal_radius: m, the 'open3d' neighbourhood, of at most normal_neighbours points; None: 15
-    where ICP is only PnP's fallback (guess 'pnp', icp 'fallback'), so that the normals mostly
-    score the gate's point-to-plane RMSE (1 % above that of 30 neighbours, at two thirds of the
-    time), and 30 where ICP runs on every pair (GICP takes its covariances from them).
-    max_correspondence_distance and kernel_scale: m, one ICP stage of up to
-    max_iterations iterations per entry, coarse to fine, with the robust
-    kernel ('tukey', 'huber' or 'none') at that stage's scale; fitness and
-    inlier_rmse are measured at the last distance. The scale is in m for
-    point-to-plane; open3d's GICP applies it to each covariance-whitened
-    residual component (unitless), and kiss-icp always uses its own
-    Geman-McClure kernel with it. kiss_threads: 0 = all cores.
-    Gate: min_fitness (inlier fraction of the current cloud: the static scene both frames see, which
-    movers taking 30-50 % of the image bring down to 0.17-0.30 on right poses; the former value was
-    0.3, README, quality gate), max_inlier_rmse (m, the point-to-plane RMS over the best-fitting
-    rmse_share of those inliers), min_inliers, max_translation_jump (m, translation against the
-    previous pair's T_prev_cur), max_rotation_vs_gyro (deg, rotation against
-    the integrated gyro), min_scale_inliers (with the 'pnp' guess: PnP inliers inside the depth band,
-    which fix the length of the step; fewer, or no PnP solution at all, and the scale rests on far
-    points or on the previous motion).
-    icp: 'fallback' (default) keeps a PnP solution as the label and runs ICP only when PnP has
-    none; 'always' refines every guess with ICP as paper Sec. III-A does. On stereo clouds ICP
-    pulls small steps towards zero (depth is quantised in layers fixed to the camera, and two
-    clouds align best with the layers on top of each other): bench/label_accuracy.py measures
-    on 100 EuRoC-like pairs a scale ratio of 0.967 with ICP against 0.990 without and a per-pair
-    error of 8.7 % against 2.1 % of the step; on the KITTI-like street 0.50 % against 0.45 %. The clouds score
-    the label for the gate either way.
-    rmse_share: the RMS is taken over the half of the inliers that fit best (0.5), so that a mover
-    covering a third of the image, whose points lie off the static scene's planes, does not fail a
-    pose that is right. 1 with max_inlier_rmse 0.08 is the former gate over every inlier: it rejected
-    6 of 59 pairs of the KITTI-like street with a truck whose poses were within 0.3-1.0 % of the
-    step, and the best-fitting half tells a wrong pose from a right one better on every street
-    sequence (README, quality gate).
-    guided_below: the 'pnp' guess tracks a second time, through its first solution's warp, when the
-    first pass has fewer near inliers than this (labelgen.stages.guess.pnp_solve); 0 keeps the
-    single pass, which loses near features at highway speeds (bench/label_accuracy.py, highway).
-    """
-
-    backend: str = "o3d-gicp"
-    guess: str = "pnp"
-    sampling: str = "stride"
-    max_points: int = 10000
-    voxel_size: float = 0.2
-    normals: str | None = None
-    normal_window: int = 2
-    normal_radius: float = 0.5
-    normal_neighbours: int | None = None
-    max_correspondence_distance: tuple[float, ...] = (0.2,)
-    kernel: str = "tukey"
-    kernel_scale: tuple[float, ...] = (0.02,)
-    max_iterations: int = 10
-    kiss_threads: int = 0
-    min_fitness: float = 0.15
-    max_inlier_rmse: float = 0.035
-    rmse_share: float = 0.5
-    min_inliers: int = 1000
-    max_translation_jump: float = 0.3
-    max_rotation_vs_gyro: float = 0.5
-    guided_below: int = 100
-    min_scale_inliers: int = 30
-    icp: str = "fallback"
-
-    def __post_init__(self) -> None:
-        configtree.validate(self)  # also on its own: the registration functions take this config directly
-
-    def problems(self) -> list[str]:
-        """What is wrong with this config (empty list: nothing)."""
-        out = []
-        for what, name, table in (
-            ("registration backend", self.backend, REGISTRATION),
-            ("initial-guess strategy", self.guess, GUESSES),
-        ):
-            if name not in table:
-                out.append(f"unknown {what} '{name}'; expected one of: {', '.join(table)}")
-        for name, value, allowed in (
-            ("kernel", self.kernel, KERNELS),
-            ("sampling", self.sampling, SAMPLINGS),
-            ("icp", self.icp, ICP_MODES),
-            ("normals", self.normals or NORMALS[0], NORMALS),  # None: normals_source chooses
-        ):
-            if value not in allowed:
-                out.append(f"unknown registration.{name} '{value}'; expected one of: {', '.join(allowed)}")
-        stages, scales = self.max_correspondence_distance, self.kernel_scale
-        if not stages or len(scales) != len(stages) or min(*stages, *scales) <= 0:
-            out.append(
-                "max_correspondence_distance and kernel_scale need the same number of positive values (m), "
-                f"found {stages} and {scales}"
-            )
-        positive = ("max_points", "voxel_size", "normal_window", "normal_radius", "max_iterations", "max_inlier_rmse")
-        for name in (*positive, "max_translation_jump", "max_rotation_vs_gyro"):
-            if not getattr(self, name) > 0:
-                out.append(f"registration.{name} must be positive, found {getattr(self, name)}")
-        if self.normal_neighbours is not None and not self.normal_neighbours > 0:
-            out.append(f"registration.normal_neighbours must be positive or None, found {self.normal_neighbours}")
-        for name in ("min_scale_inliers", "guided_below"):
-            if getattr(self, name) < 0:
-                out.append(f"registration.{name} must be >= 0, found {getattr(self, name)}")
-        if not 0 < self.rmse_share <= 1:
-            out.append(f"registration.rmse_share must be in (0, 1] (a share of the inliers), found {self.rmse_share}")
-        if not 0 <= self.min_fitness <= 1 or self.min_inliers < 0 or self.kiss_threads < 0:
-            out.append(
-                "registration needs 0 <= min_fitness <= 1, min_inliers >= 0 and kiss_threads >= 0, found "
-                f"{self.min_fitness}, {self.min_inliers}, {self.kiss_threads}"
-            )
-        return out
 
 
 @dataclass(frozen=True)
@@ -268,31 +138,11 @@ REGISTRATION: dict[str, Callable[..., np.ndarray]] = {
     "kiss-icp": kiss_icp,
 }
 NEEDS_NORMALS = ("o3d-point-to-plane", "o3d-gicp")  # the backends that read the clouds' normals
+assert tuple(REGISTRATION) == BACKENDS  # the config validates backend names without importing open3d
 
 
 def _normal_search(cfg: RegistrationConfig) -> o3d.geometry.KDTreeSearchParamHybrid:
     return o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.normal_radius, max_nn=normal_neighbours(cfg))
-
-
-def normals_source(cfg: RegistrationConfig) -> str:
-    """Where the clouds' normals come from (RegistrationConfig.normals): 'image' or 'open3d'."""
-    if cfg.sampling != "stride":
-        return "open3d"  # voxel averages are no pixels of the depth image
-    if cfg.normals is not None:
-        return cfg.normals
-    return "image" if icp_is_fallback(cfg) else "open3d"
-
-
-def normal_neighbours(cfg: RegistrationConfig) -> int:
-    """At most how many neighbours a normal is fitted to (RegistrationConfig.normal_neighbours)."""
-    if cfg.normal_neighbours is not None:
-        return cfg.normal_neighbours
-    return 15 if icp_is_fallback(cfg) else 30
-
-
-def icp_is_fallback(cfg: RegistrationConfig) -> bool:
-    """Whether ICP runs only where PnP has no solution (guess 'pnp', icp 'fallback'), not on every pair."""
-    return cfg.guess == "pnp" and cfg.icp == "fallback"
 
 
 def _cloud(points: np.ndarray, cfg: RegistrationConfig, name: str):
@@ -339,88 +189,6 @@ def prepare_cloud(
     else:
         cloud.estimate_normals(_normal_search(cfg))
     return cloud
-
-
-def grid_normals(
-    points: np.ndarray, valid: np.ndarray, pixels: np.ndarray, width: int, stride: int, cfg: RegistrationConfig
-) -> np.ndarray | None:
-    """Unit normals (n, 3) of the cloud's points from the depth image (RegistrationConfig.normals
-    'image'), None where open3d is to estimate them ('open3d', or 'voxel' sampling).
-
-    points: (h, w, 3) m, the flow stage's grid (every stride-th pixel, NaN invalid); valid: (h, w) bool,
-    the grid pixels inside the depth band (the cloud's own points); pixels: (n,) flat indices of the
-    cloud's pixels in the input image of the given width. Each normal is fitted to the valid grid points
-    in the (2 normal_window + 1)^2 window around the grid pixel nearest its own.
-    """
-    if normals_source(cfg) != "image":
-        return None
-    v, u = np.divmod(np.asarray(pixels, np.int64), width)
-    h, w = valid.shape
-    rows, cols = np.minimum((v + stride // 2) // stride, h - 1), np.minimum((u + stride // 2) // stride, w - 1)
-    return window_normals(points, valid, rows, cols, cfg.normal_window)
-
-
-def window_normals(points: np.ndarray, valid: np.ndarray, rows: np.ndarray, cols: np.ndarray, radius: int):
-    """(n, 3) unit normals at the pixels (rows, cols) of a (h, w, 3) point image: the direction of least
-    variance of its valid points (valid: (h, w) bool) in the (2 radius + 1)^2 window around each pixel,
-    from box sums of the points and their products (float64: the covariance is a small difference of
-    large sums); (0, 0, 1), the camera's axis, where the window holds fewer than 3 valid points."""
-    size = (2 * radius + 1, 2 * radius + 1)
-    at = np.asarray(rows, np.int64) * points.shape[1] + cols  # flat: np.take in half the time of [rows, cols]
-
-    def window_sum(image: np.ndarray) -> np.ndarray:
-        return np.take(cv2.boxFilter(image, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT), at)
-
-    mask = valid & np.isfinite(points[..., 2])
-    x, y, z = (np.where(mask, points[..., k], 0.0).astype(np.float64, copy=False) for k in range(3))
-    n = window_sum(mask.astype(np.float64))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        mx, my, mz = window_sum(x) / n, window_sum(y) / n, window_sum(z) / n
-        cov = (
-            window_sum(x * x) / n - mx * mx,
-            window_sum(x * y) / n - mx * my,
-            window_sum(x * z) / n - mx * mz,
-            window_sum(y * y) / n - my * my,
-            window_sum(y * z) / n - my * mz,
-            window_sum(z * z) / n - mz * mz,
-        )
-    normals = smallest_eigenvectors(*cov)
-    normals[~(n >= 3)] = (0.0, 0.0, 1.0)
-    return normals
-
-
-def smallest_eigenvectors(a, b, c, d, e, f) -> np.ndarray:
-    """(n, 3) unit eigenvectors of the smallest eigenvalue of the symmetric matrices [[a b c] [b d e]
-    [c e f]] ((n,) arrays each), in closed form: the eigenvalue by the trigonometric formula for 3x3
-    symmetric matrices, the vector as the largest cross product of two rows of the matrix less that
-    eigenvalue (numpy's batched eigh takes 14 ms for 10^4 matrices, this 2). (0, 0, 1) where the
-    rows are parallel (a degenerate or non-finite matrix)."""
-    q = (a + d + f) / 3
-    p = np.sqrt(((a - q) ** 2 + (d - q) ** 2 + (f - q) ** 2 + 2 * (b * b + c * c + e * e)) / 6)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        A, D, F, B, C, E = (a - q) / p, (d - q) / p, (f - q) / p, b / p, c / p, e / p
-        half_det = (A * (D * F - E * E) - B * (B * F - E * C) + C * (B * E - D * C)) / 2
-        smallest = q + 2 * p * np.cos(np.arccos(np.clip(half_det, -1, 1)) / 3 + 2 * np.pi / 3)
-    smallest = np.where(p > 0, smallest, q)
-    a, d, f = a - smallest, d - smallest, f - smallest
-    best = nx = ny = nz = None
-    for x, y, z in (  # rows (a b c), (b d e), (c e f): the cross product of each two
-        (b * e - c * d, c * b - a * e, a * d - b * b),
-        (b * f - c * e, c * c - a * f, a * e - b * c),
-        (d * f - e * e, e * c - b * f, b * e - d * c),
-    ):
-        size = x * x + y * y + z * z
-        if best is None:
-            best, nx, ny, nz = size, x, y, z
-            continue
-        larger = size > best
-        best = np.where(larger, size, best)
-        nx, ny, nz = np.where(larger, x, nx), np.where(larger, y, ny), np.where(larger, z, nz)
-    norm = np.sqrt(best)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        normals = np.stack([nx / norm, ny / norm, nz / norm], axis=-1)
-    normals[~(norm > 0)] = (0.0, 0.0, 1.0)
-    return normals
 
 
 def register(
@@ -494,49 +262,3 @@ def best_share_rms(squares: np.ndarray, share: float) -> float:
     if keep < len(squares):
         squares = np.partition(squares, keep - 1)[:keep]
     return float(np.sqrt(np.mean(squares)))
-
-
-# --- quality gate ------------------------------------------------------------------------------------
-
-
-def quality_gate(
-    result: RegistrationResult,
-    cfg: RegistrationConfig,
-    previous_T: np.ndarray | None = None,
-    gyro_T: np.ndarray | None = None,
-    guess: Guess | None = None,
-) -> tuple[bool, str | None]:
-    """(valid, reason): whether a registered pair can be trusted, and if not, why ('; '-joined).
-
-    previous_T: the previous pair's T_prev_cur (4, 4), None to skip the jump
-    check; gyro_T: the gyro's R_prev_cur, (3, 3) from gyro_rotation or the
-    rotation block of a (4, 4) transform, None to skip the gyro check; guess: the
-    initial guess (make_guess), None to skip the scale check of the 'pnp' guess.
-    """
-    T = result.T_prev_cur
-    if not is_rigid(T, tol=1e-5):
-        return False, "not a rigid transform"
-    reasons = []
-    if result.inliers < cfg.min_inliers:
-        reasons.append(f"too few inliers {result.inliers} < {cfg.min_inliers}")
-    if result.fitness < cfg.min_fitness:
-        reasons.append(f"low fitness {result.fitness:.2f} < {cfg.min_fitness:.2f}")
-    if result.inliers and result.inlier_rmse > cfg.max_inlier_rmse:
-        reasons.append(f"rmse {result.inlier_rmse:.3f} m > {cfg.max_inlier_rmse:.3f} m")
-    if previous_T is not None:
-        jump = float(np.linalg.norm(T[:3, 3] - previous_T[:3, 3]))
-        if jump > cfg.max_translation_jump:
-            reasons.append(f"jump vs previous motion {jump:.2f} m")
-    if gyro_T is not None:
-        angle = rotation_angle_deg(np.asarray(gyro_T)[:3, :3].T @ T[:3, :3])
-        if angle > cfg.max_rotation_vs_gyro:
-            reasons.append(f"rotation disagrees with gyro by {angle:.1f} deg")
-    if guess is not None and cfg.guess == "pnp":
-        if guess.pnp is None:
-            reasons.append("no PnP solution: the step's length comes from the previous motion")
-        elif guess.pnp.near_inliers < cfg.min_scale_inliers:
-            reasons.append(
-                f"scale rests on far points: {guess.pnp.near_inliers} of {guess.pnp.inliers} PnP inliers "
-                f"inside the depth band < {cfg.min_scale_inliers}"
-            )
-    return not reasons, "; ".join(reasons) or None

@@ -13,7 +13,8 @@ from labelgen.config import config_hash, load_config
 from labelgen.stages.disparity import DISPARITY
 from labelgen.stages.guess import GUESSES
 from labelgen.stages.psmnet import torch_device
-from labelgen.stages.registration import ICP_MODES, REGISTRATION
+from labelgen.stages.registration import REGISTRATION
+from labelgen.stages.registration_config import ICP_MODES
 from trainer.cli import main as trainer
 
 

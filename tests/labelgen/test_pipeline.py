@@ -7,9 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from labelgen.config import LabelConfig
 from labelgen.core import se3
 from labelgen.core.geometry import inv_T, rotation_angle_deg
-from labelgen.pipeline import LabelConfig, frame_geometry, label_pair, label_sequence
+from labelgen.pipeline import frame_geometry, label_pair, label_sequence
 from labelgen.readers import open_sequence
 from labelgen.synth.config import SynthConfig
 from labelgen.synth.sequence import render_sequence

@@ -13,6 +13,7 @@ from labelgen.core.imu import integrate
 from labelgen.errors import ConfigError
 from labelgen.readers import open_sequence
 from labelgen.synth.config import SynthConfig
+from labelgen.synth.frame import FrameRenderer
 from labelgen.synth.sequence import render_once, render_sequence
 
 # KITTI field of view at a quarter of the resolution keeps the tests fast.
@@ -249,3 +250,17 @@ def test_aperiodic_materials_do_not_repeat_at_their_tile():
         a = renderer._texture(p, n, z, props)
         shifted = renderer._texture(p + [tile, 0.0, 0.0], n, z, props)
         assert np.allclose(a, shifted, atol=1e-4) == repeats, name
+
+
+def test_hard_movers_are_added_only_when_asked_and_the_truck_fills_a_quarter():
+    small = dict(frames=3, width=310, height=94, fx=179.7, fy=179.7, cx=151.8, cy=46.3, moving=2, seed=1)
+    default = FrameRenderer.from_config(SynthConfig.preset("kitti", **small))
+    hard = FrameRenderer.from_config(SynthConfig.preset("kitti", movers="hard", **small))
+    kinds = hard.renderer.scene.kinds
+    assert len(hard.renderer.scene.movers) == len(default.renderer.scene.movers) + 3
+    assert {"truck_moving", "car_crossing"} <= set(
+        kinds.values()
+    ) and "truck_moving" not in default.renderer.scene.kinds.values()
+    frame = hard.render(0)
+    truck = [k for k, v in kinds.items() if v == "truck_moving"]
+    assert np.isin(frame.object_id, truck).mean() > 0.25  # a quarter of the image (31 % at 1226x370)

@@ -559,7 +559,7 @@ def test_malformed_metadata_value_names_the_field_and_the_file(tmp_path, monkeyp
 
 @pytest.mark.parametrize("fmt", FORMATS)
 def test_shards_written_with_schema_1_still_read(fmt):
-    """tests/labelgen/data/schema1_shard.*: make_records() and make_info() written by the schema-1 writer
+    """tests/labelgen/shards/data/schema1_shard.*: make_records() and make_info() written by the schema-1 writer
     (JSON-quoted MCAP metadata, no start_pose)."""
     path = Path(__file__).parent / "data" / f"schema1_shard.{fmt}"
     info = read_info(path)

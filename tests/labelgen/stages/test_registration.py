@@ -1,4 +1,5 @@
-"""Registration stage: backends recover a known motion, guesses, PnP, the quality gate, config errors."""
+"""Registration stage: backends recover a known motion, guesses, PnP, the image normals, the quality gate on
+registered clouds, config errors."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from labelgen.core.geometry import inv_T, make_T, rotation_angle_deg, transform_
 from labelgen.errors import ConfigError
 from labelgen.readers.base import ImuSamples
 from labelgen.stages import guess as guess_module
+from labelgen.stages.gate import Verdict, quality_gate
 from labelgen.stages.guess import (
     GUESSES,
     TRACK_LEVELS,
@@ -28,18 +30,9 @@ from labelgen.stages.guess import (
     pnp_solve,
     track_features,
 )
-from labelgen.stages.registration import (
-    REGISTRATION,
-    RegistrationConfig,
-    grid_normals,
-    normal_neighbours,
-    normals_source,
-    prepare_cloud,
-    quality_gate,
-    register,
-    smallest_eigenvectors,
-    window_normals,
-)
+from labelgen.stages.normals import grid_normals, smallest_eigenvectors, window_normals
+from labelgen.stages.registration import REGISTRATION, prepare_cloud, register
+from labelgen.stages.registration_config import BACKENDS, RegistrationConfig, normal_neighbours, normals_source
 
 # 1 m forward and 2 deg yaw (about the camera's y axis, which points down).
 T_TRUE = make_T(Rotation.from_euler("y", 2.0, degrees=True).as_matrix(), [0.05, 0.0, 1.0])
@@ -92,6 +85,10 @@ def pose_error(T: np.ndarray, T_ref: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(E[:3, 3])), rotation_angle_deg(E[:3, :3])
 
 
+def test_the_config_names_the_backends_that_exist():
+    assert tuple(REGISTRATION) == BACKENDS
+
+
 @pytest.mark.parametrize("backend", sorted(REGISTRATION))
 def test_backend_recovers_known_motion(backend):
     prev, cur = cloud_pair()
@@ -100,7 +97,7 @@ def test_backend_recovers_known_motion(backend):
     assert dt < 0.02 and dr < 0.1, f"{backend}: {dt * 100:.2f} cm, {dr:.3f} deg"
     assert result.backend == backend and result.seconds > 0
     assert result.fitness > 0.4 and result.inliers > 1000 and result.inlier_rmse < 0.02
-    assert quality_gate(result, COARSE, previous_T=T_TRUE, gyro_T=T_TRUE[:3, :3]) == (True, None)
+    assert quality_gate(result, COARSE, previous_T=T_TRUE, gyro_T=T_TRUE[:3, :3]).valid
 
 
 def test_default_config_does_not_drift_from_the_truth_on_noisy_clouds():
@@ -114,19 +111,19 @@ def test_gate_flags_random_clouds():
     rng = np.random.default_rng(2)
     prev, cur = rng.uniform(-10, 10, (20000, 3)), rng.uniform(-10, 10, (20000, 3))
     cfg = RegistrationConfig()
-    valid, reason = quality_gate(register(prev, cur, np.eye(4), cfg), cfg)
-    assert not valid and "low fitness" in reason
+    verdict = quality_gate(register(prev, cur, np.eye(4), cfg), cfg)
+    assert not verdict.valid and "low fitness" in verdict.reason and "low-fitness" in verdict.code
 
 
 def test_gate_flags_jump_and_gyro_disagreement():
     prev, cur = cloud_pair()
     result = register(prev, cur, T_GUESS, COARSE)
     previous = make_T(np.eye(3), [0.0, 0.0, 2.8])  # the previous pair moved 2.8 m
-    valid, reason = quality_gate(result, COARSE, previous_T=previous)
-    assert not valid and reason.startswith("jump vs previous motion 1.8")
+    verdict = quality_gate(result, COARSE, previous_T=previous)
+    assert not verdict.valid and verdict.reason.startswith("jump vs previous motion 1.8") and verdict.code == "jump"
     gyro = Rotation.from_euler("y", 6.0, degrees=True).as_matrix()
-    valid, reason = quality_gate(result, COARSE, previous_T=T_TRUE, gyro_T=gyro)
-    assert not valid and reason == "rotation disagrees with gyro by 4.0 deg"
+    verdict = quality_gate(result, COARSE, previous_T=T_TRUE, gyro_T=gyro)
+    assert verdict == Verdict(False, "rotation disagrees with gyro by 4.0 deg", "gyro")
 
 
 def test_gate_rmse_passes_a_right_pose_beside_a_mover_and_fails_a_wrong_one():
@@ -145,18 +142,18 @@ def test_gate_rmse_passes_a_right_pose_beside_a_mover_and_fails_a_wrong_one():
     right = register(prev, cur, T_TRUE, cfg, refine=False)
     every = register(prev, cur, T_TRUE, replace(cfg, rmse_share=1.0), refine=False)
     assert right.inlier_rmse < 0.02 and every.inlier_rmse > 3 * right.inlier_rmse
-    assert quality_gate(right, cfg) == (True, None)
+    assert quality_gate(right, cfg) == Verdict(True, None, None)
     wrong = register(prev, cur, T_TRUE @ make_T(np.eye(3), [0.08, 0.08, 0.08]), cfg, refine=False)
-    valid, reason = quality_gate(wrong, cfg)
-    assert not valid and reason.startswith("rmse 0.0") and reason.endswith("> 0.035 m")
+    verdict = quality_gate(wrong, cfg)
+    assert not verdict.valid and verdict.reason.startswith("rmse 0.0") and verdict.reason.endswith("> 0.035 m")
 
 
 def test_too_few_points_skip_icp_and_fail_the_gate():
     cfg = RegistrationConfig()
     result = register(np.zeros((3, 3)), np.ones((3, 3)), T_GUESS, cfg)
     assert np.array_equal(result.T_prev_cur, T_GUESS) and result.inliers == 0
-    valid, reason = quality_gate(result, cfg)
-    assert not valid and "too few inliers" in reason
+    verdict = quality_gate(result, cfg)
+    assert not verdict.valid and "too few inliers" in verdict.reason and verdict.code.startswith("few-inliers")
 
 
 def constant_rate_imu(omega_imu: np.ndarray, seconds: float = 0.1, rate_hz: int = 100) -> ImuSamples:
@@ -320,13 +317,14 @@ def test_gate_flags_a_scale_that_rests_on_far_points():
     cur = transform_points(inv_T(T_TRUE), prev)
     result = register(prev, cur, T_TRUE, COARSE)
     cfg = replace(COARSE, guess="pnp", min_scale_inliers=30)
-    assert quality_gate(result, cfg, guess=Guess(T_TRUE, PnpSolution(T_TRUE, 300, 30))) == (True, None)
-    valid, reason = quality_gate(result, cfg, guess=Guess(T_TRUE, PnpSolution(T_TRUE, 300, 12)))
-    assert not valid and reason == "scale rests on far points: 12 of 300 PnP inliers inside the depth band < 30"
-    valid, reason = quality_gate(result, cfg, guess=Guess(T_TRUE))
-    assert not valid and reason.startswith("no PnP solution")
+    assert quality_gate(result, cfg, guess=Guess(T_TRUE, PnpSolution(T_TRUE, 300, 30))).valid
+    verdict = quality_gate(result, cfg, guess=Guess(T_TRUE, PnpSolution(T_TRUE, 300, 12)))
+    reason = "scale rests on far points: 12 of 300 PnP inliers inside the depth band < 30"
+    assert verdict == Verdict(False, reason, "far-scale")
+    verdict = quality_gate(result, cfg, guess=Guess(T_TRUE))
+    assert not verdict.valid and verdict.reason.startswith("no PnP solution") and verdict.code == "no-pnp"
     # other strategies have no PnP solution to check
-    assert quality_gate(result, replace(cfg, guess="gyro"), guess=Guess(T_TRUE)) == (True, None)
+    assert quality_gate(result, replace(cfg, guess="gyro"), guess=Guess(T_TRUE)).valid
 
 
 def test_make_guess_carries_the_pnp_solution_and_falls_back_without_one():

@@ -6,15 +6,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from labelgen.core.geometry import inv_T, make_T
-from labelgen.stages.flow import (
-    FlowConfig,
-    camera_points,
-    dynamic_mask,
-    project_flow,
-    resize_labels,
-    rigid_consistency,
-    rigid_flow_3d,
-)
+from labelgen.stages.consistency import rigid_consistency
+from labelgen.stages.flow import FlowConfig, camera_points, project_flow, resize_labels, rigid_flow_3d
+from labelgen.stages.movers import dynamic_mask
 
 K = np.array([[300.0, 0.0, 160.0], [0.0, 300.0, 48.0], [0.0, 0.0, 1.0]])
 

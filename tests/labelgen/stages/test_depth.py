@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from labelgen.config import LabelConfig
 from labelgen.errors import ConfigError
-from labelgen.pipeline import LabelConfig
 from labelgen.stages.depth import DepthBand, back_project, band_mask, disparity_to_depth, pixel_rays, project
 
 K = np.array([[300.0, 0.0, 160.0], [0.0, 300.0, 48.0], [0.0, 0.0, 1.0]])
