@@ -34,8 +34,8 @@ import numpy as np
 import open3d as o3d
 
 from labelgen.config import LabelConfig, RunConfig
-from labelgen.core.geometry import inv_T, relative_pose, rotation_angle_deg
-from labelgen.eval.kitti_devkit import chain, kitti_segment_errors
+from labelgen.core.geometry import chain, inv_T, relative_pose, rotation_angle_deg
+from labelgen.eval.kitti_devkit import kitti_segment_errors
 from labelgen.flow_truth import FlowScore, format_figures, label_truth, score_labels
 from labelgen.pipeline import label_sequence
 from labelgen.readers import open_sequence

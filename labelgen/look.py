@@ -13,9 +13,9 @@ import cv2
 import numpy as np
 
 from labelgen.core import se3
-from labelgen.core.geometry import inv_T, rotation_angle_deg
+from labelgen.core.geometry import chain, inv_T, rotation_angle_deg
 from labelgen.errors import LabelgenError, ShardFormatError
-from labelgen.eval.kitti_devkit import chain, kitti_segment_errors
+from labelgen.eval.kitti_devkit import kitti_segment_errors
 from labelgen.eval.trajectory_io import write_kitti, write_tum
 from labelgen.flow_truth import FlowScore, format_figures
 from labelgen.shards import find_shards, flow_to_rgb, iter_records, read_info, shard_files, verify_shard

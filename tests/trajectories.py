@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from labelgen.core import se3
-from labelgen.eval.kitti_devkit import chain
+from labelgen.core.geometry import chain
 from labelgen.readers.kitti import read_kitti_poses
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import functools
 
-import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -40,6 +39,16 @@ def relative_pose(T_world_a: np.ndarray, T_world_b: np.ndarray) -> np.ndarray:
     return inv_T(T_world_a) @ T_world_b
 
 
+def chain(steps: np.ndarray, first: np.ndarray | None = None) -> np.ndarray:
+    """Poses from relative ones: steps T_{k-1,k} (M, 4, 4) -> (M + 1, 4, 4) T_{0,k} = T_{0,k-1} @ T_{k-1,k},
+    chained left to right from T_{0,0} = first (default the identity)."""
+    poses = np.empty((len(steps) + 1, 4, 4))
+    poses[0] = np.eye(4) if first is None else first
+    for k, T in enumerate(steps):
+        poses[k + 1] = poses[k] @ T
+    return poses
+
+
 def linear(M: np.ndarray, x: np.ndarray) -> np.ndarray:
     """M @ x for every (..., 3) vector x, i.e. ``x @ M.T`` (M: (3, 3)), in the dtype numpy would give.
 
@@ -51,6 +60,8 @@ def linear(M: np.ndarray, x: np.ndarray) -> np.ndarray:
     x = np.asarray(x)
     if x.shape[-1:] != (3,) or np.shape(M) != (3, 3) or dtype not in (np.float32, np.float64) or x.size == 0:
         return np.asarray(x, dtype) @ np.asarray(M, dtype).T
+    import cv2  # here, not at the top: the shards import this module and read without OpenCV
+
     flat = np.ascontiguousarray(x, dtype).reshape(-1, 1, 3)
     return cv2.transform(flat, np.asarray(M, np.float64)).reshape(x.shape)
 

@@ -22,7 +22,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from labelgen.core.geometry import trajectory_distances
+from labelgen.core.geometry import (
+    chain,  # noqa: F401 (trainer/evaluate.py and trainer/baselines.py import it here)
+    trajectory_distances,
+)
 from labelgen.eval.evo import ErrorStats, ape, rpe
 from labelgen.eval.trajectory_io import Trajectory, matched_poses
 
@@ -74,15 +77,6 @@ def kitti_segment_errors(gt: np.ndarray, est: np.ndarray, dtype=np.float64) -> S
             rows.append((first, length, np.arccos(cos) / length, np.linalg.norm(E[:3, 3]) / length, speed))
     data = np.array(rows, dtype=np.float64).reshape(-1, 5)
     return SegmentErrors(data[:, 0].astype(np.int64), data[:, 1], data[:, 2], data[:, 3], data[:, 4])
-
-
-def chain(relative: np.ndarray, first: np.ndarray | None = None) -> np.ndarray:
-    """Integrate relative poses T_{k-1,k} (M, 4, 4) into (M + 1, 4, 4) absolute poses from `first` (identity)."""
-    poses = np.empty((len(relative) + 1, 4, 4))
-    poses[0] = np.eye(4) if first is None else first
-    for k, T in enumerate(relative):
-        poses[k + 1] = poses[k] @ T
-    return poses
 
 
 # ---------------------------------------------------------------- devkit breakdowns (the tl/rl and ts/rs plot data)

@@ -58,10 +58,11 @@ from mcap.writer import LIBRARY_IDENTIFIER
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from labelgen import __version__
+from labelgen.core.geometry import chain
 from labelgen.errors import ShardFormatError
 from labelgen.shards import proto
 from labelgen.shards.mcap_file import EncodedChunk, encode_chunk, write_file
-from labelgen.shards.preview import chain_poses, flow_to_rgb
+from labelgen.shards.preview import flow_to_rgb
 from labelgen.shards.record import PairLabel, ShardInfo
 
 CHUNK_PAIRS = 2  # pairs per chunk, counted from the shard's first pair (labelgen.pieces cuts on them)
@@ -196,8 +197,10 @@ def chained_poses(start_pose, steps: Sequence[np.ndarray | None]) -> list[np.nda
     The last pose is the start_pose of the shard that follows (labelgen.run): chained this one way, a
     sequence cut into shards lies in the world frame exactly as it would in one shard.
     """
-    start = np.eye(4) if start_pose is None else np.asarray(start_pose, dtype=np.float64)
-    return chain_poses([start, *steps])[1:]  # [T_0_first-1, T_0_first, ...] -> drop the start itself
+    start = None if start_pose is None else np.asarray(start_pose, dtype=np.float64)
+    known = next((k for k, step in enumerate(steps) if step is None), len(steps))  # the steps before a None
+    poses = chain(np.asarray(steps[:known]).reshape(-1, 4, 4), first=start)[1:]  # without the start itself
+    return [*poses, *[None] * (len(steps) - known)]
 
 
 def world_poses(records: Sequence[PairLabel], start_pose, ground_truth: bool) -> list[np.ndarray | None]:

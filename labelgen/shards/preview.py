@@ -1,8 +1,6 @@
-"""Human-viewable renderings of labels: the Middlebury flow colour wheel and the chained label pose."""
+"""Human-viewable renderings of labels: the Middlebury flow colour wheel and its key."""
 
 from __future__ import annotations
-
-from collections.abc import Sequence
 
 import numpy as np
 
@@ -71,19 +69,6 @@ def flow_to_rgb(flow: np.ndarray, valid: np.ndarray | None = None, max_flow: flo
         col = (g * wheel[k0] + f * wheel[k1]) * np.float32(1 / 255)  # in [0, 1]
         col = np.where(inside, 1 - rad * (1 - col), col * np.float32(0.75))
         out[..., c][ok] = np.clip(np.floor(np.float32(255) * col), 0, 255)  # float32 rounding can dip below 0
-    return out
-
-
-def chain_poses(steps: Sequence[np.ndarray | None]) -> list[np.ndarray | None]:
-    """Relative poses T_{k-1,k} (4, 4) -> T_{0,k} = T_{0,1} @ ... @ T_{k-1,k}, frame 0 the origin.
-
-    A None step (e.g. no ground truth) ends the chain: it and everything after are None.
-    """
-    out: list[np.ndarray | None] = []
-    T: np.ndarray | None = np.eye(4)
-    for step in steps:
-        T = None if T is None or step is None else T @ step
-        out.append(T)
     return out
 
 

@@ -13,11 +13,8 @@ from click.testing import CliRunner
 from trajectories import curve
 
 from labelgen.core import se3
-from labelgen.core.geometry import inv_T
+from labelgen.core.geometry import chain, inv_T
 from labelgen.eval.evo import ape
-from labelgen.eval.kitti_devkit import (
-    chain,
-)
 from labelgen.eval.trajectory_io import write_kitti
 from labelgen.readers.kitti import read_kitti_poses
 from trainer.cli import main

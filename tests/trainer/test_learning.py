@@ -107,7 +107,7 @@ def test_gyro_integration_gives_the_true_rotation(trainer_labels):
 
 def test_strapdown_from_the_true_start_follows_the_ground_truth(trainer_labels):
     records = sequence_records([trainer_labels], "s")
-    from labelgen.eval.kitti_devkit import chain
+    from labelgen.core.geometry import chain
 
     gt = chain(np.stack([r.gt_T_prev_cur for r in records]))
     ours = chain(baselines.strapdown(records))

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import replace
-from functools import reduce
 
 import numpy as np
 import pytest
 
 from labelgen.core import se3
-from labelgen.core.geometry import make_T, relative_pose, rotation_angle_deg
+from labelgen.core.geometry import chain, make_T, relative_pose, rotation_angle_deg
 from labelgen.shards import PairLabel
 from labelgen.shards.record import record_problems
 from trainer.perturb import Perturbation, apply_perturbations, parse_perturbations
@@ -87,10 +86,6 @@ def with_gap(records: list[PairLabel], i: int) -> list[PairLabel]:
 def stream(records: list[PairLabel], field: str = "imu_gyro") -> dict[int, np.ndarray]:
     """Timestamp (ns) -> reading (3,), over all records (shared end samples once)."""
     return {int(t): v for r in records for t, v in zip(r.imu_t_ns, getattr(r, field), strict=True)}
-
-
-def chain(Ts: list[np.ndarray]) -> np.ndarray:
-    return reduce(np.matmul, Ts)
 
 
 # --- parsing ----------------------------------------------------------------------------------------
@@ -237,8 +232,8 @@ def test_cam_drop_count_and_pose_chain(fraction):
     assert (out[0].index_prev, out[-1].index_cur) == (0, 20)
     assert all(a.index_cur == b.index_prev and a.t_cur_ns == b.t_prev_ns for a, b in zip(out, out[1:], strict=False))
     for name in ("T_prev_cur", "gt_T_prev_cur"):
-        want = chain([getattr(r, name) for r in records])
-        np.testing.assert_allclose(chain([getattr(r, name) for r in out]), want, atol=1e-12)
+        want = chain(np.stack([getattr(r, name) for r in records]))[-1]
+        np.testing.assert_allclose(chain(np.stack([getattr(r, name) for r in out]))[-1], want, atol=1e-12)
     assert all(not record_problems(r) for r in out)
 
 
@@ -251,7 +246,7 @@ def test_cam_drop_merges_consecutive_frames():
     for r in out:
         k = r.index_cur - r.index_prev
         parts = [by_cur[i] for i in range(r.index_prev + 1, r.index_cur + 1)]
-        np.testing.assert_allclose(r.T_prev_cur, chain([p.T_prev_cur for p in parts]), atol=1e-12)
+        np.testing.assert_allclose(r.T_prev_cur, chain(np.stack([p.T_prev_cur for p in parts]))[-1], atol=1e-12)
         np.testing.assert_allclose(se3.exp(r.se3), r.T_prev_cur, atol=1e-9)
         assert len(r.imu_t_ns) == k * (N - 1) + 1 and np.all(np.diff(r.imu_t_ns) > 0)
         assert (r.imu_t_ns[0], r.imu_t_ns[-1]) == (r.t_prev_ns, r.t_cur_ns)

@@ -6,10 +6,9 @@ import numpy as np
 import pytest
 from trajectories import kitti_00
 
-from labelgen.core.geometry import make_T
+from labelgen.core.geometry import chain, make_T
 from labelgen.eval.kitti_devkit import (
     SegmentErrors,
-    chain,
     combine_sequences,
     concat_segment_errors,
     errors_by_length,
