@@ -45,6 +45,7 @@ from labelgen.run import label_dataset
 from labelgen.stages.depth import DEPTH_BANDS, DepthBand, band_mask, disparity_to_depth
 from labelgen.stages.disparity import DISPARITY, DisparityConfig, compute_disparity
 from labelgen.stages.flow import camera_points, project_flow, resize_labels, rigid_flow_3d
+from labelgen.stages.gate import reason_code
 from labelgen.stages.guess import GUESSES
 from labelgen.stages.registration import REGISTRATION
 from labelgen.synth.config import SynthConfig
@@ -84,8 +85,8 @@ def evaluate(reader, cfg: LabelConfig, stop: int | None = None, truth: bool = Tr
         step = float(np.linalg.norm(T_gt[:3, 3]))
         rows["step"].append(step), rows["scale"].append(np.linalg.norm(res.T_prev_cur[:3, 3]) / max(step, 1e-9))
         if not res.valid_pair:
-            key = " ".join(res.reject_reason.split(" ")[:2])  # reasons carry figures; count them by kind
-            reasons[key] = reasons.get(key, 0) + 1
+            code = reason_code(res.reject_reason)  # reasons carry figures; count them by check
+            reasons[code] = reasons.get(code, 0) + 1
         gt_rel.append(T_gt), est_rel.append(res.T_prev_cur), seconds.append(res.seconds)
         if truth:
             gt = reader.truth(prev.index)

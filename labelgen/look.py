@@ -21,6 +21,7 @@ from labelgen.flow_truth import FlowScore, format_figures
 from labelgen.shards import find_shards, flow_to_rgb, iter_records, read_info, shard_files, verify_shard
 from labelgen.shards.manifest import file_digest, read_manifest
 from labelgen.shards.preview import flow_key
+from labelgen.stages.gate import reason_code
 
 
 def summarise(path: Path) -> dict:
@@ -47,7 +48,8 @@ def summarise(path: Path) -> dict:
         for r in iter_records(shard):
             s["pairs"] += 1
             if not r.valid_pair:
-                s["rejected"][r.reject_reason] = s["rejected"].get(r.reject_reason, 0) + 1
+                code = reason_code(r.reject_reason)
+                s["rejected"][code] = s["rejected"].get(code, 0) + 1
             s["fitness"] += r.fitness
             s["coverage"] += float(r.valid.mean())
             s["with_imu"] += r.imu_t_ns is not None

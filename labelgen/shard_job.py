@@ -36,6 +36,7 @@ from labelgen.shards import SCHEMA_VERSION, PairLabel, ShardInfo, encode_shard, 
 from labelgen.shards.api import write_atomically
 from labelgen.shards.codec import to_float16
 from labelgen.stages.flow import resize_labels
+from labelgen.stages.gate import reason_code
 
 
 def training_K(K: np.ndarray, size: tuple[int, int], train: tuple[int, int]) -> np.ndarray:
@@ -125,9 +126,8 @@ class ShardStats:
     def add(self, record: PairLabel, epe: float | None, score: FlowScore | None = None) -> None:
         self.pairs += 1
         if not record.valid_pair:
-            key = (record.reject_reason or "rejected").split(" ")[0:2]
-            name = " ".join(key)
-            self.rejected[name] = self.rejected.get(name, 0) + 1
+            code = reason_code(record.reject_reason)
+            self.rejected[code] = self.rejected.get(code, 0) + 1
         self.fitness_sum += record.fitness
         self.coverage_sum += float(record.valid.mean())
         self.se3.append([float(x) for x in record.se3])
