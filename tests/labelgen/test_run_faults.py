@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
+from helpers import one_line_error
 
 from labelgen.cli import main
 from labelgen.errors import LabelgenError
@@ -48,15 +49,6 @@ def shard_bytes(folder: Path) -> dict[str, bytes]:
     if not folder.is_dir():  # a run killed before it made its output folder
         return {}
     return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.suffix in (".mcap", ".npz")}
-
-
-def one_line_error(result) -> str:
-    output = result.output if hasattr(result, "output") else result.stdout + result.stderr
-    code = result.exit_code if hasattr(result, "exit_code") else result.returncode
-    lines = output.strip().splitlines()
-    assert code == 1 and "Traceback" not in output, output
-    assert lines and lines[-1].startswith("error: "), output
-    return lines[-1]
 
 
 def flip_bytes(path: Path) -> None:

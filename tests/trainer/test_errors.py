@@ -18,6 +18,8 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from helpers import one_line_error
+from training import small_config
 
 from labelgen.errors import ConfigError
 from labelgen.shards import find_shards, iter_records, read_info, write_shard
@@ -28,12 +30,6 @@ from trainer.config import from_dict
 from trainer.errors import CheckpointError, DataError, DivergedError
 from trainer.guard import check_finite_loss
 from trainer.train import train
-
-
-def small_config(labels, out, **top) -> dict:
-    base = dict(labels=[str(labels)], sequences="", out=str(out), preset="small", model={"in_channels": 2})
-    base |= dict(batch_size=2, steps=2, log_every=1, data={"window": 2, "workers": 0, "val_fraction": 0.0})
-    return {**base, **top}
 
 
 class Payload:
@@ -53,13 +49,6 @@ def evil(tmp_path) -> tuple[Path, Path]:
     path = tmp_path / "evil.pt"
     torch.save({"format": checkpoint.FORMAT, "model_config": {}, "model": Payload(marker), "train_config": {}}, path)
     return path, marker
-
-
-def one_line_error(result) -> str:
-    assert result.exit_code != 0, result.output
-    lines = result.output.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in result.output, result.output
-    return lines[0]
 
 
 # the bare pickle below is protocol 4 (pickle.dumps' default): torch warns about that before refusing it

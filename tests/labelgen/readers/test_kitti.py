@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from helpers import write_stamps
 from scipy.spatial.transform import Rotation
 
 from labelgen.core.geometry import inv_T, is_rigid, make_T
@@ -238,12 +239,6 @@ def imu_signal(t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """ax and wz linear in time (interpolation is exact), the other axes constant."""
     s = (np.asarray(t_ns) - BASE_NS) / 1e9
     return 0.5 + 2.0 * s, -0.1 + 0.3 * s
-
-
-def write_stamps(path: Path, t_ns: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    text = [str(np.datetime64(int(t), "ns")).replace("T", " ") for t in t_ns]
-    path.write_text("\n".join(text) + "\n")
 
 
 def fmt(a) -> str:

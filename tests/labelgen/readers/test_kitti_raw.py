@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import write_stamps
 from scipy.io import savemat
 from scipy.spatial.transform import Rotation
 
@@ -34,12 +35,6 @@ GAP = (BASE_NS + 1_603_000_000, BASE_NS + 1_903_000_000)  # 300 ms without oxts
 
 
 # --- writers for synthetic raw folders ---------------------------------------------------
-
-
-def write_stamps(path: Path, t_ns: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    text = [str(np.datetime64(int(t), "ns")).replace("T", " ") for t in t_ns]
-    path.write_text("\n".join(text) + "\n")
 
 
 def signal(t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
