@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from labelgen.core.geometry import chain
 from labelgen.errors import LabelgenError, ShardFormatError
-from labelgen.eval.kitti_devkit import chain
 from labelgen.eval.trajectory_io import write_kitti, write_tum
 from labelgen.shards import find_shards, iter_records, read_info
 

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from labelgen.core import se3
-from labelgen.core.geometry import inv_T, rotation_angle_deg
-from labelgen.eval.kitti_devkit import chain, kitti_segment_errors
+from labelgen.core.geometry import chain, inv_T, rotation_angle_deg
+from labelgen.eval.kitti_devkit import kitti_segment_errors
 from labelgen.report.flow_truth import FlowScore
 from labelgen.run.label import STAGES
 from labelgen.run.records import ShardStats

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from helpers import one_line_error
 from training import small_config
 
 from labelgen.errors import ConfigError
@@ -48,13 +49,6 @@ def evil(tmp_path) -> tuple[Path, Path]:
     path = tmp_path / "evil.pt"
     torch.save({"format": checkpoint.FORMAT, "model_config": {}, "model": Payload(marker), "train_config": {}}, path)
     return path, marker
-
-
-def one_line_error(result) -> str:
-    assert result.exit_code != 0, result.output
-    lines = result.output.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in result.output, result.output
-    return lines[0]
 
 
 # the bare pickle below is protocol 4 (pickle.dumps' default): torch warns about that before refusing it

@@ -176,7 +176,7 @@ def test_user_errors_are_one_line(rendered, tmp_path):
 def test_foxglove_world_frame_runs_on_across_shards(reference):
     """Every shard starts at the ground-truth pose of its first frame, so in Foxglove camera_gt is the
     sequence's ground truth in one world frame across shards, and the label camera starts each shard on it."""
-    from labelgen.eval.kitti_devkit import chain
+    from labelgen.core.geometry import chain
     from labelgen.shards import mcap_format, read_info
 
     names = sorted(shard_bytes(reference))

@@ -15,20 +15,12 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
+from helpers import one_line_error
 from labelling import SHARDS, command, label, shard_bytes
 
 from labelgen.cli import main
 from labelgen.errors import LabelgenError
 from labelgen.run.output import LOCK, OutputFolder
-
-
-def one_line_error(result) -> str:
-    output = result.output if hasattr(result, "output") else result.stdout + result.stderr
-    code = result.exit_code if hasattr(result, "exit_code") else result.returncode
-    lines = output.strip().splitlines()
-    assert code == 1 and "Traceback" not in output, output
-    assert lines and lines[-1].startswith("error: "), output
-    return lines[-1]
 
 
 def flip_bytes(path: Path) -> None:

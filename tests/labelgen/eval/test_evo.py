@@ -11,11 +11,8 @@ import pytest
 from trajectories import curve, kitti_00
 
 from labelgen.core import se3
-from labelgen.core.geometry import inv_T, make_T
+from labelgen.core.geometry import chain, inv_T, make_T
 from labelgen.eval.evo import ErrorStats, Similarity, ape, pairs_by_frames, pairs_by_path, rpe, umeyama
-from labelgen.eval.kitti_devkit import (
-    chain,
-)
 
 
 def _evo_result(realdata, name: str) -> tuple[dict, np.ndarray]:

@@ -1,5 +1,5 @@
-"""The pieces of the dynamic mask (labelgen.stages.movers) and the hard movers of the synthetic
-street: each check can fail."""
+"""The dynamic mask (labelgen.stages.movers): the photometric check, regions, growth and the moving
+mask over several frames; each check can fail."""
 
 from __future__ import annotations
 
@@ -10,9 +10,8 @@ import pytest
 
 from labelgen.core.geometry import inv_T, make_T
 from labelgen.stages import movers
-from labelgen.stages.flow import FlowConfig, GridFrame, camera_points, grid_grey, moving_mask
-from labelgen.synth.config import SynthConfig
-from labelgen.synth.frame import FrameRenderer
+from labelgen.stages.flow import FlowConfig, GridFrame, camera_points
+from labelgen.stages.movers import grid_grey, moving_mask
 
 
 def test_photometric_check_flags_a_wrong_rigid_flow_and_passes_a_right_one():
@@ -110,20 +109,6 @@ def test_moving_mask_catches_a_sliding_textured_mover_the_geometry_cannot_see(st
     coarse = GridFrame(a.points, a.image, grid_grey(a.image, replace(cfg, stride=2 * cfg.stride)))
     with pytest.raises(ValueError, match="made with another stride"):
         moving_mask(coarse, [(carried[1], inv_T(T))], depth, grid_K, street.baseline, cfg)
-
-
-def test_hard_movers_are_added_only_when_asked_and_the_truck_fills_a_quarter():
-    small = dict(frames=3, width=310, height=94, fx=179.7, fy=179.7, cx=151.8, cy=46.3, moving=2, seed=1)
-    default = FrameRenderer.from_config(SynthConfig.preset("kitti", **small))
-    hard = FrameRenderer.from_config(SynthConfig.preset("kitti", movers="hard", **small))
-    kinds = hard.renderer.scene.kinds
-    assert len(hard.renderer.scene.movers) == len(default.renderer.scene.movers) + 3
-    assert {"truck_moving", "car_crossing"} <= set(
-        kinds.values()
-    ) and "truck_moving" not in default.renderer.scene.kinds.values()
-    frame = hard.render(0)
-    truck = [k for k, v in kinds.items() if v == "truck_moving"]
-    assert np.isin(frame.object_id, truck).mean() > 0.25  # a quarter of the image (31 % at 1226x370)
 
 
 def _wall_scene(rng):
