@@ -7,7 +7,7 @@ Synthetic (exact ground truth, rendered once into datasets/synthetic/):
   the chained labels' KITTI devkit t_rel / r_rel, static-pixel 2D flow EPE
   at the training resolution with coverage, dynamic-mask precision and
   recall, registration backends x initial guesses side by side, and the
-  per-stage time per pair on one core; the labels against the true flow (labelgen.flow_truth:
+  per-stage time per pair on one core; the labels against the true flow (labelgen.report.flow_truth:
   contamination by harmful movers, outliers, Table III's EPE with and without movers), also on
   both layouts rendered with the harder movers (--movers hard).
 Real (DEEPVIO_REALDATA): EuRoC V1_01 micro pairs against ground truth,
@@ -33,18 +33,19 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from labelgen.config import RunConfig
-from labelgen.core.geometry import inv_T, relative_pose, rotation_angle_deg
-from labelgen.eval.kitti_devkit import chain, kitti_segment_errors
-from labelgen.flow_truth import FlowScore, format_figures, label_truth, score_labels
-from labelgen.pipeline import LabelConfig, label_sequence
+from labelgen.config import LabelConfig, RunConfig
+from labelgen.core.geometry import chain, inv_T, relative_pose, rotation_angle_deg
+from labelgen.eval.kitti_devkit import kitti_segment_errors
+from labelgen.pipeline import label_sequence
 from labelgen.readers import open_sequence
 from labelgen.readers.euroc import EurocReader
 from labelgen.readers.kitti import KittiReader
+from labelgen.report.flow_truth import FlowScore, format_figures, label_truth, score_labels
 from labelgen.run import label_dataset
 from labelgen.stages.depth import DEPTH_BANDS, DepthBand, band_mask, disparity_to_depth
 from labelgen.stages.disparity import DISPARITY, DisparityConfig, compute_disparity
 from labelgen.stages.flow import camera_points, project_flow, resize_labels, rigid_flow_3d
+from labelgen.stages.gate import reason_code
 from labelgen.stages.guess import GUESSES
 from labelgen.stages.registration import REGISTRATION
 from labelgen.synth.config import SynthConfig
@@ -84,8 +85,8 @@ def evaluate(reader, cfg: LabelConfig, stop: int | None = None, truth: bool = Tr
         step = float(np.linalg.norm(T_gt[:3, 3]))
         rows["step"].append(step), rows["scale"].append(np.linalg.norm(res.T_prev_cur[:3, 3]) / max(step, 1e-9))
         if not res.valid_pair:
-            key = " ".join(res.reject_reason.split(" ")[:2])  # reasons carry figures; count them by kind
-            reasons[key] = reasons.get(key, 0) + 1
+            code = reason_code(res.reject_reason)  # reasons carry figures; count them by check
+            reasons[code] = reasons.get(code, 0) + 1
         gt_rel.append(T_gt), est_rel.append(res.T_prev_cur), seconds.append(res.seconds)
         if truth:
             gt = reader.truth(prev.index)

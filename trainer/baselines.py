@@ -16,9 +16,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from labelgen.core.geometry import inv_T, make_T
+from labelgen.core.geometry import chain, inv_T, make_T
 from labelgen.core.imu import integrate
-from labelgen.eval.kitti_devkit import chain
 from labelgen.shards import PairLabel
 
 

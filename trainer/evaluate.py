@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from labelgen.core import se3 as np_se3
-from labelgen.eval.kitti_devkit import chain
+from labelgen.core.geometry import chain
 from labelgen.shards import PairLabel, find_shards, iter_records
 from trainer import baselines
 from trainer.bias import bias_tracking, find_bias_truth, plot_bias

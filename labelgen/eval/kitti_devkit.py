@@ -76,15 +76,6 @@ def kitti_segment_errors(gt: np.ndarray, est: np.ndarray, dtype=np.float64) -> S
     return SegmentErrors(data[:, 0].astype(np.int64), data[:, 1], data[:, 2], data[:, 3], data[:, 4])
 
 
-def chain(relative: np.ndarray, first: np.ndarray | None = None) -> np.ndarray:
-    """Integrate relative poses T_{k-1,k} (M, 4, 4) into (M + 1, 4, 4) absolute poses from `first` (identity)."""
-    poses = np.empty((len(relative) + 1, 4, 4))
-    poses[0] = np.eye(4) if first is None else first
-    for k, T in enumerate(relative):
-        poses[k + 1] = poses[k] @ T
-    return poses
-
-
 # ---------------------------------------------------------------- devkit breakdowns (the tl/rl and ts/rs plot data)
 
 SPEEDS = tuple(float(s) for s in range(2, 25, 2))  # m/s: the devkit's speed bin centres, 2..24
