@@ -117,9 +117,8 @@ ablation: setup
 		--set model.use_imu=false --set model.status_update=false
 	$(VENV)/bin/trainer train --config demo --labels $(DEMO_LABELS) --out $(DEMO_RUNS)/vio-n \
 		--set model.status_update=false
-	$(VENV)/bin/trainer eval --ckpt VO-F=$(DEMO_RUNS)/vo-f/best.pt --ckpt VIO-N=$(DEMO_RUNS)/vio-n/best.pt \
-		--ckpt VIO-U=$(DEMO_RUNS)/train/best.pt --labels $(DEMO_LABELS) --seq heldout --out $(DEMO_RUNS)/ablation \
-		--robustness
+	$(DEMO_EVAL) --ckpt VO-F=$(DEMO_RUNS)/vo-f/best.pt --ckpt VIO-N=$(DEMO_RUNS)/vio-n/best.pt \
+		--ckpt VIO-U=$(DEMO_RUNS)/train/best.pt --out $(DEMO_RUNS)/ablation --robustness
 
 # The paper's KITTI training (Adam, batch 32, 640x192, 200 epochs, 00-08 without 03).
 LABELS ?= labels/kitti

@@ -1,7 +1,7 @@
-"""A smaller `make demo`: render, label, train the small network, evaluate on a held-out street; the
-trained VIO-U must turn with the street (r_rel far below the 46 deg/100 m of no rotation at all) and beat
-constant velocity in t_rel by a wide margin. `make demo` (3x the data, 2x the steps) checks every baseline;
-at this size the student is not yet better than LSTM-IMU alone or strapdown (10.5 % against 6.3 and 8.8).
+"""A smaller `make demo`: render streets whose IMU biases and speeds are drawn from ranges, label them,
+train the small network, evaluate it online on a held-out street with a gyro bias outside the training
+range and a speed profile no training street drives. The trained VIO-U must beat the same network
+untrained (as train() builds it, statistics set), gyro + constant speed and constant velocity.
 
 The slowest test (a few minutes on 2 cores): it is the one that shows the whole chain learns.
 """
@@ -18,6 +18,12 @@ from labelgen.cli import main as labelgen
 from trainer.cli import main as trainer
 
 CAMERA = ["--width", "640", "--height", "192", "--fx", "370", "--fy", "370", "--cx", "320", "--cy", "95"]
+DRAW = ["--gyro-bias", "random:0.004", "--accel-bias", "random:0.1"]
+STREETS = (
+    ("street_a", 200, 1, [*DRAW, "--speed", "random:5-15"]),
+    ("street_b", 100, 3, [*DRAW, "--speed", "random:8-16", "--speed-profile", "stop-and-go"]),
+    ("heldout", 140, 2, ["--gyro-bias=-0.005,0.006,-0.003", "--speed", "12", "--speed-profile", "ramp"]),
+)
 
 
 def invoke(cli, args: list[str]) -> str:
@@ -29,21 +35,26 @@ def invoke(cli, args: list[str]) -> str:
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("demo")
-    for name, frames, seed in (("street_a", 200, 1), ("street_b", 100, 3), ("heldout", 140, 2)):
+    for name, frames, seed, options in STREETS:
         invoke(labelgen, ["synth", "--out", str(root / "data" / name), *CAMERA, "--frames", str(frames),
-                          "--seed", str(seed), "-j", "2"])  # fmt: skip
+                          "--seed", str(seed), *options, "-j", "2"])  # fmt: skip
     labels = ["synthetic", "--root", str(root / "data"), "--out", str(root / "labels"), "-j", "2"]
     invoke(labelgen, [*labels, "--width", "320", "--height", "128"])
     train = ["train", "--config", "demo", "--labels", str(root / "labels")]
     invoke(trainer, [*train, "--out", str(root / "train"), "--steps", "400"])
+    # the untrained model: one step at a learning rate that leaves every weight as train() built it
+    invoke(trainer, [*train, "--out", str(root / "untrained"), "--steps", "1", "--set", "lr=1e-30"])
     return root
 
 
-def test_the_trained_model_turns_and_beats_constant_velocity(demo):
+def test_the_trained_model_measures_the_motion_the_untrained_one_cannot(demo):
     args = ["eval", "--ckpt", f"VIO-U={demo / 'train' / 'best.pt'}", "--labels", str(demo / "labels")]
+    args += ["--ckpt", f"untrained={demo / 'untrained' / 'last.pt'}", "--truth", str(demo / "data")]
     output = invoke(trainer, [*args, "--seq", "heldout", "--out", str(demo / "eval"),
-                              "--expect-better", "constant-velocity"])  # fmt: skip
-    assert output.count(": passed") == 1
-    table = json.loads((demo / "eval" / "metrics.json").read_text())["tables"]["VIO-U"]
-    assert table["deepvio"]["mean"]["r_rel"] < 15  # measured 1.6; the landed model scored 62: it did not turn
-    assert table["stereo-se3"]["mean"]["t_rel"] < table["deepvio"]["mean"]["t_rel"]  # the teacher is better still
+                              "--expect-better", "untrained,gyro-const-speed,constant-velocity"])  # fmt: skip
+    assert output.count(": passed") == 3
+    summary = json.loads((demo / "eval" / "metrics.json").read_text())
+    trained, untrained = (summary["tables"][m]["deepvio"]["mean"] for m in ("VIO-U", "untrained"))
+    assert trained["t_rel"] < 0.7 * untrained["t_rel"], (trained, untrained)
+    assert summary["tables"]["VIO-U"]["stereo-se3"]["mean"]["t_rel"] < trained["t_rel"]  # the teacher is better
+    assert "10s" in summary["bias"]["VIO-U"]["heldout"]["checks"]  # S against the true bias, online
