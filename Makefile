@@ -73,12 +73,10 @@ demo: demo-labels
 		--out $(DEMO_RUNS)/eval --expect-better $(DEMO_BASELINES)
 
 # The demo's headline figures over 3 seeds (seed 0 is the demo's own run): mean and spread per method;
-# fails when any seed misses any baseline.
+# fails when any seed misses any baseline (the IMU-only network is the demo's, seed 0).
 demo-seeds: demo
 	for s in 1 2; do $(VENV)/bin/trainer train --config demo --labels $(DEMO_LABELS) \
-		--out $(DEMO_RUNS)/seed$$s --set seed=$$s || exit 1; \
-		$(VENV)/bin/trainer train --config demo --labels $(DEMO_LABELS) --out $(DEMO_RUNS)/imu-only-seed$$s \
-		--set seed=$$s $(DEMO_IMU_ONLY) || exit 1; done
+		--out $(DEMO_RUNS)/seed$$s --set seed=$$s || exit 1; done
 	$(DEMO_EVAL) --ckpt seed0=$(DEMO_RUNS)/train/best.pt --ckpt seed1=$(DEMO_RUNS)/seed1/best.pt \
 		--ckpt seed2=$(DEMO_RUNS)/seed2/best.pt --ckpt IMU-only=$(DEMO_RUNS)/imu-only/best.pt \
 		--out $(DEMO_RUNS)/seeds --expect-better $(DEMO_BASELINES)
