@@ -1,12 +1,16 @@
 # The demo's training run (make demo): the small network on synthetic KITTI-like labels at 320x128,
-# sized for a few minutes on two CPU cores. Everything not set here is the trainer's default (README, Training).
+# sized for a few minutes on two CPU cores. Everything not set here is the trainer's default (docs/training.md).
 labels: [labels/demo]
 sequences: street_a,street_b
 out: runs/demo/train
 preset: small
 model:
   in_channels: 2          # grey pairs, as labelgen writes by default
-loss:                     # the paper publishes no beta; 0.1 and 1.0 measured the same (README ablation, e8)
+  status:                 # online: one small step a pair (tau ~ 10 s), rotation only (docs/training.md)
+    iterations: 1
+    step_size: 0.5
+    sigma: [1, 1, 1, 0.0001, 0.0001, 0.0001]
+loss:                     # the paper publishes no beta; 0.1 and 1.0 measured the same (docs/training.md)
   beta_imu: 0.1
   beta_vio: 0.1
 batch_size: 8
@@ -20,4 +24,5 @@ data:
   workers: 1
   val_fraction: 0.05
   val_block: 2            # blocks of 8 pairs: the short streets still give 5 % of their windows
-  flip: 0.5               # left and right turns equally often (the held-out street turns left)
+  flip: 0.5               # left and right turns equally often (S, the bias state, is carried per stream)
+  carry_state: true       # streams of windows with the state carried, as evaluation runs online
