@@ -8,7 +8,7 @@ TORCH_SPEC ?= torch==2.13.0
 DATA ?= datasets/synthetic
 REALDATA ?= $(wildcard ../shared/realdata)
 
-.PHONY: all setup test demo demo-labels demo-seeds synth-labels train-synth train train-labels ablation lint bench clean
+.PHONY: all setup test fuzz demo demo-labels demo-seeds synth-labels train-synth train train-labels ablation lint bench clean
 
 all: test
 
@@ -30,6 +30,13 @@ setup: $(VENV)/.installed
 
 test: setup
 	$(PY) -m pytest -q
+
+# The parsers' long fuzz run (tests/test_fuzz.py; the suite runs a few examples a parser): 100000 random and
+# mutated inputs a parser (FUZZ_EXAMPLES), the count each one tried printed at the end. Hours on 2 cores.
+FUZZ_EXAMPLES ?= 100000
+fuzz: setup
+	HYPOTHESIS_PROFILE=long FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) DEEPVIO_REALDATA="$${DEEPVIO_REALDATA:-$(abspath $(REALDATA))}" \
+		$(PY) -m pytest -q -p no:cacheprovider tests/test_fuzz.py --hypothesis-show-statistics
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -73,6 +73,9 @@ def build(cls, data: dict, prefix: str = ""):
         raise ConfigError(f"{prefix or 'config'}: expected a table of settings, found {data!r}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
+    odd = [k for k in data if not isinstance(k, str)]
+    if odd:
+        raise ConfigError(f"{prefix or 'config'}: setting names must be text, found {odd[0]!r}")
     unknown = sorted(set(data) - set(fields))
     if unknown:
         where = f"{prefix}." if prefix else ""
@@ -106,15 +109,22 @@ def read_config_file(path: Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise ConfigError("config file is missing", path)
-    text = path.read_text()
+    if path.suffix not in (".toml", ".yaml", ".yml"):
+        raise ConfigError(f"expected a .yaml, .yml or .toml file, found '{path.suffix}'", path)
     try:
-        if path.suffix == ".toml":
-            return tomllib.loads(text)
-        if path.suffix in (".yaml", ".yml"):
-            return yaml.safe_load(text) or {}
+        text = path.read_text(encoding="utf-8")
+        data = tomllib.loads(text) if path.suffix == ".toml" else yaml.safe_load(text)
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"not a text file: byte {exc.start} is not UTF-8 ({exc.reason})", path) from None
     except (tomllib.TOMLDecodeError, yaml.YAMLError) as exc:
-        raise ConfigError(f"cannot parse config: {exc}", path) from None
-    raise ConfigError(f"expected a .yaml, .yml or .toml file, found '{path.suffix}'", path)
+        raise ConfigError(f"cannot parse config: {' '.join(str(exc).split())}", path) from None
+    except RecursionError:
+        raise ConfigError("cannot parse config: nested too deeply", path) from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"expected a table of settings at the top level, found a {type(data).__name__}", path)
+    return data
 
 
 def validate(cfg, error: type[Exception] = ConfigError) -> None:

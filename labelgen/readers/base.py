@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 import cv2
 import numpy as np
 
-from labelgen.errors import ImageError, ImuError
+from labelgen.errors import DatasetError, ImageError, ImuError, LabelgenError
 
 if TYPE_CHECKING:
     from labelgen.readers.synthetic import SyntheticTruth
@@ -129,9 +129,18 @@ def load_stereo_pair(left: Path, right: Path, colour: bool) -> tuple[np.ndarray,
     return a, b
 
 
+def read_text(path: Path, error: type[LabelgenError] = DatasetError) -> str:
+    """The text of a dataset file; error naming the file when its bytes are not UTF-8 (a binary or
+    corrupt file where text belongs)."""
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise error(f"not a text file: byte {exc.start} is not UTF-8 ({exc.reason})", path) from None
+
+
 def data_line_numbers(path: Path, comment: str = "#") -> list[int]:
     """1-based line numbers of a text file's data rows (not blank, not starting with comment), in order."""
-    lines = Path(path).read_text().splitlines()
+    lines = read_text(path).splitlines()
     return [n for n, line in enumerate(lines, start=1) if line.strip() and not line.lstrip().startswith(comment)]
 
 

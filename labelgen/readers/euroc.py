@@ -30,6 +30,7 @@ from labelgen.readers.base import (
     check_index,
     interval_samples,
     load_stereo_pair,
+    read_text,
 )
 from labelgen.readers.euroc_calib import read_camera_yaml, read_imu_yaml, rectify_maps, rectify_stereo
 
@@ -45,7 +46,7 @@ def _data_rows(path: Path, sep: str | None, columns: str, error: type) -> tuple[
     if not path.is_file():
         raise error("file is missing", path)
     rows, numbers = [], []
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
+    for n, line in enumerate(read_text(path, error).splitlines(), start=1):
         line = line.strip()
         if line and not line.startswith("#"):
             rows.append(line.split(sep))

@@ -12,6 +12,9 @@ import yaml
 
 from labelgen.core.geometry import inv_T, is_rigid
 from labelgen.errors import CalibrationError
+from labelgen.readers.base import read_text
+
+MAX_SIDE = 16384  # px: the largest image side a sensor.yaml may give (the rectification maps grow with it)
 
 
 @dataclass(frozen=True)
@@ -39,12 +42,14 @@ def read_sensor_yaml(path: Path) -> dict:
     """Parse an ASL sensor.yaml, dropping the '%YAML:1.0' directive that pyyaml rejects."""
     if not path.is_file():
         raise CalibrationError("sensor.yaml is missing", path)
-    lines = path.read_text().splitlines()
+    lines = read_text(path, CalibrationError).splitlines()
     text = "\n".join(line for line in lines if not line.startswith("%YAML"))
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise CalibrationError(f"malformed YAML: {exc}", path) from None
+        raise CalibrationError(f"malformed YAML: {' '.join(str(exc).split())}", path) from None
+    except RecursionError:
+        raise CalibrationError("malformed YAML: nested too deeply", path) from None
     if not isinstance(data, dict):
         raise CalibrationError(f"expected a YAML mapping, found {type(data).__name__}", path)
     return data
@@ -80,7 +85,12 @@ def read_camera_yaml(path: Path) -> CameraCalib:
         if data.get(key, expected) != expected:
             raise CalibrationError(f"key '{key}': expected '{expected}', found {data[key]!r}", path)
     fu, fv, cu, cv = _field(data, "intrinsics", 4, path)
-    w, h = _field(data, "resolution", 2, path).astype(int)
+    size = _field(data, "resolution", 2, path)
+    if not np.all((size >= 1) & (size <= MAX_SIDE) & (size == np.round(size))):
+        raise CalibrationError(
+            f"key 'resolution': expected [width, height] in whole pixels 1..{MAX_SIDE}, found {size.tolist()}", path
+        )
+    w, h = size.astype(int)
     K = np.array([[fu, 0.0, cu], [0.0, fv, cv], [0.0, 0.0, 1.0]])
     D = _field(data, "distortion_coefficients", 4, path)
     return CameraCalib(_body_from_sensor(data, path), K, D, (int(w), int(h)))

@@ -14,7 +14,14 @@ import numpy as np
 
 from labelgen.core.geometry import inv_T, make_T
 from labelgen.errors import CalibrationError, DatasetError, NoImuError
-from labelgen.readers.base import StereoFrame, check_index, data_line_numbers, load_image, load_stereo_pair
+from labelgen.readers.base import (
+    StereoFrame,
+    check_index,
+    data_line_numbers,
+    load_image,
+    load_stereo_pair,
+    read_text,
+)
 from labelgen.readers.kitti_calib import raw_T_cam_imu
 from labelgen.readers.kitti_mat import VsvioImu
 from labelgen.readers.kitti_raw import KittiRawImu, load_mapping
@@ -22,6 +29,7 @@ from labelgen.readers.kitti_raw import KittiRawImu, load_mapping
 log = logging.getLogger(__name__)
 
 CAMERAS = {False: (0, 1), True: (2, 3)}  # colour -> (left, right) camera indices
+MAX_SECONDS = 9.2e9  # |times.txt| beyond this overflows int64 nanoseconds
 
 
 def read_odometry_calib(path: Path) -> dict[str, np.ndarray]:
@@ -29,7 +37,7 @@ def read_odometry_calib(path: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise CalibrationError("calibration file is missing (expected P0..P3 and Tr)", path)
     values: dict[str, np.ndarray] = {}
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
+    for n, line in enumerate(read_text(path, CalibrationError).splitlines(), start=1):
         if not line.strip():
             continue
         key, _, rest = line.partition(":")
@@ -60,13 +68,18 @@ def read_times(path: Path) -> np.ndarray:
     """times.txt (seconds, one per frame) -> (N,) int64 nanoseconds."""
     if not path.is_file():
         raise DatasetError("times.txt is missing (expected one time in seconds per frame)", path)
-    lines = path.read_text().split()
+    lines = read_text(path).split()
     if not lines:
         raise DatasetError("times.txt is empty: the sequence has no frames", path)
     try:
         seconds = np.array(lines, dtype=np.float64)
     except ValueError as exc:
         raise DatasetError(f"expected one number per line: {exc}", path) from None
+    if not np.isfinite(seconds).all() or np.abs(seconds).max() > MAX_SECONDS:
+        line = int(np.argmax(~np.isfinite(seconds) | (np.abs(seconds) > MAX_SECONDS))) + 1
+        raise DatasetError(
+            f"time {line} is {seconds[line - 1]}: expected finite seconds within +-{MAX_SECONDS:g}", path
+        )
     if np.any(np.diff(seconds) <= 0):
         raise DatasetError("frame times must increase strictly", path)
     return np.round(seconds * 1e9).astype(np.int64)

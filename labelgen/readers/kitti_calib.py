@@ -14,6 +14,7 @@ import numpy as np
 
 from labelgen.core.geometry import is_rigid, make_T
 from labelgen.errors import CalibrationError
+from labelgen.readers.base import read_text
 
 log = logging.getLogger(__name__)
 
@@ -26,7 +27,7 @@ def read_calib_file(path: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise CalibrationError("calibration file is missing", path)
     out: dict[str, np.ndarray] = {}
-    for line in path.read_text().splitlines():
+    for line in read_text(path, CalibrationError).splitlines():
         key, sep, value = line.partition(":")
         try:
             if sep:

@@ -25,6 +25,9 @@ class VsvioImu:
         data = _load_mat(path).get("imu_data_interp")
         if data is None:
             raise ImuError("expected key 'imu_data_interp'", path)
+        if not isinstance(data, np.ndarray) or data.dtype.kind not in "fiu":
+            found = type(data).__name__ if not isinstance(data, np.ndarray) else f"an array of {data.dtype}"
+            raise ImuError(f"'imu_data_interp' must be a numeric matrix, found {found}", path)
         self.frame_times_ns = np.asarray(frame_times_ns, dtype=np.int64)
         rows = self.RATE * (len(self.frame_times_ns) - 1) + 1
         if data.shape != (rows, 6):
@@ -68,4 +71,10 @@ def _load_mat(path: Path) -> dict:
     try:
         return loadmat(path)
     except (MatReadError, ValueError, OSError, NotImplementedError) as exc:
-        raise ImuError(f"cannot read .mat file: {exc}", path) from None
+        raise ImuError(f"cannot read .mat file: {_first_line(exc)}", path) from None
+    except Exception as exc:  # scipy raises many more types (TypeError, IndexError, zlib.error) on a corrupt file
+        raise ImuError(f"cannot read .mat file, corrupt ({type(exc).__name__}: {_first_line(exc)})", path) from None
+
+
+def _first_line(exc: BaseException) -> str:
+    return next((line.strip() for line in str(exc).splitlines() if line.strip()), type(exc).__name__)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from labelgen.errors import DatasetError, ImuError, NoImuError
-from labelgen.readers.base import ImuSamples, check_imu_arrays, check_index, interval_samples
+from labelgen.readers.base import ImuSamples, check_imu_arrays, check_index, interval_samples, read_text
 from labelgen.readers.kitti_calib import raw_T_cam_imu, read_calib_file
 
 # raw_T_cam_imu and read_calib_file live in kitti_calib and are re-exported here.
@@ -77,7 +77,7 @@ def load_mapping(raw_root: Path) -> dict[str, tuple[str, int, int] | None]:
     mapping = dict(ODOMETRY_TO_RAW)
     path = Path(raw_root) / MAPPING_FILE
     if path.is_file():
-        for n, line in enumerate(path.read_text().splitlines(), start=1):
+        for n, line in enumerate(read_text(path).splitlines(), start=1):
             fields = line.split("#", 1)[0].split()
             if fields:
                 mapping[fields[0]] = _mapping_entry(fields, path, n)
@@ -102,7 +102,7 @@ def parse_kitti_timestamps(path: Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DatasetError("timestamp file is missing", path)
-    lines = [s.strip() for s in path.read_text().rstrip().splitlines()]
+    lines = [s.strip() for s in read_text(path).rstrip().splitlines()]
     for n, line in enumerate(lines, start=1):
         if not _STAMP.match(line):
             raise DatasetError(f"line {n}: expected 'YYYY-MM-DD hh:mm:ss.f', found {line!r}", path)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from pathlib import Path
 
 from labelgen.errors import ShardFormatError
@@ -25,15 +26,76 @@ def read_manifest(folder: Path) -> dict | None:
         return None
     try:
         manifest = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError, an integer of too many digits
         raise ShardFormatError(f"not valid JSON ({exc}); remove it to remake every shard", path) from None
+    except RecursionError:
+        raise ShardFormatError("not valid JSON (nested too deeply); remove it to remake every shard", path) from None
     shards = manifest.get("shards") if isinstance(manifest, dict) else None
     if not isinstance(shards, dict) or not all(isinstance(e, dict) for e in shards.values()):
         found = type(shards if isinstance(manifest, dict) else manifest).__name__
         raise ShardFormatError(
             f'expected {{"shards": {{name: {{...}}}}}}, found {found}; remove it to remake every shard', path
         )
+    for name, entry in shards.items():
+        problem = entry_problem(entry)
+        if problem:
+            raise ShardFormatError(f"entry {name!r}: {problem}; remove it to remake every shard", path)
     return manifest
+
+
+# The fields of an entry that readers use, with their JSON types; labelgen.run.records.ShardStats' fields.
+_INT_KEYS, _TEXT_KEYS = ("bytes", "records", "first", "last"), ("sha256", "config_hash", "code_version", "sequence")
+STATS_FIELDS = ("pairs", "rejected", "fitness_sum", "coverage_sum", "se3", "gt_se3", "epe_sum", "epe_pairs", "truth")
+
+
+def entry_problem(entry: dict) -> str | None:
+    """What is wrong with the types of a manifest entry's fields (None: nothing); fields it lacks are left to
+    its readers, which treat the shard as not finished."""
+    for key in _INT_KEYS:
+        if key in entry and not _count(entry[key]):
+            return f"{key} must be a non-negative integer, found {entry[key]!r}"
+    for key in _TEXT_KEYS:
+        if key in entry and not isinstance(entry[key], str):
+            return f"{key} must be a string, found {entry[key]!r}"
+    stats = entry.get("stats")
+    if stats is None and "stats" not in entry:
+        return None
+    if (
+        not isinstance(stats, dict)
+        or set(stats) - set(STATS_FIELDS)
+        or not {"pairs", "rejected", "coverage_sum"} <= set(stats)
+    ):
+        return f"stats must be an object of {', '.join(STATS_FIELDS)} with pairs, rejected and coverage_sum"
+    rejected = stats["rejected"]
+    if not _count(stats["pairs"]) or not isinstance(rejected, dict) or not all(map(_count, rejected.values())):
+        return (
+            f"stats.pairs must be a count and stats.rejected counts by reason, found {stats['pairs']!r}, {rejected!r}"
+        )
+    if sum(rejected.values()) > stats["pairs"]:
+        return f"stats reject {sum(rejected.values())} of {stats['pairs']} pairs"
+    for key in ("fitness_sum", "coverage_sum", "epe_sum"):
+        if key in stats and not (_number(stats[key]) and stats[key] >= 0):
+            return f"stats.{key} must be a finite number >= 0, found {stats[key]!r}"
+    if "epe_pairs" in stats and not _count(stats["epe_pairs"]):
+        return f"stats.epe_pairs must be a count, found {stats['epe_pairs']!r}"
+    for key in ("se3", "gt_se3"):
+        steps = stats.get(key, [])
+        if not isinstance(steps, list) or not all(
+            (key == "gt_se3" and s is None) or (isinstance(s, list) and len(s) == 6 and all(map(_number, s)))
+            for s in steps
+        ):
+            return f"stats.{key} must be a list of 6 finite numbers per pair"
+    if "truth" in stats and not isinstance(stats["truth"], dict):
+        return f"stats.truth must be an object, found {stats['truth']!r}"
+    return None
+
+
+def _count(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _number(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
 
 class ManifestText:

@@ -151,7 +151,7 @@ class ShardInfo:
             try:
                 names = {f.name for f in fields(cls)}
                 return cls.from_values({k: json.loads(v) for k, v in data.items() if k in names}, path)
-            except ValueError as exc:
+            except (ValueError, RecursionError) as exc:
                 raise ShardFormatError(f"shard metadata is not valid JSON: {exc}", path) from exc
         values: dict = {"schema_version": version}
         for k, v in data.items():
@@ -162,7 +162,7 @@ class ShardInfo:
             elif k in _JSON_FIELDS:
                 try:
                     values[k] = json.loads(v)
-                except ValueError as exc:
+                except (ValueError, RecursionError) as exc:
                     raise ShardFormatError(f"shard metadata {k} is not valid JSON: {exc}", path) from exc
         return cls.from_values(values, path)
 
@@ -171,7 +171,7 @@ class ShardInfo:
         """Parse :meth:`to_json` output."""
         try:
             values = json.loads(text)
-        except ValueError as exc:
+        except (ValueError, RecursionError) as exc:
             raise ShardFormatError(f"shard metadata is not valid JSON: {exc}", path) from exc
         if not isinstance(values, dict):
             raise ShardFormatError(f"shard metadata must be a JSON object, found {type(values).__name__}", path)
@@ -218,7 +218,7 @@ class ShardInfo:
             )
         try:
             self.to_json()
-        except ValueError as exc:
+        except (ValueError, RecursionError) as exc:
             out.append(str(exc))
         return out
 
