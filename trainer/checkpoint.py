@@ -4,7 +4,7 @@ A checkpoint is one ``torch.save`` dict: format version, model arguments
 (``ModelConfig.to_dict``), the full training config, model / optimizer /
 scheduler / gradient-scaler states, step, best validation loss and the torch RNG
 states (CPU and CUDA), so that resuming continues the
-run exactly. It is written to ``<path>.tmp`` and renamed, so a crash never
+run exactly. It is written to ``<path>.tmp``, synced and renamed, so a crash never
 leaves half a checkpoint.
 """
 
@@ -44,12 +44,28 @@ def set_rng_states(states: dict) -> None:
 
 
 def save(path: Path, **state) -> None:
-    """Atomically write {format, **state} (tensors moved to CPU by torch.save's own handling)."""
+    """Atomically write {format, **state} (tensors moved to CPU by torch.save's own handling): into
+    ``<path>.tmp`` (a half-written one left by a killed run is overwritten, and never read), fsync, rename
+    onto path, fsync the folder, so that after a crash or power loss path is the old checkpoint or the new
+    one, whole. A failure removes the temporary file and leaves path as it was."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    torch.save({"format": FORMAT, **state}, tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            torch.save({"format": FORMAT, **state}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    if os.name == "posix":  # make the rename itself durable
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 def load(path: Path, map_location="cpu") -> dict:
@@ -95,6 +111,13 @@ def _safe_load(path: Path, map_location, what: str):
         raise CheckpointError(f"{path}: cannot read the {what} ({type(exc).__name__}: {_first_line(exc)})") from None
 
 
+def whole_message(exc: BaseException, limit: int = 400) -> str:
+    """The whole message of exc on one line (torch's load_state_dict puts the tensors it names on the lines
+    after its first), cut at limit characters."""
+    text = " ".join(str(exc).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _first_line(exc: BaseException) -> str:
     return next((line.strip() for line in str(exc).splitlines() if line.strip()), "")
 
@@ -106,7 +129,7 @@ def load_model(path: Path, map_location="cpu") -> tuple[DeepVIO, dict]:
     try:
         model.load_state_dict(ckpt["model"])
     except RuntimeError as exc:  # missing, unexpected or mis-shaped tensors
-        raise CheckpointError(f"{path}: the weights do not fit the model it describes ({_first_line(exc)})") from None
+        raise CheckpointError(f"{path}: the weights do not fit the model it describes ({whole_message(exc)})") from None
     return model.eval(), ckpt
 
 

@@ -78,6 +78,10 @@ class TrainConfig:
             )
         if not self.lr > 0 or self.lr_min < 0 or self.grad_clip < 0:
             problems.append(f"lr > 0, lr_min >= 0, grad_clip >= 0; found {self.lr}, {self.lr_min}, {self.grad_clip}")
+        if not self.weight_decay >= 0 or self.threads < 0:
+            problems.append(
+                f"weight_decay >= 0 and threads >= 0 (0: torch's default); found {self.weight_decay}, {self.threads}"
+            )
         if not self.labels:
             problems.append("labels: give at least one label folder or shard")
         return problems

@@ -114,12 +114,19 @@ def flip_imu(imu: np.ndarray, T_cam_imu: np.ndarray | None) -> np.ndarray:
 
 
 def check_shards(shards: Sequence[Path], use_imu: bool, in_channels: int) -> None:
-    """Fail early, naming the shard, when the model cannot train on it: VIO without IMU, or
-    images with other channels than the model's input (2: grey pair, 6: RGB pair)."""
+    """Fail early, naming the shard, when the model cannot train on it: VIO without IMU, images with
+    other channels than the model's input (2: grey pair, 6: RGB pair), or labels at another resolution
+    than the first shard's (the flows of one batch are stacked at the label resolution)."""
     if not shards:
         raise DataError("no label shards selected")
+    size = read_info(shards[0]).calibration["training_size"]
     for path in shards:
         info = read_info(path)
+        if info.calibration["training_size"] != size:
+            raise DataError(
+                f"{path}: labels at width, height {info.calibration['training_size']} px, {shards[0]} at {size} px; "
+                "one run trains on labels of one resolution: label every sequence at the same --width/--height"
+            )
         first = next(iter_records(path), None)
         if first is None:
             continue

@@ -223,8 +223,40 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
     """Train as configured (or continue the run in checkpoint `resume`); returns the Result on every rank.
 
     until: stop (with a checkpoint) once this step is reached, e.g. to split a run over time-limited jobs;
-    the learning-rate schedule still follows the configured length.
+    the learning-rate schedule still follows the configured length. A run that fails before its first
+    checkpoint removes what it wrote (config.json, metrics.csv, tb/; its folder if it made it), so that
+    no run folder is left that looks like a run and holds none.
     """
+    out = Path(config.out)
+    before = set(os.listdir(out)) if out.is_dir() else None
+    try:
+        return _train(config, resume, until)
+    except BaseException:
+        _remove_failed_start(out, before)
+        raise
+
+
+def _remove_failed_start(out: Path, before: set[str] | None) -> None:
+    """Remove what a run wrote into out when it holds no checkpoint (before: out's entries at the start,
+    None when there was no out)."""
+    if (
+        os.environ.get("RANK", "0") != "0"
+        or not out.is_dir()
+        or any((out / n).is_file() for n in ("last.pt", "best.pt"))
+    ):
+        return  # under torchrun rank 0 alone writes the run folder
+    if before is None:
+        shutil.rmtree(out, ignore_errors=True)
+        return
+    for name in set(os.listdir(out)) - before:
+        path = out / name
+        if path.is_dir():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
+
+
+def _train(config: TrainConfig, resume: Path | None, until: int | None) -> Result:
     ctx = setup(config)
     out = Path(config.out)
     shards = find_shards(config.labels, parse_selection(config.sequences) if config.sequences else None)
@@ -251,36 +283,38 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
     val_every = config.val_every or steps_per_epoch
     ckpt_every = config.checkpoint_every or steps_per_epoch
     run_log = RunLog(out, config.to_dict(), enabled=ctx.main)
-    last_terms: dict[str, float] = {}
-    last_val: dict[str, float] = {}
-    model.train()
-    started, batches, first = time.perf_counter(), iter(loader), step
-    stop = total if until is None else min(until, total)
-    while step < stop:
-        batch = to_device(next(batches), ctx.device)
-        terms = optimise(model, batch, config, ctx, optimizer, scaler, streams)
-        scheduler.step()
-        step += 1
-        last_terms = {k: float(v) for k, v in terms.items()}
-        check_finite_loss(last_terms, step, out / "last.pt", with_grad_norm=config.precision != "fp16")
-        if step % config.log_every == 0 or step == total:
-            rate = step_rate(started, step, resume is not None)
-            eta = (stop - step) * (time.perf_counter() - started) / (step - first)  # s, at this process's pace
-            values = {**last_terms, "lr": scheduler.get_last_lr()[0], "steps_per_s": rate}
-            run_log.write(step, "train", values, total=total, eta_s=eta)
-        if step % val_every == 0 or step == total:
-            val = validate(model, val_set, config, ctx)
-            if val:
-                run_log.write(step, "val", val, total=total)
-                last_val = val
-            if val and val["total"] < best:  # the same on every rank: validation is pooled
-                best = val["total"]
-                save(out / "best.pt", config, core, optimizer, scheduler, scaler, step, best, ctx, streams, **extra)
-        if step % ckpt_every == 0 or step in (total, stop):
-            save(out / "last.pt", config, core, optimizer, scheduler, scaler, step, best, ctx, streams, **extra)
-    final = {f"train_{k}": v for k, v in last_terms.items()} | {f"val_{k}": v for k, v in last_val.items()}
-    run_log.finish(step, final | {"best_val_total": best})
-    run_log.close()
+    try:
+        last_terms: dict[str, float] = {}
+        last_val: dict[str, float] = {}
+        model.train()
+        started, batches, first = time.perf_counter(), iter(loader), step
+        stop = total if until is None else min(until, total)
+        while step < stop:
+            batch = to_device(next(batches), ctx.device)
+            terms = optimise(model, batch, config, ctx, optimizer, scaler, streams)
+            scheduler.step()
+            step += 1
+            last_terms = {k: float(v) for k, v in terms.items()}
+            check_finite_loss(last_terms, step, out / "last.pt", with_grad_norm=config.precision != "fp16")
+            if step % config.log_every == 0 or step == total:
+                rate = step_rate(started, step, resume is not None)
+                eta = (stop - step) * (time.perf_counter() - started) / (step - first)  # s, at this process's pace
+                values = {**last_terms, "lr": scheduler.get_last_lr()[0], "steps_per_s": rate}
+                run_log.write(step, "train", values, total=total, eta_s=eta)
+            if step % val_every == 0 or step == total:
+                val = validate(model, val_set, config, ctx)
+                if val:
+                    run_log.write(step, "val", val, total=total)
+                    last_val = val
+                if val and val["total"] < best:  # the same on every rank: validation is pooled
+                    best = val["total"]
+                    save(out / "best.pt", config, core, optimizer, scheduler, scaler, step, best, ctx, streams, **extra)
+            if step % ckpt_every == 0 or step in (total, stop):
+                save(out / "last.pt", config, core, optimizer, scheduler, scaler, step, best, ctx, streams, **extra)
+        final = {f"train_{k}": v for k, v in last_terms.items()} | {f"val_{k}": v for k, v in last_val.items()}
+        run_log.finish(step, final | {"best_val_total": best})
+    finally:
+        run_log.close()
     if not math.isfinite(best) and ctx.main and step == total:
         log.warning(
             "no validation windows (data.val_fraction %s): best.pt is the last checkpoint", config.data.val_fraction
@@ -376,11 +410,16 @@ def restore(
         raise CheckpointError(f"{path}: the checkpoint's model config differs from this run's")
     if ckpt["world"] != ctx.world:
         raise CheckpointError(f"{path}: written by {ckpt['world']} processes, resuming with {ctx.world}")
-    model.load_state_dict(ckpt["model"])
-    optimizer.load_state_dict(ckpt["optimizer"])
-    scheduler.load_state_dict(ckpt["scheduler"])
-    scaler.load_state_dict(ckpt["scaler"])
-    checkpoint.set_rng_states(ckpt["rng"][ctx.rank])
+    try:
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        scaler.load_state_dict(ckpt["scaler"])
+        checkpoint.set_rng_states(ckpt["rng"][ctx.rank])
+    except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as exc:
+        raise CheckpointError(
+            f"{path}: cannot resume, the saved state does not fit this run ({checkpoint.whole_message(exc)})"
+        ) from None
     if streams is not None and ckpt.get("streams"):
         streams.states = StreamState.from_dict(ckpt["streams"][ctx.rank]).states
     return int(ckpt["step"]), float(ckpt["best_val"])

@@ -183,3 +183,87 @@ def test_a_device_this_machine_lacks_is_one_line(trainer_labels, tmp_path):
     assert "device cuda asked for, but this torch build sees no CUDA device" in one_line_error(run)
     fp16 = CliRunner().invoke(main, ["train", "--config", str(config), "--device", "cpu", "--precision", "fp16"])
     assert "precision fp16 needs CUDA" in one_line_error(fp16)
+
+
+def _halved(labels: Path, out: Path) -> Path:
+    """The label folder's shards at half the resolution (another labelgen --width/--height), no manifest."""
+    out.mkdir()
+    for shard in find_shards([labels]):
+        info = read_info(shard)
+        w, h = (s // 2 for s in info.calibration["training_size"])
+        records = [
+            dataclasses.replace(
+                r, flow=np.ascontiguousarray(r.flow[::2, ::2]), valid=np.ascontiguousarray(r.valid[::2, ::2]),
+                dynamic=np.ascontiguousarray(r.dynamic[::2, ::2]),
+                image_prev=np.ascontiguousarray(r.image_prev[::2, ::2]),
+                image_cur=np.ascontiguousarray(r.image_cur[::2, ::2]),
+            )
+            for r in iter_records(shard)
+        ]  # fmt: skip
+        calibration = info.calibration | {"training_size": [w, h]}
+        write_shard(out / f"half_{shard.name}", records, dataclasses.replace(info, calibration=calibration))
+    return out
+
+
+def test_label_folders_of_two_resolutions_fail_before_the_first_step(trainer_labels, tmp_path):
+    half = _halved(trainer_labels, tmp_path / "half")
+    config = tmp_path / "run.yaml"
+    config.write_text(json.dumps(small_config(trainer_labels, tmp_path / "run")))
+    run = CliRunner().invoke(
+        main, ["train", "--config", str(config), "--labels", str(trainer_labels), "--labels", str(half)]
+    )
+    line = one_line_error(run)
+    assert "half_" in line and "labels at width, height [160, 64] px" in line and "[320, 128] px" in line, line
+    assert "one run trains on labels of one resolution" in line
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize(
+    ("setting", "message"),
+    [("weight_decay=-1", "weight_decay >= 0 and threads >= 0"), ("threads=-3", "found 0.0, -3")],
+)
+def test_negative_weight_decay_and_threads_are_one_line(trainer_labels, tmp_path, setting, message):
+    config = tmp_path / "run.yaml"
+    config.write_text(json.dumps(small_config(trainer_labels, tmp_path / "run")))
+    run = CliRunner().invoke(main, ["train", "--config", str(config), "--set", setting])
+    assert message in one_line_error(run)
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_config_whose_top_level_is_a_list_is_one_line(tmp_path):
+    config = tmp_path / "run.yaml"
+    config.write_text("- lr: 0.1\n- steps: 4\n")
+    run = CliRunner().invoke(main, ["train", "--config", str(config)])
+    assert f"{config}: expected a table of settings at the top level, found a list" in one_line_error(run)
+
+
+def test_weights_that_do_not_fit_name_the_tensors(trainer_labels, tmp_path):
+    result = train(from_dict(small_config(trainer_labels, tmp_path / "run", steps=1)))
+    ckpt = torch.load(result.last, weights_only=True)
+    name = next(k for k, v in ckpt["model"].items() if v.ndim == 4)
+    ckpt["model"][name] = ckpt["model"][name][:1]
+    broken = tmp_path / "broken.pt"
+    torch.save(ckpt, broken)
+    with pytest.raises(CheckpointError, match=f"size mismatch for {name}: copying a param with shape") as info:
+        checkpoint.load_model(broken)
+    assert "\n" not in str(info.value)
+    resume = CliRunner().invoke(main, ["train", "--resume", str(broken)])
+    assert "cannot resume, the saved state does not fit this run (Error(s) in loading state_dict" in one_line_error(
+        resume
+    )
+
+
+def test_a_run_that_fails_before_its_first_checkpoint_leaves_no_run_folder(trainer_labels, tmp_path, monkeypatch):
+    def poisoned(*args, **kwargs):
+        raise DivergedError("step 1: the loss is not finite")
+
+    monkeypatch.setattr(train_module, "optimise", poisoned)
+    with pytest.raises(DivergedError):
+        train(from_dict(small_config(trainer_labels, tmp_path / "new")))
+    assert not (tmp_path / "new").exists()
+    mine = tmp_path / "mine"  # a folder that was there: only what the run wrote goes
+    mine.mkdir()
+    (mine / "notes.txt").write_text("kept")
+    with pytest.raises(DivergedError):
+        train(from_dict(small_config(trainer_labels, mine)))
+    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
