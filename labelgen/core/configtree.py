@@ -116,7 +116,7 @@ def read_config_file(path: Path) -> dict:
         data = tomllib.loads(text) if path.suffix == ".toml" else yaml.safe_load(text)
     except UnicodeDecodeError as exc:
         raise ConfigError(f"not a text file: byte {exc.start} is not UTF-8 ({exc.reason})", path) from None
-    except (tomllib.TOMLDecodeError, yaml.YAMLError) as exc:
+    except (tomllib.TOMLDecodeError, yaml.YAMLError, ValueError) as exc:  # ValueError: e.g. a bad YAML date
         raise ConfigError(f"cannot parse config: {' '.join(str(exc).split())}", path) from None
     except RecursionError:
         raise ConfigError("cannot parse config: nested too deeply", path) from None

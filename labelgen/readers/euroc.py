@@ -64,7 +64,7 @@ def _numeric_csv(path: Path, columns: str, error: type) -> tuple[np.ndarray, np.
     try:
         t = np.array([int(r[0]) for r in rows], dtype=np.int64)
         return t, np.array([r[1:] for r in rows], dtype=np.float64), lines
-    except ValueError as exc:
+    except (ValueError, OverflowError) as exc:
         raise error(f"expected integer ns then numbers in rows '{columns}': {exc}", path) from None
 
 
@@ -139,7 +139,7 @@ def read_frame_csv(path: Path) -> tuple[np.ndarray, list[str]]:
     rows, _ = _data_rows(path, ",", "timestamp_ns filename", ImageError)
     try:
         t = np.array([int(r[0]) for r in rows], dtype=np.int64)
-    except ValueError as exc:
+    except (ValueError, OverflowError) as exc:
         raise ImageError(f"expected integer ns timestamps: {exc}", path) from None
     if np.any(np.diff(t) <= 0):
         raise ImageError("frame timestamps must increase strictly", path)

@@ -46,7 +46,7 @@ def read_sensor_yaml(path: Path) -> dict:
     text = "\n".join(line for line in lines if not line.startswith("%YAML"))
     try:
         data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
+    except (yaml.YAMLError, ValueError) as exc:  # ValueError: a bad date or number behind a YAML tag
         raise CalibrationError(f"malformed YAML: {' '.join(str(exc).split())}", path) from None
     except RecursionError:
         raise CalibrationError("malformed YAML: nested too deeply", path) from None

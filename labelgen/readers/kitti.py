@@ -47,6 +47,10 @@ def read_odometry_calib(path: Path) -> dict[str, np.ndarray]:
             raise CalibrationError(f"line {n}: expected numbers after '{key}:'", path) from None
         if numbers.size != 12:
             raise CalibrationError(f"line {n}: '{key}' has {numbers.size} numbers, expected 12", path)
+        if not np.isfinite(numbers).all():
+            raise CalibrationError(f"line {n}: '{key}' holds NaN or infinite numbers", path)
+        if key.strip() in ("P0", "P1", "P2", "P3") and np.linalg.matrix_rank(numbers.reshape(3, 4)[:, :3]) < 3:
+            raise CalibrationError(f"line {n}: '{key}' is not a projection K [I | t]: its left 3x3 is singular", path)
         values[key.strip()] = numbers.reshape(3, 4)
     missing = [k for k in ("P0", "P1", "P2", "P3") if k not in values]
     if missing:

@@ -43,6 +43,8 @@ def _value(calib: dict, key: str, size: int, path: Path) -> np.ndarray:
     if calib[key].size != size:
         found = calib[key].size
         raise CalibrationError(f"key '{key}': expected {size} numbers, found {found}", path)
+    if not np.isfinite(calib[key]).all():
+        raise CalibrationError(f"key '{key}': expected finite numbers, found {calib[key].tolist()}", path)
     return calib[key]
 
 
@@ -77,11 +79,19 @@ def raw_T_cam_imu(raw_root: Path, date: str, camera: int = 0) -> np.ndarray:
     calib = read_calib_file(path)
     T_rect0_cam0 = make_T(_rotation(calib, "R_rect_00", path), np.zeros(3))
     P = _value(calib, f"P_rect_0{camera}", 12, path).reshape(3, 4)
-    T_cami_rect0 = make_T(np.eye(3), np.linalg.solve(P[:, :3], P[:, 3]))
+    T_cami_rect0 = make_T(np.eye(3), _solve(P, f"P_rect_0{camera}", path))
     T = T_cami_rect0 @ T_rect0_cam0 @ T_cam0_velo @ T_velo_imu
     if not is_rigid(T):
         raise CalibrationError(f"IMU -> camera {camera} chain is not a rigid transform", folder)
     return T
+
+
+def _solve(P: np.ndarray, key: str, path: Path) -> np.ndarray:
+    """t = K^-1 P[:, 3] of a (3, 4) projection P = K [I | t]; CalibrationError when K is singular."""
+    try:
+        return np.linalg.solve(P[:, :3], P[:, 3])
+    except np.linalg.LinAlgError:
+        raise CalibrationError(f"key '{key}': its left 3x3 (K) is singular, expected K [I | t]", path) from None
 
 
 def rectified_projection(path: Path, camera: int) -> np.ndarray:
