@@ -30,6 +30,7 @@ from labelgen.readers.base import (
     check_index,
     interval_samples,
     load_stereo_pair,
+    read_text,
 )
 from labelgen.readers.euroc_calib import read_camera_yaml, read_imu_yaml, rectify_maps, rectify_stereo
 
@@ -45,7 +46,7 @@ def _data_rows(path: Path, sep: str | None, columns: str, error: type) -> tuple[
     if not path.is_file():
         raise error("file is missing", path)
     rows, numbers = [], []
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
+    for n, line in enumerate(read_text(path, error).splitlines(), start=1):
         line = line.strip()
         if line and not line.startswith("#"):
             rows.append(line.split(sep))
@@ -63,7 +64,7 @@ def _numeric_csv(path: Path, columns: str, error: type) -> tuple[np.ndarray, np.
     try:
         t = np.array([int(r[0]) for r in rows], dtype=np.int64)
         return t, np.array([r[1:] for r in rows], dtype=np.float64), lines
-    except ValueError as exc:
+    except (ValueError, OverflowError) as exc:
         raise error(f"expected integer ns then numbers in rows '{columns}': {exc}", path) from None
 
 
@@ -138,7 +139,7 @@ def read_frame_csv(path: Path) -> tuple[np.ndarray, list[str]]:
     rows, _ = _data_rows(path, ",", "timestamp_ns filename", ImageError)
     try:
         t = np.array([int(r[0]) for r in rows], dtype=np.int64)
-    except ValueError as exc:
+    except (ValueError, OverflowError) as exc:
         raise ImageError(f"expected integer ns timestamps: {exc}", path) from None
     if np.any(np.diff(t) <= 0):
         raise ImageError("frame timestamps must increase strictly", path)
