@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 import cv2
 import numpy as np
 
-from labelgen.errors import ImageError, ImuError
+from labelgen.errors import CalibrationError, ImageError, ImuError
 
 if TYPE_CHECKING:
     from labelgen.readers.synthetic import SyntheticTruth
@@ -127,6 +127,19 @@ def load_stereo_pair(left: Path, right: Path, colour: bool) -> tuple[np.ndarray,
             right,
         )
     return a, b
+
+
+def check_pinhole(K: np.ndarray, what: str, path: Path) -> None:
+    """K (3, 3) must be a pinhole camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with finite entries and
+    positive focal lengths fx, fy (pixels); CalibrationError naming what (e.g. "P0") and the file."""
+    K = np.asarray(K, dtype=np.float64)
+    shape = K[1, 0] == 0.0 and K[2].tolist() == [0.0, 0.0, 1.0]
+    if not (np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0 and shape):
+        raise CalibrationError(
+            f"{what}: expected a camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 pixels, "
+            f"found fx = {K[0, 0]:g}, fy = {K[1, 1]:g}, rows {K[1].tolist()} and {K[2].tolist()}",
+            path,
+        )
 
 
 def data_line_numbers(path: Path, comment: str = "#") -> list[int]:

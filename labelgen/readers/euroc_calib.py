@@ -12,6 +12,7 @@ import yaml
 
 from labelgen.core.geometry import inv_T, is_rigid
 from labelgen.errors import CalibrationError
+from labelgen.readers.base import check_pinhole
 
 
 @dataclass(frozen=True)
@@ -82,6 +83,9 @@ def read_camera_yaml(path: Path) -> CameraCalib:
     fu, fv, cu, cv = _field(data, "intrinsics", 4, path)
     w, h = _field(data, "resolution", 2, path).astype(int)
     K = np.array([[fu, 0.0, cu], [0.0, fv, cv], [0.0, 0.0, 1.0]])
+    check_pinhole(K, "intrinsics [fu, fv, cu, cv]", path)
+    if w < 1 or h < 1:
+        raise CalibrationError(f"key 'resolution': expected a positive width and height, found {w}x{h}", path)
     D = _field(data, "distortion_coefficients", 4, path)
     return CameraCalib(_body_from_sensor(data, path), K, D, (int(w), int(h)))
 

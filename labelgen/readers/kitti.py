@@ -13,8 +13,15 @@ from pathlib import Path
 import numpy as np
 
 from labelgen.core.geometry import inv_T, make_T
-from labelgen.errors import CalibrationError, DatasetError, NoImuError
-from labelgen.readers.base import StereoFrame, check_index, data_line_numbers, load_image, load_stereo_pair
+from labelgen.errors import CalibrationError, DatasetError, ImageError, NoImuError
+from labelgen.readers.base import (
+    StereoFrame,
+    check_index,
+    check_pinhole,
+    data_line_numbers,
+    load_image,
+    load_stereo_pair,
+)
 from labelgen.readers.kitti_calib import raw_T_cam_imu
 from labelgen.readers.kitti_mat import VsvioImu
 from labelgen.readers.kitti_raw import KittiRawImu, load_mapping
@@ -22,6 +29,7 @@ from labelgen.readers.kitti_raw import KittiRawImu, load_mapping
 log = logging.getLogger(__name__)
 
 CAMERAS = {False: (0, 1), True: (2, 3)}  # colour -> (left, right) camera indices
+MAX_TIME_S = 9.2e9  # |t| below this many seconds fits int64 nanoseconds
 
 
 def read_odometry_calib(path: Path) -> dict[str, np.ndarray]:
@@ -60,15 +68,20 @@ def read_times(path: Path) -> np.ndarray:
     """times.txt (seconds, one per frame) -> (N,) int64 nanoseconds."""
     if not path.is_file():
         raise DatasetError("times.txt is missing (expected one time in seconds per frame)", path)
-    lines = path.read_text().split()
-    if not lines:
+    rows = [(n, line.strip()) for n, line in enumerate(path.read_text().splitlines(), start=1) if line.strip()]
+    if not rows:
         raise DatasetError("times.txt is empty: the sequence has no frames", path)
-    try:
-        seconds = np.array(lines, dtype=np.float64)
-    except ValueError as exc:
-        raise DatasetError(f"expected one number per line: {exc}", path) from None
+    seconds = np.empty(len(rows))
+    for i, (n, text) in enumerate(rows):
+        try:
+            seconds[i] = float(text)
+        except ValueError:
+            raise DatasetError(f"line {n}: expected one time in seconds, found '{text[:40]}'", path) from None
+        if not (np.isfinite(seconds[i]) and abs(seconds[i]) < MAX_TIME_S):
+            raise DatasetError(f"line {n}: expected a finite time in seconds, found '{text[:40]}'", path)
     if np.any(np.diff(seconds) <= 0):
-        raise DatasetError("frame times must increase strictly", path)
+        n = rows[int(np.argmax(np.diff(seconds) <= 0)) + 1][0]
+        raise DatasetError(f"frame times must increase strictly; line {n} does not", path)
     return np.round(seconds * 1e9).astype(np.int64)
 
 
@@ -115,6 +128,8 @@ class KittiReader:
             raise DatasetError("sequence folder is missing", self.folder)
         calib = read_odometry_calib(self.folder / "calib.txt")
         left, right = CAMERAS[colour]
+        for camera in (left, right):
+            check_pinhole(calib[f"P{camera}"][:, :3], f"P{camera}", self.folder / "calib.txt")
         self.image_dirs = (self.folder / f"image_{left}", self.folder / f"image_{right}")
         self.K = calib[f"P{left}"][:, :3].copy()
         self.T_camL_cam0 = camera_offset(calib[f"P{left}"])
@@ -214,6 +229,13 @@ def stereo_frame(reader, i: int, name: str, imu, T_world_cam) -> StereoFrame:
     """Frame i of a KITTI-layout reader (image_dirs, colour, K, baseline, T_cam_imu, times_ns): the pair
     of PNGs called name, with the given IMU interval and ground-truth pose."""
     left, right = load_stereo_pair(reader.image_dirs[0] / name, reader.image_dirs[1] / name, reader.colour)
+    if (left.shape[1], left.shape[0]) != tuple(reader.image_size):
+        w, h = reader.image_size
+        raise ImageError(
+            f"frame {i} is {left.shape[1]}x{left.shape[0]} pixels, the sequence's frames {w}x{h} (as frame 0): "
+            "expected one image size throughout",
+            reader.image_dirs[0] / name,
+        )
     return StereoFrame(
         dataset=reader.dataset,
         sequence=reader.sequence,
