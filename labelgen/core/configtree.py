@@ -102,19 +102,27 @@ def set_dotted(data: dict, dotted: str, value) -> None:
 
 
 def read_config_file(path: Path) -> dict:
-    """A YAML (.yaml/.yml) or TOML (.toml) file -> dict."""
+    """A YAML (.yaml/.yml) or TOML (.toml) file -> dict; ConfigError naming the file when its top level
+    is no table of settings (a YAML list or a bare value)."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError("config file is missing", path)
-    text = path.read_text()
+    if path.suffix not in (".toml", ".yaml", ".yml"):
+        raise ConfigError(f"expected a .yaml, .yml or .toml file, found '{path.suffix}'", path)
     try:
-        if path.suffix == ".toml":
-            return tomllib.loads(text)
-        if path.suffix in (".yaml", ".yml"):
-            return yaml.safe_load(text) or {}
+        text = path.read_text()
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"expected a text file, found bytes that are no UTF-8 ({exc.reason})", path) from None
+    try:
+        data = tomllib.loads(text) if path.suffix == ".toml" else yaml.safe_load(text)
     except (tomllib.TOMLDecodeError, yaml.YAMLError) as exc:
         raise ConfigError(f"cannot parse config: {exc}", path) from None
-    raise ConfigError(f"expected a .yaml, .yml or .toml file, found '{path.suffix}'", path)
+    if data is None:  # an empty YAML file
+        return {}
+    if not isinstance(data, dict):
+        found = f"a {type(data).__name__}" if isinstance(data, list) else repr(data)
+        raise ConfigError(f"expected a table of settings (key: value lines) at the top, found {found}", path)
+    return data
 
 
 def validate(cfg, error: type[Exception] = ConfigError) -> None:
