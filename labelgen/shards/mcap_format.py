@@ -72,8 +72,11 @@ CALIBRATION = "/camera/calibration"
 WORLD_FRAME, CAMERA_FRAME, OPTICAL_FRAME, GT_FRAME = "world", "camera", "camera_optical", "camera_gt"
 # T_body_optical: optical axes (x right, y down, z forward) -> body axes (x forward, y left, z up)
 BODY_T_OPTICAL = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
-# What the mcap, zstandard and protobuf libraries raise on a truncated or corrupt file.
-LIBRARY_ERRORS = (McapError, ValueError, KeyError, IndexError, EOFError, struct.error, zstandard.ZstdError)
+# What the mcap, zstandard and protobuf libraries raise on a truncated or corrupt file; OSError and
+# OverflowError where a corrupt footer or index sends a seek to an offset the system refuses.
+LIBRARY_ERRORS = (
+    McapError, ValueError, KeyError, IndexError, EOFError, struct.error, zstandard.ZstdError, OSError, OverflowError,
+)  # fmt: skip
 
 
 def _schema(schema_id: int, message_class) -> Schema:
