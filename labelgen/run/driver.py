@@ -21,7 +21,7 @@ from labelgen.run.jobs import PieceJob, ShardJob, plan_shards
 from labelgen.run.local_pool import InlinePool, ProcessPool
 from labelgen.run.output import OutputFolder
 from labelgen.run.pieces import assemble, plan_pieces
-from labelgen.run.ray_pool import RayPool
+from labelgen.run.ray_pool import RayPool, check_address
 from labelgen.run.records import ShardStats
 from labelgen.run.summary import RunSummary, sequence_summary, stage_medians
 from labelgen.run.writer import ShardWriter
@@ -101,6 +101,8 @@ def label_dataset(
     with as many at a time as it has CPUs (workers does not apply). Every node must see root (and the
     reader's folders) at the same path; only this process writes into out.
     """
+    if ray is not None:
+        check_address(ray)
     cfg = config if config is not None else load_config()
     reader_options = dict(reader_options or {})
     progress = progress if progress is not None else RunProgress()

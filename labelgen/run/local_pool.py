@@ -15,6 +15,7 @@ import os
 import pickle
 import queue
 import shutil
+import signal
 import socket
 import sys
 import tempfile
@@ -123,9 +124,35 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def _init_worker(ticks: mp.Queue, handover: str) -> None:
-    global _TICKS, _HANDOVER
-    _TICKS, _HANDOVER = ticks, handover
+PR_SET_PDEATHSIG = 1  # prctl(2) option: the signal this process gets when its parent thread ends
+
+
+def end_with_parent(parent: int) -> None:
+    """Make this worker end when the run's process (PID parent) does, even when that one is SIGKILLed and
+    cannot stop its pool: on Linux the kernel sends SIGKILL (prctl PR_SET_PDEATHSIG); a parent gone
+    already (before the prctl, or on a system without it) ends the worker here, as between pieces
+    (_label_in_worker)."""
+    if sys.platform == "linux":
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    _exit_if_orphaned(parent)
+
+
+def _exit_if_orphaned(parent: int) -> None:
+    """End this worker at once when its parent is gone (it was then handed to another process)."""
+    if os.getppid() != parent:
+        os._exit(1)
+
+
+_PARENT: int | None = None  # PID of the run that started this worker
+
+
+def _init_worker(ticks: mp.Queue, handover: str, parent: int) -> None:
+    global _TICKS, _HANDOVER, _PARENT
+    _TICKS, _HANDOVER, _PARENT = ticks, handover, parent
+    end_with_parent(parent)
     set_threads(1)
 
 
@@ -136,6 +163,7 @@ def _label_in_worker(piece: PieceJob, cfg: RunConfig) -> str:
     faster through a file (pickle protocol 5, the page cache) than through the executor's pipe. A run
     killed outright leaves the folder behind, and the next run on the machine removes it
     (handover_folder)."""
+    _exit_if_orphaned(_PARENT)
     result = label_piece(piece, cfg, tick=lambda: _TICKS.put(1))
     path = None
     try:
@@ -183,7 +211,10 @@ class ProcessPool:
         self._local_ticks: queue.SimpleQueue = queue.SimpleQueue()
         self._handover = handover_folder()  # TMPDIR, this machine's only
         self._executor = ProcessPoolExecutor(
-            self.workers - 1, mp_context=ctx, initializer=_init_worker, initargs=(self._ticks, self._handover)
+            self.workers - 1,
+            mp_context=ctx,
+            initializer=_init_worker,
+            initargs=(self._ticks, self._handover, os.getpid()),
         )
         set_threads(1)
         return self

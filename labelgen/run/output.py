@@ -3,7 +3,9 @@ place a shard is written (:meth:`OutputFolder.write_shard`: the file, atomically
 
 The manifest lists the finished shards with the config hash and code version (:func:`manifest_entry`),
 so that a rerun skips them (:func:`is_finished`) and a changed config recomputes them. A lock file keeps
-a second run out of the folder.
+a second run out of the folder; written at the start of every run, it also marks the folder as labelgen's:
+a run writes only into a new or empty folder or one holding that file, never into another program's
+(a training run, a dataset root). A run that fails before its first shard takes away what it wrote.
 """
 
 from __future__ import annotations
@@ -18,10 +20,10 @@ from pathlib import Path
 from labelgen import __version__
 from labelgen.config import RunConfig
 from labelgen.core.configtree import to_dict
-from labelgen.errors import LabelgenError
+from labelgen.errors import LabelgenError, ShardFormatError
 from labelgen.run.jobs import ShardJob
 from labelgen.run.records import ShardStats
-from labelgen.shards import SUFFIXES, verify_shard
+from labelgen.shards import SUFFIXES, shard_files, verify_shard
 from labelgen.shards.api import manifest_problems, write_atomically
 from labelgen.shards.manifest import MANIFEST, ManifestText, read_manifest
 
@@ -54,11 +56,15 @@ class OutputFolder:
     def __enter__(self) -> OutputFolder:
         if self.path.exists() and not self.path.is_dir():
             raise LabelgenError("the output folder is an existing file; expected a folder", self.path)
+        self._fresh = _fresh_or_ours(self.path)
         try:
             self.path.mkdir(parents=True, exist_ok=True)
             # opened without truncating: a run that loses the race must not wipe the holder's PID
             self._lock = os.fdopen(os.open(self.path / LOCK, os.O_RDWR | os.O_CREAT, 0o644), "r+")
         except OSError as exc:
+            if self._fresh == "new":
+                with contextlib.suppress(OSError):
+                    self.path.rmdir()
             raise LabelgenError(f"cannot create or write the output folder ({exc.strerror})", self.path) from None
         try:
             fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -75,10 +81,27 @@ class OutputFolder:
         _HELD_LOCKS.add(self._lock.fileno())
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, kind, *exc) -> None:
+        if kind is not None and self._fresh is not None:
+            self._take_away_unfinished()
         _HELD_LOCKS.discard(self._lock.fileno())
         fcntl.flock(self._lock, fcntl.LOCK_UN)
         self._lock.close()
+
+    def _take_away_unfinished(self) -> None:
+        """After a failed run in a folder that was new or empty: remove what the run wrote (config,
+        manifest, lock, temporary files) unless it finished a shard, and the folder itself if the run
+        made it, so that a failure leaves no folder that looks like labels."""
+        with contextlib.suppress(ShardFormatError, OSError):
+            if self.manifest()["shards"] or shard_files(self.path):
+                return
+        self.remove_temporary_files()
+        for name in (CONFIG, MANIFEST, LOCK):
+            with contextlib.suppress(OSError):
+                (self.path / name).unlink(missing_ok=True)
+        if self._fresh == "new":
+            with contextlib.suppress(OSError):
+                self.path.rmdir()  # only when empty now
 
     def manifest(self) -> dict:
         """The manifest ({"shards": {}} when there is none); ShardFormatError naming it when malformed."""
@@ -103,9 +126,35 @@ class OutputFolder:
         self.save_manifest(manifest)
 
 
+def _fresh_or_ours(path: Path) -> str | None:
+    """'new' for a folder that does not exist, 'empty' for an empty one, None for one a labelling run
+    made (it holds the lock file); LabelgenError naming the folder and some of what it holds for any
+    other, which may be another program's (a training run's config.json) or a dataset."""
+    if not path.exists():
+        return "new"
+    try:
+        names = sorted(p.name for p in path.iterdir())
+    except OSError as exc:
+        raise LabelgenError(f"cannot read the output folder ({exc.strerror})", path) from None
+    if not names:
+        return "empty"
+    if LOCK in names:
+        return None
+    shown = ", ".join(names[:4]) + (f" and {len(names) - 4} more" if len(names) > 4 else "")
+    raise LabelgenError(
+        f"not an output folder of labelgen (it holds {shown}, and no {LOCK}); label into a new or empty "
+        "folder, or one that labelgen wrote",
+        path,
+    )
+
+
 def _atomic_text(path: Path, text: str) -> None:
-    """Write text to path through a temporary file and a rename; a failure leaves path as it was."""
-    write_atomically(path, lambda f: f.write(text), binary=False)
+    """Write text to path through a temporary file and a rename; a failure leaves path as it was and is a
+    LabelgenError naming the file (a full disk, a file size limit, a folder made read-only meanwhile)."""
+    try:
+        write_atomically(path, lambda f: f.write(text), binary=False)
+    except OSError as exc:
+        raise LabelgenError(f"cannot write {path.name} ({exc.strerror or exc}); it is left as it was", path) from None
 
 
 def write_payload(path: Path, payload: bytes) -> None:

@@ -44,6 +44,17 @@ def import_ray():
     return ray
 
 
+def check_address(address: str) -> None:
+    """LabelgenError when address is neither 'auto' nor HOST:PORT with a port number (checked before a run
+    touches its output folder; whether a cluster answers there, connect finds out)."""
+    host, sep, port = address.rpartition(":")
+    if address == "auto" or (sep and host.strip() and " " not in host and port.isdigit() and 0 < int(port) < 65536):
+        return
+    raise LabelgenError(
+        f"--ray '{address}': expected 'auto' or the address of the cluster's head as HOST:PORT, e.g. 10.0.0.5:6379"
+    )
+
+
 def connect(ray, address: str) -> None:
     """Attach this process to the running cluster at address ('auto': the one this machine is part of).
 
@@ -76,6 +87,8 @@ def _bootstrap_address(address: str) -> str | None:
         return canonicalize_bootstrap_address_or_die(address)
     except ConnectionError as exc:
         raise LabelgenError(f"no Ray cluster to run on (--ray {address}): {exc}") from None
+    except ValueError as exc:  # an address Ray cannot parse
+        raise LabelgenError(f"--ray '{address}': {exc}; expected 'auto' or the head's HOST:PORT") from None
 
 
 class RayPool:
