@@ -274,6 +274,16 @@ def test_missing_yaml_key_names_key_and_file(synthetic: Path):
     assert info.value.path == path
 
 
+@pytest.mark.parametrize(("old", "new"), [("intrinsics: [100.0", "intrinsics: [-100.0"), ("[64, 48]", "[0, 48]")])
+def test_a_negative_focal_length_or_an_empty_resolution_is_refused(synthetic: Path, old: str, new: str):
+    path = synthetic / "cam1" / "sensor.yaml"
+    assert old in path.read_text()
+    path.write_text(path.read_text().replace(old, new))
+    with pytest.raises(CalibrationError, match="fx, fy > 0|positive width and height") as info:
+        EurocReader(synthetic.parents[1], "SYN")
+    assert info.value.path == path
+
+
 @pytest.mark.parametrize("row", [3, 5])
 def test_imu_nan_row(synthetic: Path, row: int):
     path = synthetic / "imu0" / "data.csv"

@@ -211,6 +211,45 @@ def test_empty_times(odom: Path):
     assert err.value.path == path
 
 
+@pytest.mark.parametrize("value", ["nan", "inf", "1e300"])
+def test_a_time_that_is_not_finite_names_times_txt_and_its_line(odom: Path, value: str):
+    path = odom / "sequences" / "00" / "times.txt"
+    path.write_text(f"0.0\n{value}\n0.2\n")
+    with pytest.raises(DatasetError, match=f"times.txt: line 2: expected a finite time in seconds, found '{value}'"):
+        KittiReader(odom, "00")
+
+
+def test_times_that_do_not_increase_name_the_line(odom: Path):
+    (odom / "sequences" / "00" / "times.txt").write_text("0.0\n\n0.2\n0.1\n")
+    with pytest.raises(DatasetError, match="frame times must increase strictly; line 4 does not"):
+        KittiReader(odom, "00")
+
+
+@pytest.mark.parametrize(("camera", "number", "value"), [(0, 0, "-7.188560000000e+02"), (1, 5, "0"), (0, 10, "2")])
+def test_a_camera_matrix_with_a_focal_length_that_is_not_positive_is_refused(odom: Path, camera, number, value):
+    path = odom / "sequences" / "00" / "calib.txt"
+    lines = CALIB_00.splitlines()
+    key, numbers = lines[camera].split(": ")
+    numbers = numbers.split()
+    numbers[number] = value  # fx, fy, or K[2, 2]
+    lines[camera] = f"{key}: {' '.join(numbers)}"
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(CalibrationError, match=f"calib.txt: P{camera}: expected a camera matrix .* fx, fy > 0") as err:
+        KittiReader(odom, "00")
+    assert err.value.path == path
+
+
+def test_an_image_of_another_size_in_mid_sequence_names_it(odom: Path):
+    path = odom / "sequences" / "00" / "image_0" / "000002.png"
+    for k in (0, 1):
+        cv2.imwrite(str(path.parents[1] / f"image_{k}" / path.name), np.zeros((H // 2, W // 2), np.uint8))
+    reader = KittiReader(odom, "00")
+    reader[1]
+    with pytest.raises(ImageError, match="000002.png: frame 2 is 20x15 pixels, the sequence's frames 40x30") as err:
+        reader[2]
+    assert err.value.path == path
+
+
 def test_poses_with_wrong_line_count(odom: Path):
     path = odom / "poses" / "00.txt"
     path.write_text("\n".join(path.read_text().splitlines()[:2]) + "\n")
