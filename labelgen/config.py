@@ -9,13 +9,12 @@ without open3d: the stages' configs are dataclasses apart from the code that run
 
 from __future__ import annotations
 
-import hashlib
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from labelgen.core import configtree
 from labelgen.core.configtree import to_dict
+from labelgen.shards.manifest import config_digest
 from labelgen.stages.depth import DEPTH_BANDS, DepthBand, band_problems
 from labelgen.stages.disparity import DisparityConfig
 from labelgen.stages.flow import FlowConfig
@@ -84,12 +83,8 @@ class RunConfig:
 
 def config_hash(cfg: RunConfig) -> str:
     """sha256 (16 hex digits) of everything that changes a shard's content: the torch device only with
-    PSMNet (SGBM labels hash as they did when the device defaulted to cpu)."""
-    data = to_dict(cfg)
-    disparity = data["labels"]["disparity"]
-    if disparity["backend"] != "psmnet":
-        disparity["device"] = "cpu"
-    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+    PSMNet (labelgen.shards.manifest.config_digest, which reads it from a shard's config too)."""
+    return config_digest(to_dict(cfg))
 
 
 def load_config(path: Path | None = None, overrides: dict | None = None) -> RunConfig:

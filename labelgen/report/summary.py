@@ -9,7 +9,7 @@ from pathlib import Path
 
 from labelgen.errors import LabelgenError
 from labelgen.shards import find_shards, iter_records, read_info, shard_files, verify_shard
-from labelgen.shards.api import manifest_problems
+from labelgen.shards.api import check_consistent, consistency_problems, manifest_problems
 from labelgen.shards.manifest import read_manifest
 from labelgen.stages.gate import reason_code
 
@@ -17,7 +17,9 @@ from labelgen.stages.gate import reason_code
 def summarise(path: Path) -> dict:
     """Per-sequence figures of a shard or folder: pairs, rejections, fitness, coverage, IMU, ground truth."""
     out: dict[str, dict] = {}
-    for shard in find_shards([path]):
+    shards = find_shards([path])
+    check_consistent(shards)
+    for shard in shards:
         info = read_info(shard)
         s = out.setdefault(
             info.sequence,
@@ -67,7 +69,9 @@ def format_summary(summary: dict) -> str:
 def verify(path: Path) -> dict[str, list[str]]:
     """Problems of every shard (empty lists for good ones). In a folder with a manifest, each shard's record
     count, size and content digest are checked against it (labelgen.shards.api.manifest_problems, as a
-    labelling run checks what it may skip), and shards it does not list are problems."""
+    labelling run checks what it may skip), and shards it does not list are problems. A shard that reads
+    well but was made at another training size, schema or config than most of the folder's is one too
+    (labelgen.shards.api.consistency_problems)."""
     path = Path(path)
     manifest = read_manifest(path) if path.is_dir() else None
     listed = {} if manifest is None else manifest["shards"]
@@ -80,6 +84,9 @@ def verify(path: Path) -> dict[str, list[str]]:
         problems[shard.name] = verify_shard(shard, expected_records=None if entry is None else entry.get("records"))
         if manifest is not None:
             problems[shard.name] += manifest_problems(shard, entry)
+    readable = [shard for shard in shards if not problems[shard.name]]
+    for shard, problem in consistency_problems(readable).items():
+        problems[shard.name].append(f"{shard}: {problem}")
     for name in sorted(set(listed) - {p.name for p in shards}):
         problems[name] = ["listed in manifest.json but missing"]
     return problems

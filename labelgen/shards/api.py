@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import logging
 import os
+from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from types import ModuleType
@@ -14,7 +15,7 @@ import numpy as np
 
 from labelgen.errors import ShardFormatError, ShardNotFoundError
 from labelgen.shards import mcap_format, npz_format
-from labelgen.shards.manifest import MANIFEST, file_digest, read_manifest
+from labelgen.shards.manifest import MANIFEST, config_digest, file_digest, read_manifest
 from labelgen.shards.mcap_format import chained_poses
 from labelgen.shards.record import IMAGE_CODECS, PairLabel, ShardInfo, record_problems, shard_problems
 
@@ -160,6 +161,74 @@ def manifest_problems(path: Path, entry: dict | None) -> list[str]:
     if "sha256" in entry and file_digest(path) != entry["sha256"]:
         return [f"{path}: content differs from {MANIFEST} (sha256 mismatch): changed after it was written"]
     return []
+
+
+# What a shard is made with: the traits all shards of one label folder share (one labelling config),
+# and those that every shard trained together must share (batches stack their images, flow and IMU).
+FOLDER_TRAITS = ("size", "schema", "config")
+TRAINING_TRAITS = ("size", "colour", "imu")
+
+
+def check_consistent(shards: Sequence[Path]) -> None:
+    """ShardFormatError naming the first shard (in the order given) that does not go with the others:
+    in its folder, another training size, schema version or config hash than most of the folder's
+    shards; across folders, another training size, image colour or IMU samples per pair. Reads each
+    shard's metadata (read_info), before any record: a mixed set fails before training starts."""
+    problems = consistency_problems(shards)
+    for shard in map(Path, shards):
+        if shard in problems:
+            raise ShardFormatError(problems[shard], shard)
+
+
+def consistency_problems(shards: Sequence[Path]) -> dict[Path, str]:
+    """The shards that do not go with the others (check_consistent), each with its problem in words: what
+    it is and what the others are."""
+    traits = {Path(p): _traits(read_info(p)) for p in shards}
+    problems: dict[Path, str] = {}
+    folders: dict[Path, list[Path]] = {}
+    for shard in traits:
+        folders.setdefault(shard.parent, []).append(shard)
+    for folder, members in folders.items():
+        advice = "a folder holds the shards of one labelling config: remove it, or label into a new folder"
+        problems |= _odd_ones(members, traits, FOLDER_TRAITS, f"of {folder}", advice)
+    advice = "shards trained together need one training size, image colour and IMU sample count"
+    rest = [p for p in traits if p not in problems]
+    problems |= _odd_ones(rest, traits, TRAINING_TRAITS, "of the label folders given", advice)
+    return problems
+
+
+def _traits(info: ShardInfo) -> dict[str, str]:
+    """The shard's FOLDER_TRAITS and TRAINING_TRAITS in words."""
+    size = info.calibration.get("training_size") if isinstance(info.calibration, dict) else None
+    config = info.config if isinstance(info.config, dict) else {}
+    return {
+        "size": "x".join(map(str, size)) if isinstance(size, list) else f"size {size}",
+        "schema": f"schema {info.schema_version}",
+        "config": f"config {config_digest(config)}",
+        "colour": "colour" if config.get("colour") else "grey",
+        "imu": f"{config.get('imu_samples', '?')} IMU samples a pair",
+    }
+
+
+def _odd_ones(
+    shards: list[Path], traits: dict[Path, dict[str, str]], keys: tuple[str, ...], where: str, advice: str
+) -> dict[Path, str]:
+    """The shards whose traits under keys differ from those of most shards (the first such on a tie)."""
+    kinds = Counter(tuple(traits[p][k] for k in keys) for p in shards)
+    if len(kinds) < 2:
+        return {}
+    usual, count = kinds.most_common(1)[0]
+    example = next(p for p in shards if tuple(traits[p][k] for k in keys) == usual)
+    out = {}
+    for shard in shards:
+        own = tuple(traits[shard][k] for k in keys)
+        if own != usual:
+            differ = [i for i in range(len(keys)) if own[i] != usual[i]]
+            out[shard] = (
+                f"{', '.join(own[i] for i in differ)}, but {count} other shard(s) {where} have "
+                f"{', '.join(usual[i] for i in differ)} (as {example.name}); {advice}"
+            )
+    return out
 
 
 def _writer(records: Sequence[PairLabel], info: ShardInfo, fmt: str, image_codec: str, suffix: str, name: str):

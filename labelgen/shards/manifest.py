@@ -70,6 +70,17 @@ def _nested(value, depth: int) -> str:
     return json.dumps(value, indent=1, sort_keys=True).replace("\n", "\n" + " " * depth)
 
 
+def config_digest(config: dict) -> str:
+    """The config hash a manifest entry lists (``config_hash``) of a labelling config as plain data (a
+    shard's ShardInfo.config): sha256, 16 hex digits, of its sorted JSON, with the torch device counted
+    only for PSMNet (SGBM labels hash as they did when the device defaulted to cpu)."""
+    data = json.loads(json.dumps(config))
+    disparity = data.get("labels", {}).get("disparity", {})
+    if isinstance(disparity, dict) and disparity.get("backend") != "psmnet" and "device" in disparity:
+        disparity["device"] = "cpu"
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
 def file_digest(path: Path) -> str:
     """sha256 of the file's bytes, hex."""
     with open(path, "rb") as f:
