@@ -18,14 +18,15 @@ import open3d as o3d
 
 from labelgen.config import LabelConfig
 from labelgen.core import se3
+from labelgen.core.geometry import inv_T
 from labelgen.errors import ConfigError
 from labelgen.readers.base import SequenceReader, StereoFrame
 from labelgen.stages.depth import back_project, band_mask, disparity_to_depth
 from labelgen.stages.disparity import compute_disparity
 from labelgen.stages.flow import FlowLabels, GridFrame, camera_points, flow_labels, grid_K
-from labelgen.stages.gate import quality_gate
+from labelgen.stages.gate import motion_verdict, quality_gate
 from labelgen.stages.guess import PnpInputs, gyro_rotation, make_guess
-from labelgen.stages.movers import grid_grey
+from labelgen.stages.movers import grid_grey, rigid_match_share
 from labelgen.stages.normals import grid_normals
 from labelgen.stages.registration import RegistrationResult, cloud_pixels, prepare_cloud, register
 
@@ -140,6 +141,12 @@ def register_pair(
     # quality gate: fitness, inlier RMSE and count, jump against the previous pair, gyro rotation,
     # and whether the PnP guess had enough near inliers to fix the step's length
     verdict = quality_gate(reg, rc, previous_T, gyro_rotation(cur.imu, cur.T_cam_imu), guess)
+    if verdict.valid:  # and last, whether the pose explains the image motion (two frames: as a warm-up judges it)
+        K = grid_K(cur.K, cfg.flow.stride)
+        share = rigid_match_share(
+            geo_prev.grid, geo_prev.grid_depth, geo_cur.grid, inv_T(reg.T_prev_cur), K, cur.baseline, cfg.flow
+        )
+        verdict = motion_verdict(share)
     return reg, verdict.valid, verdict.reason
 
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from labelgen.config import RunConfig, load_config
+from labelgen.errors import ConfigError
 from labelgen.readers import open_sequence, reader_class
 from labelgen.run.jobs import PieceJob, ShardJob, plan_shards
 from labelgen.run.local_pool import InlinePool, ProcessPool
@@ -25,6 +26,7 @@ from labelgen.run.ray_pool import RayPool, check_address
 from labelgen.run.records import ShardStats
 from labelgen.run.summary import RunSummary, sequence_summary, stage_medians
 from labelgen.run.writer import ShardWriter
+from labelgen.stages.guess import NEEDS_IMU
 
 
 @dataclass
@@ -111,6 +113,7 @@ def label_dataset(
     # each sequence opened once here, for its length, name and IMU status (the summary's, also for
     # shards finished before); the workers open it again for their pieces
     readers = {name: open_sequence(dataset, root, name, **reader_options, colour=cfg.colour) for name in names}
+    _check_guess(cfg, readers.values())
     # the jobs name folders by absolute paths: a worker on another machine opens them
     where = {k: v.resolve() if isinstance(v, Path) else v for k, v in reader_options.items()}
     jobs = {
@@ -125,6 +128,22 @@ def label_dataset(
     imu = {r.sequence: r.imu_status for r in readers.values()}
     seconds, timed = stage_medians(progress.pair_seconds), len(progress.pair_seconds)
     return RunSummary(out, rows, imu, list(progress.skipped), seconds=seconds, timed_pairs=timed)
+
+
+def _check_guess(cfg: RunConfig, readers) -> None:
+    """ConfigError before anything is written when the guess needs the IMU (NEEDS_IMU) and a sequence
+    lacks it or its camera-IMU calibration: from constant velocity alone (which starts from no motion),
+    ICP settles on almost no motion and the labels are wrong by a whole step."""
+    guess = cfg.labels.registration.guess
+    if guess not in NEEDS_IMU:
+        return
+    for reader in readers:
+        if reader.T_cam_imu is None:
+            raise ConfigError(
+                f"--guess {guess} (labels.registration.guess) needs the IMU and the camera-IMU calibration, which "
+                f"{reader.dataset} {reader.sequence} lacks ({reader.imu_status}); give its IMU (KITTI: --raw-root) "
+                "or use --guess pnp"
+            )
 
 
 def _provenance(dataset: str, root: Path, names: list[str], readers: dict, reader_options: dict) -> dict:

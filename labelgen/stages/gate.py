@@ -29,7 +29,11 @@ CHECKS = {
     "gyro": "rotation disagrees with gyro",
     "no-pnp": "no PnP solution",
     "far-scale": "scale rests on far points",
+    "unexplained": "pose explains little of the image motion",
 }
+# the share of textured points that must look the same where the pose moves them (motion_verdict):
+# right poses score 0.78-0.98 on real KITTI streets and highways, poses off by a whole step 0.10-0.26
+MIN_MATCH_SHARE = 0.5
 UNKNOWN = "other"  # the code of words no check writes (shards of other versions, hand-made records)
 
 
@@ -82,6 +86,18 @@ def quality_gate(
             detail = f"{guess.pnp.near_inliers} of {guess.pnp.inliers} PnP inliers inside the depth band"
             failed.append(("far-scale", f": {detail} < {cfg.min_scale_inliers}"))
     return _verdict(failed)
+
+
+def motion_verdict(share: float | None) -> Verdict:
+    """The last check, for a pair the others let through: whether its pose explains the image motion.
+    share: labelgen.stages.movers.rigid_match_share of the pair (None: it cannot tell, and the pair
+    passes). A pose that ICP pulled towards no motion while the camera moved a whole step (a guess
+    without the data it needs) passes the cloud checks, whose near points still overlap, but moves
+    almost no textured point to where the next image shows it."""
+    if share is None or share >= MIN_MATCH_SHARE:
+        return Verdict(True, None, None)
+    figures = f": {100 * share:.0f} % of the textured points match where it moves them < {100 * MIN_MATCH_SHARE:.0f} %"
+    return _verdict([("unexplained", figures)])
 
 
 def _verdict(failed: list[tuple[str, str]]) -> Verdict:

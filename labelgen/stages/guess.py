@@ -281,6 +281,10 @@ GUESSES: dict[str, Callable[..., Guess]] = {
     "pnp": _pnp,
 }
 
+# The strategies that are no more than a guess without a gyro: a run refuses them on a sequence without
+# IMU or camera-IMU calibration (labelgen.run.driver) rather than label it from constant velocity alone.
+NEEDS_IMU = ("gyro",)
+
 
 def initial_guess(
     strategy: str,

@@ -272,6 +272,26 @@ def _grey_of(frame: GridFrame, cfg: FlowConfig) -> np.ndarray | None:
     return frame.grey
 
 
+def rigid_match_share(
+    a: GridFrame, depth_a: np.ndarray, b: GridFrame, T_b_a: np.ndarray, K: np.ndarray, baseline: float, cfg
+) -> float | None:
+    """How much of the image motion a pose explains: the share of frame a's textured points (depth_a
+    (h, w) m below cfg.max_depth, grey-level variance at least cfg.photo_min_var, seen by frame b) whose
+    window still correlates at cfg.photo_min_zncc or better where the pose moves them into b (their
+    rigid flow). T_b_a: (4, 4) maps a's camera coordinates into b's; K: (3, 3) of the grid. A right pose
+    scores near 1 (less the movers and what the motion hides); a pose off by a whole step moves the
+    points to where b sees something else and scores low. None when the photometric check is off
+    (cfg.photo_min_zncc <= -1) or no point can be checked."""
+    grey_a, grey_b = _grey_of(a, cfg), _grey_of(b, cfg)
+    if grey_a is None or grey_b is None:
+        return None
+    forward = rigid_consistency(a.points, T_b_a, b.points32, K, baseline, cfg)
+    zncc, var = warp_zncc(grey_a, grey_b, forward.flow, cfg.photo_window)
+    checked = np.isfinite(forward.score) & (depth_a < cfg.max_depth) & np.isfinite(zncc) & (var >= cfg.photo_min_var)
+    n = int(checked.sum())
+    return float(np.count_nonzero(zncc[checked] >= cfg.photo_min_zncc) / n) if n else None
+
+
 def moving_mask(
     a: GridFrame,
     others: list[tuple[GridFrame, np.ndarray]],
