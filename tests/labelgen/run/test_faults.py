@@ -3,6 +3,7 @@ disk, a lost lock race, empty dataset roots, and SIGKILL at random points of a r
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
@@ -19,8 +20,11 @@ from helpers import one_line_error
 from labelling import SHARDS, command, label, shard_bytes
 
 from labelgen.cli import main
-from labelgen.errors import LabelgenError
+from labelgen.errors import LabelgenError, ShardFormatError
 from labelgen.run.output import LOCK, OutputFolder
+from labelgen.shards import iter_records, read_info
+from labelgen.shards.api import check_consistent
+from labelgen.shards.manifest import config_digest
 
 
 def flip_bytes(path: Path) -> None:
@@ -72,6 +76,44 @@ def test_entries_written_before_digests_are_adopted_when_their_crcs_hold(rendere
     assert rerun.exit_code == 0 and "skipped 3 finished shard(s)" in rerun.output, rerun.output
     after = json.loads((labelled / "manifest.json").read_text())
     assert all(len(e["sha256"]) == 64 for e in after["shards"].values())
+
+
+def test_a_bit_flip_in_an_mcap_footer_is_a_bad_shard_that_verify_and_inspect_name(labelled):
+    bad = labelled / SHARDS[1]
+    blob = bytearray(bad.read_bytes())
+    blob[-21] ^= 0x01  # the top byte of the footer's summary_start: a seek far past the end
+    bad.write_bytes(bytes(blob))
+    (labelled / "manifest.json").unlink()  # so that only the shard's own checks can tell
+    verify = CliRunner().invoke(main, ["verify", str(labelled)])
+    assert verify.exit_code == 1 and "Traceback" not in verify.output, verify.output
+    assert f"BAD {SHARDS[1]}: {bad}: truncated or corrupt" in verify.output and "Invalid argument" in verify.output
+    assert "2 of 3 shard(s) are good" in verify.output
+    message = one_line_error(CliRunner().invoke(main, ["inspect", str(labelled)]))
+    assert message.startswith(f"error: {bad}: truncated or corrupt MCAP (OSError:")
+    with pytest.raises(ShardFormatError, match=str(bad)):
+        list(iter_records(bad))
+
+
+def test_a_shard_of_another_resolution_with_its_manifest_entry_is_bad(reference_run, labelled, tmp_path):
+    other = reference_run(**{"labels.flow.width": 256})
+    shutil.copyfile(other / SHARDS[1], labelled / SHARDS[1])
+    manifest = json.loads((labelled / "manifest.json").read_text())
+    manifest["shards"][SHARDS[1]] = json.loads((other / "manifest.json").read_text())["shards"][SHARDS[1]]
+    (labelled / "manifest.json").write_text(json.dumps(manifest))
+    problem = (
+        f"{labelled / SHARDS[1]}: 256x96, config {config_digest(read_info(other / SHARDS[1]).config)}, but 2 other "
+        f"shard(s) of {labelled} have 320x96, config {config_digest(read_info(labelled / SHARDS[0]).config)} (as "
+        f"{SHARDS[0]}); a folder holds the shards of one labelling config: remove it, or label into a new folder"
+    )
+    verify = CliRunner().invoke(main, ["verify", str(labelled)])
+    assert verify.exit_code == 1 and f"BAD {SHARDS[1]}: {problem}" in verify.output, verify.output
+    assert "2 of 3 shard(s) are good" in verify.output
+    assert one_line_error(CliRunner().invoke(main, ["inspect", str(labelled)])) == f"error: {problem}"
+    # across label folders (the trainer's check): the odd folder's shards are named
+    shards = [labelled / SHARDS[0], labelled / SHARDS[2], other / SHARDS[0]]
+    with pytest.raises(ShardFormatError, match="256x96, but 2 other shard.* of the label folders given have 320x96"):
+        check_consistent(shards)
+    check_consistent([other / name for name in SHARDS])
 
 
 def test_verify_fails_on_a_folder_without_shards(tmp_path):
@@ -155,6 +197,47 @@ def test_a_root_without_sequences_fails(tmp_path, dataset):
     assert "no" in one_line_error(result) and not (tmp_path / "out").exists()
     missing = CliRunner().invoke(main, [dataset, "--root", str(tmp_path / "none"), "--out", str(tmp_path / "out")])
     one_line_error(missing)
+
+
+# --- SIGKILL of the run: its workers end with it -----------------------------------------------------------
+
+
+def children(pid: int) -> list[int]:
+    """PIDs of the processes whose parent is pid."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(stat.parent.name))
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
+
+
+def test_the_workers_of_a_sigkilled_run_end_with_it(rendered, tmp_path):
+    if not Path("/proc").is_dir():
+        pytest.skip("needs /proc to find the worker processes")
+    proc = subprocess.Popen(
+        command(rendered, tmp_path / "out", "-j", "2"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 120
+        while not workers and proc.poll() is None and time.monotonic() < deadline:
+            workers = children(proc.pid)
+            time.sleep(0.02)
+        assert workers, "the run started no worker process"
+        os.kill(proc.pid, signal.SIGKILL)  # the run alone: it cannot stop its pool
+        proc.wait()
+        deadline = time.monotonic() + 20
+        while any(Path(f"/proc/{w}").exists() for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        left = [w for w in workers if Path(f"/proc/{w}").exists()]
+        assert not left, f"workers {left} outlived their run"
+    finally:
+        for w in workers:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(w, signal.SIGKILL)
 
 
 # --- SIGKILL at random points ----------------------------------------------------------------------------

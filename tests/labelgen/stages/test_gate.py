@@ -15,7 +15,7 @@ from labelgen.config import load_config
 from labelgen.core.geometry import make_T
 from labelgen.run import label_dataset
 from labelgen.shards import find_shards, iter_records
-from labelgen.stages.gate import CHECKS, UNKNOWN, Verdict, quality_gate, reason_code
+from labelgen.stages.gate import CHECKS, MIN_MATCH_SHARE, UNKNOWN, Verdict, motion_verdict, quality_gate, reason_code
 from labelgen.stages.guess import Guess, PnpSolution
 from labelgen.stages.registration import RegistrationResult
 from labelgen.stages.registration_config import RegistrationConfig
@@ -39,6 +39,7 @@ def test_every_check_has_its_code_and_the_words_give_it_back():
         "gyro": quality_gate(result(), cfg, gyro_T=turned),
         "no-pnp": quality_gate(result(), cfg, guess=Guess(STEP)),
         "far-scale": quality_gate(result(), cfg, guess=Guess(STEP, PnpSolution(STEP, 300, 3))),
+        "unexplained": motion_verdict(0.12),
     }
     assert set(cases) == set(CHECKS)
     for code, verdict in cases.items():
@@ -47,6 +48,34 @@ def test_every_check_has_its_code_and_the_words_give_it_back():
     assert quality_gate(result(), cfg, STEP, np.eye(3), Guess(STEP, PnpSolution(STEP, 300, 300))) == Verdict(
         True, None, None
     )
+
+
+def test_the_motion_check_passes_right_poses_and_what_it_cannot_judge():
+    assert motion_verdict(0.12).reason == (
+        "pose explains little of the image motion: 12 % of the textured points match where it moves them < 50 %"
+    )
+    assert motion_verdict(MIN_MATCH_SHARE) == motion_verdict(0.95) == motion_verdict(None) == Verdict(True, None, None)
+
+
+def test_a_pose_off_by_a_whole_step_explains_little_of_the_street_and_the_true_one_most(street):
+    """rigid_match_share on a rendered street: the true pose, a pose 5 % of the step off and no motion."""
+    from labelgen.config import load_config
+    from labelgen.pipeline import frame_geometry
+    from labelgen.stages.flow import grid_K
+    from labelgen.stages.movers import rigid_match_share
+
+    cfg = load_config().labels
+    a, b = street[0], street[1]
+    geo_a, geo_b = frame_geometry(a, cfg), frame_geometry(b, cfg)
+    T_true = np.linalg.inv(a.T_world_cam) @ b.T_world_cam
+    K = grid_K(b.K, cfg.flow.stride)
+
+    def share(T):
+        return rigid_match_share(geo_a.grid, geo_a.grid_depth, geo_b.grid, np.linalg.inv(T), K, b.baseline, cfg.flow)
+
+    assert np.linalg.norm(T_true[:3, 3]) > 0.5  # the car moves
+    assert share(T_true) > 0.8 and share(T_true @ make_T(np.eye(3), 0.05 * T_true[:3, 3])) > MIN_MATCH_SHARE
+    assert share(np.eye(4)) < 0.3
 
 
 def test_two_rmse_rejections_with_different_figures_have_one_code():
