@@ -140,9 +140,10 @@ def end_with_parent(parent: int) -> None:
     _exit_if_orphaned(parent)
 
 
-def _exit_if_orphaned(parent: int) -> None:
-    """End this worker at once when its parent is gone (it was then handed to another process)."""
-    if os.getppid() != parent:
+def _exit_if_orphaned(parent: int | None) -> None:
+    """End this worker at once when its parent (PID; None: not started as a worker) is gone: it was then
+    handed to another process."""
+    if parent is not None and os.getppid() != parent:
         os._exit(1)
 
 

@@ -138,10 +138,10 @@ def test_j2_on_one_shard_uses_both_workers_and_relabels_a_missed_state(
     counted = []
     with caplog.at_level(logging.DEBUG, logger="labelgen.run.pieces"):
         label_dataset(
-            "synthetic", rendered / "data", tmp_path, config=config(**ONE_SHARD, **STUCK), workers=2,
+            "synthetic", rendered / "data", tmp_path / "out", config=config(**ONE_SHARD, **STUCK), workers=2,
             progress=RunProgress(on_pairs=counted.append),
         )  # fmt: skip
-    assert output(tmp_path) == one_pass(**STUCK)
+    assert output(tmp_path / "out") == one_pass(**STUCK)
     assert f"s_000001-000006.mcap pairs 5-6: {MISSED}" in caplog.text
     assert sum(counted) == 6
     # the worker's pieces came back through files of a folder of the run's own, gone after it
