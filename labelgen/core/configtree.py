@@ -105,7 +105,8 @@ def set_dotted(data: dict, dotted: str, value) -> None:
 
 
 def read_config_file(path: Path) -> dict:
-    """A YAML (.yaml/.yml) or TOML (.toml) file -> dict."""
+    """A YAML (.yaml/.yml) or TOML (.toml) file -> dict; ConfigError naming the file when its top level
+    is no table of settings (a YAML list or a bare value)."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError("config file is missing", path)
@@ -123,7 +124,8 @@ def read_config_file(path: Path) -> dict:
     if data is None:
         return {}
     if not isinstance(data, dict):
-        raise ConfigError(f"expected a table of settings at the top level, found a {type(data).__name__}", path)
+        found = f"a {type(data).__name__}" if isinstance(data, list) else repr(data)
+        raise ConfigError(f"expected a table of settings (key: value lines) at the top, found {found}", path)
     return data
 
 

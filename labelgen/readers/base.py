@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 import cv2
 import numpy as np
 
-from labelgen.errors import DatasetError, ImageError, ImuError, LabelgenError
+from labelgen.errors import CalibrationError, DatasetError, ImageError, ImuError, LabelgenError
 
 if TYPE_CHECKING:
     from labelgen.readers.synthetic import SyntheticTruth
@@ -136,6 +136,19 @@ def read_text(path: Path, error: type[LabelgenError] = DatasetError) -> str:
         return Path(path).read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:
         raise error(f"not a text file: byte {exc.start} is not UTF-8 ({exc.reason})", path) from None
+
+
+def check_pinhole(K: np.ndarray, what: str, path: Path) -> None:
+    """K (3, 3) must be a pinhole camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with finite entries and
+    positive focal lengths fx, fy (pixels); CalibrationError naming what (e.g. "P0") and the file."""
+    K = np.asarray(K, dtype=np.float64)
+    shape = K[1, 0] == 0.0 and K[2].tolist() == [0.0, 0.0, 1.0]
+    if not (np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0 and shape):
+        raise CalibrationError(
+            f"{what}: expected a camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 pixels, "
+            f"found fx = {K[0, 0]:g}, fy = {K[1, 1]:g}, rows {K[1].tolist()} and {K[2].tolist()}",
+            path,
+        )
 
 
 def data_line_numbers(path: Path, comment: str = "#") -> list[int]:

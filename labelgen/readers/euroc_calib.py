@@ -12,7 +12,7 @@ import yaml
 
 from labelgen.core.geometry import inv_T, is_rigid
 from labelgen.errors import CalibrationError
-from labelgen.readers.base import read_text
+from labelgen.readers.base import check_pinhole, read_text
 
 MAX_SIDE = 16384  # px: the largest image side a sensor.yaml may give (the rectification maps grow with it)
 
@@ -92,6 +92,9 @@ def read_camera_yaml(path: Path) -> CameraCalib:
         )
     w, h = size.astype(int)
     K = np.array([[fu, 0.0, cu], [0.0, fv, cv], [0.0, 0.0, 1.0]])
+    check_pinhole(K, "intrinsics [fu, fv, cu, cv]", path)
+    if w < 1 or h < 1:
+        raise CalibrationError(f"key 'resolution': expected a positive width and height, found {w}x{h}", path)
     D = _field(data, "distortion_coefficients", 4, path)
     return CameraCalib(_body_from_sensor(data, path), K, D, (int(w), int(h)))
 

@@ -234,7 +234,7 @@ def test_a_config_whose_top_level_is_a_list_is_one_line(tmp_path):
     config = tmp_path / "run.yaml"
     config.write_text("- lr: 0.1\n- steps: 4\n")
     run = CliRunner().invoke(main, ["train", "--config", str(config)])
-    assert f"{config}: expected a table of settings at the top level, found a list" in one_line_error(run)
+    assert f"{config}: expected a table of settings (key: value lines) at the top, found a list" in one_line_error(run)
 
 
 def test_weights_that_do_not_fit_name_the_tensors(trainer_labels, tmp_path):
