@@ -93,8 +93,6 @@ def read_camera_yaml(path: Path) -> CameraCalib:
     w, h = size.astype(int)
     K = np.array([[fu, 0.0, cu], [0.0, fv, cv], [0.0, 0.0, 1.0]])
     check_pinhole(K, "intrinsics [fu, fv, cu, cv]", path)
-    if w < 1 or h < 1:
-        raise CalibrationError(f"key 'resolution': expected a positive width and height, found {w}x{h}", path)
     D = _field(data, "distortion_coefficients", 4, path)
     return CameraCalib(_body_from_sensor(data, path), K, D, (int(w), int(h)))
 

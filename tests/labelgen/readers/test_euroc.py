@@ -279,7 +279,7 @@ def test_a_negative_focal_length_or_an_empty_resolution_is_refused(synthetic: Pa
     path = synthetic / "cam1" / "sensor.yaml"
     assert old in path.read_text()
     path.write_text(path.read_text().replace(old, new))
-    with pytest.raises(CalibrationError, match="fx, fy > 0|positive width and height") as info:
+    with pytest.raises(CalibrationError, match="fx, fy > 0|expected \\[width, height\\] in whole pixels") as info:
         EurocReader(synthetic.parents[1], "SYN")
     assert info.value.path == path
 
