@@ -64,13 +64,19 @@ def main() -> None:
     is_flag=True,
     help="RPE pairs in metres as evo's 2018 releases picked them (not from pose 0: one pair less).",
 )
+@click.option(
+    "--evo-results",
+    type=click.Path(path_type=Path, file_okay=False),
+    help="Also write evo's result zips (evo_res reads them) into this folder, one subfolder per metric.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @_friendly
 def metrics(
     gt: Path, est: Path, fmt: str, align: str, rpe_delta: float | None, rpe_unit: str, max_diff: float, evo_2018: bool,
-    as_json: bool,
+    evo_results: Path | None, as_json: bool,
 ) -> None:  # fmt: skip
-    """KITTI devkit t_rel / r_rel (with the per-length table), APE and RPE of EST against GT, as evo computes them.
+    """KITTI devkit t_rel / r_rel (with the per-length table), APE and RPE of EST against GT, as evo computes them
+    (translation in m, rotation angle in deg).
 
     The devkit starts segments every 10 poses and takes speeds at 10 Hz: for TUM files at
     other rates its t_rel / r_rel still hold but its speeds do not. RPE pairs in metres
@@ -81,7 +87,10 @@ def metrics(
 
     deltas = m.DEFAULT_RPE if rpe_delta is None else ((rpe_delta, rpe_unit),)
     gt_traj, est_traj = read_trajectory(gt, fmt), read_trajectory(est, fmt)
-    result = m.evaluate(gt_traj, est_traj, align=align, rpe_deltas=deltas, max_diff_s=max_diff, evo_2018=evo_2018)
+    result = m.evaluate(
+        gt_traj, est_traj, align=align, rpe_deltas=deltas, max_diff_s=max_diff, evo_2018=evo_2018,
+        results_folder=evo_results,
+    )  # fmt: skip
     click.echo(json.dumps(result, indent=2) if as_json else m.format_evaluation(result))
 
 

@@ -50,6 +50,7 @@ from trainer.report import (
     format_table,
     latency_summary,
     plot_sequence,
+    write_evo_results,
     write_json,
     write_poses,
 )
@@ -264,6 +265,7 @@ def run_evaluation(
         figures = {}
         for result in results:
             write_poses(out / name, result)
+            write_evo_results(out / "evo", name, result)
             top, errors = plot_sequence(out / name, result, name)
             plots += [str(top), str(errors)]
             figures |= {f"{result.sequence}/trajectory": top, f"{result.sequence}/errors": errors}

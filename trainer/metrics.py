@@ -29,7 +29,8 @@ class SequenceResult:
 
 def metrics_table(results: Sequence[SequenceResult]) -> dict:
     """Figures per method: per sequence the devkit {t_rel, r_rel, segments} (None on paths under 100 m),
-    APE after SE(3) and Sim(3) alignment and the 1-frame RPE (translation RMSE, m, as evo computes them);
+    APE after SE(3) and Sim(3) alignment and the 1-frame RPE (translation RMSE, m, and rotation RMSE, deg,
+    as evo computes them: :func:`trajectory_errors`);
     and the averages (mean over sequences, as the paper's Table I; devkit also pooled over segments)."""
     methods = [m for m in results[0].poses if m != "gt"]
     table = {}
@@ -49,14 +50,19 @@ def metrics_table(results: Sequence[SequenceResult]) -> dict:
     return table
 
 
-TRAJECTORY_ERRORS = ("ape_se3_m", "ape_sim3_m", "rpe_m")
+TRAJECTORY_ERRORS = ("ape_se3_m", "ape_sim3_m", "rpe_m", "ape_rot_deg", "rpe_rot_deg")
 
 
 def trajectory_errors(gt: np.ndarray, est: np.ndarray) -> dict:
-    """RMSE (m) of the APE after SE(3) and after Sim(3) Umeyama alignment, and of the 1-frame RPE
-    (labelgen.eval.evo, as evo_ape / evo_rpe): figures that hold on paths too short for the devkit."""
+    """RMSE of the APE after SE(3) and after Sim(3) Umeyama alignment (m), of the 1-frame RPE (m), and of
+    the rotation angles of the APE after SE(3) alignment and of the 1-frame RPE (deg) (labelgen.eval.evo,
+    as evo_ape / evo_rpe with -r trans_part and -r angle_deg): figures that hold on paths too short for
+    the devkit."""
+    absolute, relative = evo.ape(gt, est, "se3"), evo.rpe(gt, est, 1)
     return {
-        "ape_se3_m": evo.ape(gt, est, "se3").stats.rmse,
+        "ape_se3_m": absolute.stats.rmse,
         "ape_sim3_m": evo.ape(gt, est, "sim3").stats.rmse,
-        "rpe_m": evo.rpe(gt, est, 1).stats.rmse,
+        "rpe_m": relative.stats.rmse,
+        "ape_rot_deg": absolute.rotation_stats.rmse,
+        "rpe_rot_deg": relative.rotation_stats.rmse,
     }

@@ -5,6 +5,9 @@ Layout under the output folder:
   <model>/<sequence>/<method>.txt and <method>.tum   poses per method (gt included)
   <model>/<sequence>_trajectory.png, _errors.png      plots
   table.md, metrics.json                              every model, method and sequence
+  evo/<metric>/<model>_<sequence>_<method>.zip       evo result files (evo_res reads them): APE after
+                                                      SE(3) alignment and 1-frame RPE, translation (m)
+                                                      and rotation angle (deg)
 """
 
 from __future__ import annotations
@@ -16,9 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
+from labelgen.eval import evo
+from labelgen.eval.evo_results import write_ape_results, write_rpe_results
 from labelgen.eval.kitti_devkit import errors_by_length, kitti_segment_errors
 from labelgen.eval.trajectory_io import write_kitti, write_tum
-from trainer.metrics import SequenceResult
+from trainer.metrics import TRAJECTORY_ERRORS, SequenceResult
 
 STYLE = {"gt": ("k", "-"), "deepvio": ("tab:red", "-"), "imu-branch": ("tab:blue", "--")}
 STYLE |= {"stereo-se3": ("tab:green", ":"), "constant-velocity": ("tab:grey", "-.")}
@@ -33,6 +38,20 @@ def write_poses(folder: Path, result: SequenceResult) -> list[Path]:
         write_kitti(out / f"{method}.txt", poses)
         write_tum(out / f"{method}.tum", result.t_ns, poses)
         written += [out / f"{method}.txt", out / f"{method}.tum"]
+    return written
+
+
+def write_evo_results(folder: Path, model: str, result: SequenceResult) -> list[Path]:
+    """evo result zips of every method of a sequence against its gt (see the layout above); each names its
+    estimate '<method> (<model>, <sequence>)', so evo_res tells them apart."""
+    gt, written = result.poses["gt"], []
+    for method, poses in result.poses.items():
+        if method == "gt":
+            continue
+        name, est_name = f"{model}_{result.sequence}_{method}", f"{method} ({model}, {result.sequence})"
+        absolute, relative = evo.ape(gt, poses, "se3"), evo.rpe(gt, poses, 1)
+        written += write_ape_results(folder, name, absolute, gt, poses, "se3", "gt", est_name, result.t_ns)
+        written += write_rpe_results(folder, name, relative, gt, poses, 1, "frames", "gt", est_name, result.t_ns)
     return written
 
 
@@ -83,7 +102,7 @@ def format_table(tables: Mapping[str, dict]) -> str:
     first = next(iter(tables.values()))
     sequences = list(next(iter(first.values()))["sequences"])
     head = ["model", "method"] + [f"{s} t_rel" for s in sequences] + [f"{s} r_rel" for s in sequences]
-    head += ["avg t_rel", "avg r_rel", "avg APE m", "avg APE sim3 m", "avg RPE m"]
+    head += ["avg t_rel", "avg r_rel", "avg APE m", "avg APE sim3 m", "avg RPE m", "avg APE deg", "avg RPE deg"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for model, table in tables.items():
         for method, row in table.items():
@@ -91,12 +110,13 @@ def format_table(tables: Mapping[str, dict]) -> str:
             cells = [model, method] + [_cell(per[s]["t_rel"]) for s in sequences]
             cells += [_cell(per[s]["r_rel"]) for s in sequences] + [_cell(row["mean"]["t_rel"])]
             cells += [_cell(row["mean"]["r_rel"])]
-            cells += [_cell(row["mean"].get(k), 3) for k in ("ape_se3_m", "ape_sim3_m", "rpe_m")]
+            cells += [_cell(row["mean"].get(k), 3) for k in TRAJECTORY_ERRORS]
             lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
     lines.append(
         "t_rel: % of distance, r_rel: deg/100 m, KITTI devkit segments of 100..800 m ('-': a path under 100 m); "
-        "APE: RMSE after SE(3) / Sim(3) alignment, RPE: 1-frame translation RMSE (as evo); avg: mean over sequences."
+        "APE: RMSE after SE(3) / Sim(3) alignment, RPE: 1-frame translation RMSE, APE / RPE deg: RMSE of their "
+        "rotation angles (SE(3) alignment, 1 frame; all as evo); avg: mean over sequences."
     )
     return "\n".join(lines)
 

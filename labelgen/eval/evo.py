@@ -1,9 +1,11 @@
 """APE and RPE as evo (``evo_ape`` / ``evo_rpe``) computes them, numpy only.
 
 Umeyama SE(3) / Sim(3) alignment of the estimate's positions onto the ground
-truth, the APE translation error, and the RPE E = inv(inv(gt_i) gt_j)
-(inv(est_i) est_j) over pairs picked by frame step or travelled path, with
-evo's rigid inverses and its statistics. Poses are (N, 4, 4) T_world_cam.
+truth, the APE (translation part, and rotation angle of inv(gt_i) est_i), and
+the RPE E = inv(inv(gt_i) gt_j) (inv(est_i) est_j) over pairs picked by frame
+step or travelled path (translation part and rotation angle of E), with evo's
+rigid inverses and its statistics. Poses are (N, 4, 4) T_world_cam; angles in
+degrees (evo's ``-r angle_deg``).
 """
 
 from __future__ import annotations
@@ -96,22 +98,48 @@ class ErrorStats:
 # ---------------------------------------------------------------- APE and RPE
 
 
+def rotation_angles_deg(R: np.ndarray) -> np.ndarray:
+    """Rotation angles |log(R)| (K,) in degrees of (K, 3, 3) rotations, in [0, 180] (evo's so3_log_angle).
+
+    Like evo (through scipy's Rotation.from_matrix) each matrix is first replaced by the nearest
+    rotation in the Frobenius norm, U V^T of its SVD: pose files keep a few digits, so their products
+    are not quite orthogonal. Then theta = atan2(|v| / 2, (tr R - 1) / 2) with v = vee(R - R^T) =
+    2 sin(theta) axis, exact near 0 and 180 degrees where arccos of the trace alone loses digits.
+    """
+    U, _, Vt = np.linalg.svd(R)
+    R = U @ Vt  # (K, 3, 3); det +1 for the near-rotations it is given
+    v = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=-1)  # (K, 3)
+    cos = (np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0
+    return np.degrees(np.arctan2(np.linalg.norm(v, axis=1) / 2.0, cos))
+
+
 @dataclass(frozen=True)
 class Ape:
-    """Absolute position error after alignment: errors (N,) in m, and the alignment applied to est."""
+    """Absolute pose error after alignment: errors (N,) position error in m, rotation_errors (N,) angle in deg,
+    and the alignment applied to est."""
 
     errors: np.ndarray
     alignment: Similarity
+    rotation_errors: np.ndarray
 
     @property
     def stats(self) -> ErrorStats:
+        """Of the translation part (m)."""
         return ErrorStats.of(self.errors)
+
+    @property
+    def rotation_stats(self) -> ErrorStats:
+        """Of the rotation angle (deg)."""
+        return ErrorStats.of(self.rotation_errors)
 
 
 def ape(gt: np.ndarray, est: np.ndarray, align: str = "se3") -> Ape:
-    """evo_ape's translation part: |p_gt - p_est'| per pose, est' = est aligned onto gt (see alignment)."""
+    """evo_ape's translation part |p_gt - p_est'| and rotation angle |log(R_gt^T R_est')| (deg) per pose,
+    est' = est aligned onto gt (see alignment)."""
     transform = alignment(gt, est, align)
-    return Ape(np.linalg.norm(transform.apply_points(est[:, :3, 3]) - gt[:, :3, 3], axis=1), transform)
+    aligned = transform.apply_poses(est)
+    angles = rotation_angles_deg(np.swapaxes(gt[:, :3, :3], 1, 2) @ aligned[:, :3, :3])
+    return Ape(np.linalg.norm(aligned[:, :3, 3] - gt[:, :3, 3], axis=1), transform, angles)
 
 
 RPE_UNITS = ("frames", "m")
@@ -143,25 +171,35 @@ def pairs_by_path(poses: np.ndarray, delta: float, evo_2018: bool = False) -> np
 
 @dataclass(frozen=True)
 class Rpe:
-    """Relative pose error: pairs (P, 2) of pose indices (i, j) and translation errors (P,) in m."""
+    """Relative pose error: pairs (P, 2) of pose indices (i, j), translation errors (P,) in m and
+    rotation_errors (P,) angle in deg."""
 
     pairs: np.ndarray
     errors: np.ndarray
+    rotation_errors: np.ndarray
 
     @property
     def stats(self) -> ErrorStats:
+        """Of the translation part (m)."""
         return ErrorStats.of(self.errors)
 
+    @property
+    def rotation_stats(self) -> ErrorStats:
+        """Of the rotation angle (deg)."""
+        return ErrorStats.of(self.rotation_errors)
 
-def relative_errors(gt: np.ndarray, est: np.ndarray, pairs: np.ndarray) -> np.ndarray:
-    """|t(E)| (P,) m for E = inv(inv(gt_i) gt_j) (inv(est_i) est_j) (evo's RPE.rpe_base, rigid inverses)."""
+
+def relative_errors(gt: np.ndarray, est: np.ndarray, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """|t(E)| (P,) m and |log(R(E))| (P,) deg for E = inv(inv(gt_i) gt_j) (inv(est_i) est_j)
+    (evo's RPE.rpe_base, rigid inverses)."""
     i, j = pairs[:, 0], pairs[:, 1]
     E = inv_T(relative_pose(gt[i], gt[j])) @ relative_pose(est[i], est[j])  # (P, 4, 4)
-    return np.linalg.norm(E[:, :3, 3], axis=1)
+    return np.linalg.norm(E[:, :3, 3], axis=1), rotation_angles_deg(E[:, :3, :3])
 
 
 def rpe(gt: np.ndarray, est: np.ndarray, delta: float, unit: str = "frames", evo_2018: bool = False) -> Rpe:
-    """evo_rpe's translation part over consecutive pairs delta frames or delta m apart (path of est, as evo).
+    """evo_rpe's translation part and rotation angle (deg) over consecutive pairs delta frames or delta m
+    apart (path of est, as evo).
 
     gt, est: (N, 4, 4) T_world_cam of the same frames. evo_2018: the older pairs in metres, see pairs_by_path.
     """
@@ -175,4 +213,4 @@ def rpe(gt: np.ndarray, est: np.ndarray, delta: float, unit: str = "frames", evo
         if not delta > 0:
             raise MetricsError(f"an RPE delta in metres must be positive, found {delta}")
         pairs = pairs_by_path(est, delta, evo_2018)
-    return Rpe(pairs, relative_errors(gt, est, pairs))
+    return Rpe(pairs, *relative_errors(gt, est, pairs))

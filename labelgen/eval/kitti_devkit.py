@@ -19,11 +19,13 @@ labelgen.eval.trajectory_io.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from labelgen.core.geometry import trajectory_distances
 from labelgen.eval.evo import ErrorStats, ape, rpe
+from labelgen.eval.evo_results import write_ape_results, write_rpe_results
 from labelgen.eval.trajectory_io import Trajectory, matched_poses
 
 LENGTHS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)  # m
@@ -194,6 +196,7 @@ def evaluate(
     rpe_deltas=DEFAULT_RPE,
     max_diff_s: float = 0.01,
     evo_2018: bool = False,
+    results_folder: Path | None = None,
 ) -> dict:
     """Devkit t_rel / r_rel with its per-length and per-speed data, APE and RPE of est against gt, as a JSON-able dict.
 
@@ -201,20 +204,41 @@ def evaluate(
     APE and RPE on est aligned onto gt with `align` (evo_ape / evo_rpe with --align, and
     --correct_scale for sim3). rpe_deltas: (delta, unit) pairs, unit 'frames' or 'm'; pairs in
     metres as evo 1.38, or as evo's 2018 releases with evo_2018 (labelgen.eval.evo.pairs_by_path).
-    Statistics are in m; nan values become None.
+    Statistics are in m; each 'rotation_deg' holds those of the rotation angle in degrees (evo's
+    -r angle_deg); nan values become None. results_folder: also write evo's result files there
+    (labelgen.eval.evo_results: ape_*/est.zip, rpe_*/est_<delta><unit>.zip, evo_res reads them).
     """
     gt_poses, est_poses = matched_poses(gt, est, max_diff_s)
     absolute = ape(gt_poses, est_poses, align)
     aligned = absolute.alignment.apply_poses(est_poses)
     relative = [(d, u, rpe(gt_poses, aligned, d, u, evo_2018)) for d, u in rpe_deltas]
+    if results_folder is not None:
+        names = {"ref_name": str(gt.path), "est_name": str(est.path)}
+        write_ape_results(results_folder, "est", absolute, gt_poses, est_poses, align, **names)
+        for d, u, r in relative:
+            write_rpe_results(results_folder, f"est_{d:g}{u}", r, gt_poses, aligned, d, u, align=align, **names)
     return {
         "gt": str(gt.path),
         "est": str(est.path),
         "poses": len(gt_poses),
         "matched_by_time": gt.t_ns is not None and est.t_ns is not None,
         "kitti_devkit": _devkit_figures(kitti_segment_errors(gt_poses, est_poses)),
-        "ape": {"align": align, "scale": absolute.alignment.scale, **_stats_dict(absolute.stats)},
-        "rpe": [{"delta": d, "unit": u, "pairs": len(r.pairs), **_stats_dict(r.stats)} for d, u, r in relative],
+        "ape": {
+            "align": align,
+            "scale": absolute.alignment.scale,
+            **_stats_dict(absolute.stats),
+            "rotation_deg": _stats_dict(absolute.rotation_stats),
+        },
+        "rpe": [
+            {
+                "delta": d,
+                "unit": u,
+                "pairs": len(r.pairs),
+                **_stats_dict(r.stats),
+                "rotation_deg": _stats_dict(r.rotation_stats),
+            }
+            for d, u, r in relative
+        ],
     }
 
 
@@ -242,7 +266,9 @@ def format_evaluation(result: dict) -> str:
         lines.append(f"  {row['length_m']:8.0f}  {t:>8}  {r:>15}  {row['segments']:9d}")
     ape_ = result["ape"]
     lines.append(f"APE ({ape_['align']} alignment, scale {ape_['scale']:.6f}) m: {_stats_line(ape_)}")
+    lines.append(f"APE rotation angle deg: {_stats_line(ape_['rotation_deg'])}")
     for r in result["rpe"]:
         unit = "frame" if r["unit"] == "frames" and r["delta"] == 1 else r["unit"]
         lines.append(f"RPE over {r['delta']:g} {unit} ({r['pairs']} pairs) m: {_stats_line(r)}")
+        lines.append(f"RPE over {r['delta']:g} {unit} rotation angle deg: {_stats_line(r['rotation_deg'])}")
     return "\n".join(lines)

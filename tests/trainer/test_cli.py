@@ -50,6 +50,25 @@ def test_trainer_metrics_json(tmp_path):
     assert report["ape"]["rmse"] == pytest.approx(expected, rel=1e-12)
 
 
+def test_trainer_metrics_gives_rotation_angles_and_writes_evos_result_files(tmp_path):
+    gt, est = _kitti_pair(tmp_path)
+    args = ["metrics", "--gt", str(gt), "--est", str(est), "--evo-results", str(tmp_path / "evo")]
+    text = CliRunner().invoke(main, args)
+    assert text.exit_code == 0, text.output
+    assert "APE rotation angle deg: rmse" in text.output and "RPE over 1 frame rotation angle deg: rmse" in text.output
+    report = json.loads(CliRunner().invoke(main, [*args, "--json"]).output)
+    per_frame = np.degrees(np.linalg.norm(np.full(3, 1e-3)))  # the constant drift's rotation, every frame
+    assert report["rpe"][0]["rotation_deg"]["rmse"] == pytest.approx(per_frame, rel=1e-9)
+    assert report["ape"]["rotation_deg"]["count"] == 300
+    found = sorted(p.relative_to(tmp_path / "evo").as_posix() for p in (tmp_path / "evo").rglob("*.zip"))
+    assert found == [f"{m}/est.zip" for m in ("ape_angle_deg", "ape_trans_m")] + [
+        f"{m}/est_{d}.zip" for m in ("rpe_angle_deg", "rpe_trans_m") for d in ("10m", "1frames")
+    ]
+    evo_files = pytest.importorskip("evo.tools.file_interface")
+    loaded = evo_files.load_res_file(tmp_path / "evo" / "rpe_angle_deg" / "est_1frames.zip")
+    assert loaded.stats["rmse"] == pytest.approx(per_frame, rel=1e-9) and loaded.info["est_name"] == str(est)
+
+
 def test_trainer_metrics_errors_are_one_line(tmp_path):
     gt, est = _kitti_pair(tmp_path)
     missing = CliRunner().invoke(main, ["metrics", "--gt", str(gt), "--est", str(tmp_path / "none.txt")])

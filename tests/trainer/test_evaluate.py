@@ -50,7 +50,13 @@ def test_eval_writes_poses_table_plots_and_latency(trainer_labels, tiny_checkpoi
     image = events.Images("eval/s/trajectory")[0]
     assert image.step == 2 and image.width > 100 and image.height > 100
     assert 0 < teacher["ape_sim3_m"] <= teacher["ape_se3_m"] < 0.1 and 0 < teacher["rpe_m"] < 0.05, teacher
-    assert "avg APE m" in (tmp_path / "table.md").read_text()
+    assert "avg APE m" in (tmp_path / "table.md").read_text() and "avg RPE deg" in (tmp_path / "table.md").read_text()
+    assert 0 < teacher["rpe_rot_deg"] < 1 and teacher["ape_rot_deg"] > 0, teacher
+    evo_files = pytest.importorskip("evo.tools.file_interface")
+    rotation = evo_files.load_res_file(tmp_path / "evo" / "rpe_angle_deg" / "VIO-U_s_stereo-se3.zip")
+    assert rotation.stats["rmse"] == pytest.approx(teacher["rpe_rot_deg"], rel=1e-12)
+    assert rotation.info["est_name"] == "stereo-se3 (VIO-U, s)" and len(rotation.np_arrays["timestamps"]) == 8
+    assert len(list((tmp_path / "evo").rglob("*.zip"))) == 4 * len(methods)
     assert (tmp_path / "table.md").read_text().startswith("| model | method |")
 
 

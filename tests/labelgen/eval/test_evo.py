@@ -12,7 +12,16 @@ from trajectories import curve, kitti_00
 
 from labelgen.core import se3
 from labelgen.core.geometry import chain, inv_T, make_T
-from labelgen.eval.evo import ErrorStats, Similarity, ape, pairs_by_frames, pairs_by_path, rpe, umeyama
+from labelgen.eval.evo import (
+    ErrorStats,
+    Similarity,
+    ape,
+    pairs_by_frames,
+    pairs_by_path,
+    rotation_angles_deg,
+    rpe,
+    umeyama,
+)
 
 
 def _evo_result(realdata, name: str) -> tuple[dict, np.ndarray]:
@@ -58,12 +67,23 @@ def test_rpe_of_orb_slam2_over_1_frame_and_10_m(realdata):
     assert result.stats.rmse == pytest.approx(0.236763, rel=1e-5)
 
 
+@pytest.mark.parametrize(("system", "expected"), [("SPTAM", 0.296390), ("ORB", 0.114974)])
+def test_rotation_rpe_over_1_frame_in_degrees_is_evos_figure(realdata, system, expected):
+    gt, est = kitti_00(realdata, system)
+    result = rpe(gt, est, 1, "frames")
+    assert result.rotation_stats.rmse == pytest.approx(expected, abs=1e-6)
+    assert result.rotation_stats.count == len(gt) - 1
+
+
 def _evo_library():
     return pytest.importorskip("evo.main_rpe", reason="evo is in the dev extra (pip install -e '.[dev]')")
 
 
-def _real_evo(gt: np.ndarray, est: np.ndarray, delta: float, unit: str, align: str) -> tuple[dict, dict]:
-    """APE and RPE (translation part) of est against gt as the installed evo computes them."""
+def _real_evo(
+    gt: np.ndarray, est: np.ndarray, delta: float, unit: str, align: str, relation: str = "translation_part"
+) -> tuple[dict, dict]:
+    """APE and RPE (translation part, or the relation named as evo's PoseRelation) of est against gt as the
+    installed evo computes them."""
     _evo_library()
     from evo.core.metrics import PoseRelation, Unit
     from evo.core.trajectory import PosePath3D
@@ -74,15 +94,26 @@ def _real_evo(gt: np.ndarray, est: np.ndarray, delta: float, unit: str, align: s
         return PosePath3D(poses_se3=list(gt)), PosePath3D(poses_se3=list(est))
 
     options = {"align": align != "none", "correct_scale": align == "sim3"}
-    absolute = evo_ape(*paths(), PoseRelation.translation_part, **options)
+    absolute = evo_ape(*paths(), PoseRelation[relation], **options)
     evo_unit = Unit.meters if unit == "m" else Unit.frames
-    relative = evo_rpe(*paths(), PoseRelation.translation_part, delta=delta, delta_unit=evo_unit, **options)
+    relative = evo_rpe(*paths(), PoseRelation[relation], delta=delta, delta_unit=evo_unit, **options)
     return absolute, relative
 
 
-def _assert_like_evo(result, evo_result) -> None:
-    _assert_stats(result.stats, evo_result.stats, rel=1e-9)
-    np.testing.assert_allclose(result.errors, evo_result.np_arrays["error_array"], rtol=1e-9, atol=1e-12)
+def _assert_like_evo(result, evo_result, rotation: bool = False) -> None:
+    stats, errors = (result.rotation_stats, result.rotation_errors) if rotation else (result.stats, result.errors)
+    _assert_stats(stats, evo_result.stats, rel=1e-9)
+    np.testing.assert_allclose(errors, evo_result.np_arrays["error_array"], rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("system", ["ORB", "SPTAM"])
+@pytest.mark.parametrize(("delta", "unit", "align"), [(1, "frames", "se3"), (10.0, "m", "sim3")])
+def test_rotation_angles_equal_the_installed_evo_on_kitti_00(realdata, system, delta, unit, align):
+    gt, est = kitti_00(realdata, system)
+    evo_ape, evo_rpe = _real_evo(gt, est, delta, unit, align, "rotation_angle_deg")
+    absolute = ape(gt, est, align)
+    _assert_like_evo(absolute, evo_ape, rotation=True)
+    _assert_like_evo(rpe(gt, absolute.alignment.apply_poses(est), delta, unit), evo_rpe, rotation=True)
 
 
 @pytest.mark.parametrize(("delta", "unit", "align"), [(10.0, "m", "se3"), (1, "frames", "se3"), (25.0, "m", "sim3")])
@@ -103,10 +134,12 @@ def test_ape_and_rpe_equal_the_installed_evo_on_a_synthetic_drift(delta, unit, a
     est = Similarity(*_random_similarity(7)).apply_poses(
         chain(np.array([inv_T(a) @ b @ drift for a, b in zip(gt[:-1], gt[1:], strict=True)]))
     )
-    evo_ape, evo_rpe = _real_evo(gt, est, delta, unit, align)
     absolute = ape(gt, est, align)
-    _assert_like_evo(absolute, evo_ape)
-    _assert_like_evo(rpe(gt, absolute.alignment.apply_poses(est), delta, unit), evo_rpe)
+    relative = rpe(gt, absolute.alignment.apply_poses(est), delta, unit)
+    for relation in ("translation_part", "rotation_angle_deg"):
+        evo_ape, evo_rpe = _real_evo(gt, est, delta, unit, align, relation)
+        _assert_like_evo(absolute, evo_ape, rotation=relation != "translation_part")
+        _assert_like_evo(relative, evo_rpe, rotation=relation != "translation_part")
 
 
 def _random_similarity(seed: int = 3) -> tuple[np.ndarray, np.ndarray, float]:
@@ -146,6 +179,19 @@ def test_rpe_of_a_constant_per_frame_error_is_that_error():
     np.testing.assert_allclose(result.errors, 0.05, rtol=1e-9)
     assert result.stats.rmse == pytest.approx(0.05, rel=1e-9) and result.stats.std == pytest.approx(0.0, abs=1e-9)
     assert rpe(gt, gt, 5, "frames").stats.max == pytest.approx(0.0, abs=1e-9)
+
+
+def test_rotation_angles_of_known_rotations_and_of_a_constant_per_frame_rotation_error():
+    axes = np.random.default_rng(8).normal(size=(5, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.array([0.0, 1e-7, 0.3, 2.0, np.pi - 1e-9])  # rad, up to a half turn
+    R = np.stack([se3.exp(np.concatenate([a * w, np.zeros(3)]))[:3, :3] for a, w in zip(angles, axes, strict=True)])
+    np.testing.assert_allclose(rotation_angles_deg(R), np.degrees(angles), rtol=1e-9, atol=1e-12)
+    gt = curve()
+    D = make_T(se3.exp(np.array([0.002, 0.0, -0.001, 0.0, 0.0, 0.0]))[:3, :3], [0.03, -0.04, 0.0])
+    est = chain(np.array([inv_T(a) @ b @ D for a, b in zip(gt[:-1], gt[1:], strict=True)]))
+    np.testing.assert_allclose(rpe(gt, est, 1).rotation_errors, np.degrees(np.sqrt(0.002**2 + 0.001**2)), rtol=1e-9)
+    assert ape(gt, gt, "none").rotation_stats.max == pytest.approx(0.0, abs=1e-9)
 
 
 def test_pairs_by_path_restart_at_each_pair_end():
