@@ -2,7 +2,7 @@
 
 A sequence without ground truth gets its shards' start poses from the label chain, which only the
 driver sees in order (labelgen.run.start_poses.StartPoses): it restarts the shard a worker encoded from the
-origin (labelgen.shards.restart_shard: metadata and /tf new, every other message copied) instead of
+origin (labelgen.shards.restart_shard: metadata, /tf and trails new, every other message copied) instead of
 encoding its records again. This script times both on a real shard, the restart from the bytes in
 memory and from the file (a shard written pending and restarted later), and gives the memory one
 shard's records would take if the driver held them instead:

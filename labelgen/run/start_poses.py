@@ -6,7 +6,8 @@ A worker knows a shard's start pose from ground truth, or at the sequence's firs
 the shard before, which only the driver sees in order (:class:`StartPoses`). A shard whose predecessor is
 unfinished is written at once from the origin and listed as pending (manifest start_pose PENDING), so
 that no labelled shard waits in memory and an interrupted run loses nothing; once its predecessor's end is
-known the driver restarts it (labelgen.shards.restart_shard: metadata and /tf only), in this run or the next.
+known the driver restarts it (labelgen.shards.restart_shard: metadata, /tf and the trails only), in this run
+or the next.
 """
 
 from __future__ import annotations

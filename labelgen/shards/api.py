@@ -127,8 +127,8 @@ def pre_encode(
 def restart_shard(shard: bytes | Path, fmt: str, start_pose: list, start_pose_source: str) -> tuple[bytes, list]:
     """The bytes of a shard (its bytes, or its file) with another start_pose (ShardInfo), and its records'
     T_prev_cur: records, images and previews are copied, not encoded again; only what the start pose
-    decides (metadata, MCAP /tf) is new. ValueError saying what is wrong when the shard cannot be read or
-    the pose is malformed."""
+    decides (metadata, MCAP /tf and trails) is new. ValueError saying what is wrong when the shard cannot be
+    read or the pose is malformed."""
     module = _module(fmt, f".{fmt}")
     stream = io.BytesIO()
     with open(shard, "rb") if isinstance(shard, Path) else io.BytesIO(shard) as source:

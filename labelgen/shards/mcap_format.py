@@ -18,6 +18,11 @@ Topics, one message per pair on each, all at log_time = publish_time = t_cur_ns:
   axis change the images and calibration use; ``world`` -> ``camera_gt`` is the ground
   truth chained likewise, for as long as every pair so far has one. A shard without a
   start_pose (schema 1, or written before its predecessor was finished) starts at the origin.
+- ``/trajectory/labels`` and ``/trajectory/gt``: ``foxglove.PosesInFrame`` in ``world``, one
+  message each at the first pair's time: the shard's trail, its start pose and then the pose of
+  every pair's current frame, the same poses as world -> camera and world -> camera_gt on /tf
+  (the ground-truth trail as far as the ground truth goes; no message without any), so the 3D
+  panel draws both trails whole from the shard's first frame on.
 
 The shard metadata is one metadata record ``deepvio``: the ShardInfo fields as plain strings
 (text as is, integers in decimal, config / calibration / start_pose as JSON), and
@@ -25,13 +30,13 @@ The shard metadata is one metadata record ``deepvio``: the ShardInfo fields as p
 
 Layout: the header and the metadata, then one zstd chunk per CHUNK_PAIRS pairs counted from the
 shard's first (the first chunk opening with the schemas and channels), each followed by its message
-indexes, then one chunk of every /tf message, and the summary (schemas, channels, statistics, chunk
+indexes, then one chunk of both trails and every /tf message, and the summary (schemas, channels, statistics, chunk
 and metadata indexes, summary offsets). A pair's chunk does not depend on the start pose nor on any
 other pair, so the worker that labels a range of a shard compresses its chunks (:func:`encode_chunks`)
 and the process writing the shard only places them (labelgen.shards.mcap_file); the /tf chunk overlaps
 the others in log time, as MCAP allows, and readers of the index (Foxglove, ``mcap.reader``) merge them. Bytes are
-deterministic: fixed chunks, no wall-clock times anywhere. Only the metadata and /tf depend on the
-start pose: :func:`restart` gives a written shard another one by copying every other message.
+deterministic: fixed chunks, no wall-clock times anywhere. Only the metadata, the trails and /tf depend on
+the start pose: :func:`restart` gives a written shard another one by copying every other message.
 """
 
 from __future__ import annotations
@@ -48,6 +53,7 @@ import numpy as np
 import zstandard
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.exceptions import McapError
@@ -69,6 +75,8 @@ CHUNK_PAIRS = 2  # pairs per chunk, counted from the shard's first pair (labelge
 METADATA_NAME = "deepvio"
 LABELS, IMAGE, FLOW_PREVIEW, TF = "/labels", "/camera/image", "/camera/flow_preview", "/tf"
 CALIBRATION = "/camera/calibration"
+LABELS_TRAIL, GT_TRAIL = "/trajectory/labels", "/trajectory/gt"
+START_DEPENDENT = (TF, LABELS_TRAIL, GT_TRAIL)  # the topics made from the start pose, not copied by restart
 WORLD_FRAME, CAMERA_FRAME, OPTICAL_FRAME, GT_FRAME = "world", "camera", "camera_optical", "camera_gt"
 # T_body_optical: optical axes (x right, y down, z forward) -> body axes (x forward, y left, z up)
 BODY_T_OPTICAL = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
@@ -87,8 +95,9 @@ SCHEMAS = (
     _schema(2, RawImage),
     _schema(3, FrameTransforms),
     _schema(4, CameraCalibration),
+    _schema(5, PosesInFrame),
 )
-_TOPIC_SCHEMAS = {LABELS: 1, IMAGE: 2, FLOW_PREVIEW: 2, CALIBRATION: 4, TF: 3}
+_TOPIC_SCHEMAS = {LABELS: 1, IMAGE: 2, FLOW_PREVIEW: 2, CALIBRATION: 4, TF: 3, LABELS_TRAIL: 5, GT_TRAIL: 5}
 CHANNELS = tuple(
     Channel(id=i, topic=topic, message_encoding="protobuf", schema_id=schema, metadata={})
     for i, (topic, schema) in enumerate(_TOPIC_SCHEMAS.items(), start=1)
@@ -148,7 +157,8 @@ def _chunks(messages: list[dict[str, bytes]], times: list[int], offset: int) -> 
 
 
 def restart(source: IO[bytes], stream: IO[bytes], start_pose: list, start_pose_source: str) -> list[np.ndarray]:
-    """Write the MCAP shard read from source again with another start_pose: the metadata and /tf change,
+    """Write the MCAP shard read from source again with another start_pose: the metadata, the trails and
+    /tf change,
     every other message is copied as it is (nothing is decoded but the poses), so the bytes are those
     :func:`write` gives the shard's records with that start pose. Returns the records' T_prev_cur."""
     info, channels, times, messages, steps = None, {}, [], [], []
@@ -158,7 +168,7 @@ def restart(source: IO[bytes], stream: IO[bytes], start_pose: list, start_pose_s
                 info = ShardInfo.from_strings(record.metadata, Path(getattr(source, "name", "<shard bytes>")))
             elif isinstance(record, Channel):
                 channels[record.id] = record.topic
-            elif isinstance(record, Message) and channels[record.channel_id] not in (TF, None):
+            elif isinstance(record, Message) and channels[record.channel_id] not in START_DEPENDENT:
                 if channels[record.channel_id] == LABELS:
                     times.append(record.log_time)
                     messages.append({})
@@ -176,8 +186,8 @@ def restart(source: IO[bytes], stream: IO[bytes], start_pose: list, start_pose_s
 
 
 def _assemble(stream: IO[bytes], info: ShardInfo, times: list[int], chunks: list[EncodedChunk], steps: list) -> None:
-    """The file of a shard: its metadata, the pairs' chunks as they are, then a chunk of their /tf chained
-    from info.start_pose over steps ((T_prev_cur, gt_T_prev_cur or None) per record, at times)."""
+    """The file of a shard: its metadata, the pairs' chunks as they are, then a chunk of their trails and /tf
+    chained from info.start_pose over steps ((T_prev_cur, gt_T_prev_cur or None) per record, at times)."""
     metadata = info.to_strings() | {"labels_message": proto.MESSAGE_NAME, "labels_proto": proto.PROTO_RESOURCE}
     labels, truth = (_body_poses(info.start_pose, [step[k] for step in steps]) for k in (0, 1))
     rotations = [_quaternions(labels), _quaternions(truth)]
@@ -185,8 +195,15 @@ def _assemble(stream: IO[bytes], info: ShardInfo, times: list[int], chunks: list
         (CHANNEL_IDS[TF], t, _transforms(t, T, T_gt, q, q_gt), i)
         for i, (t, T, T_gt, q, q_gt) in enumerate(zip(times, labels, truth, *rotations, strict=True))
     ]
+    start = _body(np.eye(4) if info.start_pose is None else np.asarray(info.start_pose, dtype=np.float64))
+    trails = [
+        (CHANNEL_IDS[topic], times[0], _trail(times[0], [start, *poses], [_quaternions([start])[0], *q]), 0)
+        for topic, poses, q in ((LABELS_TRAIL, labels, rotations[0]), (GT_TRAIL, truth, rotations[1]))
+        if times and poses[0] is not None
+    ]
     library = f"labelgen/{__version__} {LIBRARY_IDENTIFIER}"
-    write_file(stream, library, Metadata(METADATA_NAME, metadata), [*chunks, encode_chunk(tf)], SCHEMAS, CHANNELS)
+    last = encode_chunk(trails + tf)
+    write_file(stream, library, Metadata(METADATA_NAME, metadata), [*chunks, last], SCHEMAS, CHANNELS)
 
 
 def chained_poses(start_pose, steps: Sequence[np.ndarray | None]) -> list[np.ndarray | None]:
@@ -278,6 +295,21 @@ def _quaternions(poses: Sequence[np.ndarray | None]) -> list[np.ndarray | None]:
 def _optical_quaternion() -> np.ndarray:
     """(x, y, z, w) of BODY_T_OPTICAL's rotation."""
     return _quaternions([BODY_T_OPTICAL])[0]
+
+
+def _trail(t_ns: int, poses: Sequence[np.ndarray | None], quaternions: Sequence[np.ndarray | None]) -> bytes:
+    """foxglove.PosesInFrame at t_ns in world: the (4, 4) poses up to the first None, with their rotations'
+    (x, y, z, w) quaternions (:func:`_quaternions`)."""
+    msg = PosesInFrame(timestamp=_stamp(t_ns), frame_id=WORLD_FRAME)
+    for pose, quaternion in zip(poses, quaternions, strict=True):
+        if pose is None:
+            break
+        added = msg.poses.add()
+        added.position.x, added.position.y, added.position.z = (float(x) for x in pose[:3, 3])
+        x, y, z, w = quaternion
+        added.orientation.x, added.orientation.y, added.orientation.z = float(x), float(y), float(z)
+        added.orientation.w = float(w)
+    return msg.SerializeToString(deterministic=True)
 
 
 def _transforms(t_ns: int, T: np.ndarray, T_gt: np.ndarray | None, q: np.ndarray, q_gt: np.ndarray | None) -> bytes:

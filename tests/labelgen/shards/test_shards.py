@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf import descriptor_pb2
 from mcap.reader import make_reader
@@ -22,6 +23,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from scipy.spatial.transform import Rotation
 
 from labelgen.core import se3
+from labelgen.core.geometry import chain
 from labelgen.errors import ShardFormatError
 from labelgen.shards import (
     SCHEMA_VERSION,
@@ -198,8 +200,8 @@ def test_chunks_compressed_in_pieces_give_the_same_shard(codec):
 
 
 def test_mcap_shard_reads_in_time_order_with_every_topic_and_an_indexed_summary(tmp_path):
-    """Chunks of CHUNK_PAIRS pairs and one chunk of /tf after them: a reader of the index (as Foxglove)
-    gets every topic of a pair together in log-time order, and the summary counts them all."""
+    """Chunks of CHUNK_PAIRS pairs and one chunk of the trails and /tf after them: a reader of the index (as
+    Foxglove) gets every topic of a pair together in log-time order, and the summary counts them all."""
     records = make_records()
     path = write(tmp_path, "mcap", records)
     with open(path, "rb") as f:
@@ -207,16 +209,19 @@ def test_mcap_shard_reads_in_time_order_with_every_topic_and_an_indexed_summary(
         summary = reader.get_summary()
         found = [(channel.topic, message.log_time) for _, channel, message in reader.iter_messages()]
     topics = ["/labels", "/camera/image", "/camera/flow_preview", "/camera/calibration", "/tf"]
-    assert sorted(found, key=lambda x: x[1]) == found and len(found) == 5 * len(records)
+    trails = ["/trajectory/labels", "/trajectory/gt"]  # one message each, at the first pair's time
+    assert sorted(found, key=lambda x: x[1]) == found and len(found) == 5 * len(records) + 2
     assert {t for t, time in found if time == records[1].t_cur_ns} == set(topics)
+    assert {t for t, time in found if time == records[0].t_cur_ns} == set(topics + trails)
     stats = summary.statistics
     assert (
-        stats.message_count == 15
+        stats.message_count == 17
         and stats.chunk_count == 3
-        and stats.channel_message_counts == {i: 3 for i in range(1, 6)}
+        and stats.channel_message_counts == {**{i: 3 for i in range(1, 6)}, 6: 1, 7: 1}
     )
-    assert [sorted(c.message_index_offsets) for c in summary.chunk_indexes] == [[1, 2, 3, 4], [1, 2, 3, 4], [5]]
-    assert [c.topic for c in summary.channels.values()] == topics and len(summary.schemas) == 4
+    offsets = [sorted(c.message_index_offsets) for c in summary.chunk_indexes]
+    assert offsets == [[1, 2, 3, 4], [1, 2, 3, 4], [5, 6, 7]]
+    assert [c.topic for c in summary.channels.values()] == topics + trails and len(summary.schemas) == 5
     assert verify_shard(path, expected_records=3) == []
 
 
@@ -405,10 +410,11 @@ def test_mcap_topics_open_with_the_schemas_in_the_file(tmp_path):
     path = write(tmp_path, "mcap", records, image_codec="png")
     topics = decoded_topics(path)
     official = {"/camera/image": RawImage, "/camera/flow_preview": RawImage, "/camera/calibration": CameraCalibration,
-                "/tf": FrameTransforms}  # fmt: skip
+                "/tf": FrameTransforms, "/trajectory/labels": PosesInFrame, "/trajectory/gt": PosesInFrame}  # fmt: skip
     assert sorted(topics) == sorted([*official, "/labels"])
     for topic, messages in topics.items():
-        assert [m.log_time for _, m, _ in messages] == [r.t_cur_ns for r in records], topic
+        times = [r.t_cur_ns for r in records][: 1 if topic.startswith("/trajectory/") else None]
+        assert [m.log_time for _, m, _ in messages] == times, topic
         for schema, message, decoded in messages:
             kind = official.get(topic)
             if kind is not None:  # the embedded schema is the official one, and so is what it decodes
@@ -466,6 +472,42 @@ def test_transforms_hang_the_optical_camera_below_a_z_up_world(tmp_path):
             )
         optical = poses["camera_optical"][1][:3, :3]
         assert np.allclose(optical @ [0, 0, 1], [1, 0, 0]) and np.allclose(optical @ [0, 1, 0], [0, 0, -1])
+
+
+def trail_poses(decoded) -> np.ndarray:
+    """(N, 4, 4) poses of one foxglove.PosesInFrame message."""
+    out = np.tile(np.eye(4), (len(decoded.poses), 1, 1))
+    for T, p in zip(out, decoded.poses, strict=True):
+        T[:3, :3] = Rotation.from_quat([p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w]).as_matrix()
+        T[:3, 3] = p.position.x, p.position.y, p.position.z
+    return out
+
+
+def test_trails_are_the_chained_labels_and_ground_truth_in_world(tmp_path):
+    """/trajectory/labels and /trajectory/gt decode with the official PosesInFrame schema into the start pose
+    and the chained label (ground-truth) poses in the z-up world, the poses /tf gives camera (camera_gt);
+    the ground-truth trail ends where the ground truth does."""
+    records = make_records()
+    start = se3.exp(np.array([0.1, -0.2, 0.05, 1.0, 2.0, 3.0]))
+    path = tmp_path / "shard.mcap"
+    write_shard(path, records, dataclasses.replace(make_info(records, "mcap"), start_pose=start.tolist()))
+    topics = decoded_topics(path)
+    (schema, _, labels), (_, _, truth) = topics["/trajectory/labels"][0], topics["/trajectory/gt"][0]
+    assert schema.name == "foxglove.PosesInFrame" and descriptor(type(labels)) == descriptor(PosesInFrame)
+    assert labels.frame_id == truth.frame_id == "world"
+    B = mcap_format.BODY_T_OPTICAL
+    expected = chain(np.stack([r.T_prev_cur for r in records]), first=start)  # optical axes, start included
+    np.testing.assert_allclose(trail_poses(labels), B @ expected @ B.T, atol=1e-12)
+    world = mcap_format.world_poses(records, start.tolist(), ground_truth=False)
+    np.testing.assert_allclose(trail_poses(labels)[1:], world, atol=1e-12)
+    tf = [tf_poses(d) for _, _, d in topics["/tf"]]
+    np.testing.assert_allclose(trail_poses(labels)[1:], [t["camera"][1] for t in tf], atol=1e-12)
+    assert records[1].gt_T_prev_cur is None  # the ground truth stops after the first pair
+    np.testing.assert_allclose(trail_poses(truth), B @ np.stack([start, start @ records[0].gt_T_prev_cur]) @ B.T)
+    no_truth = [dataclasses.replace(r, gt_T_prev_cur=None) for r in records]
+    write_shard(path, no_truth, make_info(no_truth, "mcap"))
+    assert "/trajectory/gt" not in decoded_topics(path)
+    np.testing.assert_allclose(trail_poses(decoded_topics(path)["/trajectory/labels"][0][2])[0], np.eye(4))
 
 
 def test_shards_of_one_sequence_share_the_world_frame(tmp_path):
