@@ -24,6 +24,8 @@ from labelgen.cli_options import (
 from labelgen.console import Progress, VerbosityGroup, pose_format_option
 from labelgen.errors import LabelgenError
 
+log = logging.getLogger(__name__)
+
 
 @click.group(cls=VerbosityGroup, base_level=logging.WARNING, log_format="%(levelname)s %(name)s: %(message)s")
 @click.version_option(__version__, prog_name="labelgen")
@@ -138,7 +140,7 @@ def _label(dataset: str, root: Path, reader_options: dict, options: dict) -> Non
             ray=options["ray_address"],
         )
     if summary.skipped:
-        click.echo(f"skipped {len(summary.skipped)} finished shard(s) with the same config")
+        log.info("skipped %d finished shard(s) with the same config", len(summary.skipped))
     click.echo(format_table(summary.rows))
     click.echo(format_timing(summary.seconds, summary.timed_pairs))
     for sequence, status in summary.imu_status.items():
@@ -312,14 +314,14 @@ def verify(path: Path) -> None:
 @click.option("--seq", "sequence", default=None, help="Sequence (needed when the folder has several).")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Output pose file.")
 @pose_format_option("KITTI (12 numbers per line, one pose per frame) or TUM (timestamp tx ty tz qx qy qz qw).")
-@click.option("--tum", is_flag=True, hidden=True, help="Deprecated: --format tum.")
+@click.option("--tum", is_flag=True, hidden=True, help="Deprecated: --pose-format tum.")
 @friendly
 def export_poses(path: Path, sequence: str | None, out: Path, fmt: str, tum: bool) -> None:
     """Write the chained label trajectory (KITTI or TUM format) for evo or the KITTI devkit."""
     from labelgen.report.trajectory import export_poses as write_poses
 
     if tum:
-        click.echo("warning: --tum is deprecated; use --format tum", err=True)
+        click.echo("warning: --tum is deprecated; use --pose-format tum", err=True)
         fmt = "tum"
     n = write_poses(path, sequence, out, fmt == "tum")
     click.echo(f"wrote {n} poses to {out} ({fmt.upper()} format)")

@@ -286,7 +286,7 @@ def label_options(fn=None, *, seq_example: str = "'00-08' or '00,02,05-07'", sel
             type=click.Path(path_type=Path),
             default=None,
             show_default="labels/<command>",
-            help="Output folder of the shards (make train reads labels/kitti).",
+            help="Output folder of the shards (what trainer train --labels reads).",
         ),
         click.option(*selection, "selection", default=None, help=f"{what}, e.g. {seq_example}; default all."),
         workers_option(),

@@ -20,11 +20,32 @@ QUIET_KEY = "deepvio.quiet"  # click context meta: -q given, so no progress eith
 DEVICE_HELP = "Torch device: auto (cuda where there is one, else cpu), cpu, cuda or cuda:N."
 
 
+POSE_FORMATS = ("kitti", "tum")
+_OLD_POSE_FORMAT = "deepvio.old_pose_format"
+
+
 def pose_format_option(help: str):
-    """--format kitti|tum (into fmt) of the commands that read or write pose files, in both programs."""
-    return click.option(
-        "--format", "fmt", type=click.Choice(["kitti", "tum"]), default="kitti", show_default=True, help=help
-    )
+    """--pose-format kitti|tum (into fmt) of the commands that read or write pose files, in both programs.
+
+    --format means mcap|npz in the labelling commands; its older use here (--format kitti|tum) still
+    works, hidden, with a deprecation line on stderr. Click handles the options given first, so a given
+    --format is known when --pose-format (given or not) settles the value; a given --pose-format wins."""
+
+    def old_spelling(ctx: click.Context, param: click.Parameter, value: str | None) -> None:
+        if value is not None:
+            click.echo("warning: --format kitti|tum is deprecated; use --pose-format", err=True)
+            ctx.meta[_OLD_POSE_FORMAT] = value
+
+    def settle(ctx: click.Context, param: click.Parameter, value: str | None) -> str:
+        return value if value is not None else ctx.meta.get(_OLD_POSE_FORMAT, "kitti")
+
+    def decorate(fn):
+        choice = click.Choice(POSE_FORMATS)
+        fn = click.option("--format", type=choice, hidden=True, expose_value=False, callback=old_spelling)(fn)
+        option = click.option("--pose-format", "fmt", type=choice, show_default="kitti", callback=settle, help=help)
+        return option(fn)
+
+    return decorate
 
 
 def format_eta(seconds: float) -> str:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -35,6 +36,15 @@ def config(**overrides):
 def label(rendered: Path, out: Path, *extra: str):
     """`labelgen synthetic` of the street into out with ARGS (extra options after them win)."""
     return CliRunner().invoke(main, ["synthetic", "--root", str(rendered / "data"), "--out", str(out), *ARGS, *extra])
+
+
+def label_logged(rendered: Path, out: Path, caplog, *extra: str):
+    """label() with -v, and how many finished shards its log says it skipped (0: no such line)."""
+    caplog.clear()
+    result = label(rendered, out, "-v", *extra)
+    lines = [r.getMessage() for r in caplog.records if r.name == "labelgen.cli"]
+    found = [re.fullmatch(r"skipped (\d+) finished shard\(s\) with the same config", line) for line in lines]
+    return result, sum(int(m[1]) for m in found if m)
 
 
 def command(rendered: Path, out: Path, *extra: str) -> list[str]:

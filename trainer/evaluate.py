@@ -40,6 +40,7 @@ from trainer.checkpoint import load_model
 from trainer.config import from_dict
 from trainer.data import DataConfig, pair_arrays
 from trainer.errors import DataError
+from trainer.eval_pool import evaluate_sequences
 from trainer.faults import gyro_change
 from trainer.metrics import SequenceResult, metrics_table
 from trainer.models import DeepVIO
@@ -227,12 +228,14 @@ def run_evaluation(
     reset_every: int | None = None,
     seed: int = 0,
     progress=None,
+    workers: int = 1,
 ) -> Evaluation:
     """Evaluate each named checkpoint on the sequences and write every artifact (poses, plots,
     out/metrics.json, out/table.md); returns their summary. progress: an object with start(total) and
     update(n) (labelgen.console.Progress), told the pairs the models will run and each pair run. A
     checkpoint in a training folder also gets the metrics and plots in that run's TensorBoard
-    (trainer.train_log.log_evaluation)."""
+    (trainer.train_log.log_evaluation). workers: how many sequences of a checkpoint (and of the robustness
+    tests) run at once, each in a process of its own (trainer.eval_pool; the same results)."""
     out.mkdir(parents=True, exist_ok=True)
     records = {s: sequence_records(labels, s) for s in sequences}
     perturbations = parse_perturbations(perturb)
@@ -241,6 +244,7 @@ def run_evaluation(
         progress.start(passes * sum(len(r) for r in records.values()))
     torch_device = torch.device(device)
     tables, latency, plots, robust = {}, {}, [], {}
+    tick = progress.update if progress is not None else (lambda n: None)
     for name, path in checkpoints.items():
         model, ckpt = load_model(path)
         data, motion = from_dict(ckpt["train_config"]).data, np.asarray(ckpt["mean_motion"])
@@ -259,9 +263,10 @@ def run_evaluation(
             reset_every=reset,
             mean_step=step,
             pair_seconds=seconds,
-            tick=progress.update if progress is not None else (lambda n: None),
+            tick=tick,
         )
-        results = [evaluate_records(records[s], perturbations=perturbations) for s in sequences]
+        tasks = [(records[s], {"perturbations": perturbations}) for s in sequences]
+        results = evaluate_sequences(evaluate_records, tasks, workers, tick)
         figures = {}
         for result in results:
             write_poses(out / name, result)
@@ -276,7 +281,7 @@ def run_evaluation(
             log_evaluation(run_folder, int(ckpt["step"]), tables[name], figures, prefix)
         latency[name] = latency_summary([ms for r in results for ms in r.latency_ms])
         if robustness:
-            robust[name] = robustness_table(evaluate_records, records, sequences)
+            robust[name] = robustness_table(evaluate_records, records, sequences, workers, tick)
     table_md = format_table(tables)
     if robustness:
         table_md += "\n\n" + format_robustness(robust)
@@ -286,15 +291,18 @@ def run_evaluation(
     return summary
 
 
-def robustness_table(evaluate_records, records: Mapping[str, list], sequences: Sequence[str]) -> dict:
+def robustness_table(
+    evaluate_records, records: Mapping[str, list], sequences: Sequence[str], workers: int = 1, tick=lambda n: None
+) -> dict:
     """Per test (clean first): mean-over-sequences t_rel / r_rel of the model, its IMU branch and LSTM-IMU
     alone ('methods'), and how far the test moved the integrated gyro ('gyro_change': gyro_change's
     figures, mean over sequences; None for clean and camera-frame drops). evaluate_records: evaluate_sequence
-    with the model and its settings bound."""
-    table = {}
-    for spec in ("",) + ROBUSTNESS:
-        perturbations = parse_perturbations(spec)
-        results = [evaluate_records(records[s], perturbations=perturbations) for s in sequences]
+    with the model and its settings bound; workers, tick: as for trainer.eval_pool.evaluate_sequences."""
+    table, tests = {}, [parse_perturbations(spec) for spec in ("",) + ROBUSTNESS]
+    tasks = [(records[s], {"perturbations": perturbations}) for perturbations in tests for s in sequences]
+    every = evaluate_sequences(evaluate_records, tasks, workers, tick)
+    for i, perturbations in enumerate(tests):
+        results = every[i * len(sequences) : (i + 1) * len(sequences)]
         methods = metrics_table(results)
         label = perturbations[0].label if perturbations else "clean"
         changes = [r.gyro_change for r in results if r.gyro_change is not None]

@@ -34,14 +34,15 @@ def write_result(path: Path, info: dict, errors: np.ndarray, arrays: dict[str, n
     """One result zip as evo's file_interface.save_res_file writes it: info, the statistics of errors (K,),
     error_array and the other named arrays."""
     path.parent.mkdir(parents=True, exist_ok=True)
+    stats = ErrorStats.of(errors)
+    members = {"info.json": json.dumps(info), "stats.json": json.dumps({k: getattr(stats, k) for k in STATISTICS})}
+    for name, array in {"error_array": errors, **arrays}.items():
+        buffer = io.BytesIO()
+        np.save(buffer, np.asarray(array))
+        members[f"{name}.npy"] = buffer.getvalue()
     with zipfile.ZipFile(path, "w") as archive:
-        archive.writestr("info.json", json.dumps(info))
-        stats = ErrorStats.of(errors)
-        archive.writestr("stats.json", json.dumps({k: getattr(stats, k) for k in STATISTICS}))
-        for name, array in {"error_array": errors, **arrays}.items():
-            buffer = io.BytesIO()
-            np.save(buffer, np.asarray(array))
-            archive.writestr(f"{name}.npy", buffer.getvalue())
+        for name, data in members.items():  # a fixed member time: the same errors give the same bytes
+            archive.writestr(zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0)), data)
     return path
 
 

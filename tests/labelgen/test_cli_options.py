@@ -1,15 +1,18 @@
 """The labelling options: their choices and shown defaults agree with the registries and RunConfig, the same
-option names and defaults in both programs, and export-poses --format."""
+option names and defaults in both programs, and --pose-format (the older --format kitti|tum still works)."""
 
 from __future__ import annotations
 
 import click
+import numpy as np
 import pytest
 from click.testing import CliRunner
+from trajectories import curve
 
 from labelgen.cli import main as labelgen
 from labelgen.cli_options import DISPARITY_NAMES, GUESS_NAMES, ICP_NAMES, LABEL_DEFAULTS, REGISTRATION_NAMES
 from labelgen.config import config_hash, load_config
+from labelgen.eval.trajectory_io import write_tum
 from labelgen.stages.disparity import DISPARITY
 from labelgen.stages.guess import GUESSES
 from labelgen.stages.psmnet import torch_device
@@ -55,8 +58,7 @@ def test_device_is_auto_and_workers_are_j_everywhere(program, path):
     assert (device.show_default if isinstance(device.show_default, str) else device.default) == "auto", path
     help_text = CliRunner().invoke(program, [*path, "--help"], terminal_width=200).output
     assert "[default: auto]" in help_text or "[default: (auto)]" in help_text, help_text
-    if path != ["eval"]:
-        assert "-j, --workers" in help_text
+    assert "-j, --workers" in help_text
 
 
 def test_a_bad_backend_is_a_usage_error_listing_the_valid_names():
@@ -71,21 +73,44 @@ def test_euroc_seq_help_shows_euroc_names():
     assert "'00-08'" in CliRunner().invoke(labelgen, ["kitti", "--help"], terminal_width=200).output
 
 
-def test_export_poses_format_and_the_deprecated_tum_flag(trainer_labels, tmp_path):
+def test_export_poses_pose_format_and_the_deprecated_spellings(trainer_labels, tmp_path):
     folder = str(trainer_labels)
     kitti = CliRunner().invoke(labelgen, ["export-poses", folder, "--out", str(tmp_path / "k.txt")])
     assert kitti.exit_code == 0 and "(KITTI format)" in kitti.output
     assert len((tmp_path / "k.txt").read_text().splitlines()[-1].split()) == 12
-    tum = CliRunner().invoke(labelgen, ["export-poses", folder, "--out", str(tmp_path / "t.txt"), "--format", "tum"])
-    assert tum.exit_code == 0 and "(TUM format)" in tum.output
+    export = ["export-poses", folder, "--out"]
+    tum = CliRunner().invoke(labelgen, [*export, str(tmp_path / "t.txt"), "--pose-format", "tum"])
+    assert tum.exit_code == 0 and "(TUM format)" in tum.output and "deprecated" not in tum.stderr
     assert len((tmp_path / "t.txt").read_text().splitlines()[-1].split()) == 8
-    old = CliRunner().invoke(labelgen, ["export-poses", folder, "--out", str(tmp_path / "o.txt"), "--tum"])
-    assert old.exit_code == 0 and "--tum is deprecated; use --format tum" in old.stderr
-    assert (tmp_path / "o.txt").read_text() == (tmp_path / "t.txt").read_text()
+    for name, old_spelling in (("o.txt", ["--tum"]), ("f.txt", ["--format", "tum"])):
+        old = CliRunner().invoke(labelgen, [*export, str(tmp_path / name), *old_spelling])
+        assert old.exit_code == 0 and "deprecated; use --pose-format" in old.stderr, old.output
+        assert (tmp_path / name).read_text() == (tmp_path / "t.txt").read_text()
+    both = CliRunner().invoke(labelgen, [*export, str(tmp_path / "b.txt"), "--pose-format", "kitti", "--format", "tum"])
+    assert both.exit_code == 0 and "(KITTI format)" in both.output  # the new spelling wins
+    help_text = CliRunner().invoke(labelgen, ["export-poses", "--help"]).output
+    assert "--pose-format [kitti|tum]" in help_text and "--format" not in help_text
+
+
+def test_pose_format_means_the_same_in_trainer_metrics(tmp_path):
+    poses = curve(30)
+    write_tum(tmp_path / "gt.tum", np.arange(30, dtype=np.int64) * 100_000_000, poses)
+    for spelling in ("--pose-format", "--format"):
+        files = ["--gt", str(tmp_path / "gt.tum"), "--est", str(tmp_path / "gt.tum"), spelling, "tum", "--json"]
+        result = CliRunner().invoke(trainer, ["metrics", *files])
+        assert result.exit_code == 0, result.output
+        assert ("deprecated" in result.stderr) == (spelling == "--format")
+    assert "--pose-format [kitti|tum]" in CliRunner().invoke(trainer, ["metrics", "--help"]).output
+
+
+def test_labelling_out_help_is_true_for_every_labelling_command():
+    for command in ("synthetic", "kitti", "euroc"):
+        help_text = CliRunner().invoke(labelgen, [command, "--help"], terminal_width=200).output
+        assert "make train reads labels/kitti" not in help_text and "Output folder of the shards" in help_text
 
 
 @pytest.mark.parametrize(("program", "name", "words", "expected"), [
-    (labelgen, "labelgen", "labelgen export-poses x --format ", "plain,kitti\nplain,tum"),
+    (labelgen, "labelgen", "labelgen export-poses x --pose-format ", "plain,kitti\nplain,tum"),
     (labelgen, "labelgen", "labelgen kitti --guess ", "plain,identity\nplain,constant-velocity\nplain,gyro\nplain,pnp"),
     (trainer, "trainer", "trainer ev", "plain,eval"),
 ])  # fmt: skip

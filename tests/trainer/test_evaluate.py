@@ -60,6 +60,22 @@ def test_eval_writes_poses_table_plots_and_latency(trainer_labels, tiny_checkpoi
     assert (tmp_path / "table.md").read_text().startswith("| model | method |")
 
 
+def test_eval_in_parallel_processes_gives_the_files_and_figures_of_j1(trainer_labels, tiny_checkpoint, tmp_path):
+    """-j 3 spreads the clean pass and the robustness tests' passes over processes: every pose file, evo
+    result and figure is that of -j 1 (the latency, measured beside the others, and the paths aside)."""
+    args = ["eval", "--ckpt", f"m={tiny_checkpoint}", "--labels", str(trainer_labels), "--seq", "s", "--robustness"]
+    for workers in ("1", "3"):
+        result = CliRunner().invoke(main, [*args, "--out", str(tmp_path / workers), "-j", workers])
+        assert result.exit_code == 0, result.output
+    serial, parallel = ({p.relative_to(tmp_path / w): p.read_bytes() for p in (tmp_path / w).rglob("*")
+                         if p.suffix in (".txt", ".tum", ".zip")} for w in ("1", "3"))  # fmt: skip
+    assert len(serial) == 2 * 8 + 4 * 7 and serial == parallel
+    figures = [json.loads((tmp_path / w / "metrics.json").read_text()) for w in ("1", "3")]
+    for summary in figures:
+        del summary["latency"], summary["plots"]
+    assert figures[0] == figures[1] and len(figures[0]["robustness"]["m"]) == 5
+
+
 def test_ground_truth_and_teacher_trajectories_chain_the_shard_poses(trainer_labels, tiny_checkpoint, tmp_path):
     CliRunner().invoke(main, ["eval", "--ckpt", str(tiny_checkpoint), "--labels", str(trainer_labels), "--seq", "s",
                               "--out", str(tmp_path)])  # fmt: skip

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 from click.testing import CliRunner
-from labelling import SHARDS, command, label, shard_bytes
+from labelling import SHARDS, command, label, label_logged, shard_bytes
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
@@ -94,19 +94,21 @@ def test_stage_medians_are_per_stage_and_of_the_whole_pair():
     assert shared == [{"shard": 2.5}, {"shard": 1.5}]
 
 
-def test_rerun_skips_and_changed_config_recomputes(rendered, reference, tmp_path):
+def test_rerun_skips_and_changed_config_recomputes(rendered, reference, tmp_path, caplog):
     out = tmp_path / "changed"
     shutil.copytree(reference, out)
-    again = label(rendered, out)
-    assert again.exit_code == 0 and "skipped 3 finished shard(s)" in again.output
+    quiet = label(rendered, out)  # the skipped shards are a log line, shown with -v, not on stdout
+    assert quiet.exit_code == 0 and "skipped" not in quiet.output and "shards and manifest in" in quiet.output
+    again, skipped = label_logged(rendered, out, caplog)
+    assert again.exit_code == 0 and skipped == 3
     before = shard_bytes(out)
-    changed = label(rendered, out, "--guess", "constant-velocity")
-    assert changed.exit_code == 0 and "skipped" not in changed.output
+    changed, skipped = label_logged(rendered, out, caplog, "--guess", "constant-velocity")
+    assert changed.exit_code == 0 and skipped == 0
     manifest = json.loads((out / "manifest.json").read_text())
     assert len(manifest["shards"]) == 3 and shard_bytes(out).keys() == before.keys()
 
 
-def test_resume_after_sigkill_gives_identical_shards(rendered, reference, tmp_path):
+def test_resume_after_sigkill_gives_identical_shards(rendered, reference, tmp_path, caplog):
     out = tmp_path / "killed"
     proc = subprocess.Popen(command(rendered, out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
@@ -117,9 +119,9 @@ def test_resume_after_sigkill_gives_identical_shards(rendered, reference, tmp_pa
     # How far the run got before the kill landed depends on scheduling (a loaded machine may let it
     # finish): what must hold is that the rerun keeps exactly the listed shards and remakes the rest.
     listed = json.loads((out / "manifest.json").read_text())["shards"] if (out / "manifest.json").is_file() else {}
-    resumed = label(rendered, out)
+    resumed, skipped = label_logged(rendered, out, caplog)
     assert resumed.exit_code == 0, resumed.output
-    assert (f"skipped {len(listed)} finished shard(s)" in resumed.output) == bool(listed), resumed.output
+    assert skipped == len(listed), resumed.output
     assert shard_bytes(out) == shard_bytes(reference)
     assert not list(out.glob("*.tmp"))
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 from helpers import one_line_error
-from labelling import SHARDS, command, label, shard_bytes
+from labelling import SHARDS, command, label, label_logged, shard_bytes
 
 from labelgen.cli import main
 from labelgen.errors import LabelgenError
@@ -42,7 +42,7 @@ def labelled(reference, tmp_path) -> Path:
 # --- the cache never keeps a corrupt shard -------------------------------------------------------------
 
 
-def test_a_shard_corrupted_in_place_is_reported_and_remade(rendered, reference, labelled):
+def test_a_shard_corrupted_in_place_is_reported_and_remade(rendered, reference, labelled, caplog):
     bad = labelled / SHARDS[1]
     size = bad.stat().st_size
     flip_bytes(bad)
@@ -50,8 +50,8 @@ def test_a_shard_corrupted_in_place_is_reported_and_remade(rendered, reference, 
     verify = CliRunner().invoke(main, ["verify", str(labelled)])
     assert verify.exit_code == 1 and f"BAD {SHARDS[1]}" in verify.output, verify.output
     assert "sha256 mismatch" in verify.output and f"BAD {SHARDS[0]}" not in verify.output
-    rerun = label(rendered, labelled)
-    assert rerun.exit_code == 0 and "skipped 2 finished shard(s)" in rerun.output, rerun.output
+    rerun, skipped = label_logged(rendered, labelled, caplog)
+    assert rerun.exit_code == 0 and skipped == 2, rerun.output
     assert shard_bytes(labelled) == shard_bytes(reference)
     assert CliRunner().invoke(main, ["verify", str(labelled)]).exit_code == 0
 
@@ -63,13 +63,13 @@ def test_a_shard_the_manifest_does_not_list_is_reported(labelled):
     assert "not listed in manifest.json" in verify.output
 
 
-def test_entries_written_before_digests_are_adopted_when_their_crcs_hold(rendered, reference, labelled):
+def test_entries_written_before_digests_are_adopted_when_their_crcs_hold(rendered, reference, labelled, caplog):
     manifest = json.loads((labelled / "manifest.json").read_text())
     for entry in manifest["shards"].values():
         del entry["sha256"]
     (labelled / "manifest.json").write_text(json.dumps(manifest))
-    rerun = label(rendered, labelled)
-    assert rerun.exit_code == 0 and "skipped 3 finished shard(s)" in rerun.output, rerun.output
+    rerun, skipped = label_logged(rendered, labelled, caplog)
+    assert rerun.exit_code == 0 and skipped == 3, rerun.output
     after = json.loads((labelled / "manifest.json").read_text())
     assert all(len(e["sha256"]) == 64 for e in after["shards"].values())
 
@@ -120,7 +120,7 @@ def test_an_output_folder_this_user_cannot_write_is_one_line(rendered):
     assert str(parent / "out") in message and "Permission denied" in message
 
 
-def test_a_full_disk_leaves_no_partial_file_and_the_manifest_intact(rendered, reference, labelled):
+def test_a_full_disk_leaves_no_partial_file_and_the_manifest_intact(rendered, reference, labelled, caplog):
     if shutil.which("prlimit") is None:
         pytest.skip("needs prlimit to limit the file size")
     (labelled / SHARDS[1]).unlink()
@@ -135,8 +135,8 @@ def test_a_full_disk_leaves_no_partial_file_and_the_manifest_intact(rendered, re
     assert not list(labelled.glob("*.tmp")) and sorted(shard_bytes(labelled)) == [SHARDS[0], SHARDS[2]]
     listed = json.loads((labelled / "manifest.json").read_text())["shards"]
     assert sorted(listed) == [SHARDS[0], SHARDS[2]]
-    rerun = label(rendered, labelled)
-    assert rerun.exit_code == 0 and "skipped 2 finished shard(s)" in rerun.output, rerun.output
+    rerun, skipped = label_logged(rendered, labelled, caplog)
+    assert rerun.exit_code == 0 and skipped == 2, rerun.output
     assert shard_bytes(labelled) == shard_bytes(reference)
 
 

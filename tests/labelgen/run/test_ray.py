@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
-from labelling import NO_TRUTH_SHARDS, label, label_without_truth, output
+from labelling import NO_TRUTH_SHARDS, label, label_logged, label_without_truth, output
 
 from labelgen.cli import main
 from labelgen.errors import LabelgenError
@@ -65,7 +65,7 @@ def cluster():
 
 @needs_ray
 def test_ray_cluster_gives_the_j1_shards_and_a_rerun_skips_them(
-    rendered, reference_run, cluster, monkeypatch, tmp_path
+    rendered, reference_run, cluster, monkeypatch, tmp_path, caplog
 ):
     address, _ = cluster
     monkeypatch.setattr(pieces, "MIN_PIECE_PAIRS", 1)  # 2 CPUs, one shard of 6 pairs: cut into 2 ranges
@@ -74,8 +74,8 @@ def test_ray_cluster_gives_the_j1_shards_and_a_rerun_skips_them(
     result = label(rendered, out, "--ray", address, *one_shard)
     assert result.exit_code == 0, result.output
     assert output(out) == output(reference_run(shard_size=6))
-    again = label(rendered, out, "--ray", address, *one_shard)
-    assert again.exit_code == 0 and "skipped 1 finished shard(s)" in again.output, again.output
+    again, skipped = label_logged(rendered, out, caplog, "--ray", address, *one_shard)
+    assert again.exit_code == 0 and skipped == 1, again.output
     assert CliRunner().invoke(main, ["verify", str(out)]).exit_code == 0
 
 
@@ -138,7 +138,7 @@ def test_a_sequence_without_ground_truth_keeps_its_world_frame_on_the_cluster(
 
 @needs_ray
 def test_a_failed_last_write_after_the_driver_detached_is_reported_and_a_rerun_finishes(
-    rendered, reference_run, cluster, monkeypatch, tmp_path
+    rendered, reference_run, cluster, monkeypatch, tmp_path, caplog
 ):
     """The driver detaches from the cluster (on a thread) once every task is back, before it writes the
     last shard: when that write fails, the run says why and keeps the shard written before, and the next
@@ -169,6 +169,6 @@ def test_a_failed_last_write_after_the_driver_detached_is_reported_and_a_rerun_f
     assert "release" in events[:2] and len(events) == 3  # released before the failing (second) write
     assert [p.name for p in out.glob("*.mcap")] == [n for n in events[:2] if n != "release"]
     monkeypatch.undo()
-    again = label(rendered, out, "--ray", address, *SHARDS_OF_3)
-    assert again.exit_code == 0 and "skipped 1 finished shard(s)" in again.output, again.output
+    again, skipped = label_logged(rendered, out, caplog, "--ray", address, *SHARDS_OF_3)
+    assert again.exit_code == 0 and skipped == 1, again.output
     assert output(out) == output(reference_run(shard_size=3))
