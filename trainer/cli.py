@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import math
 import os
 import sys
 from pathlib import Path
@@ -159,7 +160,10 @@ def train_command(config_file, labels, seq, out, epochs, steps, batch_size, devi
         _leave_process_group(wait=False)  # the other ranks may never reach a barrier
         raise
     _leave_process_group()
-    best = f", best validation loss {result.best_val:.4g} in {result.best}" if result.best else ""
+    if not math.isfinite(result.best_val):
+        best = f", no validation windows (best {result.best} is the last checkpoint)" if result.best else ""
+    else:
+        best = f", best validation loss {result.best_val:.4g} in {result.best}"
     if os.environ.get("RANK", "0") == "0":  # under torchrun, say it once
         click.echo(f"trained {result.steps} steps: last checkpoint {result.last}{best}")
 
@@ -200,10 +204,20 @@ def _checkpoint(text: str) -> tuple[str, Path]:
 )
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the perturbations.")
 @click.option(
+    "-j",
+    "--workers",
+    type=click.IntRange(min=1),
+    default=1,
+    show_default=True,
+    help="Sequences of a checkpoint (and the robustness tests' passes over them) evaluated at once, each in a "
+    "process of its own; the same figures as -j 1, but latency is measured beside the others.",
+)
+@click.option(
     "--expect-better", default="", help="Fail unless the model's t_rel beats these, e.g. lstm-imu,gyro-const-speed."
 )
 @_friendly
-def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_every, seed, expect_better) -> None:
+def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_every, seed, workers,
+                 expect_better) -> None:  # fmt: skip
     """Run trained models over whole sequences; write poses (KITTI, TUM), the Table-I metrics table with
     the baselines (trainer.evaluate), trajectory and error plots.
 
@@ -220,7 +234,7 @@ def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_eve
         with Progress("evaluating pairs") as progress:
             summary = run_evaluation(
                 checkpoints, labels, parse_selection(seq), out, perturb=perturb, robustness=robustness,
-                device=device, reset_every=reset_every, seed=seed, progress=progress,
+                device=device, reset_every=reset_every, seed=seed, progress=progress, workers=workers,
             )  # fmt: skip
     except ValueError as exc:  # a malformed --perturb
         raise click.ClickException(str(exc)) from None

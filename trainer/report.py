@@ -26,7 +26,7 @@ from labelgen.eval.trajectory_io import write_kitti, write_tum
 from trainer.metrics import TRAJECTORY_ERRORS, SequenceResult
 
 STYLE = {"gt": ("k", "-"), "deepvio": ("tab:red", "-"), "imu-branch": ("tab:blue", "--")}
-STYLE |= {"stereo-se3": ("tab:green", ":"), "constant-velocity": ("tab:grey", "-.")}
+STYLE |= {"stereo-se3": ("tab:green", ":"), "constant-velocity": ("tab:grey", "-."), "labels": ("k", "-")}
 
 
 def write_poses(folder: Path, result: SequenceResult) -> list[Path]:
@@ -63,14 +63,7 @@ def plot_sequence(folder: Path, result: SequenceResult, title: str) -> tuple[Pat
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 6))
-    for method, poses in result.poses.items():
-        colour, line = STYLE.get(method, (None, "-"))
-        ax.plot(poses[:, 0, 3], poses[:, 2, 3], line, color=colour, label=method, lw=1.5 if method == "gt" else 1.2)
-    start = result.poses["gt"][0, :3, 3]  # every method starts at the first camera
-    ax.plot(start[0], start[2], "o", color="tab:green", ms=8, label="start", zorder=5)
-    ax.set(xlabel="x (m)", ylabel="z (m)", title=f"sequence {result.sequence}, model {title}", aspect="equal")
-    ax.legend(fontsize=8)
+    fig = plot_top_view(result.poses, f"sequence {result.sequence}, model {title}")
     top = folder / f"{result.sequence}_trajectory.png"
     fig.savefig(top, dpi=120, bbox_inches="tight")
     plt.close(fig)
@@ -90,6 +83,25 @@ def plot_sequence(folder: Path, result: SequenceResult, title: str) -> tuple[Pat
     fig.savefig(errors, dpi=120, bbox_inches="tight")
     plt.close(fig)
     return top, errors
+
+
+def plot_top_view(poses: Mapping[str, np.ndarray], title: str):
+    """A matplotlib figure: the (M + 1, 4, 4) poses by name from above (x right, z forward of the first
+    camera), the start marked; 'gt' (or 'labels') drawn as the reference."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 6))
+    for method, T in poses.items():
+        colour, line = STYLE.get(method, (None, "-"))
+        ax.plot(T[:, 0, 3], T[:, 2, 3], line, color=colour, label=method, lw=1.5 if method == "gt" else 1.2)
+    start = next(iter(poses.values()))[0, :3, 3]  # every method starts at the first camera
+    ax.plot(start[0], start[2], "o", color="tab:green", ms=8, label="start", zorder=5)
+    ax.set(xlabel="x (m)", ylabel="z (m)", title=title, aspect="equal")
+    ax.legend(fontsize=8)
+    return fig
 
 
 def _cell(x: float | None, digits: int = 2) -> str:

@@ -18,13 +18,15 @@ import math
 import os
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader
 
+from labelgen.core import se3 as np_se3
+from labelgen.core.geometry import chain
 from labelgen.core.selection import parse_selection
 from labelgen.shards import find_shards, read_info
 from trainer import checkpoint
@@ -219,6 +221,48 @@ def validate(model, val_set: ShardWindows, config: TrainConfig, ctx: Context) ->
     return {k: v / count for k, v in sums.items()} if count else {}
 
 
+def validation_poses(model, val_set: ShardWindows, config: TrainConfig, device: torch.device) -> dict | None:
+    """The first batch of validation windows through the model (no state carried in): the VIO-se3 and the
+    label se3 of their pairs, chained in window order ({'deepvio', 'labels'}: (M + 1, 4, 4) poses of each
+    pair's current camera in the first camera's optical frame); None without validation windows."""
+    batch = next(iter(DataLoader(val_set, batch_size=config.batch_size, num_workers=0)), None)
+    if batch is None:
+        return None
+    batch, was = to_device(batch, device), model.training
+    model.eval()
+    with torch.no_grad(), autocast(config, device):
+        out = model(batch["frames"], batch["imu"] if config.model.use_imu else None)
+    model.train(was)
+    relative = {"deepvio": out["vio_se3"], "labels": batch["se3"]}  # [B x T x 6] each
+    return {k: chain(np_se3.exp(v.flatten(0, 1).double().cpu().numpy())) for k, v in relative.items()}
+
+
+class GraphView(torch.nn.Module):
+    """DeepVIO's layers as TensorBoard's graph traces them: frames [B x T x 2C x H x W] (and imu
+    [B x T x N x 6]) in, vio_se3 [B x T x 6] out. The forward's dict holds lists and, for VO-F, None, which a
+    trace cannot return; and the status update (gradient steps on S inside the forward) does not trace, so
+    the view runs a copy of the model with the same weights and no status update."""
+
+    def __init__(self, model: DeepVIO) -> None:
+        super().__init__()
+        self.model = DeepVIO(replace(model.config, status_update=False))
+        self.model.load_state_dict(model.state_dict())
+        self.model.to(next(model.parameters()).device).train(model.training)
+
+    def forward(self, frames: torch.Tensor, imu: torch.Tensor | None = None) -> torch.Tensor:
+        return self.model(frames, imu)["vio_se3"]
+
+
+def log_graph(run_log: RunLog, model: DeepVIO, batch: dict, config: TrainConfig) -> None:
+    """The model's graph into TensorBoard, traced in eval mode on the first window of a batch (small preset
+    only: tracing the paper's size costs more than it shows), leaving the model and the RNG as they were."""
+    if config.preset != "small":
+        return
+    inputs = (batch["frames"][:1],) + ((batch["imu"][:1],) if config.model.use_imu else ())
+    with torch.random.fork_rng(devices=[]), torch.no_grad():  # the copy's initial weights draw numbers
+        run_log.graph(GraphView(model).eval(), inputs)
+
+
 def train(config: TrainConfig, resume: Path | None = None, until: int | None = None) -> Result:
     """Train as configured (or continue the run in checkpoint `resume`); returns the Result on every rank.
 
@@ -233,7 +277,7 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
     total = total_steps(shards, config, ctx.world)
     stats = training_statistics(shards, config.data.flip)
     if ctx.main:
-        log.info("training statistics: %s", stats.to_dict())
+        log.debug("training statistics: %s", stats.to_dict())
     extra = {  # for evaluation's baselines (constant velocity, gyro + constant speed)
         "mean_motion": mean_label_motion(shards).tolist(),
         "statistics": stats.to_dict(),
@@ -258,6 +302,8 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
     stop = total if until is None else min(until, total)
     while step < stop:
         batch = to_device(next(batches), ctx.device)
+        if step == 0 and run_log.enabled:  # once per run: a resumed run has its graph
+            log_graph(run_log, core, batch, config)
         terms = optimise(model, batch, config, ctx, optimizer, scaler, streams)
         scheduler.step()
         step += 1
@@ -273,6 +319,8 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
             if val:
                 run_log.write(step, "val", val, total=total)
                 last_val = val
+                if run_log.enabled:
+                    run_log.trajectory(step, validation_poses(core, val_set, config, ctx.device))
             if val and val["total"] < best:  # the same on every rank: validation is pooled
                 best = val["total"]
                 save(out / "best.pt", config, core, optimizer, scheduler, scaler, step, best, ctx, streams, **extra)

@@ -3,8 +3,10 @@
 Other ranks get the same object with ``enabled=False``: it writes nothing,
 so the training loop has no rank checks around logging. TensorBoard also gets
 the resolved config (as text, and as hparams with the final metrics, so the
-HPARAMS tab sets ablation runs side by side), and, when ``trainer eval`` runs
-a checkpoint of a training folder, the evaluation metrics and trajectory plots
+HPARAMS tab sets ablation runs side by side), the model graph once per run,
+at each validation a top view of the validation windows' chained VIO-se3
+against their labels, and, when ``trainer eval`` runs a checkpoint of a
+training folder, the evaluation metrics and trajectory plots
 (:func:`log_evaluation`).
 """
 
@@ -55,6 +57,32 @@ class RunLog:
         if eta_s is not None:
             shown += f", ETA {format_eta(eta_s)}"
         log.info("step %s %s: %s", step if total is None else f"{step}/{total}", split, shown)
+
+    def graph(self, model, inputs: tuple) -> None:
+        """The graph of model (a torch Module) traced on inputs (a tuple of tensors), TensorBoard's GRAPHS
+        tab. A model that does not trace is a warning: the graph is a view, never a reason to stop training."""
+        if not self.enabled:
+            return
+        import warnings
+
+        from torch.jit import TracerWarning
+
+        try:
+            with warnings.catch_warnings():  # the shape checks at the boundary become constants: as meant
+                warnings.simplefilter("ignore", TracerWarning)
+                self._tb.add_graph(model, inputs, use_strict_trace=False)
+        except Exception as exc:  # tracing raises whatever the traced code raises
+            log.warning("the model graph is not in TensorBoard: tracing failed (%s: %s)", type(exc).__name__, exc)
+
+    def trajectory(self, step: int, poses: dict | None) -> None:
+        """Image ``val/trajectory`` at step: the top view of poses (name -> (M + 1, 4, 4), see
+        trainer.train.validation_poses); nothing for None."""
+        if not self.enabled or poses is None:
+            return
+        from trainer.report import plot_top_view
+
+        title = f"validation windows at step {step}: {len(next(iter(poses.values()))) - 1} pairs chained"
+        self._tb.add_figure("val/trajectory", plot_top_view(poses, title), step, close=True)
 
     def finish(self, step: int, final: dict[str, float]) -> None:
         """The flattened config as hparams with the final metrics (``final/<name>``), also as scalars at step."""

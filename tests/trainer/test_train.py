@@ -86,6 +86,26 @@ def test_training_writes_logs_checkpoints_and_keeps_the_best(trainer_labels, tmp
     splits = {row.split(",")[1] for row in rows[1:]}
     names = {row.split(",")[2] for row in rows[1:]}
     assert splits == {"train", "val"} and {"flow", "imu", "vio", "total", "lr", "grad_norm"} <= names
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(tmp_path / "tb"), size_guidance={"images": 0})
+    events.Reload()
+    assert events.Tags()["graph"]  # traced once, on the small preset
+    assert "GraphView/DeepVIO" in str(events.Graph())
+    images = events.Images("val/trajectory")  # at every validation: the windows' chained VIO against labels
+    assert [i.step for i in images] == [2, 4] and images[0].width > 100
+
+
+def test_a_model_that_does_not_trace_is_a_warning_and_training_goes_on(trainer_labels, tmp_path, monkeypatch, caplog):
+    def fails(*args, **kwargs):
+        raise RuntimeError("cannot trace this")
+
+    monkeypatch.setattr(torch.jit, "trace", fails)
+    with caplog.at_level("WARNING", logger="trainer.train_log"):
+        result = train(from_dict(small_config(trainer_labels, tmp_path, steps=2)))
+    assert result.steps == 2
+    (warning,) = [r.getMessage() for r in caplog.records if r.name == "trainer.train_log"]
+    assert "graph is not in TensorBoard" in warning and "RuntimeError: cannot trace this" in warning
 
 
 def test_bf16_autocast_step_on_cpu(trainer_labels, tmp_path):
@@ -142,7 +162,7 @@ def test_torchrun_trains_two_processes_on_their_shares(trainer_labels, tmp_path)
     assert ckpt["world"] == 2 and ckpt["step"] == 2 and len(ckpt["rng"]) == 2
 
 
-def test_cli_trains_and_resumes(trainer_labels, tmp_path):
+def test_cli_trains_and_resumes(trainer_labels, tmp_path, caplog):
     from click.testing import CliRunner
 
     from trainer.cli import main
@@ -152,7 +172,10 @@ def test_cli_trains_and_resumes(trainer_labels, tmp_path):
     runner = CliRunner()
     first = runner.invoke(main, ["train", "--config", str(config), "--until", "2", "--workers", "0"])
     assert first.exit_code == 0, first.output
-    rest = runner.invoke(main, ["train", "--resume", str(tmp_path / "run" / "last.pt")])
+    assert not [r for r in caplog.records if r.getMessage().startswith("training statistics: {")]  # -v only
+    rest = runner.invoke(main, ["train", "-v", "--resume", str(tmp_path / "run" / "last.pt")])
+    assert [r.levelname for r in caplog.records if r.getMessage().startswith("training statistics: {")] == ["DEBUG"]
     assert rest.exit_code == 0 and "trained 3 steps" in rest.output, rest.output
+    assert "no validation windows (best " in rest.output and "inf" not in rest.output
     bad = runner.invoke(main, ["train", "--config", str(config), "--set", "model.in_channels=6"])
     assert bad.exit_code == 1 and "grey images" in bad.output
