@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import math
 import os
 import sys
 from pathlib import Path
@@ -64,13 +65,19 @@ def main() -> None:
     is_flag=True,
     help="RPE pairs in metres as evo's 2018 releases picked them (not from pose 0: one pair less).",
 )
+@click.option(
+    "--evo-results",
+    type=click.Path(path_type=Path, file_okay=False),
+    help="Also write evo's result zips (evo_res reads them) into this folder, one subfolder per metric.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @_friendly
 def metrics(
     gt: Path, est: Path, fmt: str, align: str, rpe_delta: float | None, rpe_unit: str, max_diff: float, evo_2018: bool,
-    as_json: bool,
+    evo_results: Path | None, as_json: bool,
 ) -> None:  # fmt: skip
-    """KITTI devkit t_rel / r_rel (with the per-length table), APE and RPE of EST against GT, as evo computes them.
+    """KITTI devkit t_rel / r_rel (with the per-length table), APE and RPE of EST against GT, as evo computes them
+    (translation in m, rotation angle in deg).
 
     The devkit starts segments every 10 poses and takes speeds at 10 Hz: for TUM files at
     other rates its t_rel / r_rel still hold but its speeds do not. RPE pairs in metres
@@ -81,7 +88,10 @@ def metrics(
 
     deltas = m.DEFAULT_RPE if rpe_delta is None else ((rpe_delta, rpe_unit),)
     gt_traj, est_traj = read_trajectory(gt, fmt), read_trajectory(est, fmt)
-    result = m.evaluate(gt_traj, est_traj, align=align, rpe_deltas=deltas, max_diff_s=max_diff, evo_2018=evo_2018)
+    result = m.evaluate(
+        gt_traj, est_traj, align=align, rpe_deltas=deltas, max_diff_s=max_diff, evo_2018=evo_2018,
+        results_folder=evo_results,
+    )  # fmt: skip
     click.echo(json.dumps(result, indent=2) if as_json else m.format_evaluation(result))
 
 
@@ -150,7 +160,10 @@ def train_command(config_file, labels, seq, out, epochs, steps, batch_size, devi
         _leave_process_group(wait=False)  # the other ranks may never reach a barrier
         raise
     _leave_process_group()
-    best = f", best validation loss {result.best_val:.4g} in {result.best}" if result.best else ""
+    if not math.isfinite(result.best_val):
+        best = f", no validation windows (best {result.best} is the last checkpoint)" if result.best else ""
+    else:
+        best = f", best validation loss {result.best_val:.4g} in {result.best}"
     if os.environ.get("RANK", "0") == "0":  # under torchrun, say it once
         click.echo(f"trained {result.steps} steps: last checkpoint {result.last}{best}")
 
@@ -199,10 +212,20 @@ def _checkpoint(text: str) -> tuple[str, Path]:
 )
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the perturbations.")
 @click.option(
+    "-j",
+    "--workers",
+    type=click.IntRange(min=1),
+    default=1,
+    show_default=True,
+    help="Sequences of a checkpoint (and the robustness tests' passes over them) evaluated at once, each in a "
+    "process of its own; the same figures as -j 1, but latency is measured beside the others.",
+)
+@click.option(
     "--expect-better", default="", help="Fail unless the model's t_rel beats these, e.g. lstm-imu,gyro-const-speed."
 )
 @_friendly
-def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_every, truth, seed, expect_better) -> None:
+def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_every, truth, seed, workers,
+                 expect_better) -> None:  # fmt: skip
     """Run trained models over whole sequences; write poses (KITTI, TUM), the Table-I metrics table with
     the baselines (trainer.evaluate), trajectory and error plots.
 
@@ -219,7 +242,7 @@ def eval_command(ckpts, labels, seq, out, perturb, robustness, device, reset_eve
         with Progress("evaluating pairs") as progress:
             summary = run_evaluation(
                 checkpoints, labels, parse_selection(seq), out, perturb=perturb, robustness=robustness,
-                device=device, reset_every=reset_every, seed=seed, progress=progress, truth=truth,
+                device=device, reset_every=reset_every, seed=seed, progress=progress, truth=truth, workers=workers,
             )  # fmt: skip
     except ValueError as exc:  # a malformed --perturb
         raise click.ClickException(str(exc)) from None

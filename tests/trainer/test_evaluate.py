@@ -50,8 +50,30 @@ def test_eval_writes_poses_table_plots_and_latency(trainer_labels, tiny_checkpoi
     image = events.Images("eval/s/trajectory")[0]
     assert image.step == 2 and image.width > 100 and image.height > 100
     assert 0 < teacher["ape_sim3_m"] <= teacher["ape_se3_m"] < 0.1 and 0 < teacher["rpe_m"] < 0.05, teacher
-    assert "avg APE m" in (tmp_path / "table.md").read_text()
+    assert "avg APE m" in (tmp_path / "table.md").read_text() and "avg RPE deg" in (tmp_path / "table.md").read_text()
+    assert 0 < teacher["rpe_rot_deg"] < 1 and teacher["ape_rot_deg"] > 0, teacher
+    evo_files = pytest.importorskip("evo.tools.file_interface")
+    rotation = evo_files.load_res_file(tmp_path / "evo" / "rpe_angle_deg" / "VIO-U_s_stereo-se3.zip")
+    assert rotation.stats["rmse"] == pytest.approx(teacher["rpe_rot_deg"], rel=1e-12)
+    assert rotation.info["est_name"] == "stereo-se3 (VIO-U, s)" and len(rotation.np_arrays["timestamps"]) == 8
+    assert len(list((tmp_path / "evo").rglob("*.zip"))) == 4 * len(methods)
     assert (tmp_path / "table.md").read_text().startswith("| model | method |")
+
+
+def test_eval_in_parallel_processes_gives_the_files_and_figures_of_j1(trainer_labels, tiny_checkpoint, tmp_path):
+    """-j 3 spreads the clean pass and the robustness tests' passes over processes: every pose file, evo
+    result and figure is that of -j 1 (the latency, measured beside the others, and the paths aside)."""
+    args = ["eval", "--ckpt", f"m={tiny_checkpoint}", "--labels", str(trainer_labels), "--seq", "s", "--robustness"]
+    for workers in ("1", "3"):
+        result = CliRunner().invoke(main, [*args, "--out", str(tmp_path / workers), "-j", workers])
+        assert result.exit_code == 0, result.output
+    serial, parallel = ({p.relative_to(tmp_path / w): p.read_bytes() for p in (tmp_path / w).rglob("*")
+                         if p.suffix in (".txt", ".tum", ".zip")} for w in ("1", "3"))  # fmt: skip
+    assert len(serial) == 2 * 8 + 4 * 7 and serial == parallel
+    figures = [json.loads((tmp_path / w / "metrics.json").read_text()) for w in ("1", "3")]
+    for summary in figures:
+        del summary["latency"], summary["plots"]
+    assert figures[0] == figures[1] and len(figures[0]["robustness"]["m"]) == 5
 
 
 def test_ground_truth_and_teacher_trajectories_chain_the_shard_poses(trainer_labels, tiny_checkpoint, tmp_path):
