@@ -20,7 +20,7 @@ from trainer.models import DeepVIO, ModelConfig
 def latency_ms(config: ModelConfig, device: torch.device, calls: int, warmup: int = 3) -> float:
     """Median ms per call of one pair at batch 1."""
     model = DeepVIO(config).to(device).eval()
-    frames = torch.randn(1, 1, config.in_channels, config.height, config.width, device=device)
+    frames = torch.randn(1, 1, config.channels, config.height, config.width, device=device)
     imu = torch.randn(1, 1, 11, 6, device=device)
     hidden, bias, times = None, None, []
     for k in range(warmup + calls):
@@ -43,7 +43,7 @@ def main() -> None:
     args = parser.parse_args()
     device = torch.device(args.device)
     for name, config in (
-        ("paper 640x192 RGB", ModelConfig()),
+        ("paper 640x192 RGB", ModelConfig(in_channels=6)),
         ("small 320x128 grey", ModelConfig.small(in_channels=2)),
     ):
         ms = latency_ms(config, device, args.calls)

@@ -114,10 +114,17 @@ def _setting(text: str) -> tuple[str, object]:
 @click.option("--batch-size", type=int, show_default="32", help="Windows per step and process.")
 @click.option("--device", show_default="auto", help=DEVICE_HELP)
 @click.option(
-    "--precision", type=click.Choice(["fp32", "bf16", "fp16"]), show_default="fp32", help="Autocast precision."
+    "--precision",
+    type=click.Choice(["auto", "fp32", "bf16", "fp16"]),
+    show_default="auto: bf16 on a CUDA device that supports it, else fp32",
+    help="Autocast precision.",
 )
 @click.option(
-    "-j", "--workers", type=click.IntRange(min=0), show_default="2", help="Loader worker processes per process."
+    "-j",
+    "--workers",
+    type=click.IntRange(min=0),
+    show_default="2 on a CPU, the cores less one on CUDA (at most 16)",
+    help="Loader worker processes per process.",
 )
 @click.option("--set", "settings", multiple=True, help="Any setting as KEY=VALUE, e.g. model.use_imu=false.")
 @click.option("--resume", type=click.Path(path_type=Path), help="Continue the run of this checkpoint exactly.")

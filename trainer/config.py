@@ -21,7 +21,7 @@ from trainer.losses import LossConfig
 from trainer.models import ModelConfig
 
 PRESETS = ("paper", "small")
-PRECISIONS = ("fp32", "bf16", "fp16")
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 SCHEDULES = ("constant", "cosine")
 
 
@@ -32,7 +32,8 @@ class TrainConfig:
     labels: label folders or shard files; sequences: a selection such as '00-02,04-08' (empty: all);
     steps: stop after this many optimiser steps (0: ``epochs`` passes over the training windows);
     lr_min: the cosine schedule's floor; grad_clip: max global gradient norm (0: off);
-    precision: fp32, bf16 (CPU or CUDA autocast) or fp16 (CUDA, with a gradient scaler);
+    precision: fp32, bf16 (CPU or CUDA autocast), fp16 (CUDA, with a gradient scaler) or auto (bf16 on a
+    CUDA device that supports it, else fp32); compile: torch.compile the model for the training steps;
     device: cpu, cuda or auto; init_encoder: FlowNetS-style weights for the CNN-Flow encoder (partial,
     by names and shapes); val_every / checkpoint_every / log_every: in steps (0: at the end of each epoch).
     """
@@ -52,7 +53,7 @@ class TrainConfig:
     schedule: str = "cosine"
     weight_decay: float = 0.0
     grad_clip: float = 10.0
-    precision: str = "fp32"
+    precision: str = "auto"
     device: str = "auto"
     seed: int = 0
     threads: int = 0
@@ -60,6 +61,7 @@ class TrainConfig:
     log_every: int = 10
     val_every: int = 0
     checkpoint_every: int = 0
+    compile: bool = False
 
     def problems(self) -> list[str]:
         """What is wrong with this config, model, loss and data included (empty list: nothing)."""

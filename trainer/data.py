@@ -50,8 +50,10 @@ class DataConfig:
     blocks of ``val_block`` consecutive windows so that validation windows do not overlap training ones;
     shuffle_buffer: windows held for shuffling; flip: probability of a horizontal flip (with the matching
     sign changes of flow, pose and IMU); jitter: brightness/contrast jitter amplitude (0: off);
-    mean, std: image normalisation of [0, 1] intensities; carry_state: consecutive training windows of a
-    stream carry the LSTM state and S (detached), as evaluation does over a whole sequence.
+    mean, std: image normalisation of [0, 1] intensities; workers: loader processes per training process
+    (-1: 2 on a CPU, the cores less one on CUDA, at most 16; trainer.train.resolve_workers); carry_state:
+    consecutive training windows of a stream carry the LSTM state and S (detached), as evaluation does
+    over a whole sequence.
     """
 
     window: int = 4
@@ -62,7 +64,7 @@ class DataConfig:
     jitter: float = 0.0
     mean: float = 0.45
     std: float = 0.25
-    workers: int = 2
+    workers: int = -1
     carry_state: bool = False
     stream_windows: int = 50
 
@@ -76,8 +78,8 @@ class DataConfig:
             out.append(f"data.flip in [0, 1], jitter >= 0, std > 0; found {self.flip}, {self.jitter}, {self.std}")
         if self.stream_windows < 1:
             out.append(f"data.stream_windows must be >= 1, found {self.stream_windows}")
-        if self.shuffle_buffer < 1 or self.val_block < 1 or self.workers < 0:
-            out.append("data.shuffle_buffer and val_block must be >= 1 and workers >= 0")
+        if self.shuffle_buffer < 1 or self.val_block < 1 or self.workers < -1:
+            out.append("data.shuffle_buffer and val_block must be >= 1 and workers >= 0 (or -1: auto)")
         return out
 
 
@@ -112,6 +114,16 @@ def flip_imu(imu: np.ndarray, T_cam_imu: np.ndarray | None) -> np.ndarray:
     R = T_cam_imu[:3, :3]
     M_i = R.T @ MIRROR[:3, :3] @ R
     return np.concatenate([imu[:, :3] @ M_i.T, -(imu[:, 3:] @ M_i.T)], axis=1)
+
+
+def shard_channels(shards: Sequence[Path]) -> int:
+    """Input channels of a pair in the first shard that holds a record: 2 (grey pair) or 6 (RGB pair);
+    what ``model.in_channels = 0`` (the default) becomes at train time."""
+    for path in shards:
+        first = next(iter_records(path), None)
+        if first is not None:
+            return 2 * (1 if first.image_prev.ndim == 2 else 3)
+    raise DataError("no label shard selected holds a record")
 
 
 def check_shards(shards: Sequence[Path], use_imu: bool, in_channels: int) -> None:

@@ -61,15 +61,21 @@ BASELINES = ("imu-branch", "lstm-imu", "gyro-const-speed", "strapdown", "stereo-
 
 
 def sequence_records(labels: Sequence[str | Path], sequence: str) -> list[PairLabel]:
-    """All pairs of one sequence in order, from the label folders; DataError when there are none or gaps."""
+    """All pairs of one sequence in order, from the label folders; DataError when there are none or gaps.
+    Sequences without ground truth (KITTI 11-21, a user's own drive) are returned too (see has_truth)."""
     records = [r for path in find_shards(labels, [sequence]) for r in iter_records(path)]
     records.sort(key=lambda r: r.index_cur)
+    if not records:
+        raise DataError(f"sequence {sequence}: no label pairs in {', '.join(map(str, labels))}")
     for a, b in zip(records, records[1:], strict=False):
         if b.index_prev != a.index_cur:
             raise DataError(f"sequence {sequence}: pairs {a.index_cur} and {b.index_prev} do not join (missing shard?)")
-    if any(r.gt_T_prev_cur is None for r in records):
-        raise DataError(f"sequence {sequence} has no ground truth in its shards; evaluation needs it")
     return records
+
+
+def has_truth(records: Sequence[PairLabel]) -> bool:
+    """Every pair has its ground-truth relative pose: the sequence gets metrics, not only trajectories."""
+    return all(r.gt_T_prev_cur is not None for r in records)
 
 
 @dataclass
@@ -124,13 +130,15 @@ def run_model(
 def trajectories(
     records: Sequence[PairLabel], run: ModelRun, mean_motion, mean_step: float, pair_seconds: float = 0.0
 ) -> dict:
-    """Chained poses of the model, the baselines and the ground truth: method -> (M + 1, 4, 4).
+    """Chained poses of the model, the baselines and the ground truth: method -> (M + 1, 4, 4); without
+    ground truth (has_truth) neither 'gt' nor strapdown, which starts from the true velocity.
 
     Constant velocity and gyro + constant speed move by their per-pair motion times the pair's duration
     over the training pairs' (pair_seconds; 0: every pair is one nominal interval)."""
     k = baselines.durations(records, pair_seconds)[:, None]  # [M x 1]
-    relative = {
-        "gt": np.stack([r.gt_T_prev_cur for r in records]),
+    truth = has_truth(records)
+    relative = {"gt": np.stack([r.gt_T_prev_cur for r in records])} if truth else {}
+    relative |= {
         "deepvio": np_se3.exp(run.vio),
         "stereo-se3": baselines.teacher(records),
         "constant-velocity": np_se3.exp(np.asarray(mean_motion)[None] * k),
@@ -140,7 +148,8 @@ def trajectories(
         relative["lstm-imu"] = np_se3.exp(run.lstm)
     if all(r.has_imu and r.T_cam_imu is not None for r in records):
         relative["gyro-const-speed"] = baselines.gyro_constant_speed(records, mean_step, pair_seconds)
-        relative["strapdown"] = baselines.strapdown(records)
+        if truth:  # strapdown starts from the true initial velocity
+            relative["strapdown"] = baselines.strapdown(records)
     return {name: chain(T) for name, T in relative.items()}
 
 
@@ -236,6 +245,12 @@ def run_evaluation(
     true IMU biases: S is then compared with them (plot and errors after 10 s and 30 s)."""
     out.mkdir(parents=True, exist_ok=True)
     records = {s: sequence_records(labels, s) for s in sequences}
+    measured = [s for s in sequences if has_truth(records[s])]  # the rest get trajectories only
+    if len(measured) < len(sequences):
+        untrue = ", ".join(s for s in sequences if s not in measured)
+        log.info("no ground truth in %s: trajectories and plots only, no metrics", untrue)
+    if robustness and not measured:
+        raise DataError("the robustness tests compare with the ground truth; no sequence asked for has it")
     perturbations = parse_perturbations(perturb)
     if progress is not None:
         passes = len(checkpoints) * (1 + (len(ROBUSTNESS) + 1 if robustness else 0))
@@ -267,21 +282,27 @@ def run_evaluation(
         for result in results:
             write_poses(out / name, result)
             top, errors = plot_sequence(out / name, result, name)
-            plots += [str(top), str(errors)]
-            figures |= {f"{result.sequence}/trajectory": top, f"{result.sequence}/errors": errors}
+            plots += [str(p) for p in (top, errors) if p is not None]
+            figures[f"{result.sequence}/trajectory"] = top
+            if errors is not None:
+                figures[f"{result.sequence}/errors"] = errors
             tracked = track_bias(out / name, result, truth, name)
             if tracked is not None:
                 bias.setdefault(name, {})[result.sequence] = tracked
                 plots.append(tracked["plot"])
-        tables[name] = metrics_table(results)
+        truthful = [r for r in results if "gt" in r.poses]
+        tables[name] = metrics_table(truthful) if truthful else {}
         run_folder = training_folder(path)
         if run_folder is not None:  # the run's TensorBoard shows its evaluation beside its curves
             prefix = f"eval[{perturb}]" if perturb else "eval"
             log_evaluation(run_folder, int(ckpt["step"]), tables[name], figures, prefix)
         latency[name] = latency_summary([ms for r in results for ms in r.latency_ms])
         if robustness:
-            robust[name] = robustness_table(evaluate_records, records, sequences)
+            robust[name] = robustness_table(evaluate_records, records, measured)
     table_md = format_table(tables)
+    if len(measured) < len(sequences):
+        untrue = ", ".join(s for s in sequences if s not in measured)
+        table_md += f"\n\nwithout ground truth (trajectories and plots only, no metrics): {untrue}"
     if robustness:
         table_md += "\n\n" + format_robustness(robust)
     summary = Evaluation(out, tables, latency, plots, robust, perturb, table_md, bias)

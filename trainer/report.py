@@ -36,9 +36,10 @@ def write_poses(folder: Path, result: SequenceResult) -> list[Path]:
     return written
 
 
-def plot_sequence(folder: Path, result: SequenceResult, title: str) -> tuple[Path, Path]:
+def plot_sequence(folder: Path, result: SequenceResult, title: str) -> tuple[Path, Path | None]:
     """Top view (x right, z forward of the first camera; the start marked) and t_rel / r_rel against segment
-    length, titled with the sequence and the model (title)."""
+    length, titled with the sequence and the model (title); without ground truth ('gt') the top view
+    alone (the errors plot is None)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -48,13 +49,15 @@ def plot_sequence(folder: Path, result: SequenceResult, title: str) -> tuple[Pat
     for method, poses in result.poses.items():
         colour, line = STYLE.get(method, (None, "-"))
         ax.plot(poses[:, 0, 3], poses[:, 2, 3], line, color=colour, label=method, lw=1.5 if method == "gt" else 1.2)
-    start = result.poses["gt"][0, :3, 3]  # every method starts at the first camera
+    start = next(iter(result.poses.values()))[0, :3, 3]  # every method starts at the first camera
     ax.plot(start[0], start[2], "o", color="tab:green", ms=8, label="start", zorder=5)
     ax.set(xlabel="x (m)", ylabel="z (m)", title=f"sequence {result.sequence}, model {title}", aspect="equal")
     ax.legend(fontsize=8)
     top = folder / f"{result.sequence}_trajectory.png"
     fig.savefig(top, dpi=120, bbox_inches="tight")
     plt.close(fig)
+    if "gt" not in result.poses:
+        return top, None
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for method, poses in result.poses.items():
         if method == "gt":
@@ -80,6 +83,9 @@ def _cell(x: float | None, digits: int = 2) -> str:
 def format_table(tables: Mapping[str, dict]) -> str:
     """Markdown in the layout of the paper's Table I: one row per model and method, t_rel (%) and
     r_rel (deg/100 m) per sequence, then the mean over sequences."""
+    tables = {model: table for model, table in tables.items() if table}  # {}: no sequence with ground truth
+    if not tables:
+        return "no sequence with ground truth: trajectories and plots only, no metrics"
     first = next(iter(tables.values()))
     sequences = list(next(iter(first.values()))["sequences"])
     head = ["model", "method"] + [f"{s} t_rel" for s in sequences] + [f"{s} r_rel" for s in sequences]
@@ -134,6 +140,8 @@ def comparisons(
     models = [m for m in tables if m not in baselines] if models is None else list(models)
     for model in models:
         table = tables[model]
+        if not table:
+            raise ValueError(f"{model} has no metrics: no sequence evaluated has ground truth")
         ours = table["deepvio"]["mean"]["t_rel"]
         for baseline in baselines:
             if baseline in table:

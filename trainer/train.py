@@ -13,6 +13,7 @@ last.pt and best.pt (lowest validation loss).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import os
@@ -28,17 +29,18 @@ from torch.utils.data import DataLoader
 from labelgen.core.selection import parse_selection
 from labelgen.shards import find_shards, read_info
 from trainer import checkpoint
-from trainer.config import TrainConfig, from_dict
-from trainer.data import ShardWindows, check_shards, check_supervision
-from trainer.errors import CheckpointError, DeviceError
+from trainer.config import TrainConfig, from_dict, replace
+from trainer.data import ShardWindows, check_shards, check_supervision, shard_channels
+from trainer.errors import CheckpointError, DataError, DeviceError
 from trainer.guard import check_finite_loss, check_finite_weights
 from trainer.losses import deepvio_loss
 from trainer.models import DeepVIO, ModelConfig
 from trainer.stats import Statistics, mean_label_motion, training_statistics
 from trainer.streams import StreamBatches, StreamState
-from trainer.train_log import RunLog
+from trainer.train_log import RunLog, forecast
 
 log = logging.getLogger(__name__)
+FORECAST_STEPS = 3  # timed steps after the first before the run says how long it will take
 BATCH_KEYS = ("frames", "imu", "imu_valid", "flow", "flow_valid", "se3", "valid_pair")
 
 
@@ -88,13 +90,50 @@ def resolve_device(name: str, local_rank: int = 0) -> torch.device:
     return torch.device("cpu")
 
 
+def resolve_precision(name: str, device: torch.device) -> str:
+    """'auto' -> bf16 on a CUDA device that supports it, else fp32; other names unchanged."""
+    if name != "auto":
+        return name
+    return "bf16" if device.type == "cuda" and torch.cuda.is_bf16_supported() else "fp32"
+
+
+def resolve_workers(workers: int, device: torch.device) -> int:
+    """Loader processes per training process: -1 (auto) -> 2 on CPU (the training threads need the
+    cores), on CUDA the cores this process may use (shared among the node's ranks) less one, at most 16."""
+    if workers >= 0:
+        return workers
+    if device.type != "cuda":
+        return 2
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    per_rank = cores // max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+    return max(1, min(16, per_rank - 1))
+
+
+def resolve(config: TrainConfig, device: torch.device, shards) -> TrainConfig:
+    """The run's settings left to the run made concrete (recorded in config.json and the checkpoints):
+    model.in_channels 0 -> the shards' (2 grey, 6 RGB), precision auto and data.workers -1 -> the device's."""
+    model, data = config.model, config.data
+    if model.in_channels == 0:
+        model = dataclasses.replace(model, in_channels=shard_channels(shards))
+        kind = "grey" if model.in_channels == 2 else "RGB"
+        log.info("model.in_channels %d, as the shards' pairs (%s)", model.in_channels, kind)
+    if data.workers < 0:
+        data = dataclasses.replace(data, workers=resolve_workers(data.workers, device))
+    precision = resolve_precision(config.precision, device)
+    if (precision, data.workers) != (config.precision, config.data.workers):
+        log.info("%s: precision %s, %d loader workers", device, precision, data.workers)
+    return replace(config, model=model, data=data, precision=precision)
+
+
 def autocast(config: TrainConfig, device: torch.device):
-    """The forward's autocast context for config.precision (bf16 on CPU or CUDA, fp16 on CUDA)."""
-    if config.precision == "fp32":
+    """The forward's autocast context for config.precision (bf16 on CPU or CUDA, fp16 on CUDA; auto as
+    resolve_precision)."""
+    precision = resolve_precision(config.precision, device)
+    if precision == "fp32":
         return contextlib.nullcontext()
-    if config.precision == "fp16" and device.type != "cuda":
+    if precision == "fp16" and device.type != "cuda":
         raise DeviceError("precision fp16 needs CUDA; use bf16 on CPU")
-    dtype = torch.bfloat16 if config.precision == "bf16" else torch.float16
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float16
     return torch.autocast(device.type, dtype=dtype)
 
 
@@ -166,7 +205,7 @@ def build(config: TrainConfig, ctx: Context, total: int, stats: Statistics | Non
             log.info("%s", loaded.summary())
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_factor(config, total))
-    scaler = torch.amp.GradScaler(ctx.device.type, enabled=config.precision == "fp16")
+    scaler = torch.amp.GradScaler(ctx.device.type, enabled=resolve_precision(config.precision, ctx.device) == "fp16")
     if ctx.world > 1:
         ids = [ctx.device.index] if ctx.device.type == "cuda" else None
         model = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
@@ -204,7 +243,8 @@ def validate(model, val_set: ShardWindows, config: TrainConfig, ctx: Context) ->
     sums: dict[str, float] = {}
     count = 0
     with torch.no_grad():
-        for batch in DataLoader(val_set, batch_size=config.batch_size, num_workers=0):
+        pin = ctx.device.type == "cuda"
+        for batch in DataLoader(val_set, batch_size=config.batch_size, num_workers=0, pin_memory=pin):
             terms = loss_terms(model, to_device(batch, ctx.device), config, ctx.device)
             n = len(batch["frames"])
             for k, v in terms.items():
@@ -228,6 +268,9 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
     ctx = setup(config)
     out = Path(config.out)
     shards = find_shards(config.labels, parse_selection(config.sequences) if config.sequences else None)
+    if not shards:
+        raise DataError("no label shards selected")
+    config = resolve(config, ctx.device, shards)
     check_shards(shards, config.model.use_imu, config.model.in_channels)
     check_supervision(shards)
     total = total_steps(shards, config, ctx.world)
@@ -240,6 +283,8 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
     }
     model, optimizer, scheduler, scaler = build(config, ctx, total, stats if config.model.normalise else None)
     core = model.module if ctx.world > 1 else model
+    if config.compile:
+        model = torch.compile(model)  # the same parameters; checkpoints keep saving `core`
     step, best = 0, math.inf
     streams = StreamState() if config.data.carry_state else None
     if resume is not None:
@@ -256,11 +301,17 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
     model.train()
     started, batches, first = time.perf_counter(), iter(loader), step
     stop = total if until is None else min(until, total)
+    timed = None  # (step, time) once the first step (loader start-up, warm-up) is over
     while step < stop:
         batch = to_device(next(batches), ctx.device)
         terms = optimise(model, batch, config, ctx, optimizer, scaler, streams)
         scheduler.step()
         step += 1
+        if timed is None:
+            timed = (step, time.perf_counter())
+        elif step == timed[0] + FORECAST_STEPS and ctx.main:
+            pace = (time.perf_counter() - timed[1]) / FORECAST_STEPS
+            forecast(stop - step, pace, ctx.device, config.preset)
         last_terms = {k: float(v) for k, v in terms.items()}
         check_finite_loss(last_terms, step, out / "last.pt", with_grad_norm=config.precision != "fp16")
         if step % config.log_every == 0 or step == total:

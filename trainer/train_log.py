@@ -74,6 +74,43 @@ class RunLog:
             self._file.close()
 
 
+LONG_RUN_S = 3600.0  # on a CPU, a run longer than this is told of the faster alternatives
+
+
+def forecast(steps_left: int, seconds_per_step: float, device, preset: str) -> str:
+    """Log (and return) how long the rest of the run takes at the measured pace; on a CPU, a run longer
+    than LONG_RUN_S is a warning that names the alternatives: a GPU, a smaller preset or config."""
+    total = steps_left * seconds_per_step
+    text = (
+        f"{getattr(device, 'type', device)}: {steps_left} steps left at {seconds_per_step:.3g} s per step: "
+        f"this run takes about {human_duration(total)} more here"
+    )
+    if getattr(device, "type", device) != "cpu" or total <= LONG_RUN_S:
+        log.info("%s", text)
+        return text
+    smaller = "--set preset=small (the small network, 320x128)" if preset != "small" else "fewer --steps or --epochs"
+    text += (
+        f". A CUDA GPU trains the {preset} preset far faster (--device cuda, bf16 by default where it is "
+        f"supported); on this CPU train a smaller run: --config demo (the small network, 800 steps, minutes) "
+        f"or {smaller}"
+    )
+    log.warning("%s", text)
+    return text
+
+
+def human_duration(seconds: float) -> str:
+    """'45 s', '12 min', '5.3 hours', '14 days' (a run's length in words)."""
+    if not math.isfinite(seconds):
+        return "an unknown time"
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    if seconds < 2 * 86400:
+        return f"{seconds / 3600:.1f} hours"
+    return f"{seconds / 86400:.0f} days"
+
+
 def config_markdown(config: dict) -> str:
     """The config as a JSON code block in TensorBoard's markdown (indented lines)."""
     return "\n".join("    " + line for line in json.dumps(config, indent=2, sort_keys=True).splitlines())

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -10,6 +11,7 @@ from click.testing import CliRunner
 from training import small_config
 
 from labelgen.eval.trajectory_io import read_kitti_trajectory, read_tum_trajectory
+from labelgen.shards import find_shards, iter_records, read_info, write_shard
 from trainer.cli import main
 from trainer.config import from_dict
 from trainer.evaluate import Evaluation, run_evaluation, sequence_records
@@ -150,3 +152,37 @@ def test_tensorboard_holds_the_config_as_text_and_hparams_with_the_final_metrics
     metrics = {m.name.tag for m in experiment.metric_infos}
     assert "final/train_total" in metrics and "final/best_val_total" not in metrics  # no validation: inf
     assert events.Scalars("final/train_total")[0].step == 2
+
+
+def test_sequences_without_ground_truth_get_trajectories_and_plots_but_no_metrics(
+    trainer_labels, tiny_checkpoint, tmp_path
+):
+    """KITTI 11-21 or a user's own drive: poses (KITTI, TUM) and the top view, metrics only where truth is."""
+    folder = tmp_path / "untrue"
+    folder.mkdir()
+    for src in find_shards([trainer_labels]):
+        info = dataclasses.replace(read_info(src), sequence="u")
+        records = [dataclasses.replace(r, sequence="u", gt_T_prev_cur=None) for r in iter_records(src)]
+        write_shard(folder / src.name.replace("_s_", "_u_"), records, info)
+    labels = ["--labels", str(trainer_labels), "--labels", str(folder)]
+    result = CliRunner().invoke(main, ["eval", "--ckpt", f"m={tiny_checkpoint}", *labels, "--seq", "s,u",
+                                       "--out", str(tmp_path / "eval")])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    out = tmp_path / "eval" / "m"
+    for method in ("deepvio", "imu-branch", "stereo-se3", "gyro-const-speed"):
+        assert len(read_kitti_trajectory(out / "u" / f"{method}.txt").poses) == 9
+        assert len(read_tum_trajectory(out / "u" / f"{method}.tum").poses) == 9
+    assert not (out / "u" / "gt.txt").exists() and not (out / "u" / "strapdown.txt").exists()
+    assert (out / "u_trajectory.png").stat().st_size > 1000 and not (out / "u_errors.png").exists()
+    assert (out / "s_errors.png").is_file()
+    summary = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert set(summary["tables"]["m"]["deepvio"]["sequences"]) == {"s"}
+    assert "without ground truth (trajectories and plots only, no metrics): u" in result.output
+    alone = CliRunner().invoke(main, ["eval", "--ckpt", f"m={tiny_checkpoint}", *labels, "--seq", "u",
+                                      "--out", str(tmp_path / "alone")])  # fmt: skip
+    assert alone.exit_code == 0, alone.output
+    assert "no sequence with ground truth: trajectories and plots only" in alone.output
+    assert (tmp_path / "alone" / "m" / "u" / "deepvio.tum").is_file()
+    expect = CliRunner().invoke(main, ["eval", "--ckpt", f"m={tiny_checkpoint}", *labels, "--seq", "u",
+                                       "--out", str(tmp_path / "x"), "--expect-better", "lstm-imu"])  # fmt: skip
+    assert expect.exit_code != 0 and "no sequence evaluated has ground truth" in expect.output

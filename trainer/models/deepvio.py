@@ -78,11 +78,13 @@ class ModelConfig:
     widths coarse to fine (4 levels: flows at strides 64..4). The OFF is
     encoder[-1].channels x height/64 x width/64, so height and width must be multiples of the
     total encoder stride (64): 640x192 -> 1024 x 3 x 10 and a first fusion layer 30,726 -> 4096.
+    in_channels: 2 (grey pair), 6 (RGB pair) or 0: the shards' (training resolves it from the first
+    shard and records it); a model built without shards then takes the paper's RGB pair (``channels``).
     """
 
     height: int = 192
     width: int = 640
-    in_channels: int = 6
+    in_channels: int = 0
     encoder: tuple[tuple[int, int, int], ...] = PAPER_ENCODER
     decoder: tuple[int, ...] = PAPER_DECODER
     imu_dim: int = 6
@@ -106,8 +108,8 @@ class ModelConfig:
     def problems(self) -> list[str]:
         """What is wrong with this config (empty list: nothing)."""
         out = self.status.problems()
-        if self.in_channels not in (2, 6):
-            out.append(f"in_channels must be 2 (grey pair) or 6 (RGB pair), found {self.in_channels}")
+        if self.in_channels not in (0, 2, 6):
+            out.append(f"in_channels must be 2 (grey pair), 6 (RGB pair) or 0 (the shards'), found {self.in_channels}")
         s = self.stride
         if self.height % s or self.width % s or self.height <= 0 or self.width <= 0:
             out.append(
@@ -123,6 +125,11 @@ class ModelConfig:
         if not self.use_vision and (not self.use_imu or self.status_update):
             out.append("use_vision=false (the IMU-only baseline) needs use_imu=true and status_update=false")
         return out
+
+    @property
+    def channels(self) -> int:
+        """Input channels of the network: in_channels, or 6 (the paper's RGB pair) where it is 0."""
+        return self.in_channels or 6
 
     @property
     def stride(self) -> int:
@@ -232,7 +239,7 @@ class DeepVIO(nn.Module):
         super().__init__()
         self.config = config = config or ModelConfig()
         self.cnn_flow = (
-            CNNFlow(config.in_channels, config.encoder, config.decoder, config.off_norm) if config.use_vision else None
+            CNNFlow(config.channels, config.encoder, config.decoder, config.off_norm) if config.use_vision else None
         )
         self.imu_net = (
             LSTMIMU(config.imu_dim, config.lstm_hidden, config.lstm_layers, config.lstm_dropout, config.imu_skip)
@@ -321,7 +328,7 @@ class DeepVIO(nn.Module):
     def _check(self, frames: torch.Tensor, imu: torch.Tensor | None) -> tuple[int, int]:
         """Shapes at the boundary; returns (B, T)."""
         c = self.config
-        want = (c.in_channels, c.height, c.width)
+        want = (c.channels, c.height, c.width)
         if frames.ndim != 5 or tuple(frames.shape[2:]) != want:
             raise ValueError(f"frames must be [B x T x {want[0]} x {want[1]} x {want[2]}], found {list(frames.shape)}")
         B, T = frames.shape[:2]
