@@ -311,7 +311,7 @@ def train(config: TrainConfig, resume: Path | None = None, until: int | None = N
             timed = (step, time.perf_counter())
         elif step == timed[0] + FORECAST_STEPS and ctx.main:
             pace = (time.perf_counter() - timed[1]) / FORECAST_STEPS
-            forecast(stop - step, pace, ctx.device, config.preset)
+            forecast(total - step, pace, ctx.device, config.preset)
         last_terms = {k: float(v) for k, v in terms.items()}
         check_finite_loss(last_terms, step, out / "last.pt", with_grad_norm=config.precision != "fp16")
         if step % config.log_every == 0 or step == total:

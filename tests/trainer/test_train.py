@@ -164,3 +164,49 @@ def test_cli_trains_and_resumes(trainer_labels, tmp_path):
     assert rest.exit_code == 0 and "trained 3 steps" in rest.output, rest.output
     bad = runner.invoke(main, ["train", "--config", str(config), "--set", "model.in_channels=6"])
     assert bad.exit_code == 1 and "grey images" in bad.output
+
+
+def test_in_channels_follow_the_shards_unless_set_and_the_checkpoint_records_them(trainer_labels, tmp_path):
+    """The default model.in_channels (0) becomes the shards' 2 (grey); an explicit 6 is still refused."""
+    cfg = small_config(trainer_labels, tmp_path / "auto", steps=1)
+    cfg["model"] = {}
+    result = train(from_dict(cfg))
+    ckpt = checkpoint.load(result.last)
+    assert ckpt["model_config"]["in_channels"] == 2 and ckpt["train_config"]["model"]["in_channels"] == 2
+    assert json.loads((tmp_path / "auto" / "config.json").read_text())["model"]["in_channels"] == 2
+    assert checkpoint.load_model(result.last)[0].config.in_channels == 2
+    assert train(from_dict(cfg), resume=result.last).steps == 1  # resumes with the recorded channels
+    cfg["model"] = {"in_channels": 6}
+    with pytest.raises(DataError, match="grey images .* set model.in_channels=2"):
+        train(from_dict(cfg))
+
+
+def test_auto_settings_resolve_for_the_device():
+    from trainer.train import resolve_precision, resolve_workers
+
+    cpu = torch.device("cpu")
+    assert from_dict({}).precision == "auto" and from_dict({}).data.workers == -1
+    assert resolve_precision("auto", cpu) == "fp32" and resolve_precision("bf16", cpu) == "bf16"
+    assert resolve_workers(-1, cpu) == 2 and resolve_workers(0, cpu) == 0
+    if torch.cuda.is_available():
+        expected = "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+        assert resolve_precision("auto", torch.device("cuda")) == expected
+        assert 1 <= resolve_workers(-1, torch.device("cuda")) <= 16
+
+
+def test_a_long_cpu_run_says_how_long_it_takes_and_names_the_alternatives(trainer_labels, tmp_path, caplog):
+    """After its first steps a CPU run longer than an hour warns with its length and the faster ways."""
+    from trainer.train_log import forecast
+
+    text = forecast(29200, 41.0, torch.device("cpu"), "paper")
+    assert "29200 steps left at 41 s per step: this run takes about 14 days more here" in text
+    assert "A CUDA GPU" in text and "--device cuda" in text and "--config demo" in text
+    assert "--set preset=small" in text
+    assert "--config demo" not in forecast(100, 1.0, torch.device("cpu"), "paper")  # under an hour: no advice
+    cfg = small_config(trainer_labels, tmp_path / "long", steps=10**6, log_every=10**6)
+    caplog.clear()
+    with caplog.at_level("INFO", logger="trainer"):
+        result = train(from_dict(cfg), until=5)
+    assert result.steps == 5
+    warned = [r.getMessage() for r in caplog.records if "this run takes about" in r.getMessage()]
+    assert len(warned) == 1 and "steps left at" in warned[0] and "--config demo" in warned[0], warned
