@@ -8,7 +8,7 @@ TORCH_SPEC ?= torch==2.13.0
 DATA ?= datasets/synthetic
 REALDATA ?= $(wildcard ../shared/realdata)
 
-.PHONY: all setup test demo demo-labels demo-seeds synth-labels train-synth train train-labels ablation lint bench clean
+.PHONY: all setup test demo demo-labels demo-seeds synth-labels train-synth train train-labels eval ablation lint bench clean
 
 all: test
 
@@ -137,6 +137,21 @@ train-labels:
 train: train-labels setup
 	$(VENV)/bin/trainer train --labels $(LABELS) --seq "$(SEQ)" --epochs $(EPOCHS) --device $(DEVICE) \
 		--out $(TRAIN_OUT) $(TRAIN_ARGS)
+
+# The paper's test sequences (09, 10): labels them into $(LABELS) unless they are there (labelgen skips
+# finished shards; LABEL_ARGS: the options 00-08 were labelled with, e.g. --colour), then evaluates the
+# run's best checkpoint on them online: the devkit table with APE/RPE, poses and plots in $(EVAL_OUT).
+EVAL_SEQ ?= 09,10
+EVAL_OUT ?= runs/eval
+CKPT ?= $(TRAIN_OUT)/best.pt
+LABEL_ARGS ?=
+EVAL_ARGS ?=
+eval: setup
+	@test -e "$(CKPT)" || { echo "$(CKPT): no checkpoint yet; train first with: make train" >&2; exit 1; }
+	$(VENV)/bin/labelgen $(if $(filter labels/euroc,$(LABELS)),euroc,kitti) --seq "$(EVAL_SEQ)" --out $(LABELS) \
+		$(LABEL_ARGS)
+	$(VENV)/bin/trainer eval --ckpt VIO-U=$(CKPT) --labels $(LABELS) --seq "$(EVAL_SEQ)" --device $(DEVICE) \
+		--out $(EVAL_OUT) $(EVAL_ARGS)
 
 # the labelling code before the per-core speed work: make bench prints the speed-up against it
 SPEED_BASELINE ?= 5d8e4ae
