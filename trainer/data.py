@@ -38,6 +38,7 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from labelgen.shards import PairLabel, iter_records, read_info
+from labelgen.shards.codec import float16_to_float32
 from labelgen.shards.manifest import read_manifest
 from trainer.errors import DataError
 
@@ -314,19 +315,22 @@ def window_tensors(
     """One window -> the dict of tensors described in the module docstring; size: (width, height) of the
     model input."""
     pairs = [pair_arrays(r, size, augment.flip) for r in window]
-    out = {k: torch.from_numpy(np.stack([p[k] for p in pairs])) for k in pairs[0]}
+    if len(pairs) == 1:  # the pair's own fresh arrays, viewed with the window axis: no copy
+        out = {k: torch.from_numpy(v[None]) for k, v in pairs[0].items()}
+    else:
+        out = {k: torch.from_numpy(np.stack([p[k] for p in pairs])) for k in pairs[0]}
     frames = out["frames"]
     if augment.gain != 1.0 or augment.offset != 0.0:
         frames = (frames * augment.gain + augment.offset).clamp(0, 1)
-    out["frames"] = (frames - config.mean) / config.std
+    out["frames"] = frames.sub_(config.mean).div_(config.std)  # in place: frames is this window's own tensor
     out["sequence"] = window[0].sequence
     return out
 
 
 def pair_arrays(r: PairLabel, size: tuple[int, int], flip: bool) -> dict[str, np.ndarray]:
     """Arrays of one pair (see the module docstring), flipped left-right when asked."""
-    frames = np.concatenate([_channels(r.image_prev, size), _channels(r.image_cur, size)])  # [2C x H x W]
-    flow = r.flow.astype(np.float32).transpose(2, 0, 1)  # [2 x h x w]
+    frames = _pair_channels(r.image_prev, r.image_cur, size)  # [2C x H x W]
+    flow = float16_to_float32(np.ascontiguousarray(r.flow.transpose(2, 0, 1)))  # [2 x h x w]
     imu, imu_valid = imu_array(r)
     se3 = r.se3.astype(np.float32)
     valid = r.valid
@@ -364,9 +368,23 @@ def imu_array(r: PairLabel) -> tuple[np.ndarray, bool]:
     return (imu if ok else np.full_like(imu, np.nan)), ok
 
 
-def _channels(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """uint8 (h, w) or (h, w, 3) -> float32 [C x H x W] in [0, 1] at size (W, H)."""
+# uint8 -> float32 in [0, 1]: the values of image.astype(np.float32) / 255.0, read from a table
+UNIT = np.arange(256, dtype=np.float32) / np.float32(255.0)
+
+
+def _pair_channels(prev: np.ndarray, cur: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """uint8 (h, w) or (h, w, 3) images of a pair -> float32 [2C x H x W] in [0, 1] at size (W, H),
+    written in one pass per image into the stacked array."""
+    images = [_resized(prev, size), _resized(cur, size)]
+    c = 1 if images[0].ndim == 2 else 3
+    out = np.empty((2 * c, size[1], size[0]), dtype=np.float32)
+    for k, image in enumerate(images):
+        chw = image[None] if image.ndim == 2 else image.transpose(2, 0, 1)
+        np.take(UNIT, chw, out=out[k * c : (k + 1) * c], mode="clip")  # uint8 indices: clip never applies
+    return out
+
+
+def _resized(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     if (image.shape[1], image.shape[0]) != size:
-        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-    image = image.astype(np.float32) / 255.0
-    return image[None] if image.ndim == 2 else image.transpose(2, 0, 1)
+        return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    return image
