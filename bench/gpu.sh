@@ -1,10 +1,22 @@
 #!/usr/bin/env bash
-# GPU check, at most ~5 minutes on one CUDA GPU: training samples/s at the paper size (batch 32,
-# 640x192) in fp32 and with bf16 / fp16 autocast, peak CUDA memory, the loader's rate, and the
-# inference latency at batch 1. Run from the repository root after `make setup` with a CUDA torch
-# build (make setup TORCH_SPEC=torch).
+# The GPU check, unattended, at most 8 minutes on one H100 from a clean checkout: sets up .venv with a
+# CUDA torch build when there is none (make setup TORCH_SPEC=torch), then prints the paper preset's
+# training steps/s and pairs/s in fp32 and bf16 with peak CUDA memory, the loader's pairs/s alone with
+# the training run's workers, whether the loader or the GPU is the bottleneck (bench/train.py), and the
+# inference ms per frame at batch 1 with the online state carried (bench/latency.py).
+# `bench/gpu.sh --device cpu`: the same steps with the small network at 128x64 on tiny frames (a dry run).
 set -euo pipefail
+cd "$(dirname "$0")/.."
+DEVICE=cuda
+if [[ "${1:-}" == "--device" ]]; then DEVICE=${2:?--device needs cpu or cuda}; fi
 PY=${PY:-.venv/bin/python}
-"$PY" -c "import torch; assert torch.cuda.is_available(), 'no CUDA device visible to torch'; print(torch.cuda.get_device_name(0))"
-timeout 240 "$PY" bench/train.py --device cuda --steps 5
-timeout 60 "$PY" bench/latency.py --device cuda
+if [[ ! -x "$PY" ]]; then make setup TORCH_SPEC="${TORCH_SPEC:-torch}"; fi
+export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
+if [[ "$DEVICE" == cpu ]]; then
+    SIZE=(--tiny) STEPS=1 CALLS=3 DATA=${BENCH_DATA:-$(mktemp -d)}
+else
+    SIZE=() STEPS=10 CALLS=50 DATA=${BENCH_DATA:-datasets/synthetic/bench_trainer}
+    "$PY" -c "import torch; assert torch.cuda.is_available(), 'no CUDA device visible to torch'; print(torch.cuda.get_device_name(0))"
+fi
+timeout 360 "$PY" bench/train.py --device "$DEVICE" "${SIZE[@]}" --steps "$STEPS" --precisions fp32,bf16 --data "$DATA"
+timeout 60 "$PY" bench/latency.py --device "$DEVICE" "${SIZE[@]}" --calls "$CALLS"

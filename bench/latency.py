@@ -40,12 +40,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--calls", type=int, default=20)
+    parser.add_argument("--tiny", action="store_true", help="the small network at 128x64 only: a dry run")
     args = parser.parse_args()
     device = torch.device(args.device)
-    for name, config in (
-        ("paper 640x192 RGB", ModelConfig(in_channels=6)),
-        ("small 320x128 grey", ModelConfig.small(in_channels=2)),
-    ):
+    paper = [("paper 640x192 RGB", ModelConfig(in_channels=6))]
+    paper.append(("small 320x128 grey", ModelConfig.small(in_channels=2)))
+    tiny = [("tiny 128x64 grey", ModelConfig.small(height=64, width=128, in_channels=2))]
+    configs = tiny if args.tiny else paper
+    for name, config in configs:
         ms = latency_ms(config, device, args.calls)
         print(f"{args.device} {name}: {ms:.2f} ms per frame (median of {args.calls} calls, batch 1)")
 

@@ -43,9 +43,12 @@ def paper_labels(root: Path, frames: int, colour: bool) -> Path:
     return labels
 
 
-def loader_rate(labels: Path, batch: int, workers: int, batches: int, window: int = 1) -> tuple[float, float]:
-    """pairs/s the training loader (shuffle buffer, repeat, paper size) delivers with `workers` processes
-    (0: in this process, one worker's rate): by the wall clock, and by this process's CPU time."""
+def loader_rate(
+    labels: Path, batch: int, workers: int, batches: int, window: int = 1, size: tuple[int, int] = (640, 192)
+) -> tuple[float, float]:
+    """pairs/s the training loader (shuffle buffer, repeat, pinned batches on CUDA) delivers with `workers`
+    processes (0: in this process, one worker's rate) at size (W, H): by the wall clock, and by this
+    process's CPU time."""
     import torch
     from torch.utils.data import DataLoader
 
@@ -53,8 +56,9 @@ def loader_rate(labels: Path, batch: int, workers: int, batches: int, window: in
     from trainer.data import DataConfig, ShardWindows
 
     data = DataConfig(window=window, workers=workers, val_fraction=0.0)
-    ds = ShardWindows(find_shards([labels]), data, (640, 192), split="train", shuffle=True, repeat=True)
-    loader = iter(DataLoader(ds, batch_size=batch, num_workers=workers, generator=torch.Generator().manual_seed(0)))
+    ds = ShardWindows(find_shards([labels]), data, size, split="train", shuffle=True, repeat=True)
+    generator, pin = torch.Generator().manual_seed(0), torch.cuda.is_available()
+    loader = iter(DataLoader(ds, batch_size=batch, num_workers=workers, generator=generator, pin_memory=pin))
     next(loader)  # workers started and buffers filled
     start, cpu = time.perf_counter(), time.process_time()
     for _ in range(batches):
