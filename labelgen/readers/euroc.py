@@ -215,7 +215,8 @@ class EurocReader:
         self._imu = read_imu_csv(self.mav0 / "imu0" / "data.csv")
         self._max_gap_ns = int(2.5e9 / rate_hz)
         self.T_cam_imu = inv_T(self.T_body_cam) @ T_B_imu
-        self.imu_status = f"imu0: {len(self._imu[0])} samples, nominal {rate_hz:g} Hz"
+        gaps = int((np.diff(self._imu[0]) > self._max_gap_ns).sum())  # as interval_samples sees a gap
+        self.imu_status = f"imu0: {len(self._imu[0])} samples, nominal {rate_hz:g} Hz, {gaps} gaps"
 
     def _init_groundtruth(self, path: Path | None) -> None:
         """Interpolate T_world_B at frame times; T_world_cam (N, 4, 4), NaN outside the range."""

@@ -14,7 +14,8 @@ class VsvioImu:
     """Visual-Selective-VIO layout: ``<seq>.mat``, key ``imu_data_interp``.
 
     10*(N-1)+1 rows x 6 (ax, ay, az m/s^2; wx, wy, wz rad/s; IMU frame); row 10*(i-1)+j
-    lies at t_{i-1} + j (t_i - t_{i-1}) / 10, so each frame interval holds 11 rows.
+    lies at t_{i-1} + j (t_i - t_{i-1}) / 10, so each frame interval holds 11 rows. A file of more
+    rows on that grid (the whole sequence) gives its first rows to an excerpt that starts at frame 0.
     frame_times_ns: (N,) int64. T_cam_imu: (4, 4) or None (the .mat does not store it).
     """
 
@@ -27,6 +28,10 @@ class VsvioImu:
             raise ImuError("expected key 'imu_data_interp'", path)
         self.frame_times_ns = np.asarray(frame_times_ns, dtype=np.int64)
         rows = self.RATE * (len(self.frame_times_ns) - 1) + 1
+        whole = data.shape[0]
+        prefix = data.ndim == 2 and whole > rows and (whole - 1) % self.RATE == 0
+        if prefix:  # the whole sequence's file for the first frames on disk (an excerpt from frame 0)
+            data = data[:rows]
         if data.shape != (rows, 6):
             raise ImuError(
                 f"expected {rows} rows x 6 for {len(self.frame_times_ns)} frames, "
@@ -37,7 +42,11 @@ class VsvioImu:
         self.accel, self.gyro = data[:, :3].astype(np.float64), data[:, 3:].astype(np.float64)
         check_imu_arrays(self.t_ns, self.gyro, self.accel, path)
         self.T_cam_imu = T_cam_imu
-        self.status = f"100 Hz pre-resampled (.mat, {path.name}, 11 samples per frame interval)"
+        part = f", its first {rows} of {whole} rows: the frames on disk start the sequence" if prefix else ""
+        self.status = (
+            f"100 Hz pre-resampled (.mat, {path.name}{part}, 11 samples per frame interval), "
+            "gaps not visible (a resampled grid without stamps)"
+        )
 
     def _grid_times(self) -> np.ndarray:
         """(10*(N-1)+1,) int64 ns: each frame interval split into 10 equal steps."""

@@ -226,6 +226,7 @@ def test_synthetic_imu_and_groundtruth(synthetic: Path):
     assert len(reader) == 3 and reader[0].imu is None
     imu = reader[2].imu
     assert imu.valid and len(imu) == 12 and imu.t_ns[[0, -1]].tolist() == FRAME_NS[1:]
+    assert reader.imu_status.endswith("nominal 200 Hz, 0 gaps")  # the labelling summary's IMU line
     np.testing.assert_allclose(imu.gyro, np.tile([0.01, -0.02, 0.03], (12, 1)))
     T_world_B = make_T(np.eye(3), [0.125, 0.0, 1.0])  # TUM x = 0.1 m per 40 ms, frame 1 at 50 ms
     np.testing.assert_allclose(reader[1].T_world_cam, T_world_B @ T_B_C0, atol=1e-9)

@@ -270,6 +270,17 @@ def test_vsvio_grid_and_rows(tmp_path: Path):
     assert imu.interval(0) is None
 
 
+def test_vsvio_file_of_the_whole_sequence_serves_an_excerpt_from_frame_0(tmp_path: Path):
+    data = np.random.default_rng(1).normal(size=(101, 6))  # 11 frames; the excerpt on disk has 6
+    savemat(tmp_path / "06.mat", {"imu_data_interp": data})
+    imu = VsvioImu(tmp_path / "06.mat", BASE_NS + np.arange(6) * 100_000_000)
+    np.testing.assert_array_equal(imu.interval(5).accel, data[40:51, :3])
+    assert "its first 51 of 101 rows" in imu.status and "gaps not visible" in imu.status
+    savemat(tmp_path / "07.mat", {"imu_data_interp": np.zeros((55, 6))})  # off the grid: still refused
+    with pytest.raises(ImuError, match="expected 51 rows x 6 for 6 frames, found 55 rows"):
+        VsvioImu(tmp_path / "07.mat", BASE_NS + np.arange(6) * 100_000_000)
+
+
 def test_vsvio_wrong_row_count(tmp_path: Path):
     savemat(tmp_path / "05.mat", {"imu_data_interp": np.zeros((50, 6))})
     with pytest.raises(ImuError, match="05.mat: expected 51 rows x 6 for 6 frames, found 50 rows"):
