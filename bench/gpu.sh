@@ -13,10 +13,10 @@ PY=${PY:-.venv/bin/python}
 if [[ ! -x "$PY" ]]; then make setup TORCH_SPEC="${TORCH_SPEC:-torch}"; fi
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
 if [[ "$DEVICE" == cpu ]]; then
-    SIZE=(--tiny) STEPS=1 CALLS=3 DATA=${BENCH_DATA:-$(mktemp -d)}
+    SIZE=(--tiny) STEPS=1 CALLS=3 LIMIT=300 DATA=${BENCH_DATA:-$(mktemp -d)}
 else
-    SIZE=() STEPS=10 CALLS=50 DATA=${BENCH_DATA:-datasets/synthetic/bench_trainer}
+    SIZE=() STEPS=10 CALLS=50 LIMIT=60 DATA=${BENCH_DATA:-datasets/synthetic/bench_trainer}
     "$PY" -c "import torch; assert torch.cuda.is_available(), 'no CUDA device visible to torch'; print(torch.cuda.get_device_name(0))"
 fi
 timeout 360 "$PY" bench/train.py --device "$DEVICE" "${SIZE[@]}" --steps "$STEPS" --precisions fp32,bf16 --data "$DATA"
-timeout 60 "$PY" bench/latency.py --device "$DEVICE" "${SIZE[@]}" --calls "$CALLS"
+timeout "$LIMIT" "$PY" bench/latency.py --device "$DEVICE" "${SIZE[@]}" --calls "$CALLS"
