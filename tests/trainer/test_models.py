@@ -33,7 +33,7 @@ def count(module: nn.Module) -> int:
 
 def test_cnn_flow_shapes_small():
     cfg = ModelConfig.small()
-    net = CNNFlow(cfg.in_channels, cfg.encoder, cfg.decoder)
+    net = CNNFlow(cfg.channels, cfg.encoder, cfg.decoder)
     flows, off = net(torch.rand(2, 6, 128, 320))
     assert off.shape == (2, 128, 2, 5) == (2, *cfg.off_shape)
     assert [tuple(f.shape) for f in flows] == [(2, 2, 128 // s, 320 // s) for s in (64, 32, 16, 8, 4)]
