@@ -20,7 +20,7 @@ from trainer.models import DeepVIO, ModelConfig
 def latency_ms(config: ModelConfig, device: torch.device, calls: int, warmup: int = 3) -> float:
     """Median ms per call of one pair at batch 1."""
     model = DeepVIO(config).to(device).eval()
-    frames = torch.randn(1, 1, config.in_channels, config.height, config.width, device=device)
+    frames = torch.randn(1, 1, config.channels, config.height, config.width, device=device)
     imu = torch.randn(1, 1, 11, 6, device=device)
     hidden, bias, times = None, None, []
     for k in range(warmup + calls):
@@ -40,12 +40,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--calls", type=int, default=20)
+    parser.add_argument("--tiny", action="store_true", help="the small network at 128x64 only: a dry run")
     args = parser.parse_args()
     device = torch.device(args.device)
-    for name, config in (
-        ("paper 640x192 RGB", ModelConfig()),
-        ("small 320x128 grey", ModelConfig.small(in_channels=2)),
-    ):
+    paper = [("paper 640x192 RGB", ModelConfig(in_channels=6))]
+    paper.append(("small 320x128 grey", ModelConfig.small(in_channels=2)))
+    tiny = [("tiny 128x64 grey", ModelConfig.small(height=64, width=128, in_channels=2))]
+    configs = tiny if args.tiny else paper
+    for name, config in configs:
         ms = latency_ms(config, device, args.calls)
         print(f"{args.device} {name}: {ms:.2f} ms per frame (median of {args.calls} calls, batch 1)")
 

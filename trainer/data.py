@@ -38,6 +38,7 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from labelgen.shards import PairLabel, iter_records, read_info
+from labelgen.shards.codec import float16_to_float32
 from labelgen.shards.manifest import read_manifest
 from trainer.errors import DataError
 
@@ -50,8 +51,10 @@ class DataConfig:
     blocks of ``val_block`` consecutive windows so that validation windows do not overlap training ones;
     shuffle_buffer: windows held for shuffling; flip: probability of a horizontal flip (with the matching
     sign changes of flow, pose and IMU); jitter: brightness/contrast jitter amplitude (0: off);
-    mean, std: image normalisation of [0, 1] intensities; carry_state: consecutive training windows of a
-    stream carry the LSTM state and S (detached), as evaluation does over a whole sequence.
+    mean, std: image normalisation of [0, 1] intensities; workers: loader processes per training process
+    (-1: 2 on a CPU, the cores less one on CUDA, at most 16; trainer.train.resolve_workers); carry_state:
+    consecutive training windows of a stream carry the LSTM state and S (detached), as evaluation does
+    over a whole sequence.
     """
 
     window: int = 4
@@ -62,7 +65,7 @@ class DataConfig:
     jitter: float = 0.0
     mean: float = 0.45
     std: float = 0.25
-    workers: int = 2
+    workers: int = -1
     carry_state: bool = False
     stream_windows: int = 50
 
@@ -76,8 +79,8 @@ class DataConfig:
             out.append(f"data.flip in [0, 1], jitter >= 0, std > 0; found {self.flip}, {self.jitter}, {self.std}")
         if self.stream_windows < 1:
             out.append(f"data.stream_windows must be >= 1, found {self.stream_windows}")
-        if self.shuffle_buffer < 1 or self.val_block < 1 or self.workers < 0:
-            out.append("data.shuffle_buffer and val_block must be >= 1 and workers >= 0")
+        if self.shuffle_buffer < 1 or self.val_block < 1 or self.workers < -1:
+            out.append("data.shuffle_buffer and val_block must be >= 1 and workers >= 0 (or -1: auto)")
         return out
 
 
@@ -112,6 +115,16 @@ def flip_imu(imu: np.ndarray, T_cam_imu: np.ndarray | None) -> np.ndarray:
     R = T_cam_imu[:3, :3]
     M_i = R.T @ MIRROR[:3, :3] @ R
     return np.concatenate([imu[:, :3] @ M_i.T, -(imu[:, 3:] @ M_i.T)], axis=1)
+
+
+def shard_channels(shards: Sequence[Path]) -> int:
+    """Input channels of a pair in the first shard that holds a record: 2 (grey pair) or 6 (RGB pair);
+    what ``model.in_channels = 0`` (the default) becomes at train time."""
+    for path in shards:
+        first = next(iter_records(path), None)
+        if first is not None:
+            return 2 * (1 if first.image_prev.ndim == 2 else 3)
+    raise DataError("no label shard selected holds a record")
 
 
 def check_shards(shards: Sequence[Path], use_imu: bool, in_channels: int) -> None:
@@ -309,19 +322,22 @@ def window_tensors(
     """One window -> the dict of tensors described in the module docstring; size: (width, height) of the
     model input."""
     pairs = [pair_arrays(r, size, augment.flip) for r in window]
-    out = {k: torch.from_numpy(np.stack([p[k] for p in pairs])) for k in pairs[0]}
+    if len(pairs) == 1:  # the pair's own fresh arrays, viewed with the window axis: no copy
+        out = {k: torch.from_numpy(v[None]) for k, v in pairs[0].items()}
+    else:
+        out = {k: torch.from_numpy(np.stack([p[k] for p in pairs])) for k in pairs[0]}
     frames = out["frames"]
     if augment.gain != 1.0 or augment.offset != 0.0:
         frames = (frames * augment.gain + augment.offset).clamp(0, 1)
-    out["frames"] = (frames - config.mean) / config.std
+    out["frames"] = frames.sub_(config.mean).div_(config.std)  # in place: frames is this window's own tensor
     out["sequence"] = window[0].sequence
     return out
 
 
 def pair_arrays(r: PairLabel, size: tuple[int, int], flip: bool) -> dict[str, np.ndarray]:
     """Arrays of one pair (see the module docstring), flipped left-right when asked."""
-    frames = np.concatenate([_channels(r.image_prev, size), _channels(r.image_cur, size)])  # [2C x H x W]
-    flow = r.flow.astype(np.float32).transpose(2, 0, 1)  # [2 x h x w]
+    frames = _pair_channels(r.image_prev, r.image_cur, size)  # [2C x H x W]
+    flow = float16_to_float32(np.ascontiguousarray(r.flow.transpose(2, 0, 1)))  # [2 x h x w]
     imu, imu_valid = imu_array(r)
     se3 = r.se3.astype(np.float32)
     valid = r.valid
@@ -359,9 +375,23 @@ def imu_array(r: PairLabel) -> tuple[np.ndarray, bool]:
     return (imu if ok else np.full_like(imu, np.nan)), ok
 
 
-def _channels(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """uint8 (h, w) or (h, w, 3) -> float32 [C x H x W] in [0, 1] at size (W, H)."""
+# uint8 -> float32 in [0, 1]: the values of image.astype(np.float32) / 255.0, read from a table
+UNIT = np.arange(256, dtype=np.float32) / np.float32(255.0)
+
+
+def _pair_channels(prev: np.ndarray, cur: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """uint8 (h, w) or (h, w, 3) images of a pair -> float32 [2C x H x W] in [0, 1] at size (W, H),
+    written in one pass per image into the stacked array."""
+    images = [_resized(prev, size), _resized(cur, size)]
+    c = 1 if images[0].ndim == 2 else 3
+    out = np.empty((2 * c, size[1], size[0]), dtype=np.float32)
+    for k, image in enumerate(images):
+        chw = image[None] if image.ndim == 2 else image.transpose(2, 0, 1)
+        np.take(UNIT, chw, out=out[k * c : (k + 1) * c], mode="clip")  # uint8 indices: clip never applies
+    return out
+
+
+def _resized(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     if (image.shape[1], image.shape[0]) != size:
-        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-    image = image.astype(np.float32) / 255.0
-    return image[None] if image.ndim == 2 else image.transpose(2, 0, 1)
+        return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    return image

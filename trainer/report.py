@@ -43,7 +43,9 @@ def write_poses(folder: Path, result: SequenceResult) -> list[Path]:
 
 def write_evo_results(folder: Path, model: str, result: SequenceResult) -> list[Path]:
     """evo result zips of every method of a sequence against its gt (see the layout above); each names its
-    estimate '<method> (<model>, <sequence>)', so evo_res tells them apart."""
+    estimate '<method> (<model>, <sequence>)', so evo_res tells them apart; none without ground truth."""
+    if "gt" not in result.poses:
+        return []
     gt, written = result.poses["gt"], []
     for method, poses in result.poses.items():
         if method == "gt":
@@ -55,9 +57,10 @@ def write_evo_results(folder: Path, model: str, result: SequenceResult) -> list[
     return written
 
 
-def plot_sequence(folder: Path, result: SequenceResult, title: str) -> tuple[Path, Path]:
+def plot_sequence(folder: Path, result: SequenceResult, title: str) -> tuple[Path, Path | None]:
     """Top view (x right, z forward of the first camera; the start marked) and t_rel / r_rel against segment
-    length, titled with the sequence and the model (title)."""
+    length, titled with the sequence and the model (title); without ground truth ('gt') the top view
+    alone (the errors plot is None)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -67,6 +70,8 @@ def plot_sequence(folder: Path, result: SequenceResult, title: str) -> tuple[Pat
     top = folder / f"{result.sequence}_trajectory.png"
     fig.savefig(top, dpi=120, bbox_inches="tight")
     plt.close(fig)
+    if "gt" not in result.poses:
+        return top, None
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for method, poses in result.poses.items():
         if method == "gt":
@@ -111,6 +116,9 @@ def _cell(x: float | None, digits: int = 2) -> str:
 def format_table(tables: Mapping[str, dict]) -> str:
     """Markdown in the layout of the paper's Table I: one row per model and method, t_rel (%) and
     r_rel (deg/100 m) per sequence, then the mean over sequences."""
+    tables = {model: table for model, table in tables.items() if table}  # {}: no sequence with ground truth
+    if not tables:
+        return "no sequence with ground truth: trajectories and plots only, no metrics"
     first = next(iter(tables.values()))
     sequences = list(next(iter(first.values()))["sequences"])
     head = ["model", "method"] + [f"{s} t_rel" for s in sequences] + [f"{s} r_rel" for s in sequences]
@@ -166,6 +174,8 @@ def comparisons(
     models = [m for m in tables if m not in baselines] if models is None else list(models)
     for model in models:
         table = tables[model]
+        if not table:
+            raise ValueError(f"{model} has no metrics: no sequence evaluated has ground truth")
         ours = table["deepvio"]["mean"]["t_rel"]
         for baseline in baselines:
             if baseline in table:

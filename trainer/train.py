@@ -12,13 +12,13 @@ last.pt and best.pt (lowest validation loss).
 
 from __future__ import annotations
 
-import contextlib
+import dataclasses
 import logging
 import math
 import os
 import shutil
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -30,18 +30,20 @@ from labelgen.core.geometry import chain
 from labelgen.core.selection import parse_selection
 from labelgen.shards import find_shards, read_info
 from trainer import checkpoint
-from trainer.config import TrainConfig, from_dict
-from trainer.data import ShardWindows, check_shards, check_supervision
-from trainer.errors import CheckpointError, DeviceError
-from trainer.guard import check_finite_loss, check_finite_weights
+from trainer.config import TrainConfig, from_dict, replace
+from trainer.data import ShardWindows, check_shards, check_supervision, shard_channels
+from trainer.device import Context, autocast, resolve_precision, resolve_workers, setup, to_device
+from trainer.errors import DataError
+from trainer.guard import check_finite_loss
 from trainer.losses import deepvio_loss
-from trainer.models import DeepVIO, ModelConfig
+from trainer.models import DeepVIO
+from trainer.run_state import restore, save
 from trainer.stats import Statistics, mean_label_motion, training_statistics
 from trainer.streams import StreamBatches, StreamState
-from trainer.train_log import RunLog
+from trainer.train_log import RunLog, forecast
 
 log = logging.getLogger(__name__)
-BATCH_KEYS = ("frames", "imu", "imu_valid", "flow", "flow_valid", "se3", "valid_pair")
+FORECAST_STEPS = 3  # timed steps after the first before the run says how long it will take
 
 
 @dataclass(frozen=True)
@@ -55,55 +57,20 @@ class Result:
     best: Path | None
 
 
-@dataclass(frozen=True)
-class Context:
-    """Where this process runs: distributed rank and world size, and the torch device."""
-
-    rank: int
-    world: int
-    device: torch.device
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def setup(config: TrainConfig) -> Context:
-    """Join the process group when started by torchrun; pick the device."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    local = int(os.environ.get("LOCAL_RANK", "0"))
-    device = resolve_device(config.device, local)
-    if world > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    if config.threads:
-        torch.set_num_threads(config.threads)
-    return Context(dist.get_rank() if world > 1 else 0, world, device)
-
-
-def resolve_device(name: str, local_rank: int = 0) -> torch.device:
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise DeviceError(f"device {name} asked for, but this torch build sees no CUDA device")
-        return torch.device(name if ":" in name else f"cuda:{local_rank}")
-    return torch.device("cpu")
-
-
-def autocast(config: TrainConfig, device: torch.device):
-    """The forward's autocast context for config.precision (bf16 on CPU or CUDA, fp16 on CUDA)."""
-    if config.precision == "fp32":
-        return contextlib.nullcontext()
-    if config.precision == "fp16" and device.type != "cuda":
-        raise DeviceError("precision fp16 needs CUDA; use bf16 on CPU")
-    dtype = torch.bfloat16 if config.precision == "bf16" else torch.float16
-    return torch.autocast(device.type, dtype=dtype)
-
-
-def to_device(batch: dict, device: torch.device) -> dict:
-    """The batch's tensors on the device; stream ids and resets (trainer.streams) stay where they are."""
-    moved = {k: batch[k].to(device, non_blocking=True) for k in BATCH_KEYS}
-    return moved | {k: batch[k] for k in ("stream", "reset") if k in batch}
+def resolve(config: TrainConfig, device: torch.device, shards) -> TrainConfig:
+    """The run's settings left to the run made concrete (recorded in config.json and the checkpoints):
+    model.in_channels 0 -> the shards' (2 grey, 6 RGB), precision auto and data.workers -1 -> the device's."""
+    model, data = config.model, config.data
+    if model.in_channels == 0:
+        model = dataclasses.replace(model, in_channels=shard_channels(shards))
+        kind = "grey" if model.in_channels == 2 else "RGB"
+        log.info("model.in_channels %d, as the shards' pairs (%s)", model.in_channels, kind)
+    if data.workers < 0:
+        data = dataclasses.replace(data, workers=resolve_workers(data.workers, device))
+    precision = resolve_precision(config.precision, device)
+    if (precision, data.workers) != (config.precision, config.data.workers):
+        log.info("%s: precision %s, %d loader workers", device, precision, data.workers)
+    return replace(config, model=model, data=data, precision=precision)
 
 
 def loss_terms(
@@ -168,7 +135,7 @@ def build(config: TrainConfig, ctx: Context, total: int, stats: Statistics | Non
             log.info("%s", loaded.summary())
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_factor(config, total))
-    scaler = torch.amp.GradScaler(ctx.device.type, enabled=config.precision == "fp16")
+    scaler = torch.amp.GradScaler(ctx.device.type, enabled=resolve_precision(config.precision, ctx.device) == "fp16")
     if ctx.world > 1:
         ids = [ctx.device.index] if ctx.device.type == "cuda" else None
         model = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
@@ -206,7 +173,8 @@ def validate(model, val_set: ShardWindows, config: TrainConfig, ctx: Context) ->
     sums: dict[str, float] = {}
     count = 0
     with torch.no_grad():
-        for batch in DataLoader(val_set, batch_size=config.batch_size, num_workers=0):
+        pin = ctx.device.type == "cuda"
+        for batch in DataLoader(val_set, batch_size=config.batch_size, num_workers=0, pin_memory=pin):
             terms = loss_terms(model, to_device(batch, ctx.device), config, ctx.device)
             n = len(batch["frames"])
             for k, v in terms.items():
@@ -304,6 +272,9 @@ def _train(config: TrainConfig, resume: Path | None, until: int | None) -> Resul
     ctx = setup(config)
     out = Path(config.out)
     shards = find_shards(config.labels, parse_selection(config.sequences) if config.sequences else None)
+    if not shards:
+        raise DataError("no label shards selected")
+    config = resolve(config, ctx.device, shards)
     check_shards(shards, config.model.use_imu, config.model.in_channels)
     check_supervision(shards)
     total = total_steps(shards, config, ctx.world)
@@ -316,6 +287,8 @@ def _train(config: TrainConfig, resume: Path | None, until: int | None) -> Resul
     }
     model, optimizer, scheduler, scaler = build(config, ctx, total, stats if config.model.normalise else None)
     core = model.module if ctx.world > 1 else model
+    if config.compile:
+        model = torch.compile(model)  # the same parameters; checkpoints keep saving `core`
     step, best = 0, math.inf
     streams = StreamState() if config.data.carry_state else None
     if resume is not None:
@@ -333,6 +306,7 @@ def _train(config: TrainConfig, resume: Path | None, until: int | None) -> Resul
         model.train()
         started, batches, first = time.perf_counter(), iter(loader), step
         stop = total if until is None else min(until, total)
+        timed = None  # (step, time) once the first step (loader start-up, warm-up) is over
         while step < stop:
             batch = to_device(next(batches), ctx.device)
             if step == 0 and run_log.enabled:  # once per run: a resumed run has its graph
@@ -340,6 +314,11 @@ def _train(config: TrainConfig, resume: Path | None, until: int | None) -> Resul
             terms = optimise(model, batch, config, ctx, optimizer, scaler, streams)
             scheduler.step()
             step += 1
+            if timed is None:
+                timed = (step, time.perf_counter())
+            elif step == timed[0] + FORECAST_STEPS and ctx.main:
+                pace = (time.perf_counter() - timed[1]) / FORECAST_STEPS
+                forecast(total - step, pace, ctx.device, config.preset)
             last_terms = {k: float(v) for k, v in terms.items()}
             check_finite_loss(last_terms, step, out / "last.pt", with_grad_norm=config.precision != "fp16")
             if step % config.log_every == 0 or step == total:
@@ -391,86 +370,6 @@ def optimise(
 def step_rate(started: float, step: int, resumed: bool) -> float:
     elapsed = time.perf_counter() - started
     return float("nan") if resumed or elapsed <= 0 else step / elapsed
-
-
-def gather_on_main(ctx: Context, value) -> list | None:
-    """Every rank's `value` on rank 0, in rank order (None elsewhere); a collective: all ranks must call it."""
-    if ctx.world == 1:
-        return [value]
-    gathered = [None] * ctx.world if ctx.main else None
-    dist.gather_object(value, gathered, dst=0)
-    return gathered
-
-
-def gather_rng(ctx: Context) -> list[dict] | None:
-    """Every rank's RNG states on rank 0 (None elsewhere)."""
-    return gather_on_main(ctx, checkpoint.rng_states())
-
-
-def save(
-    path: Path,
-    config,
-    model,
-    optimizer,
-    scheduler,
-    scaler,
-    step: int,
-    best: float,
-    ctx: Context,
-    streams: StreamState | None = None,
-    **extra,
-) -> None:
-    """Write a checkpoint from rank 0 (every rank takes part in gathering the RNG and stream states)."""
-    check_finite_weights(model, step, path)  # in every rank: their weights are the same
-    rng = gather_rng(ctx)
-    stream_states = gather_streams(ctx, streams)
-    if not ctx.main:
-        return
-    checkpoint.save(
-        path,
-        model_config=config.model.to_dict(),
-        train_config=config.to_dict(),
-        model=model.state_dict(),
-        optimizer=optimizer.state_dict(),
-        scheduler=scheduler.state_dict(),
-        scaler=scaler.state_dict(),
-        step=step,
-        best_val=best,
-        rng=rng,
-        world=ctx.world,
-        streams=stream_states,
-        **extra,
-    )
-
-
-def gather_streams(ctx: Context, streams: StreamState | None) -> list[dict] | None:
-    """Every rank's carried stream states on rank 0 (a collective); None without streams."""
-    return None if streams is None else gather_on_main(ctx, streams.to_dict())
-
-
-def restore(
-    path: Path, config: TrainConfig, ctx: Context, model, optimizer, scheduler, scaler, streams=None
-) -> tuple[int, float]:
-    """Load a checkpoint into the run's objects (and the carried stream states); returns (step, best loss)."""
-    ckpt = checkpoint.load(path, map_location=ctx.device)
-    checkpoint.require_resumable(ckpt, path)
-    if ModelConfig.from_dict(ckpt["model_config"]) != config.model:
-        raise CheckpointError(f"{path}: the checkpoint's model config differs from this run's")
-    if ckpt["world"] != ctx.world:
-        raise CheckpointError(f"{path}: written by {ckpt['world']} processes, resuming with {ctx.world}")
-    try:
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        scaler.load_state_dict(ckpt["scaler"])
-        checkpoint.set_rng_states(ckpt["rng"][ctx.rank])
-    except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as exc:
-        raise CheckpointError(
-            f"{path}: cannot resume, the saved state does not fit this run ({checkpoint.whole_message(exc)})"
-        ) from None
-    if streams is not None and ckpt.get("streams"):
-        streams.states = StreamState.from_dict(ckpt["streams"][ctx.rank]).states
-    return int(ckpt["step"]), float(ckpt["best_val"])
 
 
 def config_of_checkpoint(path: Path) -> TrainConfig:
