@@ -213,7 +213,7 @@ class GraphView(torch.nn.Module):
 
     def __init__(self, model: DeepVIO) -> None:
         super().__init__()
-        self.model = DeepVIO(replace(model.config, status_update=False))
+        self.model = DeepVIO(dataclasses.replace(model.config, status_update=False))
         self.model.load_state_dict(model.state_dict())
         self.model.to(next(model.parameters()).device).train(model.training)
 
