@@ -41,7 +41,6 @@ the start pose: :func:`restart` gives a written shard another one by copying eve
 
 from __future__ import annotations
 
-import functools
 import struct
 import zlib
 from collections.abc import Iterator, Sequence
@@ -55,7 +54,6 @@ from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
-from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
@@ -67,6 +65,14 @@ from labelgen import __version__
 from labelgen.core.geometry import chain
 from labelgen.errors import ShardFormatError
 from labelgen.shards import proto
+from labelgen.shards.foxglove import (
+    BODY_T_OPTICAL,
+    calibration_message,
+    quaternions,
+    raw_image_message,
+    trail_message,
+    transforms_message,
+)
 from labelgen.shards.mcap_file import EncodedChunk, encode_chunk, write_file
 from labelgen.shards.preview import flow_to_rgb
 from labelgen.shards.record import PairLabel, ShardInfo
@@ -77,9 +83,6 @@ LABELS, IMAGE, FLOW_PREVIEW, TF = "/labels", "/camera/image", "/camera/flow_prev
 CALIBRATION = "/camera/calibration"
 LABELS_TRAIL, GT_TRAIL = "/trajectory/labels", "/trajectory/gt"
 START_DEPENDENT = (TF, LABELS_TRAIL, GT_TRAIL)  # the topics made from the start pose, not copied by restart
-WORLD_FRAME, CAMERA_FRAME, OPTICAL_FRAME, GT_FRAME = "world", "camera", "camera_optical", "camera_gt"
-# T_body_optical: optical axes (x right, y down, z forward) -> body axes (x forward, y left, z up)
-BODY_T_OPTICAL = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
 # What the mcap, zstandard and protobuf libraries raise on a truncated or corrupt file; OSError and
 # OverflowError where a corrupt footer or index sends a seek to an offset the system refuses.
 LIBRARY_ERRORS = (
@@ -130,9 +133,9 @@ def record_messages(r: PairLabel, info: ShardInfo, image_codec: str) -> dict[str
     topic -> serialized bytes. info: the metadata of its shard (or of a piece of it: the calibration)."""
     return {
         LABELS: proto.encode(r, image_codec),
-        IMAGE: _raw_image(r.image_cur, r.t_cur_ns),
-        FLOW_PREVIEW: _raw_image(flow_to_rgb(r.flow, r.valid), r.t_cur_ns),
-        CALIBRATION: _calibration(info.calibration, r.t_cur_ns),
+        IMAGE: raw_image_message(r.image_cur, r.t_cur_ns),
+        FLOW_PREVIEW: raw_image_message(flow_to_rgb(r.flow, r.valid), r.t_cur_ns),
+        CALIBRATION: calibration_message(info.calibration, r.t_cur_ns),
     }
 
 
@@ -193,14 +196,14 @@ def _assemble(stream: IO[bytes], info: ShardInfo, times: list[int], chunks: list
     chained from info.start_pose over steps ((T_prev_cur, gt_T_prev_cur or None) per record, at times)."""
     metadata = info.to_strings() | {"labels_message": proto.MESSAGE_NAME, "labels_proto": proto.PROTO_RESOURCE}
     labels, truth = (_body_poses(info.start_pose, [step[k] for step in steps]) for k in (0, 1))
-    rotations = [_quaternions(labels), _quaternions(truth)]
+    rotations = [quaternions(labels), quaternions(truth)]
     tf = [
-        (CHANNEL_IDS[TF], t, _transforms(t, T, T_gt, q, q_gt), i)
+        (CHANNEL_IDS[TF], t, transforms_message(t, T, T_gt, q, q_gt), i)
         for i, (t, T, T_gt, q, q_gt) in enumerate(zip(times, labels, truth, *rotations, strict=True))
     ]
     start = _body(np.eye(4) if info.start_pose is None else np.asarray(info.start_pose, dtype=np.float64))
     trails = [
-        (CHANNEL_IDS[topic], times[0], _trail(times[0], [start, *poses], [_quaternions([start])[0], *q]), 0)
+        (CHANNEL_IDS[topic], times[0], trail_message(times[0], [start, *poses], [quaternions([start])[0], *q]), 0)
         for topic, poses, q in ((LABELS_TRAIL, labels, rotations[0]), (GT_TRAIL, truth, rotations[1]))
         if times and poses[0] is not None
     ]
@@ -240,99 +243,6 @@ def _body_poses(start_pose, steps: Sequence[np.ndarray | None]) -> list[np.ndarr
 def _body(T: np.ndarray) -> np.ndarray:
     """A pose between optical frames -> the same pose between body frames."""
     return BODY_T_OPTICAL @ T @ BODY_T_OPTICAL.T
-
-
-def _stamp(t_ns: int) -> Timestamp:
-    return Timestamp(seconds=int(t_ns) // 1_000_000_000, nanos=int(t_ns) % 1_000_000_000)
-
-
-def _raw_image(image: np.ndarray, t_ns: int) -> bytes:
-    """(h, w) -> mono8, (h, w, 3) -> rgb8 foxglove.RawImage bytes."""
-    h, w = image.shape[:2]
-    channels = 1 if image.ndim == 2 else 3
-    msg = RawImage(
-        timestamp=_stamp(t_ns),
-        frame_id=OPTICAL_FRAME,
-        width=w,
-        height=h,
-        encoding="mono8" if channels == 1 else "rgb8",
-        step=w * channels,
-        data=np.ascontiguousarray(image).tobytes(),
-    )
-    return msg.SerializeToString(deterministic=True)
-
-
-def _calibration(calibration: dict, t_ns: int) -> bytes:
-    """foxglove.CameraCalibration of the rectified left camera at the training resolution."""
-    K = np.asarray(calibration["K"], dtype=np.float64)
-    w, h = calibration["training_size"]
-    msg = CameraCalibration(
-        timestamp=_stamp(t_ns),
-        frame_id=OPTICAL_FRAME,
-        width=int(w),
-        height=int(h),
-        distortion_model="plumb_bob",
-        D=[0.0] * 5,
-        K=K.ravel().tolist(),
-        R=np.eye(3).ravel().tolist(),
-        P=np.hstack([K, np.zeros((3, 1))]).ravel().tolist(),
-    )
-    return msg.SerializeToString(deterministic=True)
-
-
-def _quaternions(poses: Sequence[np.ndarray | None]) -> list[np.ndarray | None]:
-    """(x, y, z, w) of each pose's rotation (None stays None), in one scipy call: 0.5 ms for 120 poses
-    where one call per pose took 17, and bit for bit the same quaternions."""
-    from scipy.spatial.transform import Rotation
-
-    known = [k for k, T in enumerate(poses) if T is not None]
-    out: list[np.ndarray | None] = [None] * len(poses)
-    if known:
-        quaternions = Rotation.from_matrix(np.stack([poses[k][:3, :3] for k in known])).as_quat()
-        for k, q in zip(known, quaternions, strict=True):
-            out[k] = q
-    return out
-
-
-@functools.cache
-def _optical_quaternion() -> np.ndarray:
-    """(x, y, z, w) of BODY_T_OPTICAL's rotation."""
-    return _quaternions([BODY_T_OPTICAL])[0]
-
-
-def _trail(t_ns: int, poses: Sequence[np.ndarray | None], quaternions: Sequence[np.ndarray | None]) -> bytes:
-    """foxglove.PosesInFrame at t_ns in world: the (4, 4) poses up to the first None, with their rotations'
-    (x, y, z, w) quaternions (:func:`_quaternions`)."""
-    msg = PosesInFrame(timestamp=_stamp(t_ns), frame_id=WORLD_FRAME)
-    for pose, quaternion in zip(poses, quaternions, strict=True):
-        if pose is None:
-            break
-        added = msg.poses.add()
-        added.position.x, added.position.y, added.position.z = (float(x) for x in pose[:3, 3])
-        x, y, z, w = quaternion
-        added.orientation.x, added.orientation.y, added.orientation.z = float(x), float(y), float(z)
-        added.orientation.w = float(w)
-    return msg.SerializeToString(deterministic=True)
-
-
-def _transforms(t_ns: int, T: np.ndarray, T_gt: np.ndarray | None, q: np.ndarray, q_gt: np.ndarray | None) -> bytes:
-    """The /tf message at t_ns: world -> camera T, camera -> camera_optical, world -> camera_gt T_gt (left
-    out when None); q, q_gt: the (x, y, z, w) of T's and T_gt's rotations (:func:`_quaternions`)."""
-    msg = FrameTransforms()
-    links = (
-        (WORLD_FRAME, CAMERA_FRAME, T, q),
-        (CAMERA_FRAME, OPTICAL_FRAME, BODY_T_OPTICAL, _optical_quaternion()),
-        (WORLD_FRAME, GT_FRAME, T_gt, q_gt),
-    )
-    for parent, child, pose, quaternion in links:
-        if pose is None:
-            continue
-        tf = msg.transforms.add(parent_frame_id=parent, child_frame_id=child)
-        tf.timestamp.CopyFrom(_stamp(t_ns))
-        tf.translation.x, tf.translation.y, tf.translation.z = (float(x) for x in pose[:3, 3])
-        x, y, z, w = quaternion
-        tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = float(x), float(y), float(z), float(w)
-    return msg.SerializeToString(deterministic=True)
 
 
 def read_info(path: Path) -> ShardInfo:
