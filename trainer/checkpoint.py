@@ -11,7 +11,6 @@ leaves half a checkpoint.
 from __future__ import annotations
 
 import logging
-import os
 import pickle
 import re
 from dataclasses import dataclass, field
@@ -20,6 +19,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from labelgen.shards.api import write_atomically
 from trainer.errors import CheckpointError
 from trainer.models import DeepVIO, ModelConfig
 
@@ -44,28 +44,14 @@ def set_rng_states(states: dict) -> None:
 
 
 def save(path: Path, **state) -> None:
-    """Atomically write {format, **state} (tensors moved to CPU by torch.save's own handling): into
-    ``<path>.tmp`` (a half-written one left by a killed run is overwritten, and never read), fsync, rename
-    onto path, fsync the folder, so that after a crash or power loss path is the old checkpoint or the new
-    one, whole. A failure removes the temporary file and leaves path as it was."""
+    """Atomically write {format, **state} (tensors moved to CPU by torch.save's own handling) through
+    ``<path>.tmp`` (labelgen.shards.api.write_atomically: fsync, rename, fsync the folder), so that after
+    a crash or power loss path is the old checkpoint or the new one, whole; a half-written ``.tmp`` left
+    by a killed run is overwritten by the next save and never read."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save({"format": FORMAT, **state}, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    if os.name == "posix":  # make the rename itself durable
-        fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+    write_atomically(path, lambda f: torch.save({"format": FORMAT, **state}, f), tmp=tmp)
 
 
 def load(path: Path, map_location="cpu") -> dict:

@@ -248,13 +248,14 @@ def _check(records: Sequence[PairLabel], info: ShardInfo, fmt: str, image_codec:
         raise ValueError(f"cannot write shard {name}: {'; '.join(problems[:5])}{more}")
 
 
-def write_atomically(path: Path, write: Callable[[IO], object], binary: bool = True) -> None:
-    """write(f) into ``<path>.<pid>.tmp``, fsync, rename onto path, fsync the folder.
+def write_atomically(path: Path, write: Callable[[IO], object], binary: bool = True, tmp: Path | None = None) -> None:
+    """write(f) into ``tmp`` (default ``<path>.<pid>.tmp``), fsync, rename onto path, fsync the folder.
 
     Any failure (a full disk, say) removes the temporary file, leaves path as it was and raises. The
-    temporary name is one per process, so two writers of the same path never share it.
+    default temporary name is one per process, so two writers of the same path never share it; a
+    writer that is alone (a training run's checkpoint) may give a fixed one that its next write replaces.
     """
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp") if tmp is None else tmp
     try:
         with open(tmp, "wb" if binary else "w") as f:
             write(f)

@@ -234,7 +234,9 @@ def test_a_camera_matrix_with_a_focal_length_that_is_not_positive_is_refused(odo
     numbers[number] = value  # fx, fy, or K[2, 2]
     lines[camera] = f"{key}: {' '.join(numbers)}"
     path.write_text("\n".join(lines) + "\n")
-    with pytest.raises(CalibrationError, match=f"calib.txt: P{camera}: expected a camera matrix .* fx, fy > 0") as err:
+    pinhole = f"P{camera}: expected a camera matrix .* fx, fy > 0"
+    singular = f"line {camera + 1}: 'P{camera}' is not a projection K \\[I \\| t\\]: its left 3x3 is singular"  # fy = 0
+    with pytest.raises(CalibrationError, match=f"calib.txt: ({pinhole}|{singular})") as err:
         KittiReader(odom, "00")
     assert err.value.path == path
 
