@@ -93,5 +93,5 @@ def test_the_readme_kitti_quick_start_runs_from_datasets_to_the_evaluation_table
         assert (tmp_path / "runs" / "eval" / "VIO-U" / name).stat().st_size > 1000
     shards = {p: p.stat().st_mtime_ns for p in (tmp_path / "labels" / "kitti").glob("*.mcap")}
     again = run("make eval", tmp_path, venv)
-    assert "skipped 2 finished shard(s) with the same config" in again and "| VIO-U | deepvio |" in again
+    assert "| VIO-U | deepvio |" in again  # labelled nothing new (the skip is logged at -v): the shards untouched
     assert {p: p.stat().st_mtime_ns for p in (tmp_path / "labels" / "kitti").glob("*.mcap")} == shards

@@ -13,7 +13,7 @@ import cv2
 import pytest
 from click.testing import CliRunner
 from helpers import one_line_error
-from labelling import command, label
+from labelling import command, label, label_logged
 
 from labelgen.cli import main
 from labelgen.run.output import LOCK
@@ -42,11 +42,11 @@ def test_a_training_run_or_a_dataset_root_is_refused_and_left_as_it_was(rendered
     assert sorted(p.relative_to(rendered) for p in (rendered / "data").rglob("*")) == before
 
 
-def test_a_folder_labelgen_wrote_and_an_empty_one_are_labelled_into(rendered, reference, tmp_path):
+def test_a_folder_labelgen_wrote_and_an_empty_one_are_labelled_into(rendered, reference, tmp_path, caplog):
     again = tmp_path / "again"
     shutil.copytree(reference, again)
-    result = label(rendered, again)
-    assert result.exit_code == 0 and "skipped 3 finished shard(s)" in result.output, result.output
+    result, skipped = label_logged(rendered, again, caplog)
+    assert result.exit_code == 0 and skipped == 3, result.output
     empty = tmp_path / "empty"
     empty.mkdir()
     assert label(rendered, empty).exit_code == 0
