@@ -45,7 +45,9 @@ from trainer.data import check_supervision
 from trainer.errors import TrainerError
 
 _CHECKS = [HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much]
-settings.register_profile("fast", max_examples=40, deadline=None, database=None, suppress_health_check=_CHECKS)
+settings.register_profile(
+    "fast", max_examples=40, deadline=None, database=None, derandomize=True, suppress_health_check=_CHECKS
+)
 LONG_EXAMPLES = int(os.environ.get("FUZZ_EXAMPLES", "100000"))  # a shorter long run: FUZZ_EXAMPLES=5000
 settings.register_profile("long", max_examples=LONG_EXAMPLES, deadline=None, suppress_health_check=_CHECKS)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "fast"))
