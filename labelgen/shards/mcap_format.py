@@ -41,6 +41,7 @@ the start pose: :func:`restart` gives a written shard another one by copying eve
 
 from __future__ import annotations
 
+import os
 import struct
 import zlib
 from collections.abc import Iterator, Sequence
@@ -289,7 +290,29 @@ def _info(reader, path: Path) -> ShardInfo:
 def _open(path: Path) -> IO[bytes]:
     if not path.is_file():
         raise ShardFormatError("shard file is missing", path)
-    return open(path, "rb")
+    return _Bounded(open(path, "rb"))
+
+
+class _Bounded:
+    """A binary file whose read(n) never asks for more than the bytes left: a corrupt record length
+    (read from the file) then ends in a short read the MCAP reader reports, not in a buffer of that size."""
+
+    def __init__(self, f: IO[bytes]) -> None:
+        self._f = f
+        self._size = os.fstat(f.fileno()).st_size
+
+    def read(self, n: int = -1) -> bytes:
+        left = max(self._size - self._f.tell(), 0)
+        return self._f.read(left if n is None or n < 0 or n > left else n)
+
+    def __getattr__(self, name: str):
+        return getattr(self._f, name)
+
+    def __enter__(self) -> _Bounded:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._f.close()
 
 
 def _corrupt(path: Path, exc: Exception) -> ShardFormatError:
