@@ -36,7 +36,7 @@ from labelgen.core import se3 as np_se3
 from labelgen.core.geometry import chain
 from labelgen.shards import PairLabel, find_shards, iter_records
 from trainer import baselines
-from trainer.bias import bias_tracking, find_bias_truth, plot_bias
+from trainer.bias import BiasTruth, bias_tracking, find_bias_truth, plot_bias
 from trainer.checkpoint import load_model
 from trainer.config import from_dict
 from trainer.data import DataConfig, pair_arrays
@@ -262,6 +262,7 @@ def run_evaluation(
         progress.start(passes * sum(len(r) for r in records.values()))
     torch_device = torch.device(device)
     tables, latency, plots, robust, bias = {}, {}, [], {}, {}
+    truths = {s: find_bias_truth(truth, s) for s in sequences}  # read once, for every checkpoint
     tick = progress.update if progress is not None else (lambda n: None)
     for name, path in checkpoints.items():
         model, ckpt = load_model(path)
@@ -269,8 +270,7 @@ def run_evaluation(
         statistics = ckpt.get("statistics", {})
         step = statistics.get("mean_step")
         seconds = statistics.get("pair_seconds") or median_pair_seconds(records.values())
-        reset = reset_every
-        log.info("%s: state restarted every %s pairs", name, reset or "(never)")
+        log.info("%s: state restarted every %s pairs", name, reset_every or "(never)")
         evaluate_records = functools.partial(
             evaluate_sequence,
             model,
@@ -278,7 +278,7 @@ def run_evaluation(
             mean_motion=motion,
             device=torch_device,
             seed=seed,
-            reset_every=reset,
+            reset_every=reset_every,
             mean_step=step,
             pair_seconds=seconds,
             tick=tick,
@@ -294,7 +294,7 @@ def run_evaluation(
             figures[f"{result.sequence}/trajectory"] = top
             if errors is not None:
                 figures[f"{result.sequence}/errors"] = errors
-            tracked = track_bias(out / name, result, truth, name)
+            tracked = track_bias(out / name, result, truths[result.sequence], name)
             if tracked is not None:
                 bias.setdefault(name, {})[result.sequence] = tracked
                 plots.append(tracked["plot"])
@@ -319,15 +319,15 @@ def run_evaluation(
     return summary
 
 
-def track_bias(folder: Path, result: SequenceResult, roots: Sequence[Path], title: str) -> dict | None:
+def track_bias(folder: Path, result: SequenceResult, truth: BiasTruth | None, title: str) -> dict | None:
     """S against the true bias of result's sequence (trainer.bias), plotted to
-    folder/<sequence>_bias.png; None for VO-F or when no root holds the sequence's truth."""
-    truth = find_bias_truth(roots, result.sequence) if result.status is not None else None
-    if truth is None:
+    folder/<sequence>_bias.png; None for VO-F or without the sequence's truth."""
+    if truth is None or result.status is None:
         return None
     tracked = bias_tracking(result.t_ns[:-1], result.status, truth)
     path = plot_bias(folder / f"{result.sequence}_bias.png", tracked, f"sequence {result.sequence}, model {title}: S")
-    return {"checks": tracked["checks"], "plot": str(path), "series": tracked}
+    series = {k: v for k, v in tracked.items() if k != "checks"}
+    return {"checks": tracked["checks"], "plot": str(path), "series": series}
 
 
 def robustness_table(
