@@ -311,20 +311,41 @@ def verify(path: Path) -> None:
 
 @main.command("export-poses")
 @click.argument("path", type=click.Path(path_type=Path))
-@click.option("--seq", "sequence", default=None, help="Sequence (needed when the folder has several).")
-@click.option("--out", type=click.Path(path_type=Path), required=True, help="Output pose file.")
+@click.option("--seq", "sequences", default=None, help="Sequence(s), comma-separated (default: every one).")
+@click.option(
+    "--out",
+    type=click.Path(path_type=Path),
+    required=True,
+    help="Output folder: one <sequence>.txt (KITTI) or <sequence>.tum (TUM) per sequence.",
+)
 @pose_format_option("KITTI (12 numbers per line, one pose per frame) or TUM (timestamp tx ty tz qx qy qz qw).")
 @click.option("--tum", is_flag=True, hidden=True, help="Deprecated: --pose-format tum.")
 @friendly
-def export_poses(path: Path, sequence: str | None, out: Path, fmt: str, tum: bool) -> None:
-    """Write the chained label trajectory (KITTI or TUM format) for evo or the KITTI devkit."""
+def export_poses(path: Path, sequences: str | None, out: Path, fmt: str, tum: bool) -> None:
+    """Write the chained label trajectories (KITTI or TUM format) for evo or the KITTI devkit."""
     from labelgen.report.trajectory import export_poses as write_poses
+    from labelgen.report.trajectory import label_sequences
 
     if tum:
         click.echo("warning: --tum is deprecated; use --pose-format tum", err=True)
         fmt = "tum"
-    n = write_poses(path, sequence, out, fmt == "tum")
-    click.echo(f"wrote {n} poses to {out} ({fmt.upper()} format)")
+    if out.suffix in (".txt", ".tum") and not out.is_dir():  # the older spelling: --out is the pose file
+        click.echo(
+            f"warning: --out FILE is deprecated; --out is a folder (it gets <sequence>.{fmt_suffix(fmt)})", err=True
+        )
+        n = write_poses(path, sequences, out, fmt == "tum")
+        click.echo(f"wrote {n} poses to {out} ({fmt.upper()} format)")
+        return
+    names = sequences.split(",") if sequences else label_sequences(path)
+    for name in names:
+        file = out / f"{name}.{fmt_suffix(fmt)}"
+        n = write_poses(path, name, file, fmt == "tum")
+        click.echo(f"wrote {n} poses to {file} ({fmt.upper()} format)")
+
+
+def fmt_suffix(fmt: str) -> str:
+    """File suffix of a pose format, as trainer eval names its pose files."""
+    return "tum" if fmt == "tum" else "txt"
 
 
 if __name__ == "__main__":

@@ -13,6 +13,11 @@ from labelgen.eval.trajectory_io import write_kitti, write_tum
 from labelgen.shards import find_shards, iter_records, read_info
 
 
+def label_sequences(path: Path) -> list[str]:
+    """The sequences of a label folder, sorted."""
+    return sorted({read_info(p).sequence for p in find_shards([path])})
+
+
 def sequence_records(path: Path, sequence: str | None):
     """All records of one sequence, in order (the only sequence when None)."""
     shards = find_shards([path])

@@ -13,6 +13,7 @@ from labelgen.cli import main as labelgen
 from labelgen.cli_options import DISPARITY_NAMES, GUESS_NAMES, ICP_NAMES, LABEL_DEFAULTS, REGISTRATION_NAMES
 from labelgen.config import config_hash, load_config
 from labelgen.eval.trajectory_io import write_tum
+from labelgen.report.trajectory import label_sequences
 from labelgen.stages.disparity import DISPARITY
 from labelgen.stages.guess import GUESSES
 from labelgen.stages.psmnet import torch_device
@@ -75,21 +76,30 @@ def test_euroc_seq_help_shows_euroc_names():
 
 def test_export_poses_pose_format_and_the_deprecated_spellings(trainer_labels, tmp_path):
     folder = str(trainer_labels)
-    kitti = CliRunner().invoke(labelgen, ["export-poses", folder, "--out", str(tmp_path / "k.txt")])
-    assert kitti.exit_code == 0 and "(KITTI format)" in kitti.output
-    assert len((tmp_path / "k.txt").read_text().splitlines()[-1].split()) == 12
-    export = ["export-poses", folder, "--out"]
-    tum = CliRunner().invoke(labelgen, [*export, str(tmp_path / "t.txt"), "--pose-format", "tum"])
+    kitti = CliRunner().invoke(labelgen, ["export-poses", folder, "--out", str(tmp_path / "all")])
+    assert kitti.exit_code == 0 and "(KITTI format)" in kitti.output and not kitti.stderr
+    files = sorted((tmp_path / "all").iterdir())
+    assert [f.name for f in files] == [f"{s}.txt" for s in label_sequences(trainer_labels)]  # one file each
+    assert len(files[0].read_text().splitlines()[-1].split()) == 12
+    seq = files[0].stem
+    export = ["export-poses", folder, "--seq", seq, "--out"]
+    tum = CliRunner().invoke(labelgen, [*export, str(tmp_path / "t"), "--pose-format", "tum"])
     assert tum.exit_code == 0 and "(TUM format)" in tum.output and "deprecated" not in tum.stderr
-    assert len((tmp_path / "t.txt").read_text().splitlines()[-1].split()) == 8
-    for name, old_spelling in (("o.txt", ["--tum"]), ("f.txt", ["--format", "tum"])):
+    assert [p.name for p in (tmp_path / "t").iterdir()] == [f"{seq}.tum"]
+    reference = (tmp_path / "t" / f"{seq}.tum").read_text()
+    assert len(reference.splitlines()[-1].split()) == 8
+    for name, old_spelling in (("o", ["--tum"]), ("f", ["--format", "tum"])):
         old = CliRunner().invoke(labelgen, [*export, str(tmp_path / name), *old_spelling])
         assert old.exit_code == 0 and "deprecated; use --pose-format" in old.stderr, old.output
-        assert (tmp_path / name).read_text() == (tmp_path / "t.txt").read_text()
-    both = CliRunner().invoke(labelgen, [*export, str(tmp_path / "b.txt"), "--pose-format", "kitti", "--format", "tum"])
+        assert (tmp_path / name / f"{seq}.tum").read_text() == reference
+    file = CliRunner().invoke(labelgen, [*export, str(tmp_path / "one.tum"), "--pose-format", "tum"])
+    assert file.exit_code == 0 and "--out FILE is deprecated; --out is a folder" in file.stderr, file.output
+    assert (tmp_path / "one.tum").read_text() == reference
+    both = CliRunner().invoke(labelgen, [*export, str(tmp_path / "b"), "--pose-format", "kitti", "--format", "tum"])
     assert both.exit_code == 0 and "(KITTI format)" in both.output  # the new spelling wins
     help_text = CliRunner().invoke(labelgen, ["export-poses", "--help"]).output
     assert "--pose-format [kitti|tum]" in help_text and "--format" not in help_text
+    assert "Output folder" in help_text
 
 
 def test_pose_format_means_the_same_in_trainer_metrics(tmp_path):

@@ -204,10 +204,9 @@ def test_kitti_raw_command_labels_a_drive_end_to_end(drive, labelled, tmp_path):
     seen = runner.invoke(main, ["inspect", str(out)])
     assert seen.exit_code == 0 and f"kitti-raw {DRIVE}: 7 pairs in 2 mcap shard(s)" in seen.output
     assert "ground truth in 7" in seen.output
-    poses = tmp_path / "poses.txt"
-    exported = runner.invoke(main, ["export-poses", str(out), "--out", str(poses)])
+    exported = runner.invoke(main, ["export-poses", str(out), "--out", str(tmp_path / "poses")])
     assert exported.exit_code == 0, exported.output
-    assert np.loadtxt(poses).shape == (8, 12)
+    assert np.loadtxt(tmp_path / "poses" / f"{DRIVE}.txt").shape == (8, 12)
     info = runner.invoke(main, ["info", "kitti-raw", "--root", str(drive)])
     assert info.exit_code == 0 and f"kitti-raw {DRIVE}: 8 frames" in info.output and "ground truth: yes" in info.output
 

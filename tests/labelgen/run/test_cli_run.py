@@ -158,9 +158,10 @@ def test_inspect_summary_pngs_plot_and_export(reference, tmp_path):
     assert pngs.exit_code == 0, pngs.output
     assert sorted(p.name for p in tmp_path.glob("s_*.png")) == ["s_000000-000001.png", "s_000004-000005.png"]
     assert (tmp_path / "traj.png").stat().st_size > 1000
-    export = runner.invoke(main, ["export-poses", str(reference), "--out", str(tmp_path / "s.txt")])
-    assert export.exit_code == 0
-    assert len((tmp_path / "s.txt").read_text().splitlines()) == 7
+    export = runner.invoke(main, ["export-poses", str(reference), "--out", str(tmp_path / "poses")])
+    assert export.exit_code == 0, export.output
+    assert [p.name for p in (tmp_path / "poses").iterdir()] == ["s.txt"]
+    assert len((tmp_path / "poses" / "s.txt").read_text().splitlines()) == 7
 
 
 def test_user_errors_are_one_line(rendered, tmp_path):
