@@ -147,12 +147,14 @@ def synth_options(fn):
         ),
         click.option(
             "--speed-profile",
-            type=click.Choice(["cruise", "stop-and-go", "ramp"]),
+            type=click.Choice(["cruise", "stop-and-go", "ramp", "varied"]),
             default=None,
             help="How the 'car' drives: 'cruise' (default: about --speed, +-20 % smooth changes); 'stop-and-go' "
             "(cruises at 70-100 % of --speed, brakes (peak 2.5-4.5 m/s^2) to a full stop held 1-3 s, pulls away "
             "(peak 2-3.5 m/s^2), over and over: the first stop after 1-3 s, the next after every 2-6 s of "
-            "cruising); 'ramp' (stands 1 s, then speeds up steadily to --speed just after the last frame).",
+            "cruising); 'ramp' (stands 1 s, then speeds up steadily to --speed just after the last frame); "
+            "'varied' (every 1-4 s a new level, uniform in 10-100 % of --speed or a stop one time in four, reached "
+            "at 1.5-3.5 m/s^2: one drive over the whole range of speeds).",
         ),
         click.option("--moving", type=int, default=None, help="Number of independently moving objects."),
         click.option(

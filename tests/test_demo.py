@@ -22,8 +22,8 @@ from trainer.cli import main as trainer
 CAMERA = ["--width", "640", "--height", "192", "--fx", "370", "--fy", "370", "--cx", "320", "--cy", "95"]
 DRAW = ["--gyro-bias", "random:0.004", "--accel-bias", "random:0.1"]
 STREETS = (
-    ("street_a", 200, 1, [*DRAW, "--speed", "random:5-15"]),
-    ("street_b", 100, 3, [*DRAW, "--speed", "random:8-16", "--speed-profile", "stop-and-go"]),
+    ("street_a", 200, 1, [*DRAW, "--speed", "random:12-18", "--speed-profile", "varied"]),
+    ("street_b", 100, 3, [*DRAW, "--speed", "random:10-16", "--speed-profile", "stop-and-go"]),
     ("heldout", 140, 2, ["--gyro-bias=-0.005,0.006,-0.003", "--speed", "12", "--speed-profile", "ramp"]),
 )
 

@@ -54,7 +54,9 @@ class DataConfig:
     mean, std: image normalisation of [0, 1] intensities; workers: loader processes per training process
     (-1: 2 on a CPU, the cores less one on CUDA, at most 16; trainer.train.resolve_workers); carry_state:
     consecutive training windows of a stream carry the LSTM state and S (detached), as evaluation does
-    over a whole sequence.
+    over a whole sequence; imu_bias: (accelerometer m/s^2, gyroscope rad/s) half-ranges of a constant
+    bias added to a window's (a stream's) IMU readings, each component drawn uniformly (0: off), so that
+    the IMU's own bias is not a constant the network can learn and vision has to correct it.
     """
 
     window: int = 4
@@ -68,6 +70,7 @@ class DataConfig:
     workers: int = -1
     carry_state: bool = False
     stream_windows: int = 50
+    imu_bias: tuple[float, float] = (0.0, 0.0)
 
     def problems(self) -> list[str]:
         out = []
@@ -81,22 +84,31 @@ class DataConfig:
             out.append(f"data.stream_windows must be >= 1, found {self.stream_windows}")
         if self.shuffle_buffer < 1 or self.val_block < 1 or self.workers < -1:
             out.append("data.shuffle_buffer and val_block must be >= 1 and workers >= 0 (or -1: auto)")
+        if len(self.imu_bias) != 2 or any(not b >= 0 for b in self.imu_bias):
+            out.append(f"data.imu_bias must be 2 non-negative half-ranges (accel, gyro), found {self.imu_bias}")
         return out
 
 
 @dataclass(frozen=True)
 class Augmentation:
-    """One window's augmentation: a horizontal flip, and intensity gain and offset (on [0, 1] images)."""
+    """One window's augmentation: a horizontal flip, intensity gain and offset (on [0, 1] images), and
+    an IMU bias [accel (3), gyro (3)] added to the readings."""
 
     flip: bool = False
     gain: float = 1.0
     offset: float = 0.0
+    imu_bias: tuple[float, ...] = (0.0,) * 6
 
 
 def draw_augmentation(config: DataConfig, rng: random.Random) -> Augmentation:
-    """Always two draws, so that the stream of draws does not depend on the settings' values."""
+    """Always two draws for flip and jitter, so that their stream does not depend on the settings' values;
+    six more for the IMU bias when it is on."""
     flip, jitter = rng.random() < config.flip, rng.uniform(-1.0, 1.0)
-    return Augmentation(flip, 1.0 + config.jitter * jitter, config.jitter * jitter / 2)
+    bias = (0.0,) * 6
+    if any(config.imu_bias):
+        a, g = config.imu_bias
+        bias = tuple(rng.uniform(-m, m) for m in (a, a, a, g, g, g))
+    return Augmentation(flip, 1.0 + config.jitter * jitter, config.jitter * jitter / 2, bias)
 
 
 # A horizontal flip mirrors the camera frame with M = diag(-1, 1, 1): T -> M T M. For se3 = [omega, rho]
@@ -321,7 +333,7 @@ def window_tensors(
 ) -> dict:
     """One window -> the dict of tensors described in the module docstring; size: (width, height) of the
     model input."""
-    pairs = [pair_arrays(r, size, augment.flip) for r in window]
+    pairs = [pair_arrays(r, size, augment.flip, augment.imu_bias) for r in window]
     if len(pairs) == 1:  # the pair's own fresh arrays, viewed with the window axis: no copy
         out = {k: torch.from_numpy(v[None]) for k, v in pairs[0].items()}
     else:
@@ -334,8 +346,11 @@ def window_tensors(
     return out
 
 
-def pair_arrays(r: PairLabel, size: tuple[int, int], flip: bool) -> dict[str, np.ndarray]:
-    """Arrays of one pair (see the module docstring), flipped left-right when asked."""
+def pair_arrays(
+    r: PairLabel, size: tuple[int, int], flip: bool, imu_bias: Sequence[float] = (0.0,) * 6
+) -> dict[str, np.ndarray]:
+    """Arrays of one pair (see the module docstring), flipped left-right when asked, imu_bias [accel, gyro]
+    added to the (flipped) IMU readings."""
     frames = _pair_channels(r.image_prev, r.image_cur, size)  # [2C x H x W]
     flow = float16_to_float32(np.ascontiguousarray(r.flow.transpose(2, 0, 1)))  # [2 x h x w]
     imu, imu_valid = imu_array(r)
@@ -349,6 +364,8 @@ def pair_arrays(r: PairLabel, size: tuple[int, int], flip: bool) -> dict[str, np
         )
         se3 = se3 * FLIP_SE3
         imu = flip_imu(imu, r.T_cam_imu)
+    if any(imu_bias):
+        imu = imu + np.asarray(imu_bias, dtype=imu.dtype)
     gt = np.full((4, 4), np.nan) if r.gt_T_prev_cur is None else r.gt_T_prev_cur.astype(np.float64)
     if flip and r.gt_T_prev_cur is not None:
         gt = MIRROR @ gt @ MIRROR

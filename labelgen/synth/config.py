@@ -13,7 +13,7 @@ LAYOUTS = ("kitti", "kitti-raw", "euroc")
 RAW_RATE_HZ = 1.0 / 0.10315  # mean image step of the KITTI raw sync folders (2011_09_26_drive_0001: 103.15 ms)
 SCENES = ("street", "highway")
 MOVERS = ("default", "hard")
-SPEED_PROFILES = ("cruise", "stop-and-go", "ramp")  # labelgen.synth.trajectory.speed_curve
+SPEED_PROFILES = ("cruise", "stop-and-go", "ramp", "varied")  # labelgen.synth.trajectory.speed_curve
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,9 @@ class SynthConfig:
     scene: str = "street"  # KITTI layout: 'street' (town, ~10 m/s) or 'highway' (open road, ~25 m/s)
     # What varies between rigs and drives; the defaults are the values every sequence had before these fields.
     # A range or a maximum is drawn per sequence from the seed (labelgen.synth.draws) in place of the value.
-    speed_profile: str = "cruise"  # 'car': 'cruise' (speed +-20 %), 'stop-and-go' (stops, peaks at speed) or 'ramp'
+    speed_profile: str = (
+        "cruise"  # 'car': 'cruise' (speed +-20 %), 'stop-and-go' (stops, peaks at speed), 'ramp', 'varied' (0-speed)
+    )
     speed_range: tuple[float, float] | None = None  # m/s, (lo, hi): speed drawn uniformly from it
     gyro_bias: tuple[float, float, float] = (0.002, -0.001, 0.0015)  # rad/s, the gyro's initial bias (IMU frame)
     gyro_bias_max: float | None = None  # rad/s: bias of a uniformly random direction, |b| uniform in [0, max]
@@ -153,7 +155,7 @@ class SynthConfig:
                 self.speed_range is None or 0 <= lo <= hi,
                 f"speed range: expected LO-HI with 0 <= LO <= HI m/s, found {lo:g}-{hi:g}",
             ),
-            (self.speed_profile == "cruise" or lo > 0, "a stop-and-go or ramp drive needs a speed above 0 m/s"),
+            (self.speed_profile == "cruise" or lo > 0, "a stop-and-go, ramp or varied drive needs a speed above 0 m/s"),
             (
                 all(m is None or m >= 0 for m in (self.gyro_bias_max, self.accel_bias_max)),
                 "a random bias needs a maximum >= 0",

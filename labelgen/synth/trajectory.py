@@ -151,6 +151,10 @@ def speed_curve(profile: str, duration: float, speed: float, rng: np.random.Gene
     'stop-and-go': cruises at 70-100 % of `speed` (a new level after each stop), brakes at 2.5-4.5 m/s^2
     (peak) to a stop held 1-3 s, pulls away at 2-3.5 m/s^2; the first stop comes after 1-3 s, later ones
     after 2-6 s of cruising. 'ramp': stands for 1 s, then speeds up steadily to `speed` at `duration`.
+    'varied': holds a level 1-4 s, then moves to a new one at 1.5-3.5 m/s^2 (mean rate, over at least
+    1.5 s): each new level
+    uniform in 10-100 % of `speed`, or a stop (one level in four), so that one drive covers the whole
+    range of speeds; it never ends standing.
     """
     if profile == "ramp":
         knots = [(0.0, 0.0), (1.0, 0.0), (max(duration, 2.0), speed)]
@@ -168,6 +172,16 @@ def speed_curve(profile: str, duration: float, speed: float, rng: np.random.Gene
             knots.append((t, level))
             t += rng.uniform(2.0, 6.0)
         knots.append((max(t, duration), level))
+    elif profile == "varied":
+        level = speed * rng.uniform(0.1, 1.0)
+        t, knots = 0.0, [(0.0, level)]
+        while t < duration or level == 0.0:
+            t += rng.uniform(1.0, 4.0)
+            knots.append((t, level))
+            new = 0.0 if rng.random() < 0.25 and level > 0.0 else speed * rng.uniform(0.1, 1.0)
+            t += max(1.5, abs(new - level) / rng.uniform(1.5, 3.5))  # jerk at most ~13 m/s^3
+            level = new
+            knots.append((t, level))
     else:
         raise ValueError(f"no speed curve for profile '{profile}'")
     end, last = knots[-1]  # both profiles end on a level above 0

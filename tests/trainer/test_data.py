@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import random
+
 import numpy as np
 import pytest
 import torch
@@ -10,7 +12,16 @@ from torch.utils.data import DataLoader
 from labelgen.core import se3 as np_se3
 from labelgen.errors import ShardNotFoundError
 from labelgen.shards import find_shards, iter_records
-from trainer.data import DataConfig, ShardWindows, check_shards, flip_imu, pair_arrays
+from trainer.data import (
+    Augmentation,
+    DataConfig,
+    ShardWindows,
+    check_shards,
+    draw_augmentation,
+    flip_imu,
+    pair_arrays,
+    window_tensors,
+)
 from trainer.errors import DataError
 
 
@@ -55,6 +66,28 @@ def test_flip_changes_signs_consistently(trainer_labels):
     imu = np.concatenate([np.zeros(3), R.T @ gyro_cam])[None]
     flipped_cam = R @ flip_imu(imu, record.T_cam_imu)[0, 3:]
     np.testing.assert_allclose(flipped_cam, np_se3.log(M @ np_se3.exp(np.r_[gyro_cam, 0, 0, 0]) @ M)[:3], atol=1e-9)
+
+
+def test_imu_bias_augmentation_adds_one_constant_bias_per_window(trainer_labels):
+    records = list(iter_records(find_shards([trainer_labels])[0]))[:3]
+    bias = (0.05, -0.02, 0.01, 0.003, -0.004, 0.002)
+    plain = window_tensors(records, DataConfig(), (320, 128))
+    biased = window_tensors(records, DataConfig(), (320, 128), Augmentation(imu_bias=bias))
+    torch.testing.assert_close(biased["imu"] - plain["imu"], torch.tensor(bias).expand_as(plain["imu"]))
+    for key in ("frames", "se3", "flow", "gt"):  # only the readings change
+        torch.testing.assert_close(biased[key], plain[key], equal_nan=True)
+    # off: the draws are those of before (flip and jitter only); on: six more, within the half-ranges
+    off = [draw_augmentation(DataConfig(flip=0.5), random.Random(7)) for _ in range(3)]
+    assert all(a.imu_bias == (0.0,) * 6 for a in off)
+    rng = random.Random(7)
+    assert [a.flip for a in off] == [rng.random() < 0.5 for _ in range(3) if rng.uniform(-1, 1) or True]
+    on = [draw_augmentation(DataConfig(imu_bias=(0.1, 0.01)), random.Random(k)) for k in range(50)]
+    drawn = np.array([a.imu_bias for a in on])
+    assert np.all(np.abs(drawn[:, :3]) <= 0.1) and np.all(np.abs(drawn[:, 3:]) <= 0.01)
+    assert np.abs(drawn[:, 3:]).max() > 0.008 and len({tuple(b) for b in drawn}) == 50
+    assert DataConfig(imu_bias=(0.1, -1.0)).problems() == [
+        "data.imu_bias must be 2 non-negative half-ranges (accel, gyro), found (0.1, -1.0)"
+    ]
 
 
 def test_channel_mismatch_and_missing_sequence_name_the_shards(trainer_labels):

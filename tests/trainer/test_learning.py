@@ -15,7 +15,7 @@ from trainer.config import from_dict
 from trainer.data import FLIP_SE3, DataConfig, flip_imu, is_validation
 from trainer.evaluate import sequence_records
 from trainer.models import DeepVIO, ModelConfig
-from trainer.models.deepvio import StatusUpdateConfig
+from trainer.models.deepvio import StatusUpdateConfig, update_status
 from trainer.models.fc_fusion import FCFusion
 from trainer.models.lstm_imu import LSTMIMU
 from trainer.stats import training_statistics
@@ -93,6 +93,16 @@ def test_status_bound_limits_each_component():
     torch.testing.assert_close(cfg.clamp(S), torch.tensor([[0.5, -0.5, 0.1, 0.02, -0.02, 0.01]]))
     assert StatusUpdateConfig().clamp(S) is S  # unbounded, as the paper
     assert StatusUpdateConfig(bound=(-1.0, 0.0)).problems()
+    # the update applies it after every step: a target far away pulls S to the bound and no further
+    far = torch.tensor([[0.0, 0.0, 0.0, 5.0, 5.0, 5.0]])  # VIO-se3 [omega, rho]
+
+    def imu_se3_of(s: torch.Tensor) -> torch.Tensor:  # an IMU-se3 whose translation is S's accel half
+        return torch.cat([torch.zeros_like(s[:, :3]), s[:, :3]], 1)
+
+    bounded = update_status(imu_se3_of, torch.zeros(1, 6), far, StatusUpdateConfig(iterations=20, bound=(0.5, 0.02)))
+    free = update_status(imu_se3_of, torch.zeros(1, 6), far, StatusUpdateConfig(iterations=20))
+    torch.testing.assert_close(bounded[0, :3], torch.full((3,), 0.5))
+    assert float(free[0, :3].min()) > 1.0
 
 
 def test_gyro_integration_gives_the_true_rotation(trainer_labels):

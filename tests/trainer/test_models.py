@@ -189,7 +189,7 @@ class Oracle(nn.Module):
         super().__init__()
         self.se3, self.t = se3, 0
 
-    def forward(self, imu_se3, off):
+    def forward(self, imu_se3, off, flow=None):
         self.t += 1
         return self.se3[:, self.t - 1]
 
@@ -386,3 +386,36 @@ def test_lstm_imu_from_before_the_duration_scaling_loads_unscaled():
     net = LSTMIMU(skip=True)
     net.load_state_dict(old)  # strict: only 'intervals' may be filled in
     assert float(net.intervals) == 0.0
+
+
+def test_fusion_flow_feeds_one_predicted_flow_map_to_fc_fusion():
+    config = ModelConfig.small(in_channels=2, fusion_flow=16)
+    model = DeepVIO(config)
+    c, h, w = config.off_shape
+    assert config.fusion_flow_level == 2 and model.fusion.first.in_features == 6 + c * h * w + 2 * 8 * 20
+    nn.init.normal_(model.fusion.layers[-1].weight)  # the residual fusion starts at zero: no gradient upstream
+    frames, imu = torch.randn(2, 3, 2, 128, 320), torch.randn(2, 3, 11, 6)
+    out = model(frames, imu)
+    out["vio_se3"].sum().backward()  # the pose loss reaches the flow head of that level, not the finer ones
+    level = model.cnn_flow.decoder.levels
+    assert level[1].predict.weight.grad.abs().sum() > 0 and level[2].predict.weight.grad is None
+    assert DeepVIO(ModelConfig.small(in_channels=2)).fusion.first.in_features == 6 + c * h * w  # the paper's
+    with pytest.raises(ValueError, match=r"fusion_flow must be 0 or one of the predicted flows' strides \[64, 32"):
+        ModelConfig.small(fusion_flow=12)
+
+
+def test_bias_input_subtract_makes_s_the_bias_of_the_readings():
+    net = LSTMIMU(skip=True, subtract=True).eval()
+    W = torch.randn(6, 7)
+    net.set_statistics(torch.randn(6), torch.rand(6) + 0.5, torch.zeros(6), torch.ones(6), preintegration=W)
+    assert net.lstm.input_size == 6 and net.skip.in_features == 6
+    torch.testing.assert_close(net.skip.weight, W[:, :6])
+    imu, S = torch.randn(2, 11, 6), torch.randn(2, 6) * 0.1
+    with torch.no_grad():
+        biased, _ = net(imu + S[:, None], S)
+        clean, _ = net(imu, torch.zeros(2, 6))
+    torch.testing.assert_close(biased, clean)  # a reading with bias S, told S, is the clean reading
+    model = DeepVIO(ModelConfig.small(in_channels=2, bias_input="subtract"))
+    assert model.imu_net.lstm.input_size == 6 and DeepVIO(ModelConfig.small()).imu_net.lstm.input_size == 12
+    with pytest.raises(ValueError, match="bias_input must be 'concat' or 'subtract'"):
+        ModelConfig.small(bias_input="add")

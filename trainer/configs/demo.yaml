@@ -6,6 +6,7 @@ out: runs/demo/train
 preset: small
 model:
   in_channels: 2          # grey pairs, as labelgen writes by default
+  bias_input: subtract    # S enters LSTM-IMU as the bias of the readings (paper: concat; docs/training.md)
   status:                 # online: one small step a pair (tau ~ 10 s), rotation only (docs/training.md)
     iterations: 1
     step_size: 0.5
@@ -26,3 +27,4 @@ data:
   val_block: 2            # blocks of 8 pairs: the short streets still give 5 % of their windows
   flip: 0.5               # left and right turns equally often (S, the bias state, is carried per stream)
   carry_state: true       # streams of windows with the state carried, as evaluation runs online
+  imu_bias: [0.1, 0.01]   # a random constant IMU bias per stream (m/s^2, rad/s): vision has to correct it

@@ -72,7 +72,11 @@ class ModelConfig:
     outputs by training-data statistics (paper: raw); fusion_residual: FC-Fusion corrects IMU-se3 and
     its input dropout spares IMU-se3 (paper: predicts VIO-se3 from [IMU-se3, OFF] behind one dropout);
     imu_skip: a linear path from the mean IMU reading to IMU-se3 beside LSTM-IMU (paper: LSTM only);
-    off_norm: InstanceNorm in the blocks that make the OFF (paper: every block).
+    bias_input: how S enters LSTM-IMU: 'concat' (the paper: 6 inputs beside the readings) or 'subtract'
+    (the readings less S: S can only act as the bias it stands for);
+    off_norm: InstanceNorm in the blocks that make the OFF (paper: every block); fusion_flow: the stride of
+    the predicted flow map that FC-Fusion reads beside the OFF (0: none, the paper), so that the motion
+    is regressed from a measured flow as well as from the OFF.
 
     encoder: (kernel, stride, channels) per Conv-InstanceNorm-ReLU layer; decoder: up-convolution
     widths coarse to fine (4 levels: flows at strides 64..4). The OFF is
@@ -96,7 +100,9 @@ class ModelConfig:
     fusion_residual: bool = True
     normalise: bool = True
     imu_skip: bool = True
+    bias_input: str = "concat"
     off_norm: bool = False
+    fusion_flow: int = 0
     use_imu: bool = True
     use_vision: bool = True
     status_update: bool = True
@@ -120,6 +126,13 @@ class ModelConfig:
         strides = sum(i == n - 1 or self.encoder[i + 1][1] != 1 for i in range(n))  # encoder skips
         if len(self.decoder) >= strides:
             out.append(f"{len(self.decoder)} decoder levels need more than the encoder's {strides} strides")
+        flow_strides = [s // 2**k for k in range(len(self.decoder) + 1)]
+        if self.fusion_flow and self.fusion_flow not in flow_strides:
+            out.append(
+                f"fusion_flow must be 0 or one of the predicted flows' strides {flow_strides}, found {self.fusion_flow}"
+            )
+        if self.bias_input not in ("concat", "subtract"):
+            out.append(f"bias_input must be 'concat' or 'subtract', found '{self.bias_input}'")
         if self.status_update and not self.use_imu:
             out.append("status_update needs use_imu (VO-F has no IMU state to update)")
         if not self.use_vision and (not self.use_imu or self.status_update):
@@ -139,6 +152,16 @@ class ModelConfig:
     def off_shape(self) -> tuple[int, int, int]:
         """(C, h, w) of the OFF."""
         return self.encoder[-1][2], self.height // self.stride, self.width // self.stride
+
+    @property
+    def fusion_flow_level(self) -> int | None:
+        """Index (coarse to fine) of the flow map FC-Fusion reads, None without one."""
+        return int(math.log2(self.stride // self.fusion_flow)) if self.fusion_flow else None
+
+    @property
+    def fusion_flow_features(self) -> int:
+        """Values of that flow map: 2 x (H / s) x (W / s)."""
+        return 2 * (self.height // self.fusion_flow) * (self.width // self.fusion_flow) if self.fusion_flow else 0
 
     @classmethod
     def small(cls, **overrides) -> ModelConfig:
@@ -205,9 +228,9 @@ def update_status(
     """A few gradient steps on S of the status cost (eq. 8); returns the new S, detached.
 
     imu_se3_of: S [B x 6] -> IMU-se3 [B x 6] (LSTM-IMU on this pair's samples); bias: [B x 6] the S it
-    was fed; vio_se3: [B x 6] the target, detached here. Only S gets gradients (autograd.grad with
-    create_graph=False): the update is an estimator inside the forward, training does not
-    backpropagate through it. Works under torch.no_grad (not torch.inference_mode).
+    was fed; vio_se3: [B x 6] the target, detached here; every step is limited to config.bound. Only
+    S gets gradients (autograd.grad with create_graph=False): the update is an estimator inside the
+    forward, training does not backpropagate through it. Works under torch.no_grad (not torch.inference_mode).
     """
     target = vio_se3.detach()
     sigma = target.new_tensor(config.sigma)
@@ -217,7 +240,7 @@ def update_status(
             S = S.requires_grad_(True)
             cost = status_cost(imu_se3_of(S), target, sigma, config.huber_delta).sum()  # pairs are independent
             (grad,) = torch.autograd.grad(cost, S)
-            S = (S - config.step_size * grad).detach()
+            S = config.clamp(S - config.step_size * grad).detach()
     return S
 
 
@@ -242,14 +265,26 @@ class DeepVIO(nn.Module):
             CNNFlow(config.channels, config.encoder, config.decoder, config.off_norm) if config.use_vision else None
         )
         self.imu_net = (
-            LSTMIMU(config.imu_dim, config.lstm_hidden, config.lstm_layers, config.lstm_dropout, config.imu_skip)
+            LSTMIMU(
+                config.imu_dim,
+                config.lstm_hidden,
+                config.lstm_layers,
+                config.lstm_dropout,
+                config.imu_skip,
+                config.bias_input == "subtract",
+            )
             if config.use_imu
             else None
         )
         c, h, w = config.off_shape
         self.fusion = (
             FCFusion(
-                c * h * w, config.fusion, 6 if config.use_imu else 0, config.fusion_dropout, config.fusion_residual
+                c * h * w,
+                config.fusion,
+                6 if config.use_imu else 0,
+                config.fusion_dropout,
+                config.fusion_residual,
+                config.fusion_flow_features,
             )
             if config.use_vision
             else None
@@ -291,15 +326,17 @@ class DeepVIO(nn.Module):
         flows, off = self.cnn_flow(frames.flatten(0, 1))  # the encoder has no state: all B*T pairs at once
         flows = [f.unflatten(0, (B, T)) for f in flows]
         off = off.unflatten(0, (B, T))  # [B x T x C x h x w]
+        level = self.config.fusion_flow_level
+        fused = flows[level] if level is not None else off.new_zeros(B, T, 0)  # [B x T x 2 x h_s x w_s]
         if self.imu_net is None:
-            vio = self.fusion(None, off.flatten(0, 1)).unflatten(0, (B, T))
+            vio = self.fusion(None, off.flatten(0, 1), fused.flatten(0, 1)).unflatten(0, (B, T))
             return dict(flows=flows, vio_se3=vio, imu_se3=None, bias=None, next_bias=None, hidden=None)
         S = frames.new_zeros(B, 6) if bias is None else bias.detach()
         imu_se3, vio_se3, biases = [], [], []
         for t in range(T):
             biases.append(S)
             x, h_next = self.imu_net(imu[:, t], S, hidden)
-            vio_se3.append(self.fusion(x, off[:, t]))
+            vio_se3.append(self.fusion(x, off[:, t], fused[:, t]))
             imu_se3.append(x)
             if self.config.status_update:  # a pair without IMU readings tells nothing about the bias
                 seen = torch.isfinite(imu[:, t]).flatten(1).all(1, keepdim=True)  # [B x 1]

@@ -38,15 +38,24 @@ class LSTMIMU(nn.Module):
     """
 
     def __init__(
-        self, imu_dim: int = 6, hidden: int = 6, layers: int = 2, dropout: float = 0.0, skip: bool = False
+        self,
+        imu_dim: int = 6,
+        hidden: int = 6,
+        layers: int = 2,
+        dropout: float = 0.0,
+        skip: bool = False,
+        subtract: bool = False,
     ) -> None:
         super().__init__()
-        self.imu_dim = imu_dim
-        self.lstm = nn.LSTM(2 * imu_dim, hidden, num_layers=layers, dropout=dropout, batch_first=True)
+        self.imu_dim, self.subtract = imu_dim, subtract
+        # subtract: S enters as what it stands for, the bias taken off the readings (imu - S), and not
+        # as 6 more inputs beside them (the paper), which the network may use as a memory of its own
+        inputs = imu_dim if subtract else 2 * imu_dim
+        self.lstm = nn.LSTM(inputs, hidden, num_layers=layers, dropout=dropout, batch_first=True)
         self.head = nn.Linear(hidden, 6)
         # skip: a linear path from the interval's mean [reading, S] to IMU-se3 beside the LSTM, the
         # first-order preintegration (rotation ~ R_cam_imu * mean (gyro - b_g) * dt); zero at the start.
-        self.skip = nn.Linear(2 * imu_dim, 6) if skip else None
+        self.skip = nn.Linear(inputs, 6) if skip else None
         if self.skip is not None:
             nn.init.zeros_(self.skip.weight)
             nn.init.zeros_(self.skip.bias)
@@ -76,7 +85,8 @@ class LSTMIMU(nn.Module):
             with torch.no_grad():
                 self.skip.weight.zero_()
                 self.skip.weight[:, : self.imu_dim] = W[:, : self.imu_dim]
-                self.skip.weight[:, self.imu_dim :] = -W[:, : self.imu_dim]
+                if not self.subtract:
+                    self.skip.weight[:, self.imu_dim :] = -W[:, : self.imu_dim]
                 self.skip.bias.copy_(W[:, self.imu_dim])
 
     def forward(
@@ -89,10 +99,13 @@ class LSTMIMU(nn.Module):
         hidden: (h, c) each [layers x B x hidden] from the previous pair, or None (zeros)
         -> (imu_se3: [B x 6] [omega, rho], hidden: (h, c) after the last sample)."""
         # [B x N x 6], standardised; a missing interval (NaN, trainer.data) reads as the mean training reading
-        readings = torch.nan_to_num((imu - self.imu_mean) / self.imu_std, nan=0.0)
-        state = (bias / self.imu_std)[:, None, :].expand(-1, imu.shape[1], -1)  # [B x N x 6]
         dtype = self.lstm.weight_ih_l0.dtype  # the weights' own precision, also under autocast
-        x = torch.cat([readings, state], -1).to(dtype)  # [B x N x 12]
+        if self.subtract:  # [B x N x 6]: the bias-corrected readings
+            x = torch.nan_to_num((imu - bias[:, None, :] - self.imu_mean) / self.imu_std, nan=0.0).to(dtype)
+        else:
+            readings = torch.nan_to_num((imu - self.imu_mean) / self.imu_std, nan=0.0)
+            state = (bias / self.imu_std)[:, None, :].expand(-1, imu.shape[1], -1)  # [B x N x 6]
+            x = torch.cat([readings, state], -1).to(dtype)  # [B x N x 12]
         hidden = None if hidden is None else tuple(h.to(dtype) for h in hidden)
         with torch.autocast(x.device.type, enabled=False):  # tiny, and oneDNN has no bf16 LSTM on many CPUs
             out, hidden = self.lstm(x, hidden)  # out: [B x N x hidden]

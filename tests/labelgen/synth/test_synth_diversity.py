@@ -176,6 +176,18 @@ def test_stop_and_go_stops_dead_several_times_and_peaks_at_the_speed():
     assert np.abs(along).max() <= 4.5  # braking and pulling away; turns add the centripetal part
 
 
+def test_varied_covers_the_range_of_speeds_with_stops_and_ends_moving():
+    traj = traj_mod.car_profiled(90.0, 16.0, "varied", seed=5)
+    t = np.arange(0.0, 90.0, 0.01)
+    speed = np.linalg.norm(traj.velocity(t), axis=1)
+    assert speed.max() <= 16.0 * 1.001 and speed[-1] > 0.0
+    assert np.percentile(speed, 10) < 5.0 and np.percentile(speed, 90) > 11.0  # the range, not one level
+    assert len(_stops(speed, 0.01)) >= 1
+    filled = np.histogram(speed[speed > 0], bins=7, range=(0.0, 14.0))[0]
+    assert (filled > 0).all()  # every 2 m/s band is driven
+    assert np.abs(np.diff(traj.acceleration(t), axis=0)).max() < 0.15  # C2: no jump in acceleration
+
+
 def test_ramp_starts_at_rest_and_speeds_up_to_the_speed():
     traj = traj_mod.car_profiled(30.0, 16.0, "ramp", seed=1)
     speed = np.linalg.norm(traj.velocity(np.arange(0.0, 32.0, 0.05)), axis=1)
