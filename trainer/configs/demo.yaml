@@ -11,6 +11,7 @@ model:
     iterations: 1
     step_size: 0.5
     sigma: [1, 1, 1, 0.0001, 0.0001, 0.0001]
+    bound: [0.0, 0.01]    # |S_g| per component within the gyro biases training draws (data.imu_bias)
 loss:                     # the paper publishes no beta; 0.1 and 1.0 measured the same (docs/training.md)
   beta_imu: 0.1
   beta_vio: 0.1
