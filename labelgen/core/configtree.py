@@ -79,9 +79,9 @@ def build(cls, data: dict, prefix: str = ""):
     unknown = sorted(set(data) - set(fields))
     if unknown:
         where = f"{prefix}." if prefix else ""
+        names = (where + (k if k.isprintable() else repr(k)) for k in unknown)  # a newline stays on one line
         raise ConfigError(
-            f"unknown setting {', '.join(where + k for k in unknown)}; expected one of: "
-            + ", ".join(sorted(where + k for k in fields))
+            f"unknown setting {', '.join(names)}; expected one of: " + ", ".join(sorted(where + k for k in fields))
         )
     values = {}
     for name, value in data.items():

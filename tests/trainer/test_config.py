@@ -25,6 +25,15 @@ def test_a_shipped_config_is_found_by_name():
     assert load_train_config("synth-long").steps == 4000
 
 
+def test_an_unknown_setting_with_a_newline_in_its_name_stays_one_line(tmp_path):
+    """Found by the long fuzz profile: a YAML key '\\n' under model was echoed raw, on two lines."""
+    (tmp_path / "odd.yaml").write_text('model: {"\\n": 1, "a\\tb": 2}\n')
+    with pytest.raises(ConfigError) as caught:
+        load_train_config(tmp_path / "odd.yaml")
+    message = str(caught.value)
+    assert "\n" not in message and "unknown setting model.'\\n', model.'a\\tb';" in message
+
+
 def test_a_file_path_wins_and_an_unknown_name_lists_the_shipped_ones(tmp_path, monkeypatch):
     (tmp_path / "mine.yaml").write_text("steps: 7\n")
     assert load_train_config(tmp_path / "mine.yaml").steps == 7
