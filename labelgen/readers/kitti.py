@@ -84,10 +84,11 @@ def read_times(path: Path) -> np.ndarray:
             raise DatasetError(f"line {n}: expected one time in seconds, found '{text[:40]}'", path) from None
         if not (np.isfinite(seconds[i]) and abs(seconds[i]) < MAX_TIME_S):
             raise DatasetError(f"line {n}: expected a finite time in seconds, found '{text[:40]}'", path)
-    if np.any(np.diff(seconds) <= 0):
-        n = rows[int(np.argmax(np.diff(seconds) <= 0)) + 1][0]
-        raise DatasetError(f"frame times must increase strictly; line {n} does not", path)
-    return np.round(seconds * 1e9).astype(np.int64)
+    ns = np.round(seconds * 1e9).astype(np.int64)
+    if np.any(np.diff(ns) <= 0):  # on the nanoseconds used downstream: 1e-10 and 0 are one time
+        n = rows[int(np.argmax(np.diff(ns) <= 0)) + 1][0]
+        raise DatasetError(f"frame times must increase strictly (to the nanosecond); line {n} does not", path)
+    return ns
 
 
 def read_kitti_poses(path: Path) -> np.ndarray:

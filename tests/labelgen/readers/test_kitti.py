@@ -221,7 +221,11 @@ def test_a_time_that_is_not_finite_names_times_txt_and_its_line(odom: Path, valu
 
 def test_times_that_do_not_increase_name_the_line(odom: Path):
     (odom / "sequences" / "00" / "times.txt").write_text("0.0\n\n0.2\n0.1\n")
-    with pytest.raises(DatasetError, match="frame times must increase strictly; line 4 does not"):
+    with pytest.raises(DatasetError, match=r"frame times must increase strictly \(to the nanosecond\); line 4 does"):
+        KittiReader(odom, "00")
+    # found by the long fuzz profile: 1.036e-10 s is after 0 in seconds but the same nanosecond
+    (odom / "sequences" / "00" / "times.txt").write_text("0.000000e+00\n1.036000e-010\n2.073000e-01\n")
+    with pytest.raises(DatasetError, match=r"times.txt: frame times must increase strictly .*; line 2 does not"):
         KittiReader(odom, "00")
 
 
