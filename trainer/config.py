@@ -67,13 +67,13 @@ class TrainConfig:
         """What is wrong with this config, model, loss and data included (empty list: nothing)."""
         problems = self.model.problems() + self.loss.problems() + self.data.problems()
         if self.preset not in PRESETS:
-            problems.append(f"preset: expected one of {', '.join(PRESETS)}, found '{self.preset}'")
+            problems.append(f"preset: expected one of {', '.join(PRESETS)}, found {self.preset!r}")
         if self.precision not in PRECISIONS:
-            problems.append(f"precision: expected one of {', '.join(PRECISIONS)}, found '{self.precision}'")
+            problems.append(f"precision: expected one of {', '.join(PRECISIONS)}, found {self.precision!r}")
         if self.schedule not in SCHEDULES:
-            problems.append(f"schedule: expected one of {', '.join(SCHEDULES)}, found '{self.schedule}'")
+            problems.append(f"schedule: expected one of {', '.join(SCHEDULES)}, found {self.schedule!r}")
         if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
-            problems.append(f"device: expected auto, cpu, cuda or cuda:N, found '{self.device}'")
+            problems.append(f"device: expected auto, cpu, cuda or cuda:N, found {self.device!r}")
         if self.batch_size < 1 or self.epochs < 1 or self.steps < 0:
             problems.append(
                 f"batch_size, epochs >= 1 and steps >= 0; found {self.batch_size}, {self.epochs}, {self.steps}"

@@ -32,6 +32,9 @@ def test_an_unknown_setting_with_a_newline_in_its_name_stays_one_line(tmp_path):
         load_train_config(tmp_path / "odd.yaml")
     message = str(caught.value)
     assert "\n" not in message and "unknown setting model.'\\n', model.'a\\tb';" in message
+    (tmp_path / "device.yaml").write_text('device: "\\n"\n')  # also found by it: a value is quoted too
+    with pytest.raises(ConfigError, match=r"device: expected auto, cpu, cuda or cuda:N, found '\\n'$"):
+        load_train_config(tmp_path / "device.yaml")
 
 
 def test_a_file_path_wins_and_an_unknown_name_lists_the_shipped_ones(tmp_path, monkeypatch):
