@@ -101,8 +101,8 @@ def read_imu_yaml(path: Path) -> tuple[np.ndarray, float]:
     """The imu0 sensor.yaml -> (T_B_imu (4, 4), nominal rate in Hz)."""
     data = read_sensor_yaml(path)
     (rate,) = _field(data, "rate_hz", 1, path)
-    if rate <= 0:
-        raise CalibrationError(f"key 'rate_hz': expected a positive rate, found {rate}", path)
+    if not 0.1 <= rate <= 1e5:  # a sub-normal rate would make the gap threshold infinite
+        raise CalibrationError(f"key 'rate_hz': expected a rate of 0.1-100000 Hz, found {rate}", path)
     return _body_from_sensor(data, path), float(rate)
 
 

@@ -18,7 +18,7 @@ from labelgen.readers.euroc import (
     read_asl_groundtruth,
     read_tum_trajectory,
 )
-from labelgen.readers.euroc_calib import read_camera_yaml
+from labelgen.readers.euroc_calib import read_camera_yaml, read_imu_yaml
 
 MICRO = "euroc-V1_01-micro"
 
@@ -381,3 +381,11 @@ def test_euroc_root_without_sequences_fails(tmp_path: Path, make: str):
         root.mkdir()
     with pytest.raises(DatasetError, match="no such folder" if make == "missing" else "no EuRoC sequences"):
         EurocReader.sequences(root)
+
+
+@pytest.mark.parametrize("rate", ["1e-320", "0", "1e9"])
+def test_an_imu_rate_outside_any_sensor_names_the_yaml(tmp_path, rate):
+    """Found by the long fuzz profile: rate_hz 1e-320 made the gap threshold infinite (OverflowError)."""
+    (tmp_path / "sensor.yaml").write_text(_sensor_yaml(np.eye(4), f"rate_hz: {rate}\n"))
+    with pytest.raises(CalibrationError, match=r"sensor.yaml: key 'rate_hz': expected a rate of 0.1-100000 Hz"):
+        read_imu_yaml(tmp_path / "sensor.yaml")

@@ -265,6 +265,18 @@ def test_corrupt_npz_raises_and_is_reported(tmp_path):
     assert any("CRC" in p for p in verify_shard(path))
 
 
+def test_an_npz_entry_flagged_encrypted_is_a_corrupt_shard(tmp_path):
+    """Found by the long fuzz profile: zipfile raises RuntimeError (password required) for it."""
+    path = write(tmp_path, "npz")
+    data = bytearray(path.read_bytes())
+    central = data.index(b"PK\x01\x02")  # the first central directory entry; its flag bits at offset 8
+    data[central + 8] |= 0x01
+    locked = tmp_path / "locked.npz"
+    locked.write_bytes(bytes(data))
+    with pytest.raises(ShardFormatError, match="locked.npz"):
+        list(iter_records(locked))
+
+
 @pytest.mark.parametrize("fmt", FORMATS)
 def test_other_schema_version_is_refused(tmp_path, fmt, monkeypatch):
     records = make_records()
