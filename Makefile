@@ -45,10 +45,10 @@ lint: setup
 # The main job on the embedded synthetic default: render KITTI-like streets (exact ground truth), label
 # them, train the small network and, with the same budget, an IMU-only network, evaluate both online on
 # the held-out and validation streets against the baselines (trainer.evaluate) and check that VIO-U
-# beats the IMU-only network and full strapdown integration (DEMO_BASELINES).
-# Training streets draw their IMU biases, speed and camera-IMU extrinsic from ranges (each from its own
-# seed) and drive over the whole range of speeds (0-18 m/s: 'varied', stop-and-go); the validation street has its own draw and chooses every setting; the held-out street, only
-# reported, has a gyro bias twice the largest training magnitude in another direction and a speed
+# beats each of DEMO_BASELINES in t_rel.
+# Training streets draw their IMU biases, top speed and camera-IMU extrinsic from ranges (each from its
+# own seed) and drive at all speeds up to it ('varied', stop-and-go); the validation street has its own
+# draw and chooses every setting; the held-out street, only reported, has a gyro bias twice the largest training magnitude in another direction and a speed
 # profile (standing, then a steady ramp to 12 m/s) that no training street drives.
 DEMO_LABELS ?= labels/demo
 DEMO_RUNS ?= runs/demo

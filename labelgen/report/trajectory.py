@@ -15,13 +15,17 @@ from labelgen.shards import find_shards, iter_records, read_info
 
 def label_sequences(path: Path) -> list[str]:
     """The sequences of a label folder, sorted."""
-    return sorted({read_info(p).sequence for p in find_shards([path])})
+    return _sequences(find_shards([path]))
+
+
+def _sequences(shards) -> list[str]:
+    return sorted({read_info(p).sequence for p in shards})
 
 
 def sequence_records(path: Path, sequence: str | None):
     """All records of one sequence, in order (the only sequence when None)."""
     shards = find_shards([path])
-    sequences = sorted({read_info(p).sequence for p in shards})
+    sequences = _sequences(shards)
     if sequence is None:
         if len(sequences) != 1:
             raise LabelgenError(f"several sequences ({', '.join(sequences)}): choose one with --seq", path)

@@ -40,19 +40,10 @@ _SCALARS = {"index_prev": np.int64, "index_cur": np.int64, "t_prev_ns": np.int64
 _STACKED = {"T_prev_cur": np.float64, "se3": np.float64, "flow": np.float16, "valid": bool, "dynamic": bool}
 _OPTIONAL_MATRICES = ("T_cam_imu", "gt_T_prev_cur")
 # What numpy, zipfile and zlib raise on a corrupt file (a garbled .npy header fails in tokenize or eval).
-# RuntimeError and NotImplementedError: zipfile's answer to an entry flagged encrypted or using a feature it lacks
-_ERRORS = (
-    OSError,
-    ValueError,
-    EOFError,
-    KeyError,
-    SyntaxError,
-    tokenize.TokenError,
-    zipfile.BadZipFile,
-    zlib.error,
-    RuntimeError,
-    NotImplementedError,
-)
+# RuntimeError (NotImplementedError among them): zipfile's answer to an entry flagged encrypted or using
+# a feature it lacks.
+_ERRORS = (OSError, ValueError, EOFError, KeyError, SyntaxError, tokenize.TokenError, zipfile.BadZipFile, zlib.error,
+           RuntimeError)  # fmt: skip
 _PER_RECORD = (*_SCALARS, *_STACKED, "reject_reason", "reject_reason_present", "image_channels", "imu_present",
                "imu_valid", *_OPTIONAL_MATRICES, *(f"{n}_present" for n in _OPTIONAL_MATRICES))  # fmt: skip
 _POOLED = ("image_bytes", "image_offsets", "image_codec", "imu_offsets", "imu_t_ns", "imu_gyro", "imu_accel")

@@ -42,9 +42,8 @@ class SynthConfig:
     scene: str = "street"  # KITTI layout: 'street' (town, ~10 m/s) or 'highway' (open road, ~25 m/s)
     # What varies between rigs and drives; the defaults are the values every sequence had before these fields.
     # A range or a maximum is drawn per sequence from the seed (labelgen.synth.draws) in place of the value.
-    speed_profile: str = (
-        "cruise"  # 'car': 'cruise' (speed +-20 %), 'stop-and-go' (stops, peaks at speed), 'ramp', 'varied' (0-speed)
-    )
+    # 'car': 'cruise' (speed +-20 %), 'stop-and-go' (stops, peaks at speed), 'ramp', 'varied' (0 to speed)
+    speed_profile: str = "cruise"
     speed_range: tuple[float, float] | None = None  # m/s, (lo, hi): speed drawn uniformly from it
     gyro_bias: tuple[float, float, float] = (0.002, -0.001, 0.0015)  # rad/s, the gyro's initial bias (IMU frame)
     gyro_bias_max: float | None = None  # rad/s: bias of a uniformly random direction, |b| uniform in [0, max]

@@ -152,9 +152,8 @@ def speed_curve(profile: str, duration: float, speed: float, rng: np.random.Gene
     (peak) to a stop held 1-3 s, pulls away at 2-3.5 m/s^2; the first stop comes after 1-3 s, later ones
     after 2-6 s of cruising. 'ramp': stands for 1 s, then speeds up steadily to `speed` at `duration`.
     'varied': holds a level 1-4 s, then moves to a new one at 1.5-3.5 m/s^2 (mean rate, over at least
-    1.5 s): each new level
-    uniform in 10-100 % of `speed`, or a stop (one level in four), so that one drive covers the whole
-    range of speeds; it never ends standing.
+    1.5 s): each new level uniform in 10-100 % of `speed`, or a stop (one level in four), so that one
+    drive covers the whole range of speeds; it never ends standing.
     """
     if profile == "ramp":
         knots = [(0.0, 0.0), (1.0, 0.0), (max(duration, 2.0), speed)]

@@ -77,10 +77,13 @@ def test_imu_bias_augmentation_adds_one_constant_bias_per_window(trainer_labels)
     for key in ("frames", "se3", "flow", "gt"):  # only the readings change
         torch.testing.assert_close(biased[key], plain[key], equal_nan=True)
     # off: the draws are those of before (flip and jitter only); on: six more, within the half-ranges
-    off = [draw_augmentation(DataConfig(flip=0.5), random.Random(7)) for _ in range(3)]
+    drawing = random.Random(7)
+    off = [draw_augmentation(DataConfig(flip=0.5), drawing) for _ in range(3)]
     assert all(a.imu_bias == (0.0,) * 6 for a in off)
-    rng = random.Random(7)
-    assert [a.flip for a in off] == [rng.random() < 0.5 for _ in range(3) if rng.uniform(-1, 1) or True]
+    reference = random.Random(7)
+    for _ in range(6):  # flip and jitter of each: two draws an augmentation, as before
+        reference.random()
+    assert drawing.random() == reference.random()
     on = [draw_augmentation(DataConfig(imu_bias=(0.1, 0.01)), random.Random(k)) for k in range(50)]
     drawn = np.array([a.imu_bias for a in on])
     assert np.all(np.abs(drawn[:, :3]) <= 0.1) and np.all(np.abs(drawn[:, 3:]) <= 0.01)
